@@ -1,0 +1,532 @@
+//! `damwatch analyze REF CUR`: the cluster algorithm end to end on two files.
+//!
+//! In: two point-cloud files and the algorithm's options. Out: the frame, both epochs' fits and
+//! the comparison ([`Analysis`]), printed as a table, CSV or JSON, and optionally the change-N
+//! raster as PNG. The same per-field JSON ([`field_json`]) is used by `report`.
+
+use std::io::Write;
+use std::path::PathBuf;
+
+use serde_json::{Value, json};
+
+use crate::cloud::ReadOptions;
+use crate::cloud::spill::{FileCloud, Replay};
+use crate::cluster::c2c;
+use crate::cluster::fit::collect_fields;
+use crate::cluster::frame::FrameOptions;
+use crate::cluster::{
+    ClusterError, CompareParams, Comparison, EpochFit, FieldComparison, FieldDef, FieldFit,
+    FitParams, Frame, Grid, Layout, Surface, build_frame, compare, fit_epoch,
+};
+
+/// A field size given as `2` (square) or `2x3` (u × v), metres.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FieldSize(pub [f64; 2]);
+
+impl std::str::FromStr for FieldSize {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let parse = |t: &str| -> Result<f64, String> {
+            let v: f64 = t
+                .trim()
+                .parse()
+                .map_err(|_| format!("{t:?} is not a number of metres"))?;
+            if v > 0.0 && v.is_finite() {
+                Ok(v)
+            } else {
+                Err(format!("field size must be positive, got {v}"))
+            }
+        };
+        match s.split_once(['x', 'X', '×']) {
+            Some((a, b)) => Ok(FieldSize([parse(a)?, parse(b)?])),
+            None => {
+                let v = parse(s)?;
+                Ok(FieldSize([v, v]))
+            }
+        }
+    }
+}
+
+/// A vector given as `X,Y,Z`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Vec3(pub [f64; 3]);
+
+impl std::str::FromStr for Vec3 {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let parts: Vec<&str> = s.split(',').collect();
+        if parts.len() != 3 {
+            return Err(format!("expected X,Y,Z, got {s:?}"));
+        }
+        let mut v = [0.0f64; 3];
+        for (k, p) in parts.iter().enumerate() {
+            v[k] = p
+                .trim()
+                .parse()
+                .map_err(|_| format!("{p:?} is not a number"))?;
+            if !v[k].is_finite() {
+                return Err(format!("{p:?} is not finite"));
+            }
+        }
+        if v == [0.0; 3] {
+            return Err("the vector must not be zero".into());
+        }
+        Ok(Vec3(v))
+    }
+}
+
+/// Output format of `analyze` and `report`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum OutputFormat {
+    /// One line per field, like the paper's Tables 4–6.
+    Table,
+    /// Comma-separated, one row per field, with a header.
+    Csv,
+    /// The frame and every field's full result.
+    Json,
+}
+
+/// `damwatch analyze` options.
+#[derive(Debug, Clone, clap::Args)]
+pub struct AnalyzeArgs {
+    /// Reference epoch (LAS, LAZ, E57, PTX, PTS, PLY or XYZ/CSV).
+    pub reference: PathBuf,
+    /// Current epoch.
+    pub current: PathBuf,
+    /// Field size in metres: `2` for 2 m squares, `2x3` for 2 m along u by 3 m up.
+    #[arg(long, default_value = "2")]
+    pub field_size: FieldSize,
+    /// Surface type: `earth` adds the mean RMS to change N (vegetation), `concrete` does not.
+    #[arg(long, value_enum, default_value = "concrete")]
+    pub surface: SurfaceArg,
+    /// RMS (metres) above which SOR runs on a field [default: 0.025 concrete, 0.10 earth].
+    #[arg(long)]
+    pub rms_max: Option<f64>,
+    /// Minimum fill (points / expected points) for a field to be used.
+    #[arg(long, default_value_t = 0.75)]
+    pub min_fill: f64,
+    /// Minimum share of a field's 4 × 4 sub-cells holding points.
+    #[arg(long, default_value_t = 0.75)]
+    pub min_coverage: f64,
+    /// SOR neighbours.
+    #[arg(long, default_value_t = 20)]
+    pub sor_k: usize,
+    /// SOR threshold in standard deviations.
+    #[arg(long, default_value_t = 2.0)]
+    pub sor_std: f64,
+    /// Approximate outward normal `X,Y,Z` (world), e.g. `--outward=-0.2,0.9,0.1`.
+    #[arg(long, allow_hyphen_values = true)]
+    pub outward: Option<Vec3>,
+    /// Drop points farther than this (metres) from the reference plane.
+    #[arg(long)]
+    pub max_offset: Option<f64>,
+    /// Turn off residual clipping: the paper's exact procedure.
+    #[arg(long)]
+    pub no_robust: bool,
+    /// Registration error between the epochs, angular, gon (1σ).
+    #[arg(long, default_value_t = 0.0)]
+    pub registration_gon: f64,
+    /// Registration error between the epochs, linear, metres (1σ).
+    #[arg(long, default_value_t = 0.0)]
+    pub registration_m: f64,
+    /// Output format.
+    #[arg(long, value_enum, default_value = "table")]
+    pub format: OutputFormat,
+    /// Also draw change N over the grid as a colour raster PNG.
+    #[arg(long)]
+    pub raster: Option<PathBuf>,
+    /// ASCII input: zero-based columns of x, y, z, e.g. `1,2,3`.
+    #[arg(long, value_delimiter = ',', num_args = 3)]
+    pub columns: Option<Vec<usize>>,
+}
+
+/// Surface type on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum SurfaceArg {
+    /// Concrete or masonry.
+    Concrete,
+    /// Earth, vegetated.
+    Earth,
+}
+
+impl From<SurfaceArg> for Surface {
+    fn from(s: SurfaceArg) -> Self {
+        match s {
+            SurfaceArg::Concrete => Surface::Concrete,
+            SurfaceArg::Earth => Surface::Earth,
+        }
+    }
+}
+
+/// Everything the algorithm needs besides the points.
+#[derive(Debug, Clone)]
+pub struct AnalysisOptions {
+    /// Frame options (outward, crop, origin).
+    pub frame: FrameOptions,
+    /// Field layout.
+    pub layout: Layout,
+    /// Steps 2–4.
+    pub fit: FitParams,
+    /// Steps 6–8.
+    pub compare: CompareParams,
+    /// Run C2C on fields whose change is significant.
+    pub c2c: bool,
+}
+
+impl AnalyzeArgs {
+    /// The algorithm options these arguments describe.
+    pub fn options(&self) -> AnalysisOptions {
+        let surface: Surface = self.surface.into();
+        let rms_max = self.rms_max.unwrap_or(match surface {
+            Surface::Concrete => 0.025,
+            Surface::Earth => 0.10,
+        });
+        let mut layout = Layout::square(1.0);
+        layout.field_size = self.field_size.0;
+        layout.max_offset = self.max_offset;
+        AnalysisOptions {
+            frame: FrameOptions {
+                outward: self.outward.map(|v| v.0),
+                max_offset: self.max_offset,
+                origin: None,
+            },
+            layout,
+            fit: FitParams {
+                min_fill: self.min_fill,
+                min_coverage: self.min_coverage,
+                rms_max,
+                sor_k: self.sor_k,
+                sor_std: self.sor_std,
+                clip_rounds: if self.no_robust {
+                    0
+                } else {
+                    FitParams::default().clip_rounds
+                },
+                ..FitParams::default()
+            },
+            compare: CompareParams {
+                surface,
+                registration_angular_gon: self.registration_gon,
+                registration_linear_m: self.registration_m,
+                ..CompareParams::default()
+            },
+            c2c: true,
+        }
+    }
+
+    /// How to read the input files.
+    pub fn read_options(&self) -> ReadOptions {
+        ReadOptions {
+            xyz_columns: self
+                .columns
+                .as_ref()
+                .and_then(|c| <[usize; 3]>::try_from(c.as_slice()).ok()),
+        }
+    }
+}
+
+/// The result of analysing one epoch pair.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Analysis {
+    /// The frame fixed from the reference.
+    pub frame: Frame,
+    /// The grid.
+    pub grid: Grid,
+    /// Reference fit.
+    pub reference: EpochFit,
+    /// Current fit.
+    pub current: EpochFit,
+    /// Current versus reference.
+    pub comparison: Comparison,
+}
+
+/// Runs C2C for the fields of `comparison` selected by `changed`, reading their points again.
+pub fn detail_changed_fields(
+    reference: &dyn Replay,
+    current: &dyn Replay,
+    frame: &Frame,
+    grid: &Grid,
+    comparison: &mut Comparison,
+    changed: impl Fn(&FieldComparison) -> bool,
+) -> Result<(), ClusterError> {
+    let wanted: Vec<usize> = comparison
+        .fields
+        .iter()
+        .enumerate()
+        .filter(|(_, f)| f.status.usable() && changed(f))
+        .map(|(i, _)| i)
+        .collect();
+    if wanted.is_empty() {
+        return Ok(());
+    }
+    let rp = collect_fields(reference, frame, grid, &wanted)?;
+    let cp = collect_fields(current, frame, grid, &wanted)?;
+    for (k, &i) in wanted.iter().enumerate() {
+        let f = &mut comparison.fields[i];
+        f.c2c = c2c::c2c(&rp[k], &cp[k], f.change_n_m);
+    }
+    Ok(())
+}
+
+/// The cluster algorithm on two epochs.
+pub fn analyze(
+    reference: &dyn Replay,
+    current: &dyn Replay,
+    opts: &AnalysisOptions,
+) -> Result<Analysis, ClusterError> {
+    let frame = build_frame(reference, &opts.frame)?;
+    let grid = Grid::new(&frame, &opts.layout)?;
+    let ref_fit = fit_epoch(reference, &frame, &grid, &opts.fit, None)?;
+    let cur_fit = fit_epoch(
+        current,
+        &frame,
+        &grid,
+        &opts.fit,
+        Some(ref_fit.density_per_m2),
+    )?;
+    let mut comparison = compare(&ref_fit, &cur_fit, &opts.compare);
+    if opts.c2c {
+        detail_changed_fields(reference, current, &frame, &grid, &mut comparison, |f| {
+            f.significant
+        })?;
+    }
+    Ok(Analysis {
+        frame,
+        grid,
+        reference: ref_fit,
+        current: cur_fit,
+        comparison,
+    })
+}
+
+fn fit_json(f: &FieldFit) -> Value {
+    json!({
+        "status": f.status,
+        "reason": f.reason,
+        "points": f.points,
+        "points_after_sor": f.points_after_sor,
+        "points_clipped": f.points_clipped,
+        "points_used": f.points_used,
+        "fill": f.fill,
+        "coverage": f.coverage,
+        "centroid": f.centroid,
+        "normal": f.normal,
+        "rms_m": f.rms_m,
+    })
+}
+
+/// The per-field JSON object shared by `analyze --format json` and `report`.
+pub fn field_json(def: &FieldDef, r: &FieldFit, c: &FieldFit, cmp: &FieldComparison) -> Value {
+    json!({
+        "id": def.id,
+        "row": def.row,
+        "col": def.col,
+        "status": cmp.status,
+        "reason": cmp.reason,
+        "reference": fit_json(r),
+        "current": fit_json(c),
+        "angle_gon": cmp.angle_gon,
+        "tilt_u_gon": cmp.tilt_u_gon,
+        "tilt_v_gon": cmp.tilt_v_gon,
+        "centroid_distance_m": cmp.centroid_distance_m,
+        "offset_m": cmp.offset_m,
+        "change_n_m": cmp.change_n_m,
+        "diagonal_m": cmp.diagonal_m,
+        "sigma_tilt_u_gon": cmp.sigma_tilt_u_gon,
+        "sigma_tilt_v_gon": cmp.sigma_tilt_v_gon,
+        "sigma_offset_m": cmp.sigma_offset_m,
+        "lod95_change_n_m": cmp.lod95_change_n_m,
+        "chi2": cmp.chi2,
+        "significant": cmp.significant,
+        "c2c_pct_within_change": cmp.c2c.as_ref().map(|c| c.pct_within_change),
+        "c2c_histogram": cmp.c2c.as_ref().map(|c| json!({
+            "edges_m": c.edges_m, "counts": c.counts, "median_m": c.median_m, "points": c.points,
+        })),
+    })
+}
+
+impl Analysis {
+    /// The whole result as JSON: frame, grid summary and fields.
+    pub fn to_json(&self) -> Value {
+        let fields: Vec<Value> = self
+            .grid
+            .fields
+            .iter()
+            .enumerate()
+            .map(|(i, d)| {
+                field_json(
+                    d,
+                    &self.reference.fields[i],
+                    &self.current.fields[i],
+                    &self.comparison.fields[i],
+                )
+            })
+            .collect();
+        json!({
+            "frame": self.frame,
+            "grid": {
+                "field_size_m": self.grid.field_size,
+                "rows": self.grid.rows(),
+                "cols": self.grid.cols(),
+                "u_edges_m": self.grid.u_edges,
+                "v_edges_m": self.grid.v_edges,
+            },
+            "density_per_m2": self.reference.density_per_m2,
+            "points": { "reference": self.reference.points_read, "current": self.current.points_read },
+            "compare": self.comparison.params,
+            "fit": self.reference.params,
+            "fields": fields,
+        })
+    }
+}
+
+fn opt(v: f64, scale: f64, prec: usize) -> String {
+    if v.is_finite() {
+        format!("{:.*}", prec, v * scale)
+    } else {
+        "-".into()
+    }
+}
+
+/// Writes the per-field table.
+pub fn write_table(out: &mut dyn Write, a: &Analysis) -> std::io::Result<()> {
+    writeln!(
+        out,
+        "{:<12} {:<9} {:>7} {:>7} {:>6} {:>6} {:>9} {:>7} {:>8} {:>8} {:>8} {:>8} {:>7} {:>4} {:>6}",
+        "field",
+        "status",
+        "n_ref",
+        "n_cur",
+        "rms1",
+        "rms2",
+        "angle[g]",
+        "s[m]",
+        "chgN[m]",
+        "off[m]",
+        "tu[g]",
+        "tv[g]",
+        "LoD[m]",
+        "sig",
+        "c2c%"
+    )?;
+    for (i, d) in a.grid.fields.iter().enumerate() {
+        let (r, c, m) = (
+            &a.reference.fields[i],
+            &a.current.fields[i],
+            &a.comparison.fields[i],
+        );
+        writeln!(
+            out,
+            "{:<12} {:<9} {:>7} {:>7} {:>6} {:>6} {:>9} {:>7} {:>8} {:>8} {:>8} {:>8} {:>7} {:>4} {:>6}{}",
+            d.id,
+            m.status.name(),
+            r.points,
+            c.points,
+            opt(r.rms_m, 1.0, 3),
+            opt(c.rms_m, 1.0, 3),
+            opt(m.angle_gon, 1.0, 5),
+            opt(m.centroid_distance_m, 1.0, 3),
+            opt(m.change_n_m, 1.0, 3),
+            opt(m.offset_m, 1.0, 4),
+            opt(m.tilt_u_gon, 1.0, 4),
+            opt(m.tilt_v_gon, 1.0, 4),
+            opt(m.lod95_change_n_m, 1.0, 4),
+            if m.significant { "yes" } else { "" },
+            m.c2c
+                .as_ref()
+                .map(|c| format!("{:.1}", c.pct_within_change))
+                .unwrap_or_default(),
+            if m.reason.is_empty() {
+                String::new()
+            } else {
+                format!("  {}", m.reason)
+            },
+        )?;
+    }
+    Ok(())
+}
+
+/// Writes the per-field CSV.
+pub fn write_csv(out: &mut dyn Write, a: &Analysis) -> std::io::Result<()> {
+    writeln!(
+        out,
+        "id,row,col,status,points_ref,points_cur,rms_ref_m,rms_cur_m,angle_gon,tilt_u_gon,tilt_v_gon,centroid_distance_m,offset_m,change_n_m,lod95_change_n_m,chi2,significant,c2c_pct_within_change,reason"
+    )?;
+    let num = |v: f64| {
+        if v.is_finite() {
+            format!("{v:.9}")
+        } else {
+            String::new()
+        }
+    };
+    for (i, d) in a.grid.fields.iter().enumerate() {
+        let (r, c, m) = (
+            &a.reference.fields[i],
+            &a.current.fields[i],
+            &a.comparison.fields[i],
+        );
+        writeln!(
+            out,
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},\"{}\"",
+            d.id,
+            d.row.map(|x| x.to_string()).unwrap_or_default(),
+            d.col.map(|x| x.to_string()).unwrap_or_default(),
+            m.status.name(),
+            r.points,
+            c.points,
+            num(r.rms_m),
+            num(c.rms_m),
+            num(m.angle_gon),
+            num(m.tilt_u_gon),
+            num(m.tilt_v_gon),
+            num(m.centroid_distance_m),
+            num(m.offset_m),
+            num(m.change_n_m),
+            num(m.lod95_change_n_m),
+            num(m.chi2),
+            m.significant,
+            m.c2c
+                .as_ref()
+                .map(|c| format!("{:.3}", c.pct_within_change))
+                .unwrap_or_default(),
+            m.reason.replace('"', "'"),
+        )?;
+    }
+    Ok(())
+}
+
+/// Runs `damwatch analyze`.
+pub fn run(args: &AnalyzeArgs) -> anyhow::Result<()> {
+    let opts = args.options();
+    let ro = args.read_options();
+    let reference = FileCloud::new(&args.reference, ro.clone());
+    let current = FileCloud::new(&args.current, ro);
+    let a = analyze(&reference, &current, &opts)?;
+    let stdout = std::io::stdout();
+    let mut out = stdout.lock();
+    match args.format {
+        OutputFormat::Table => write_table(&mut out, &a)?,
+        OutputFormat::Csv => write_csv(&mut out, &a)?,
+        OutputFormat::Json => {
+            serde_json::to_writer_pretty(&mut out, &a.to_json())?;
+            writeln!(out)?;
+        }
+    }
+    if let Some(path) = &args.raster {
+        let title = format!(
+            "change N: {} vs {}",
+            args.current
+                .file_name()
+                .unwrap_or_default()
+                .to_string_lossy(),
+            args.reference
+                .file_name()
+                .unwrap_or_default()
+                .to_string_lossy()
+        );
+        let png = crate::render::change_n_raster(&a.grid, &a.comparison, &title)?;
+        std::fs::write(path, png)
+            .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", path.display()))?;
+    }
+    Ok(())
+}

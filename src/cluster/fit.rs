@@ -1,0 +1,583 @@
+//! Steps 2–5: per-field quality, plane fit, outlier removal, residual clipping and uncertainty.
+//!
+//! In: one epoch (a [`Replay`]: it is read twice, once to count the points of every field and
+//! once to place them), the frozen [`Frame`], the [`Grid`] and the [`FitParams`]. Out: an
+//! [`EpochFit`] with one [`FieldFit`] per field.
+//!
+//! Memory: the points are held once, as f32 offsets from their field's centre in the frame
+//! (12 bytes a point; exact to about a micrometre over a few metres), in one allocation sized by
+//! the counting pass. Nothing else grows with the point count. The per-field work (SOR, clipping,
+//! the sandwich covariance) then runs in cache, in parallel over fields.
+
+use rayon::prelude::*;
+
+use crate::cloud::{DEFAULT_CHUNK_POINTS, PointChunk, spill::Replay};
+
+use super::ClusterError;
+use super::frame::Frame;
+use super::grid::Grid;
+use super::moments::Moments;
+use super::sor;
+
+/// Parameters of steps 2–4.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct FitParams {
+    /// Minimum fill (count / expected count) for a field to be used (the paper's 0.75).
+    pub min_fill: f64,
+    /// Minimum share of the 4 × 4 sub-cells that must hold points.
+    pub min_coverage: f64,
+    /// RMS above which SOR is applied, metres.
+    pub rms_max: f64,
+    /// SOR neighbours (PCL's `meanK`).
+    pub sor_k: usize,
+    /// SOR threshold in standard deviations (PCL's `stddevMulThresh`).
+    pub sor_std: f64,
+    /// Maximum SOR rounds.
+    pub sor_rounds: usize,
+    /// Reject (instead of flag) a field still over `rms_max` after SOR.
+    pub reject_high_rms: bool,
+    /// Residual-clipping rounds (0 = the paper's exact procedure).
+    pub clip_rounds: usize,
+    /// Clipping threshold in multiples of the field's RMS.
+    pub clip_sigma: f64,
+    /// Scan density, points per m², from a scan log; `None` = from the reference epoch.
+    pub density_per_m2: Option<f64>,
+}
+
+impl Default for FitParams {
+    fn default() -> Self {
+        Self {
+            min_fill: 0.75,
+            min_coverage: 0.75,
+            rms_max: 0.010,
+            sor_k: 20,
+            sor_std: 2.0,
+            sor_rounds: 3,
+            reject_high_rms: false,
+            clip_rounds: 2,
+            clip_sigma: 4.0,
+            density_per_m2: None,
+        }
+    }
+}
+
+/// The state of one field in one epoch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FieldStatus {
+    /// Fitted and usable.
+    Ok,
+    /// Fitted, but still over `rms_max` after SOR (the paper's "large"): usable, flagged.
+    HighRms,
+    /// Not usable: too few points, too little coverage, or high RMS when the structure rejects it.
+    Rejected,
+    /// No points at all.
+    NoData,
+    /// A plausibility check failed (step 8): not usable, reported as a data-quality problem.
+    Error,
+}
+
+impl FieldStatus {
+    /// True when the field's numbers may be compared and alerted on.
+    pub fn usable(self) -> bool {
+        matches!(self, FieldStatus::Ok | FieldStatus::HighRms)
+    }
+
+    /// The snake_case name.
+    pub fn name(self) -> &'static str {
+        match self {
+            FieldStatus::Ok => "ok",
+            FieldStatus::HighRms => "high_rms",
+            FieldStatus::Rejected => "rejected",
+            FieldStatus::NoData => "no_data",
+            FieldStatus::Error => "error",
+        }
+    }
+}
+
+/// The plane `w = a·u + b·v + c` fitted by ordinary least squares in the frame, centred on the
+/// field centre, with its heteroscedasticity-consistent covariance (ALGORITHM.md step 7).
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct OlsPlane {
+    /// Slope along u (radians for small angles): minus the tilt about v.
+    pub a: f64,
+    /// Slope along v (radians for small angles): the tilt about u.
+    pub b: f64,
+    /// Offset along w at the field centre, metres.
+    pub c: f64,
+    /// Covariance of (a, b, c): sandwich estimator × N/(N−3). Units rad², rad·m, m².
+    pub cov: [[f64; 3]; 3],
+}
+
+/// One field's result in one epoch (ALGORITHM.md step 5).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct FieldFit {
+    /// Field id.
+    pub id: String,
+    /// Status after steps 2–4.
+    pub status: FieldStatus,
+    /// Why the field is not `ok` (empty when it is).
+    pub reason: String,
+    /// Points in the field (after crop and exclusions).
+    pub points: u64,
+    /// Points left after SOR (equal to `points` when SOR did not run).
+    pub points_after_sor: u64,
+    /// Points removed by residual clipping.
+    pub points_clipped: u64,
+    /// SOR rounds that ran.
+    pub sor_rounds: u32,
+    /// Points used in the final fit.
+    pub points_used: u64,
+    /// count / expected count.
+    pub fill: f64,
+    /// Share of the 4 × 4 sub-cells holding points.
+    pub coverage: f64,
+    /// Centroid, world frame, metres.
+    pub centroid: [f64; 3],
+    /// Unit normal, world frame, on the side of the frame's w.
+    pub normal: [f64; 3],
+    /// Centroid in the structure frame (u, v, w), metres.
+    pub centroid_frame: [f64; 3],
+    /// Unit normal in the structure frame (u, v, w components).
+    pub normal_frame: [f64; 3],
+    /// RMS of orthogonal distances of the used points, metres (sqrt λ₀).
+    pub rms_m: f64,
+    /// RMS before SOR and clipping, metres.
+    pub rms_initial_m: f64,
+    /// In-plane eigenvalues λ₁ ≤ λ₂ of the covariance, m².
+    pub lambda: [f64; 2],
+    /// OLS plane and its covariance, for the uncertainty (step 7).
+    pub ols: OlsPlane,
+}
+
+/// One epoch's fit: every field of the grid.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EpochFit {
+    /// The frame the fit was made in.
+    pub frame: Frame,
+    /// The grid.
+    pub grid: Grid,
+    /// The parameters used.
+    pub params: FitParams,
+    /// Density used for the expected counts, points per m².
+    pub density_per_m2: f64,
+    /// Points read from the file.
+    pub points_read: u64,
+    /// Points that fell into at least one field.
+    pub points_in_fields: u64,
+    /// One result per field, in grid order.
+    pub fields: Vec<FieldFit>,
+}
+
+/// Counts per field and the 4 × 4 sub-cell occupancy, from the counting pass.
+struct Census {
+    counts: Vec<u64>,
+    cover: Vec<u16>,
+    read: u64,
+}
+
+fn subcell(grid: &Grid, field: usize, q: [f64; 3]) -> u16 {
+    let r = &grid.fields[field].rect;
+    let su = (((q[0] - r.u0) / (r.u1 - r.u0)) * 4.0)
+        .floor()
+        .clamp(0.0, 3.0) as u16;
+    let sv = (((q[1] - r.v0) / (r.v1 - r.v0)) * 4.0)
+        .floor()
+        .clamp(0.0, 3.0) as u16;
+    1 << (sv * 4 + su)
+}
+
+fn census(epoch: &dyn Replay, frame: &Frame, grid: &Grid) -> Result<Census, ClusterError> {
+    let nf = grid.fields.len();
+    let mut counts = vec![0u64; nf];
+    let mut cover = vec![0u16; nf];
+    let mut src = epoch.open()?;
+    let mut chunk = PointChunk::with_capacity(DEFAULT_CHUNK_POINTS);
+    let mut read = 0u64;
+    let mut idx: Vec<(u32, [f64; 3])> = Vec::with_capacity(DEFAULT_CHUNK_POINTS);
+    while src.next_chunk(&mut chunk, DEFAULT_CHUNK_POINTS)? {
+        read += chunk.xyz.len() as u64;
+        idx.clear();
+        assign_chunk(frame, grid, &chunk.xyz, &mut idx);
+        for &(f, q) in &idx {
+            let f = f as usize;
+            counts[f] += 1;
+            cover[f] |= subcell(grid, f, q);
+        }
+    }
+    Ok(Census {
+        counts,
+        cover,
+        read,
+    })
+}
+
+/// Frame coordinates and field indices of a chunk, computed in parallel, kept in input order.
+fn assign_chunk(frame: &Frame, grid: &Grid, xyz: &[[f64; 3]], out: &mut Vec<(u32, [f64; 3])>) {
+    const PAR: usize = 8192;
+    let parts: Vec<Vec<(u32, [f64; 3])>> = xyz
+        .par_chunks(PAR)
+        .map(|part| {
+            let mut v = Vec::with_capacity(part.len() + part.len() / 8);
+            for p in part {
+                let q = frame.to_frame(*p);
+                grid.assign(q, |f| v.push((f as u32, q)));
+            }
+            v
+        })
+        .collect();
+    for p in parts {
+        out.extend(p);
+    }
+}
+
+/// Places every point into its field's slice of one buffer, as f32 offsets from the field centre.
+fn place(
+    epoch: &dyn Replay,
+    frame: &Frame,
+    grid: &Grid,
+    census: &Census,
+) -> Result<(Vec<[f32; 3]>, Vec<usize>), ClusterError> {
+    let nf = grid.fields.len();
+    let mut start = Vec::with_capacity(nf + 1);
+    let mut acc = 0usize;
+    start.push(0);
+    for &c in &census.counts {
+        acc += c as usize;
+        start.push(acc);
+    }
+    let mut buf = vec![[0f32; 3]; acc];
+    let mut fill: Vec<usize> = start[..nf].to_vec();
+    let centres: Vec<[f64; 2]> = grid.fields.iter().map(|f| f.centre()).collect();
+    let mut src = epoch.open()?;
+    let path = src.info().path.clone();
+    let mut chunk = PointChunk::with_capacity(DEFAULT_CHUNK_POINTS);
+    let mut idx: Vec<(u32, [f64; 3])> = Vec::with_capacity(DEFAULT_CHUNK_POINTS);
+    while src.next_chunk(&mut chunk, DEFAULT_CHUNK_POINTS)? {
+        idx.clear();
+        assign_chunk(frame, grid, &chunk.xyz, &mut idx);
+        for &(f, q) in &idx {
+            let f = f as usize;
+            let at = fill[f];
+            if at >= start[f + 1] {
+                return Err(ClusterError::Params(format!(
+                    "{}: the file changed while it was being read (field {} got more points on the second pass)",
+                    path.display(),
+                    grid.fields[f].id
+                )));
+            }
+            let c = centres[f];
+            buf[at] = [(q[0] - c[0]) as f32, (q[1] - c[1]) as f32, q[2] as f32];
+            fill[f] = at + 1;
+        }
+    }
+    if fill.iter().zip(&start[1..]).any(|(a, b)| a != b) {
+        return Err(ClusterError::Params(format!(
+            "{}: the file changed while it was being read (fewer points on the second pass)",
+            path.display()
+        )));
+    }
+    Ok((buf, start))
+}
+
+/// Median density of the fields that lie wholly inside the data: interior grid cells with all
+/// 16 sub-cells occupied. Falls back to any fully covered field, then to any field with points.
+fn reference_density(grid: &Grid, census: &Census) -> f64 {
+    let density = |i: usize| census.counts[i] as f64 / grid.fields[i].rect.area();
+    let (rows, cols) = (grid.rows(), grid.cols());
+    let interior = |i: usize| {
+        let f = &grid.fields[i];
+        match (f.row, f.col) {
+            (Some(r), Some(c)) => {
+                r > 0 && c > 0 && (r as usize) + 1 < rows && (c as usize) + 1 < cols
+            }
+            _ => false,
+        }
+    };
+    let pick = |pred: &dyn Fn(usize) -> bool| -> Option<f64> {
+        let mut d: Vec<f64> = (0..grid.fields.len())
+            .filter(|&i| pred(i))
+            .map(density)
+            .collect();
+        if d.is_empty() {
+            return None;
+        }
+        d.sort_by(f64::total_cmp);
+        let m = d.len() / 2;
+        Some(if d.len() % 2 == 1 {
+            d[m]
+        } else {
+            (d[m - 1] + d[m]) / 2.0
+        })
+    };
+    pick(&|i| i < grid.n_cells && interior(i) && census.cover[i] == u16::MAX)
+        .or_else(|| pick(&|i| census.cover[i] == u16::MAX))
+        .or_else(|| pick(&|i| census.counts[i] > 0))
+        .unwrap_or(0.0)
+}
+
+/// Fits every field of one epoch.
+///
+/// `density_per_m2`: the density the expected counts use: the scan log's, or the reference's
+/// (pass the reference fit's `density_per_m2` when fitting a later epoch). `None` derives it from
+/// this epoch (the reference itself).
+pub fn fit_epoch(
+    epoch: &dyn Replay,
+    frame: &Frame,
+    grid: &Grid,
+    params: &FitParams,
+    density_per_m2: Option<f64>,
+) -> Result<EpochFit, ClusterError> {
+    let census = census(epoch, frame, grid)?;
+    let density = params
+        .density_per_m2
+        .or(density_per_m2)
+        .unwrap_or_else(|| reference_density(grid, &census));
+    let (buf, start) = place(epoch, frame, grid, &census)?;
+    let fields: Vec<FieldFit> = (0..grid.fields.len())
+        .into_par_iter()
+        .map(|i| {
+            let pts = &buf[start[i]..start[i + 1]];
+            fit_field(frame, grid, i, pts, census.cover[i], density, params)
+        })
+        .collect();
+    Ok(EpochFit {
+        frame: *frame,
+        grid: grid.clone(),
+        params: params.clone(),
+        density_per_m2: density,
+        points_read: census.read,
+        points_in_fields: buf.len() as u64,
+        fields,
+    })
+}
+
+/// Collects the points of the given fields only (for C2C), as f32 offsets from each field centre.
+pub fn collect_fields(
+    epoch: &dyn Replay,
+    frame: &Frame,
+    grid: &Grid,
+    wanted: &[usize],
+) -> Result<Vec<Vec<[f32; 3]>>, ClusterError> {
+    let mut slot = vec![usize::MAX; grid.fields.len()];
+    for (k, &f) in wanted.iter().enumerate() {
+        slot[f] = k;
+    }
+    let mut out = vec![Vec::new(); wanted.len()];
+    if wanted.is_empty() {
+        return Ok(out);
+    }
+    let mut src = epoch.open()?;
+    let mut chunk = PointChunk::with_capacity(DEFAULT_CHUNK_POINTS);
+    let mut idx = Vec::with_capacity(DEFAULT_CHUNK_POINTS);
+    while src.next_chunk(&mut chunk, DEFAULT_CHUNK_POINTS)? {
+        idx.clear();
+        assign_chunk(frame, grid, &chunk.xyz, &mut idx);
+        for &(f, q) in &idx {
+            let k = slot[f as usize];
+            if k != usize::MAX {
+                let c = grid.fields[f as usize].centre();
+                out[k].push([(q[0] - c[0]) as f32, (q[1] - c[1]) as f32, q[2] as f32]);
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Fits one field from its points (f32 offsets from the field centre, frame axes).
+pub fn fit_field(
+    frame: &Frame,
+    grid: &Grid,
+    index: usize,
+    pts: &[[f32; 3]],
+    cover: u16,
+    density: f64,
+    params: &FitParams,
+) -> FieldFit {
+    let def = &grid.fields[index];
+    let area = def.rect.area();
+    let expected = density * area;
+    let n0 = pts.len() as u64;
+    let fill = if expected > 0.0 {
+        n0 as f64 / expected
+    } else {
+        0.0
+    };
+    let coverage = f64::from(cover.count_ones()) / 16.0;
+    let mut out = FieldFit {
+        id: def.id.clone(),
+        status: FieldStatus::Ok,
+        reason: String::new(),
+        points: n0,
+        points_after_sor: n0,
+        points_clipped: 0,
+        sor_rounds: 0,
+        points_used: 0,
+        fill,
+        coverage,
+        centroid: [f64::NAN; 3],
+        normal: [f64::NAN; 3],
+        centroid_frame: [f64::NAN; 3],
+        normal_frame: [f64::NAN; 3],
+        rms_m: f64::NAN,
+        rms_initial_m: f64::NAN,
+        lambda: [f64::NAN; 2],
+        ols: OlsPlane::default(),
+    };
+    if n0 == 0 {
+        out.status = FieldStatus::NoData;
+        out.reason = "no points".into();
+        return out;
+    }
+    let mut reject: Vec<String> = Vec::new();
+    if fill < params.min_fill {
+        reject.push(format!("fill {fill:.2} < min_fill {:.2}", params.min_fill));
+    }
+    if coverage < params.min_coverage {
+        reject.push(format!(
+            "coverage {}/16 sub-cells < min_coverage {:.2}",
+            cover.count_ones(),
+            params.min_coverage
+        ));
+    }
+    if n0 < 10 {
+        reject.push(format!("{n0} points are too few for a plane fit"));
+    }
+    let Some(mut plane) = Moments::of_f32(pts).plane() else {
+        out.status = FieldStatus::Rejected;
+        reject.push("the points do not span a plane".into());
+        out.reason = reject.join("; ");
+        return out;
+    };
+    out.rms_initial_m = plane.rms;
+
+    // Step 4: SOR while the RMS is over the limit.
+    let mut kept: Vec<[f32; 3]> = pts.to_vec();
+    if plane.rms > params.rms_max && kept.len() > params.sor_k + 1 {
+        for _ in 0..params.sor_rounds {
+            let before = kept.len();
+            kept = sor::filter(&kept, params.sor_k, params.sor_std);
+            out.sor_rounds += 1;
+            if kept.len() == before {
+                break;
+            }
+            match Moments::of_f32(&kept).plane() {
+                Some(p) => plane = p,
+                None => break,
+            }
+            if plane.rms <= params.rms_max || kept.len() <= params.sor_k + 1 {
+                break;
+            }
+        }
+    }
+    out.points_after_sor = kept.len() as u64;
+
+    // Residual clipping (beyond the paper; clip_rounds = 0 disables it).
+    for _ in 0..params.clip_rounds {
+        let lim = params.clip_sigma * plane.rms;
+        let before = kept.len();
+        let (c, n) = (plane.centroid, plane.normal);
+        kept.retain(|p| {
+            let r = (f64::from(p[0]) - c[0]) * n[0]
+                + (f64::from(p[1]) - c[1]) * n[1]
+                + (f64::from(p[2]) - c[2]) * n[2];
+            r.abs() <= lim
+        });
+        if kept.len() == before {
+            break;
+        }
+        match Moments::of_f32(&kept).plane() {
+            Some(p) => plane = p,
+            None => break,
+        }
+    }
+    out.points_clipped = out.points_after_sor - kept.len() as u64;
+    out.points_used = kept.len() as u64;
+
+    // Orient the normal to the side of w (the frame's third axis).
+    let mut nf = plane.normal;
+    if nf[2] < 0.0 {
+        nf = [-nf[0], -nf[1], -nf[2]];
+    }
+    let centre = def.centre();
+    let cf = [
+        centre[0] + plane.centroid[0],
+        centre[1] + plane.centroid[1],
+        plane.centroid[2],
+    ];
+    out.centroid_frame = cf;
+    out.normal_frame = nf;
+    out.centroid = frame.to_world(cf);
+    out.normal = frame.dir_to_world(nf);
+    out.rms_m = plane.rms;
+    out.lambda = [plane.lambda[1], plane.lambda[2]];
+    out.ols = ols_sandwich(&kept);
+
+    if plane.rms > params.rms_max {
+        if params.reject_high_rms {
+            reject.push(format!(
+                "rms {:.1} mm > rms_max {:.1} mm after SOR",
+                plane.rms * 1e3,
+                params.rms_max * 1e3
+            ));
+        } else if reject.is_empty() {
+            out.status = FieldStatus::HighRms;
+            out.reason = format!(
+                "rms {:.1} mm > rms_max {:.1} mm after SOR",
+                plane.rms * 1e3,
+                params.rms_max * 1e3
+            );
+        }
+    }
+    if !reject.is_empty() {
+        out.status = FieldStatus::Rejected;
+        out.reason = reject.join("; ");
+    }
+    out
+}
+
+/// OLS fit `w = a·u + b·v + c` (points relative to the field centre) with the sandwich
+/// covariance `(XᵀX)⁻¹ (Σ rᵢ² xᵢxᵢᵀ) (XᵀX)⁻¹ · N/(N−3)`, `xᵢ = (uᵢ, vᵢ, 1)`.
+pub fn ols_sandwich(pts: &[[f32; 3]]) -> OlsPlane {
+    use nalgebra::{Matrix3, Vector3};
+    let n = pts.len();
+    if n < 4 {
+        return OlsPlane {
+            cov: [[f64::INFINITY; 3]; 3],
+            ..OlsPlane::default()
+        };
+    }
+    let mut xtx = Matrix3::<f64>::zeros();
+    let mut xtw = Vector3::<f64>::zeros();
+    for p in pts {
+        let x = Vector3::new(f64::from(p[0]), f64::from(p[1]), 1.0);
+        xtx += x * x.transpose();
+        xtw += x * f64::from(p[2]);
+    }
+    let Some(inv) = xtx.try_inverse() else {
+        return OlsPlane {
+            cov: [[f64::INFINITY; 3]; 3],
+            ..OlsPlane::default()
+        };
+    };
+    let beta = inv * xtw;
+    let mut meat = Matrix3::<f64>::zeros();
+    for p in pts {
+        let x = Vector3::new(f64::from(p[0]), f64::from(p[1]), 1.0);
+        let r = f64::from(p[2]) - beta.dot(&x);
+        meat += x * x.transpose() * (r * r);
+    }
+    let cov = inv * meat * inv * (n as f64 / (n as f64 - 3.0));
+    let mut c = [[0.0; 3]; 3];
+    for (i, row) in c.iter_mut().enumerate() {
+        for (j, v) in row.iter_mut().enumerate() {
+            *v = cov[(i, j)];
+        }
+    }
+    OlsPlane {
+        a: beta[0],
+        b: beta[1],
+        c: beta[2],
+        cov: c,
+    }
+}

@@ -1,0 +1,208 @@
+//! Streamed first and second moments of 3-D points, and the orthogonal plane fit from them.
+//!
+//! Points are accumulated with Welford's update and merged with the parallel formula of Chan,
+//! Golub and LeVeque (1979), in coordinates the caller has already shifted to a local origin near
+//! the points: squaring world coordinates such as 5 600 000 m would lose millimetres in f64.
+
+use nalgebra::{Matrix3, SymmetricEigen, Vector3};
+
+/// Count, mean and co-moment matrix (sum of outer products of deviations) of a point set.
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct Moments {
+    /// Number of points.
+    pub n: u64,
+    /// Mean, metres, in the caller's local coordinates.
+    pub mean: [f64; 3],
+    /// Co-moments Σ (pᵢ − mean)(pᵢ − mean)ᵀ, m², row-major, symmetric.
+    pub m2: [[f64; 3]; 3],
+}
+
+impl Moments {
+    /// Adds one point (Welford).
+    #[inline]
+    pub fn push(&mut self, p: [f64; 3]) {
+        self.n += 1;
+        let n = self.n as f64;
+        let d = [
+            p[0] - self.mean[0],
+            p[1] - self.mean[1],
+            p[2] - self.mean[2],
+        ];
+        for k in 0..3 {
+            self.mean[k] += d[k] / n;
+        }
+        // d (before) times (p − mean after): the numerically stable co-moment update.
+        let e = [
+            p[0] - self.mean[0],
+            p[1] - self.mean[1],
+            p[2] - self.mean[2],
+        ];
+        for i in 0..3 {
+            for j in 0..3 {
+                self.m2[i][j] += d[i] * e[j];
+            }
+        }
+    }
+
+    /// Merges another set into this one (Chan et al.).
+    pub fn merge(&mut self, other: &Moments) {
+        if other.n == 0 {
+            return;
+        }
+        if self.n == 0 {
+            *self = *other;
+            return;
+        }
+        let na = self.n as f64;
+        let nb = other.n as f64;
+        let n = na + nb;
+        let d = [
+            other.mean[0] - self.mean[0],
+            other.mean[1] - self.mean[1],
+            other.mean[2] - self.mean[2],
+        ];
+        for i in 0..3 {
+            for j in 0..3 {
+                self.m2[i][j] += other.m2[i][j] + d[i] * d[j] * na * nb / n;
+            }
+        }
+        for k in 0..3 {
+            self.mean[k] += d[k] * nb / n;
+        }
+        self.n += other.n;
+    }
+
+    /// Moments of a slice of f32 points given relative to `local` (their own origin), reported
+    /// relative to that origin.
+    pub fn of_f32(points: &[[f32; 3]]) -> Self {
+        // Two-pass: exact mean first, then co-moments about it. Cheaper and more accurate than
+        // Welford when the points are in memory.
+        let n = points.len();
+        if n == 0 {
+            return Self::default();
+        }
+        let mut s = [0.0f64; 3];
+        for p in points {
+            s[0] += f64::from(p[0]);
+            s[1] += f64::from(p[1]);
+            s[2] += f64::from(p[2]);
+        }
+        let nf = n as f64;
+        let mean = [s[0] / nf, s[1] / nf, s[2] / nf];
+        let mut m2 = [[0.0f64; 3]; 3];
+        for p in points {
+            let d = [
+                f64::from(p[0]) - mean[0],
+                f64::from(p[1]) - mean[1],
+                f64::from(p[2]) - mean[2],
+            ];
+            m2[0][0] += d[0] * d[0];
+            m2[0][1] += d[0] * d[1];
+            m2[0][2] += d[0] * d[2];
+            m2[1][1] += d[1] * d[1];
+            m2[1][2] += d[1] * d[2];
+            m2[2][2] += d[2] * d[2];
+        }
+        m2[1][0] = m2[0][1];
+        m2[2][0] = m2[0][2];
+        m2[2][1] = m2[1][2];
+        Self {
+            n: n as u64,
+            mean,
+            m2,
+        }
+    }
+
+    /// Population covariance Σ/n, m².
+    pub fn covariance(&self) -> Matrix3<f64> {
+        let n = self.n.max(1) as f64;
+        Matrix3::from_fn(|i, j| self.m2[i][j] / n)
+    }
+
+    /// Orthogonal (total least squares) plane through the points, or `None` with fewer than three
+    /// points or a degenerate spread.
+    pub fn plane(&self) -> Option<PlaneFit> {
+        if self.n < 3 {
+            return None;
+        }
+        let eig = SymmetricEigen::new(self.covariance());
+        let mut idx = [0usize, 1, 2];
+        idx.sort_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]));
+        let l0 = eig.eigenvalues[idx[0]].max(0.0);
+        let l1 = eig.eigenvalues[idx[1]].max(0.0);
+        let l2 = eig.eigenvalues[idx[2]].max(0.0);
+        if l1.is_nan() || l1 <= 0.0 || !l0.is_finite() {
+            return None;
+        }
+        let n: Vector3<f64> = eig.eigenvectors.column(idx[0]).into_owned().normalize();
+        if !n.iter().all(|c| c.is_finite()) {
+            return None;
+        }
+        Some(PlaneFit {
+            centroid: self.mean,
+            normal: [n[0], n[1], n[2]],
+            rms: l0.sqrt(),
+            lambda: [l0, l1, l2],
+        })
+    }
+}
+
+/// A plane fitted by orthogonal least squares.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PlaneFit {
+    /// Centroid, metres, in the coordinates of the moments.
+    pub centroid: [f64; 3],
+    /// Unit normal (eigenvector of the smallest eigenvalue); its sign is arbitrary until oriented.
+    pub normal: [f64; 3],
+    /// RMS of the orthogonal distances, sqrt(λ₀), metres (the paper's Eq. 2.6).
+    pub rms: f64,
+    /// Eigenvalues of the covariance, ascending, m².
+    pub lambda: [f64; 3],
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn merge_equals_sequential() {
+        let pts: Vec<[f64; 3]> = (0..1000)
+            .map(|i| {
+                let t = i as f64;
+                [t.sin() * 3.0, (t * 0.7).cos() * 2.0, 0.01 * (t * 1.3).sin()]
+            })
+            .collect();
+        let mut all = Moments::default();
+        pts.iter().for_each(|&p| all.push(p));
+        let mut a = Moments::default();
+        let mut b = Moments::default();
+        pts[..377].iter().for_each(|&p| a.push(p));
+        pts[377..].iter().for_each(|&p| b.push(p));
+        a.merge(&b);
+        assert_eq!(a.n, all.n);
+        for i in 0..3 {
+            // Round-off of a sum of 1000 terms of size ~10: well under 1e-10.
+            assert!((a.mean[i] - all.mean[i]).abs() < 1e-12);
+            for j in 0..3 {
+                assert!((a.m2[i][j] - all.m2[i][j]).abs() < 1e-9);
+            }
+        }
+    }
+
+    #[test]
+    fn plane_of_exact_points() {
+        // Points exactly on z = 0.5 x: normal ∝ (−0.5, 0, 1), RMS 0.
+        let mut m = Moments::default();
+        for i in 0..10 {
+            for j in 0..10 {
+                let x = i as f64 * 0.1;
+                m.push([x, j as f64 * 0.1, 0.5 * x]);
+            }
+        }
+        let p = m.plane().unwrap();
+        let k = 1.0 / (1.25f64).sqrt();
+        let dot = (p.normal[0] * -0.5 * k + p.normal[2] * k).abs();
+        assert!((dot - 1.0).abs() < 1e-12);
+        assert!(p.rms < 1e-9);
+    }
+}

@@ -1,0 +1,15 @@
+//! damwatch: monitoring of dams, embankments and retaining walls from laser-scan epochs.
+//!
+//! The numerical core ([`cluster`], [`trend`]) is pure and synchronous: points in, values out.
+//! [`cloud`] reads point-cloud files in chunks; [`simulate`] writes synthetic epochs with known
+//! deformations; [`analyze`] runs the algorithm end to end on two files; [`render`] draws the
+//! change-N raster and trend plots.
+
+#![warn(missing_docs)]
+
+pub mod analyze;
+pub mod cloud;
+pub mod cluster;
+pub mod render;
+pub mod simulate;
+pub mod trend;

@@ -1,0 +1,1 @@
+//! Trend statistics over epochs (Theil–Sen, Mann–Kendall, OLS). Not implemented yet.

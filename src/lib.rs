@@ -10,6 +10,7 @@
 pub mod analyze;
 pub mod cloud;
 pub mod cluster;
+pub mod info;
 pub mod render;
 pub mod simulate;
 pub mod trend;

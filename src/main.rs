@@ -21,6 +21,8 @@ enum Command {
     Analyze(Box<damwatch::analyze::AnalyzeArgs>),
     /// Write synthetic epochs of a wall or a slope with known deformations.
     Simulate(damwatch::simulate::SimulateArgs),
+    /// Show what a point-cloud file holds: format, points, bounds, scans, scanner positions.
+    Info(damwatch::info::InfoArgs),
 }
 
 fn main() -> ExitCode {
@@ -35,6 +37,7 @@ fn main() -> ExitCode {
     let result = match &cli.command {
         Command::Analyze(a) => damwatch::analyze::run(a),
         Command::Simulate(a) => damwatch::simulate::run(a),
+        Command::Info(a) => damwatch::info::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

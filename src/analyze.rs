@@ -10,7 +10,7 @@ use std::path::PathBuf;
 use serde_json::{Value, json};
 
 use crate::cloud::ReadOptions;
-use crate::cloud::spill::{FileCloud, Replay};
+use crate::cloud::spill::{Replay, replay_file};
 use crate::cluster::c2c;
 use crate::cluster::fit::collect_fields;
 use crate::cluster::frame::FrameOptions;
@@ -499,9 +499,9 @@ pub fn write_csv(out: &mut dyn Write, a: &Analysis) -> std::io::Result<()> {
 pub fn run(args: &AnalyzeArgs) -> anyhow::Result<()> {
     let opts = args.options();
     let ro = args.read_options();
-    let reference = FileCloud::new(&args.reference, ro.clone());
-    let current = FileCloud::new(&args.current, ro);
-    let a = analyze(&reference, &current, &opts)?;
+    let reference = replay_file(&args.reference, &ro)?;
+    let current = replay_file(&args.current, &ro)?;
+    let a = analyze(reference.as_ref(), current.as_ref(), &opts)?;
     let stdout = std::io::stdout();
     let mut out = stdout.lock();
     match args.format {

@@ -22,8 +22,8 @@ pub type ScanPoints = (Vec<[f64; 3]>, Option<[f64; 3]>);
 #[derive(Debug, Clone)]
 pub struct MemoryCloud {
     info: SourceInfo,
-    /// Points per scan, in scan order.
-    scans: Vec<Vec<[f64; 3]>>,
+    /// Points per scan, in scan order (shared: every pass reads the same memory).
+    scans: std::sync::Arc<Vec<Vec<[f64; 3]>>>,
 }
 
 impl MemoryCloud {
@@ -49,7 +49,7 @@ impl MemoryCloud {
         };
         Self {
             info,
-            scans: scans.into_iter().map(|s| s.0).collect(),
+            scans: std::sync::Arc::new(scans.into_iter().map(|s| s.0).collect()),
         }
     }
 

@@ -6,6 +6,8 @@
 //! the reference data in (u, v). The grid of fields lies in that frame, so it follows a vertical
 //! wall or an inclined slope instead of world XY.
 
+use rayon::prelude::*;
+
 use crate::cloud::{DEFAULT_CHUNK_POINTS, PointChunk, spill::Replay};
 
 use super::ClusterError;
@@ -121,12 +123,14 @@ pub fn build_frame(reference: &dyn Replay, opts: &FrameOptions) -> Result<Frame,
     let mut local: Option<[f64; 3]> = None;
     let mut m = Moments::default();
     while src.next_chunk(&mut chunk, DEFAULT_CHUNK_POINTS)? {
-        let o = *local.get_or_insert(chunk.xyz[0]);
-        let mut part = Moments::default();
-        for p in &chunk.xyz {
-            part.push([p[0] - o[0], p[1] - o[1], p[2] - o[2]]);
+        let Some(first) = chunk.xyz.first() else { continue };
+        let o = *local.get_or_insert(*first);
+        // Per sub-chunk two-pass moments, merged in a fixed order (deterministic).
+        let parts: Vec<Moments> =
+            chunk.xyz.par_chunks(8192).map(|p| Moments::of_f64_relative(p, o)).collect();
+        for part in &parts {
+            m.merge(part);
         }
-        m.merge(&part);
     }
     let local =
         local.ok_or_else(|| ClusterError::Frame("the reference epoch has no points".into()))?;
@@ -204,15 +208,29 @@ pub fn build_frame(reference: &dyn Replay, opts: &FrameOptions) -> Result<Frame,
     let mut src = reference.open()?;
     let (mut umin, mut vmin, mut umax, mut vmax) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
     while src.next_chunk(&mut chunk, DEFAULT_CHUNK_POINTS)? {
-        for p in &chunk.xyz {
-            let q = frame.to_frame(*p);
-            if opts.max_offset.is_some_and(|mo| q[2].abs() > mo) {
-                continue;
-            }
-            umin = umin.min(q[0]);
-            vmin = vmin.min(q[1]);
-            umax = umax.max(q[0]);
-            vmax = vmax.max(q[1]);
+        let parts: Vec<[f64; 4]> = chunk
+            .xyz
+            .par_chunks(8192)
+            .map(|pts| {
+                let mut b = [f64::MAX, f64::MAX, f64::MIN, f64::MIN];
+                for p in pts {
+                    let q = frame.to_frame(*p);
+                    if opts.max_offset.is_some_and(|mo| q[2].abs() > mo) {
+                        continue;
+                    }
+                    b[0] = b[0].min(q[0]);
+                    b[1] = b[1].min(q[1]);
+                    b[2] = b[2].max(q[0]);
+                    b[3] = b[3].max(q[1]);
+                }
+                b
+            })
+            .collect();
+        for b in parts {
+            umin = umin.min(b[0]);
+            vmin = vmin.min(b[1]);
+            umax = umax.max(b[2]);
+            vmax = vmax.max(b[3]);
         }
     }
     if umin > umax || vmin > vmax {

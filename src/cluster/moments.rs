@@ -113,6 +113,40 @@ impl Moments {
         }
     }
 
+    /// Moments of f64 points relative to `local` (two-pass per slice; callers merge slices).
+    pub fn of_f64_relative(points: &[[f64; 3]], local: [f64; 3]) -> Self {
+        let n = points.len();
+        if n == 0 {
+            return Self::default();
+        }
+        let mut s = [0.0f64; 3];
+        for p in points {
+            s[0] += p[0] - local[0];
+            s[1] += p[1] - local[1];
+            s[2] += p[2] - local[2];
+        }
+        let nf = n as f64;
+        let mean = [s[0] / nf, s[1] / nf, s[2] / nf];
+        let mut m2 = [[0.0f64; 3]; 3];
+        for p in points {
+            let d = [
+                p[0] - local[0] - mean[0],
+                p[1] - local[1] - mean[1],
+                p[2] - local[2] - mean[2],
+            ];
+            m2[0][0] += d[0] * d[0];
+            m2[0][1] += d[0] * d[1];
+            m2[0][2] += d[0] * d[2];
+            m2[1][1] += d[1] * d[1];
+            m2[1][2] += d[1] * d[2];
+            m2[2][2] += d[2] * d[2];
+        }
+        m2[1][0] = m2[0][1];
+        m2[2][0] = m2[0][2];
+        m2[2][1] = m2[1][2];
+        Self { n: n as u64, mean, m2 }
+    }
+
     /// Population covariance Σ/n, m².
     pub fn covariance(&self) -> Matrix3<f64> {
         let n = self.n.max(1) as f64;

@@ -37,7 +37,8 @@
 //! [`TrendStatus::InsufficientData`] with every statistic NaN: no statement, never "no trend".
 //! Otherwise every statistic is defined: a constant series gives `S = 0`, `Var(S) = 0`, `Z = 0`,
 //! `p = 1`, `τ = 0`, slopes 0 and standard error 0. The only NaN left in an `ok` result is the
-//! Sen interval when its variance term is negative.
+//! Sen interval when its variance term is negative (and the OLS values if distinct times are so
+//! close that `Sxx` underflows to 0).
 //!
 //! Cost: `O(n²)` time for the `n(n−1)/2` pairs (order statistics by selection, not sorting) and
 //! `O(n²)` memory for the pairwise slopes; a [`TrendWorkspace`] reuses its three vectors across
@@ -964,6 +965,7 @@ mod tests {
         // Half a second: sub-second parts count.
         let t2 = t0 + chrono::TimeDelta::milliseconds(500);
         assert!((years_between(t0, t2) - 0.5 / 31_557_600.0).abs() < 1e-22);
+        assert!((years_between(t2, t0) + 0.5 / 31_557_600.0).abs() < 1e-22);
         // 2020 is a leap year: 366 days is a bit more than one Julian year.
         let t3 = DateTime::parse_from_rfc3339("2021-01-01T00:00:00Z")
             .unwrap()

@@ -14,6 +14,10 @@ use damwatch::cluster::frame::FrameOptions;
 use damwatch::cluster::{FitParams, Layout};
 
 fn main() {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
+        .with_writer(std::io::stderr)
+        .init();
     let n: f64 = std::env::args()
         .skip(1)
         .find_map(|a| a.parse().ok())

@@ -12,7 +12,9 @@ use serde_json::{Value, json};
 use crate::cloud::ReadOptions;
 use crate::cloud::spill::{Replay, replay_file};
 use crate::cluster::c2c;
-use crate::cluster::fit::collect_fields;
+use rayon::prelude::*;
+
+use crate::cluster::fit::{FieldPoints, collect_fields, fit_epoch_with_points};
 use crate::cluster::frame::FrameOptions;
 use crate::cluster::{
     ClusterError, CompareParams, Comparison, EpochFit, FieldComparison, FieldDef, FieldFit,
@@ -240,10 +242,19 @@ pub struct Analysis {
     pub comparison: Comparison,
 }
 
-/// Runs C2C for the fields of `comparison` selected by `changed`, reading their points again.
+/// The current epoch's points for C2C: already in memory, or to be read again.
+pub enum CurrentPoints<'a> {
+    /// Kept from the fit.
+    Kept(&'a FieldPoints),
+    /// Read again from the epoch.
+    Read(&'a dyn Replay),
+}
+
+/// Runs C2C for the fields of `comparison` selected by `changed`, reading the reference points
+/// of those fields again.
 pub fn detail_changed_fields(
     reference: &dyn Replay,
-    current: &dyn Replay,
+    current: CurrentPoints<'_>,
     frame: &Frame,
     grid: &Grid,
     comparison: &mut Comparison,
@@ -260,10 +271,23 @@ pub fn detail_changed_fields(
         return Ok(());
     }
     let rp = collect_fields(reference, frame, grid, &wanted)?;
-    let cp = collect_fields(current, frame, grid, &wanted)?;
-    for (k, &i) in wanted.iter().enumerate() {
-        let f = &mut comparison.fields[i];
-        f.c2c = c2c::c2c(&rp[k], &cp[k], f.change_n_m);
+    let cp = match current {
+        CurrentPoints::Kept(_) => Vec::new(),
+        CurrentPoints::Read(r) => collect_fields(r, frame, grid, &wanted)?,
+    };
+    let results: Vec<_> = wanted
+        .par_iter()
+        .enumerate()
+        .map(|(k, &i)| {
+            let cur = match current {
+                CurrentPoints::Kept(p) => p.field(i),
+                CurrentPoints::Read(_) => &cp[k],
+            };
+            c2c::c2c(&rp[k], cur, comparison.fields[i].change_n_m)
+        })
+        .collect();
+    for (&i, r) in wanted.iter().zip(results) {
+        comparison.fields[i].c2c = r;
     }
     Ok(())
 }
@@ -276,20 +300,36 @@ pub fn analyze(
 ) -> Result<Analysis, ClusterError> {
     let frame = build_frame(reference, &opts.frame)?;
     let grid = Grid::new(&frame, &opts.layout)?;
+    let t = std::time::Instant::now();
     let ref_fit = fit_epoch(reference, &frame, &grid, &opts.fit, None)?;
-    let cur_fit = fit_epoch(
+    let t_ref = t.elapsed();
+    // The current epoch's points stay in memory (12 bytes a point) for C2C; the reference's
+    // are freed first, so at most one epoch is held.
+    let (cur_fit, cur_points) = fit_epoch_with_points(
         current,
         &frame,
         &grid,
         &opts.fit,
         Some(ref_fit.density_per_m2),
     )?;
+    let t_cur = t.elapsed();
     let mut comparison = compare(&ref_fit, &cur_fit, &opts.compare);
     if opts.c2c {
-        detail_changed_fields(reference, current, &frame, &grid, &mut comparison, |f| {
-            f.significant
-        })?;
+        detail_changed_fields(
+            reference,
+            CurrentPoints::Kept(&cur_points),
+            &frame,
+            &grid,
+            &mut comparison,
+            |f| f.significant,
+        )?;
     }
+    tracing::debug!(
+        reference_fit_s = t_ref.as_secs_f64(),
+        current_fit_s = (t_cur - t_ref).as_secs_f64(),
+        compare_c2c_s = (t.elapsed() - t_cur).as_secs_f64(),
+        "analysis timing"
+    );
     Ok(Analysis {
         frame,
         grid,

@@ -176,15 +176,127 @@ struct Census {
     read: u64,
 }
 
-fn subcell(grid: &Grid, field: usize, q: [f64; 3]) -> u16 {
-    let r = &grid.fields[field].rect;
-    let su = (((q[0] - r.u0) / (r.u1 - r.u0)) * 4.0)
-        .floor()
-        .clamp(0.0, 3.0) as u16;
-    let sv = (((q[1] - r.v0) / (r.v1 - r.v0)) * 4.0)
-        .floor()
-        .clamp(0.0, 3.0) as u16;
-    1 << (sv * 4 + su)
+/// No field: the point is cropped, excluded or outside the grid.
+const NONE: u32 = u32::MAX;
+
+/// Per-point results of the assignment of one chunk, in input order.
+#[derive(Default)]
+struct Assigned {
+    /// Grid cell index, or [`NONE`].
+    cell: Vec<u32>,
+    /// Offsets from the cell centre (u, v) and w, metres, as stored.
+    local: Vec<[f32; 3]>,
+    /// 4 × 4 sub-cell index (0..16) within the cell.
+    sub: Vec<u8>,
+    /// Named rectangles: (point index, field index, local offsets, sub-cell), only when the
+    /// layout has named rectangles.
+    named: Vec<(u32, u32, [f32; 3], u8)>,
+}
+
+/// Assignment of frame points to fields, with the divisions precomputed.
+struct Assigner<'a> {
+    frame: &'a Frame,
+    grid: &'a Grid,
+    inv: [f64; 2],
+    cols: usize,
+    rows: usize,
+    /// (u, v) of each field's centre, and 4 / (width, height) for the sub-cells.
+    centre: Vec<[f64; 2]>,
+    sub_scale: Vec<[f64; 2]>,
+    origin_uv: Vec<[f64; 2]>,
+}
+
+impl<'a> Assigner<'a> {
+    fn new(frame: &'a Frame, grid: &'a Grid) -> Self {
+        let centre = grid.fields.iter().map(|f| f.centre()).collect();
+        let sub_scale = grid
+            .fields
+            .iter()
+            .map(|f| [4.0 / (f.rect.u1 - f.rect.u0), 4.0 / (f.rect.v1 - f.rect.v0)])
+            .collect();
+        let origin_uv = grid.fields.iter().map(|f| [f.rect.u0, f.rect.v0]).collect();
+        Self {
+            frame,
+            grid,
+            inv: [1.0 / grid.field_size[0], 1.0 / grid.field_size[1]],
+            cols: grid.cols(),
+            rows: grid.rows(),
+            centre,
+            sub_scale,
+            origin_uv,
+        }
+    }
+
+    #[inline]
+    fn local(&self, f: usize, q: [f64; 3]) -> ([f32; 3], u8) {
+        let c = self.centre[f];
+        let o = self.origin_uv[f];
+        let k = self.sub_scale[f];
+        // Truncation toward zero is floor here: both operands are ≥ 0 after the clamp.
+        let su = (((q[0] - o[0]) * k[0]).max(0.0) as usize).min(3);
+        let sv = (((q[1] - o[1]) * k[1]).max(0.0) as usize).min(3);
+        (
+            [(q[0] - c[0]) as f32, (q[1] - c[1]) as f32, q[2] as f32],
+            (sv * 4 + su) as u8,
+        )
+    }
+
+    /// The grid cell of a frame point (see [`Grid::cell`]: same rule, no divisions).
+    #[inline]
+    fn cell(&self, q: [f64; 3]) -> u32 {
+        if self.cols == 0 || self.grid.excluded(q) {
+            return NONE;
+        }
+        let umax = self.grid.u_edges[self.cols];
+        let vmax = self.grid.v_edges[self.rows];
+        let tol_u = 1e-9 * (1.0 + umax);
+        let tol_v = 1e-9 * (1.0 + vmax);
+        if !(q[0] >= -tol_u && q[0] <= umax + tol_u && q[1] >= -tol_v && q[1] <= vmax + tol_v) {
+            return NONE;
+        }
+        let c = ((q[0] * self.inv[0]).max(0.0) as usize).min(self.cols - 1);
+        let r = ((q[1] * self.inv[1]).max(0.0) as usize).min(self.rows - 1);
+        (r * self.cols + c) as u32
+    }
+
+    /// Assigns a chunk, in parallel, keeping input order.
+    fn chunk(&self, xyz: &[[f64; 3]], out: &mut Assigned) {
+        const PAR: usize = 8192;
+        let n = xyz.len();
+        out.cell.resize(n, NONE);
+        out.local.resize(n, [0.0; 3]);
+        out.sub.resize(n, 0);
+        out.named.clear();
+        xyz.par_chunks(PAR)
+            .zip(out.cell.par_chunks_mut(PAR))
+            .zip(out.local.par_chunks_mut(PAR))
+            .zip(out.sub.par_chunks_mut(PAR))
+            .for_each(|(((p, cell), local), sub)| {
+                for i in 0..p.len() {
+                    let q = self.frame.to_frame(p[i]);
+                    let f = self.cell(q);
+                    cell[i] = f;
+                    if f != NONE {
+                        (local[i], sub[i]) = self.local(f as usize, q);
+                    }
+                }
+            });
+        if !self.grid.layout.named.is_empty() {
+            for (i, p) in xyz.iter().enumerate() {
+                let q = self.frame.to_frame(*p);
+                if self.grid.excluded(q) {
+                    continue;
+                }
+                for (k, nr) in self.grid.layout.named.iter().enumerate() {
+                    if nr.rect.contains(q[0], q[1]) {
+                        let f = self.grid.n_cells + k;
+                        let (l, s) = self.local(f, q);
+                        out.named.push((i as u32, f as u32, l, s));
+                    }
+                }
+            }
+        }
+    }
 }
 
 fn census(epoch: &dyn Replay, frame: &Frame, grid: &Grid) -> Result<Census, ClusterError> {
@@ -194,15 +306,20 @@ fn census(epoch: &dyn Replay, frame: &Frame, grid: &Grid) -> Result<Census, Clus
     let mut src = epoch.open()?;
     let mut chunk = PointChunk::with_capacity(DEFAULT_CHUNK_POINTS);
     let mut read = 0u64;
-    let mut idx: Vec<(u32, [f64; 3])> = Vec::with_capacity(DEFAULT_CHUNK_POINTS);
+    let asg = Assigner::new(frame, grid);
+    let mut a = Assigned::default();
     while src.next_chunk(&mut chunk, DEFAULT_CHUNK_POINTS)? {
         read += chunk.xyz.len() as u64;
-        idx.clear();
-        assign_chunk(frame, grid, &chunk.xyz, &mut idx);
-        for &(f, q) in &idx {
-            let f = f as usize;
-            counts[f] += 1;
-            cover[f] |= subcell(grid, f, q);
+        asg.chunk(&chunk.xyz, &mut a);
+        for (&f, &s) in a.cell.iter().zip(&a.sub) {
+            if f != NONE {
+                counts[f as usize] += 1;
+                cover[f as usize] |= 1 << s;
+            }
+        }
+        for &(_, f, _, s) in &a.named {
+            counts[f as usize] += 1;
+            cover[f as usize] |= 1 << s;
         }
     }
     Ok(Census {
@@ -210,25 +327,6 @@ fn census(epoch: &dyn Replay, frame: &Frame, grid: &Grid) -> Result<Census, Clus
         cover,
         read,
     })
-}
-
-/// Frame coordinates and field indices of a chunk, computed in parallel, kept in input order.
-fn assign_chunk(frame: &Frame, grid: &Grid, xyz: &[[f64; 3]], out: &mut Vec<(u32, [f64; 3])>) {
-    const PAR: usize = 8192;
-    let parts: Vec<Vec<(u32, [f64; 3])>> = xyz
-        .par_chunks(PAR)
-        .map(|part| {
-            let mut v = Vec::with_capacity(part.len() + part.len() / 8);
-            for p in part {
-                let q = frame.to_frame(*p);
-                grid.assign(q, |f| v.push((f as u32, q)));
-            }
-            v
-        })
-        .collect();
-    for p in parts {
-        out.extend(p);
-    }
 }
 
 /// Places every point into its field's slice of one buffer, as f32 offsets from the field centre.
@@ -248,26 +346,38 @@ fn place(
     }
     let mut buf = vec![[0f32; 3]; acc];
     let mut fill: Vec<usize> = start[..nf].to_vec();
-    let centres: Vec<[f64; 2]> = grid.fields.iter().map(|f| f.centre()).collect();
     let mut src = epoch.open()?;
     let path = src.info().path.clone();
+    let changed = |f: usize| {
+        ClusterError::Params(format!(
+            "{}: the file changed while it was being read (field {} got more points on the second pass)",
+            path.display(),
+            grid.fields[f].id
+        ))
+    };
     let mut chunk = PointChunk::with_capacity(DEFAULT_CHUNK_POINTS);
-    let mut idx: Vec<(u32, [f64; 3])> = Vec::with_capacity(DEFAULT_CHUNK_POINTS);
+    let asg = Assigner::new(frame, grid);
+    let mut a = Assigned::default();
     while src.next_chunk(&mut chunk, DEFAULT_CHUNK_POINTS)? {
-        idx.clear();
-        assign_chunk(frame, grid, &chunk.xyz, &mut idx);
-        for &(f, q) in &idx {
+        asg.chunk(&chunk.xyz, &mut a);
+        for (&f, l) in a.cell.iter().zip(&a.local) {
+            if f != NONE {
+                let f = f as usize;
+                let at = fill[f];
+                if at >= start[f + 1] {
+                    return Err(changed(f));
+                }
+                buf[at] = *l;
+                fill[f] = at + 1;
+            }
+        }
+        for &(_, f, l, _) in &a.named {
             let f = f as usize;
             let at = fill[f];
             if at >= start[f + 1] {
-                return Err(ClusterError::Params(format!(
-                    "{}: the file changed while it was being read (field {} got more points on the second pass)",
-                    path.display(),
-                    grid.fields[f].id
-                )));
+                return Err(changed(f));
             }
-            let c = centres[f];
-            buf[at] = [(q[0] - c[0]) as f32, (q[1] - c[1]) as f32, q[2] as f32];
+            buf[at] = l;
             fill[f] = at + 1;
         }
     }
@@ -328,12 +438,44 @@ pub fn fit_epoch(
     params: &FitParams,
     density_per_m2: Option<f64>,
 ) -> Result<EpochFit, ClusterError> {
+    fit_epoch_with_points(epoch, frame, grid, params, density_per_m2).map(|(fit, _)| fit)
+}
+
+/// Every field's points of one epoch, as placed for the fit (f32 offsets from the field centre
+/// in u and v, and w), kept for the detailed C2C analysis of changed fields.
+#[derive(Debug, Clone, Default)]
+pub struct FieldPoints {
+    buf: Vec<[f32; 3]>,
+    start: Vec<usize>,
+}
+
+impl FieldPoints {
+    /// The points of field `index` (empty for an unknown index).
+    pub fn field(&self, index: usize) -> &[[f32; 3]] {
+        match (self.start.get(index), self.start.get(index + 1)) {
+            (Some(&a), Some(&b)) => &self.buf[a..b],
+            _ => &[],
+        }
+    }
+}
+
+/// [`fit_epoch`], also returning the placed points (12 bytes a point).
+pub fn fit_epoch_with_points(
+    epoch: &dyn Replay,
+    frame: &Frame,
+    grid: &Grid,
+    params: &FitParams,
+    density_per_m2: Option<f64>,
+) -> Result<(EpochFit, FieldPoints), ClusterError> {
+    let t = std::time::Instant::now();
     let census = census(epoch, frame, grid)?;
+    let t_census = t.elapsed();
     let density = params
         .density_per_m2
         .or(density_per_m2)
         .unwrap_or_else(|| reference_density(grid, &census));
     let (buf, start) = place(epoch, frame, grid, &census)?;
+    let t_place = t.elapsed();
     let fields: Vec<FieldFit> = (0..grid.fields.len())
         .into_par_iter()
         .map(|i| {
@@ -341,7 +483,14 @@ pub fn fit_epoch(
             fit_field(frame, grid, i, pts, census.cover[i], density, params)
         })
         .collect();
-    Ok(EpochFit {
+    tracing::debug!(
+        census_s = t_census.as_secs_f64(),
+        place_s = (t_place - t_census).as_secs_f64(),
+        fields_s = (t.elapsed() - t_place).as_secs_f64(),
+        points = buf.len(),
+        "epoch fit timing"
+    );
+    let fit = EpochFit {
         frame: *frame,
         grid: grid.clone(),
         params: params.clone(),
@@ -349,7 +498,8 @@ pub fn fit_epoch(
         points_read: census.read,
         points_in_fields: buf.len() as u64,
         fields,
-    })
+    };
+    Ok((fit, FieldPoints { buf, start }))
 }
 
 /// Collects the points of the given fields only (for C2C), as f32 offsets from each field centre.
@@ -369,15 +519,18 @@ pub fn collect_fields(
     }
     let mut src = epoch.open()?;
     let mut chunk = PointChunk::with_capacity(DEFAULT_CHUNK_POINTS);
-    let mut idx = Vec::with_capacity(DEFAULT_CHUNK_POINTS);
+    let asg = Assigner::new(frame, grid);
+    let mut a = Assigned::default();
     while src.next_chunk(&mut chunk, DEFAULT_CHUNK_POINTS)? {
-        idx.clear();
-        assign_chunk(frame, grid, &chunk.xyz, &mut idx);
-        for &(f, q) in &idx {
-            let k = slot[f as usize];
-            if k != usize::MAX {
-                let c = grid.fields[f as usize].centre();
-                out[k].push([(q[0] - c[0]) as f32, (q[1] - c[1]) as f32, q[2] as f32]);
+        asg.chunk(&chunk.xyz, &mut a);
+        for (&f, l) in a.cell.iter().zip(&a.local) {
+            if f != NONE && slot[f as usize] != usize::MAX {
+                out[slot[f as usize]].push(*l);
+            }
+        }
+        for &(_, f, l, _) in &a.named {
+            if slot[f as usize] != usize::MAX {
+                out[slot[f as usize]].push(l);
             }
         }
     }

@@ -20,7 +20,7 @@ enum Command {
     )]
     Analyze(Box<damwatch::analyze::AnalyzeArgs>),
     /// Write synthetic epochs of a wall or a slope with known deformations.
-    Simulate(damwatch::simulate::SimulateArgs),
+    Simulate(Box<damwatch::simulate::SimulateArgs>),
     /// Show what a point-cloud file holds: format, points, bounds, scans, scanner positions.
     Info(damwatch::info::InfoArgs),
 }

@@ -15,9 +15,10 @@
 //! along u from the left, leftover strips narrower than half a cell merged into the last cell),
 //! so a field id means the same rectangle here and in an analysis of the written file.
 //!
-//! Nothing holds a whole epoch: points are generated row by row (one row of the scan lattice
-//! along u at a time), each row from its own seeded random stream, and written in slabs of
-//! [`WRITE_SLAB_POINTS`] points.
+//! Nothing holds a whole epoch: the scan lattice is cut into tiles of [`TILE_POINTS`] nodes along
+//! a row, each with its own seeded random stream, so the iterator walks them in order and the
+//! writer generates a slab of about [`WRITE_SLAB_POINTS`] points at a time, tiles in parallel,
+//! with identical results.
 
 use std::collections::BTreeMap;
 use std::fmt;
@@ -32,6 +33,7 @@ use chrono::{DateTime, NaiveDate, TimeZone, Utc};
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
+use rayon::prelude::*;
 
 use crate::cloud::spill::Replay;
 use crate::cloud::{CloudError, Format, PointChunk, PointSource, ScanInfo, SourceInfo};
@@ -45,6 +47,9 @@ pub const LAS_SCALE_M: f64 = 0.0001;
 /// Points per slab handed to the LAS writer: four LAZ chunks of 50 000 points, so the parallel
 /// LAZ compressor has work for several cores, while the slab stays at 6 MB (30-byte records).
 pub const WRITE_SLAB_POINTS: usize = 200_000;
+
+/// Lattice nodes per tile: the unit of the random streams and of parallel generation.
+pub const TILE_POINTS: u64 = 4096;
 
 /// An epoch with more lattice points than this is refused (a mistyped spacing, not a scan).
 pub const MAX_POINTS: u64 = 4_000_000_000;
@@ -358,15 +363,17 @@ fn reflect(x: f64, size: f64) -> f64 {
     x.clamp(0.0, size)
 }
 
-/// Seed of one lattice row's random stream (SplitMix64 finaliser), so rows are independent and
-/// a row's points do not depend on how the epoch is chunked.
-fn row_seed(seed: u64, row: u64) -> u64 {
+/// The random stream of one tile (TILE_POINTS consecutive nodes of one lattice row), from the
+/// seed by SplitMix64 mixing: tiles are independent, so they can be generated in any order or in
+/// parallel, and a point never depends on how the epoch is chunked.
+fn tile_rng(seed: u64, row: u64, tile: u64) -> SmallRng {
     let mix = |mut z: u64| {
+        z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
         z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
         z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
         z ^ (z >> 31)
     };
-    mix(mix(seed.wrapping_add(0x9E37_79B9_7F4A_7C15)) ^ row)
+    SmallRng::seed_from_u64(mix(mix(mix(seed) ^ row) ^ tile))
 }
 
 /// Number of lattice positions over [0, size] at `spacing`: 0, s, 2s, … ≤ size (a relative
@@ -502,6 +509,13 @@ pub struct PointCounts {
 }
 
 impl PointCounts {
+    fn merge(&mut self, o: &PointCounts) {
+        self.total += o.total;
+        self.surface += o.surface;
+        self.vegetation += o.vegetation;
+        self.birds += o.birds;
+    }
+
     fn add(&mut self, kind: SampleKind) {
         self.total += 1;
         match kind {
@@ -762,7 +776,7 @@ impl Simulation {
             sim: self.clone(),
             row: 0,
             col: 0,
-            rng: SmallRng::seed_from_u64(row_seed(self.inner.spec.seed, 0)),
+            rng: tile_rng(self.inner.spec.seed, 0, 0),
         }
     }
 
@@ -826,14 +840,59 @@ pub struct Samples {
     rng: SmallRng,
 }
 
+impl Inner {
+    /// The point of lattice node (row, col), drawing from the tile's stream `rng`; `None` when it
+    /// falls into a hole. The only place a point is made, so the sequential iterator and the
+    /// parallel writer give the same points.
+    #[inline]
+    fn sample(&self, rng: &mut SmallRng, row: u64, col: u64) -> Option<SimSample> {
+        let spec = &self.spec;
+        let s = spec.spacing_m;
+        let jitter_m = spec.jitter * s;
+        let ju: f64 = rng.random::<f64>() - 0.5;
+        let jv: f64 = rng.random::<f64>() - 0.5;
+        let u = reflect(col as f64 * s + ju * jitter_m, spec.size_m[0]);
+        let v = reflect(row as f64 * s + jv * jitter_m, spec.size_m[1]);
+        if spec.holes.iter().any(|h| h.contains(u, v)) {
+            return None;
+        }
+        let z: f64 = rng.sample(StandardNormal);
+        let mut w = spec.noise_m * z;
+        if let Some(c) = self.grid.cell(u, v)
+            && let Some(d) = self.cells.get(c).copied().flatten()
+        {
+            w += d.w(u, v);
+        }
+        // A bird is in the air whatever grows below it, so it is drawn first and a plant only
+        // where no bird is.
+        let mut kind = SampleKind::Surface;
+        if spec.birds > 0.0 && rng.random::<f64>() < spec.birds {
+            w += rng.random_range(BIRD_OFFSET_M[0]..BIRD_OFFSET_M[1]);
+            kind = SampleKind::Bird;
+        } else if let Some(p) = spec.vegetation.iter().find(|p| p.rect.contains(u, v))
+            && rng.random::<f64>() < p.fraction
+        {
+            w += rng.random_range(VEGETATION_OFFSET_M[0]..VEGETATION_OFFSET_M[1]);
+            kind = SampleKind::Vegetation;
+        }
+        Some(SimSample {
+            xyz: self.frame.to_world([u, v, w]),
+            uvw: [u, v, w],
+            kind,
+        })
+    }
+
+    /// Tiles per lattice row.
+    fn tiles_per_row(&self) -> u64 {
+        self.n_u.div_ceil(TILE_POINTS)
+    }
+}
+
 impl Iterator for Samples {
     type Item = SimSample;
 
     fn next(&mut self) -> Option<SimSample> {
         let inner = &*self.sim.inner;
-        let spec = &inner.spec;
-        let s = spec.spacing_m;
-        let jitter_m = spec.jitter * s;
         loop {
             if self.row >= inner.n_v {
                 return None;
@@ -841,44 +900,16 @@ impl Iterator for Samples {
             if self.col >= inner.n_u {
                 self.row += 1;
                 self.col = 0;
-                self.rng = SmallRng::seed_from_u64(row_seed(spec.seed, self.row));
                 continue;
             }
-            let rng = &mut self.rng;
-            let i = self.col;
+            if self.col.is_multiple_of(TILE_POINTS) {
+                self.rng = tile_rng(inner.spec.seed, self.row, self.col / TILE_POINTS);
+            }
+            let col = self.col;
             self.col += 1;
-            let ju: f64 = rng.random::<f64>() - 0.5;
-            let jv: f64 = rng.random::<f64>() - 0.5;
-            let u = reflect(i as f64 * s + ju * jitter_m, spec.size_m[0]);
-            let v = reflect(self.row as f64 * s + jv * jitter_m, spec.size_m[1]);
-            if spec.holes.iter().any(|h| h.contains(u, v)) {
-                continue;
+            if let Some(p) = inner.sample(&mut self.rng, self.row, col) {
+                return Some(p);
             }
-            let z: f64 = rng.sample(StandardNormal);
-            let mut w = spec.noise_m * z;
-            if let Some(c) = inner.grid.cell(u, v)
-                && let Some(d) = inner.cells.get(c).copied().flatten()
-            {
-                w += d.w(u, v);
-            }
-            // A bird is in the air whatever grows below it, so it is drawn first and a plant
-            // only where no bird is.
-            let mut kind = SampleKind::Surface;
-            if spec.birds > 0.0 && rng.random::<f64>() < spec.birds {
-                w += rng.random_range(BIRD_OFFSET_M[0]..BIRD_OFFSET_M[1]);
-                kind = SampleKind::Bird;
-            } else if let Some(p) = spec.vegetation.iter().find(|p| p.rect.contains(u, v))
-                && rng.random::<f64>() < p.fraction
-            {
-                w += rng.random_range(VEGETATION_OFFSET_M[0]..VEGETATION_OFFSET_M[1]);
-                kind = SampleKind::Vegetation;
-            }
-            let xyz = inner.frame.to_world([u, v, w]);
-            return Some(SimSample {
-                xyz,
-                uvw: [u, v, w],
-                kind,
-            });
         }
     }
 }
@@ -970,9 +1001,10 @@ pub struct SimTruth {
     pub format: Option<SimFormat>,
     /// Points written, by kind.
     pub counts: Option<PointCounts>,
-    /// Minimum of the written coordinates, world, metres.
+    /// Minimum of the written coordinates, world, metres (the LAS header's, rounded outward to
+    /// the 0.1 mm grid).
     pub bounds_min: Option<[f64; 3]>,
-    /// Maximum of the written coordinates, world, metres.
+    /// Maximum of the written coordinates, world, metres (as the header states it).
     pub bounds_max: Option<[f64; 3]>,
     /// Every grid field by id, deformed or not.
     pub fields: BTreeMap<String, FieldTruth>,
@@ -1242,34 +1274,65 @@ fn write_las(sim: &Simulation, path: &Path, compressed: bool) -> Result<Written,
     template[16] = 1;
     template[22..30].copy_from_slice(&inner.gps_time.to_le_bytes());
 
-    let mut counts = PointCounts::default();
-    let mut slab: Vec<u8> = Vec::with_capacity(WRITE_SLAB_POINTS * FORMAT6_LEN);
-    let mut failure: Option<SimError> = None;
-    let mut samples = sim.samples();
-    'outer: loop {
-        slab.clear();
-        for s in samples.by_ref() {
+    // Slabs of whole tiles, generated in parallel (tiles are independent streams) and written in
+    // tile order, so the file does not depend on the thread count.
+    let tiles_per_row = inner.tiles_per_row();
+    let n_tiles = inner.n_v.saturating_mul(tiles_per_row);
+    let tiles_per_slab = (WRITE_SLAB_POINTS as u64 / TILE_POINTS).max(1);
+    let encode_tile = |t: u64| -> Result<(Vec<u8>, PointCounts), SimError> {
+        let (row, tile) = (t / tiles_per_row, t % tiles_per_row);
+        let c0 = tile * TILE_POINTS;
+        let c1 = (c0 + TILE_POINTS).min(inner.n_u);
+        let mut rng = tile_rng(spec.seed, row, tile);
+        let mut bytes = Vec::with_capacity((c1 - c0) as usize * FORMAT6_LEN);
+        let mut counts = PointCounts::default();
+        for col in c0..c1 {
+            let Some(s) = inner.sample(&mut rng, row, col) else {
+                continue;
+            };
             let mut rec = template;
             for k in 0..3 {
                 let q = ((s.xyz[k] - offset[k]) / LAS_SCALE_M).round();
                 if !(q >= f64::from(i32::MIN) && q <= f64::from(i32::MAX)) {
-                    failure = Some(SimError::Spec(format!(
+                    return Err(SimError::Spec(format!(
                         "point ({:.4}, {:.4}, {:.4}) lies beyond what 0.1 mm LAS integers can \
                          hold around the offset ({}, {}, {})",
                         s.xyz[0], s.xyz[1], s.xyz[2], offset[0], offset[1], offset[2]
                     )));
-                    break 'outer;
                 }
                 rec[4 * k..4 * k + 4].copy_from_slice(&(q as i32).to_le_bytes());
             }
-            slab.extend_from_slice(&rec);
+            bytes.extend_from_slice(&rec);
             counts.add(s.kind);
-            if slab.len() >= WRITE_SLAB_POINTS * FORMAT6_LEN {
-                break;
+        }
+        Ok((bytes, counts))
+    };
+
+    let mut counts = PointCounts::default();
+    let mut slab: Vec<u8> =
+        Vec::with_capacity((tiles_per_slab * TILE_POINTS) as usize * FORMAT6_LEN);
+    let mut failure: Option<SimError> = None;
+    let mut first = 0u64;
+    'slabs: while first < n_tiles {
+        let last = (first + tiles_per_slab).min(n_tiles);
+        let parts: Vec<Result<(Vec<u8>, PointCounts), SimError>> =
+            (first..last).into_par_iter().map(encode_tile).collect();
+        first = last;
+        slab.clear();
+        for part in parts {
+            match part {
+                Ok((bytes, c)) => {
+                    slab.extend_from_slice(&bytes);
+                    counts.merge(&c);
+                }
+                Err(e) => {
+                    failure = Some(e);
+                    break 'slabs;
+                }
             }
         }
         if slab.is_empty() {
-            break;
+            continue;
         }
         let n = slab.len() / FORMAT6_LEN;
         data.resize_for(n).copy_from_slice(&slab);

@@ -228,13 +228,20 @@ fn points_cover_the_surface_and_header_bounds_match() {
     let b = e.header.bounds();
     let mins = [0, 1, 2].map(|k| e.xyz.iter().map(|p| p[k]).fold(f64::MAX, f64::min));
     let maxs = [0, 1, 2].map(|k| e.xyz.iter().map(|p| p[k]).fold(f64::MIN, f64::max));
+    // The header encloses the data; the writer rounds its bounds outward to the 0.1 mm grid, so
+    // they may lie one step (plus round-off) outside the points.
     for (k, (bl, bh)) in [(b.min.x, b.max.x), (b.min.y, b.max.y), (b.min.z, b.max.z)]
         .into_iter()
         .enumerate()
     {
+        let ok = bl <= mins[k] + 1e-9
+            && bl >= mins[k] - 1.01 * Q
+            && bh >= maxs[k] - 1e-9
+            && bh <= maxs[k] + 1.01 * Q;
         assert!(
-            (bl - mins[k]).abs() < Q && (bh - maxs[k]).abs() < Q,
-            "axis {k}"
+            ok,
+            "axis {k}: header {bl}–{bh}, data {}–{}",
+            mins[k], maxs[k]
         );
     }
     // LAS 1.4, point format 6, 0.1 mm scale, offsets within a metre or two of the data minimum.
@@ -665,6 +672,34 @@ fn generation_is_lazy_and_the_point_source_matches() {
         streamed.extend_from_slice(&chunk.xyz);
     }
     assert_eq!(direct, streamed);
+}
+
+#[test]
+fn the_file_holds_exactly_the_iterators_points() {
+    // Rows of 5 001 nodes span two random-stream tiles (4 096 nodes each), and the writer makes
+    // tiles in parallel: the file must still list the iterator's points, in its order, each
+    // within half a LAS step per axis.
+    let dir = tempfile::tempdir().unwrap();
+    let spec = SimSpec {
+        size_m: [100.0, 0.4],
+        birds: 0.01,
+        holes: vec![Rect {
+            u0: 80.0,
+            v0: 0.1,
+            u1: 85.0,
+            v1: 0.3,
+        }],
+        ..wall()
+    };
+    let path = write(&spec, dir.path(), "tiles.las");
+    let file = read(&path).xyz;
+    let iter: Vec<[f64; 3]> = spec.points().unwrap().collect();
+    assert_eq!(file.len(), iter.len());
+    for (a, b) in file.iter().zip(&iter) {
+        for k in 0..3 {
+            assert!((a[k] - b[k]).abs() <= Q / 2.0 + 1e-9, "{a:?} vs {b:?}");
+        }
+    }
 }
 
 #[test]

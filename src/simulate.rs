@@ -28,7 +28,6 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
-use anyhow::Context;
 use chrono::{DateTime, NaiveDate, TimeZone, Utc};
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
@@ -110,11 +109,11 @@ const LEAP_SECOND_DATES: [(i32, u32, u32); 18] = [
 )]
 #[serde(rename_all = "lowercase")]
 pub enum SurfaceKind {
-    /// A vertical wall; its outward normal is horizontal, toward [`SimSpec::azimuth_deg`].
+    /// A vertical wall; its outward normal is horizontal, toward the azimuth.
     #[default]
     Wall,
-    /// A surface inclined [`SimSpec::slope_deg`] from horizontal; its outward normal points up and
-    /// toward [`SimSpec::azimuth_deg`].
+    /// A surface inclined `slope_deg` from horizontal; its outward normal points up and toward
+    /// the azimuth.
     Slope,
 }
 
@@ -252,10 +251,10 @@ impl SimSpec {
 
     /// Reads a spec from a JSON file.
     pub fn read(path: &Path) -> Result<Self, SimError> {
-        let text = std::fs::read_to_string(path).map_err(|e| SimError::io(path, e))?;
-        serde_json::from_str(&text).map_err(|source| SimError::Json {
+        let text = std::fs::read_to_string(path).map_err(|e| SimError::io("read", path, e))?;
+        serde_json::from_str(&text).map_err(|error| SimError::Json {
             path: path.to_path_buf(),
-            source,
+            error,
         })
     }
 }
@@ -267,43 +266,46 @@ pub enum SimError {
     #[error("invalid simulation spec: {0}")]
     Spec(String),
     /// The operating system refused a read or write.
-    #[error("{}: {source}", path.display())]
+    #[error("cannot {action} {}: {error}", path.display())]
     Io {
+        /// What was being done: `read`, `write`, `rename into place`.
+        action: &'static str,
         /// The file.
         path: PathBuf,
-        /// The underlying error.
-        source: io::Error,
+        /// The underlying error (part of the message, so not repeated as a source).
+        error: io::Error,
     },
     /// The LAS writer failed.
-    #[error("cannot write {}: {source}", path.display())]
+    #[error("cannot write {}: {error}", path.display())]
     Las {
         /// The file.
         path: PathBuf,
         /// The underlying error.
-        source: las::Error,
+        error: las::Error,
     },
-    /// A JSON spec or truth file is malformed.
-    #[error("cannot read {}: {source}", path.display())]
+    /// A JSON spec or truth file is malformed (or the truth could not be serialised).
+    #[error("{}: {error}", path.display())]
     Json {
         /// The file.
         path: PathBuf,
-        /// The underlying error.
-        source: serde_json::Error,
+        /// The underlying error, with line and column.
+        error: serde_json::Error,
     },
 }
 
 impl SimError {
-    fn io(path: &Path, source: io::Error) -> Self {
+    fn io(action: &'static str, path: &Path, error: io::Error) -> Self {
         SimError::Io {
+            action,
             path: path.to_path_buf(),
-            source,
+            error,
         }
     }
 
-    fn las(path: &Path, source: las::Error) -> Self {
+    fn las(path: &Path, error: las::Error) -> Self {
         SimError::Las {
             path: path.to_path_buf(),
-            source,
+            error,
         }
     }
 }
@@ -1013,10 +1015,10 @@ pub struct SimTruth {
 impl SimTruth {
     /// Reads a truth file.
     pub fn read(path: &Path) -> Result<Self, SimError> {
-        let text = std::fs::read_to_string(path).map_err(|e| SimError::io(path, e))?;
-        serde_json::from_str(&text).map_err(|source| SimError::Json {
+        let text = std::fs::read_to_string(path).map_err(|e| SimError::io("read", path, e))?;
+        serde_json::from_str(&text).map_err(|error| SimError::Json {
             path: path.to_path_buf(),
-            source,
+            error,
         })
     }
 }
@@ -1155,14 +1157,15 @@ impl Simulation {
             .map(|n| n.to_string_lossy().into_owned())
             .ok_or_else(|| {
                 SimError::io(
+                    "write",
                     path,
                     io::Error::new(io::ErrorKind::InvalidInput, "the path has no file name"),
                 )
             })?;
         let partial = path.with_file_name(format!(".{name}.partial"));
         let written = match format {
-            SimFormat::Las => write_las(self, &partial, false),
-            SimFormat::Laz => write_las(self, &partial, true),
+            SimFormat::Las => write_las(self, &partial, path, false),
+            SimFormat::Laz => write_las(self, &partial, path, true),
         };
         let written = match written {
             Ok(w) => w,
@@ -1185,13 +1188,14 @@ impl Simulation {
             .unwrap_or_default();
         let tpartial = tpath.with_file_name(format!(".{tname}.partial"));
         let result = (|| {
-            let json = serde_json::to_string_pretty(&truth).map_err(|source| SimError::Json {
+            let json = serde_json::to_string_pretty(&truth).map_err(|error| SimError::Json {
                 path: tpath.clone(),
-                source,
+                error,
             })?;
-            std::fs::write(&tpartial, json + "\n").map_err(|e| SimError::io(&tpartial, e))?;
-            std::fs::rename(&tpartial, &tpath).map_err(|e| SimError::io(&tpath, e))?;
-            std::fs::rename(&partial, path).map_err(|e| SimError::io(path, e))
+            std::fs::write(&tpartial, json + "\n").map_err(|e| SimError::io("write", &tpath, e))?;
+            std::fs::rename(&tpartial, &tpath)
+                .map_err(|e| SimError::io("rename into place", &tpath, e))?;
+            std::fs::rename(&partial, path).map_err(|e| SimError::io("rename into place", path, e))
         })();
         if let Err(e) = result {
             let _ = std::fs::remove_file(&tpartial);
@@ -1208,7 +1212,13 @@ const FORMAT6_LEN: usize = 30;
 
 /// LAS 1.4 point format 6 (GPS time, no colour), 0.1 mm scale, offsets at the whole metre below
 /// the surface's lowest corner, adjusted standard GPS time. `compressed` writes LAZ.
-fn write_las(sim: &Simulation, path: &Path, compressed: bool) -> Result<Written, SimError> {
+/// `file` is the (temporary) file written; errors name `path`, the file the user asked for.
+fn write_las(
+    sim: &Simulation,
+    file: &Path,
+    path: &Path,
+    compressed: bool,
+) -> Result<Written, SimError> {
     let inner = &*sim.inner;
     let spec = &inner.spec;
     let started = Instant::now();
@@ -1249,7 +1259,7 @@ fn write_las(sim: &Simulation, path: &Path, compressed: bool) -> Result<Written,
     builder.date = Some(spec.acquired_at.date_naive());
     let header = builder.into_header().map_err(|e| SimError::las(path, e))?;
 
-    let file = std::fs::File::create(path).map_err(|e| SimError::io(path, e))?;
+    let file = std::fs::File::create(file).map_err(|e| SimError::io("write", path, e))?;
     let failed = Arc::new(AtomicBool::new(false));
     let sink = Sink {
         inner: BufWriter::with_capacity(1 << 20, file),
@@ -1361,13 +1371,14 @@ fn write_las(sim: &Simulation, path: &Path, compressed: bool) -> Result<Written,
         return Err(e);
     }
     if let Some(e) = error {
-        return Err(SimError::io(path, e));
+        return Err(SimError::io("write", path, e));
     }
     closed.map_err(|e| SimError::las(path, e))?;
     let file = buf
         .into_inner()
-        .map_err(|e| SimError::io(path, e.into_error()))?;
-    file.sync_all().map_err(|e| SimError::io(path, e))?;
+        .map_err(|e| SimError::io("write", path, e.into_error()))?;
+    file.sync_all()
+        .map_err(|e| SimError::io("write", path, e))?;
 
     let secs = started.elapsed().as_secs_f64();
     tracing::debug!(
@@ -1796,9 +1807,7 @@ pub fn run(args: &SimulateArgs) -> anyhow::Result<()> {
     };
     let format = args.output_format(out)?;
     let started = Instant::now();
-    let truth = sim
-        .write(out, format)
-        .with_context(|| format!("simulate {}", out.display()))?;
+    let truth = sim.write(out, format)?;
     let secs = started.elapsed().as_secs_f64();
     let counts = truth.counts.unwrap_or_default();
     println!(

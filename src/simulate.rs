@@ -1023,7 +1023,8 @@ impl SimTruth {
     }
 }
 
-/// Where the truth of an epoch file goes: `epoch.las` → `epoch.truth.json`, same folder.
+/// Where the truth of an epoch file goes: `epoch.las` → `epoch.truth.json`, same folder (so
+/// `epoch.las` and `epoch.laz` in one folder share a truth file: the later write wins).
 pub fn truth_path(epoch: &Path) -> PathBuf {
     let stem = epoch
         .file_stem()
@@ -1207,7 +1208,7 @@ impl Simulation {
 }
 
 /// Point format 6 record: x, y, z (i32), intensity (u16), returns, flags, class, user data,
-/// scan angle (i16), point source id (u16), GPS time (f64): 30 bytes (LAS 1.4, table 16).
+/// scan angle (i16), point source id (u16), GPS time (f64): 30 bytes (LAS 1.4 specification).
 const FORMAT6_LEN: usize = 30;
 
 /// LAS 1.4 point format 6 (GPS time, no colour), 0.1 mm scale, offsets at the whole metre below

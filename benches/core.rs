@@ -25,14 +25,29 @@ fn main() {
     wall.outliers = 0.005;
     let t = Instant::now();
     let r = MemoryCloud::new(wall.points(1), None);
-    wall.deform.insert((10, 3), common::Deform { tilt_u: 0.001, ..Default::default() });
+    wall.deform.insert(
+        (10, 3),
+        common::Deform {
+            tilt_u: 0.001,
+            ..Default::default()
+        },
+    );
     let c = MemoryCloud::new(wall.points(2), None);
     let total = r.points().count() + c.points().count();
-    eprintln!("generated {total} points in {:.2} s", t.elapsed().as_secs_f64());
+    eprintln!(
+        "generated {total} points in {:.2} s",
+        t.elapsed().as_secs_f64()
+    );
     let opts = AnalysisOptions {
-        frame: FrameOptions { outward: Some(wall.w), ..Default::default() },
+        frame: FrameOptions {
+            outward: Some(wall.w),
+            ..Default::default()
+        },
         layout: Layout::square(2.0),
-        fit: FitParams { rms_max: 0.025, ..FitParams::default() },
+        fit: FitParams {
+            rms_max: 0.025,
+            ..FitParams::default()
+        },
         compare: CompareParams::default(),
         c2c: true,
     };

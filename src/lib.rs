@@ -3,10 +3,12 @@
 //! The numerical core ([`cluster`], [`trend`]) is pure and synchronous: points in, values out.
 //! [`cloud`] reads point-cloud files in chunks; [`simulate`] writes synthetic epochs with known
 //! deformations; [`analyze`] runs the algorithm end to end on two files; [`render`] draws the
-//! change-N raster and trend plots.
+//! change-N raster and trend plots; [`alert`] turns comparisons and trends into alert
+//! transitions and delivers the emails.
 
 #![warn(missing_docs)]
 
+pub mod alert;
 pub mod analyze;
 pub mod cloud;
 pub mod cluster;

@@ -123,11 +123,16 @@ pub fn build_frame(reference: &dyn Replay, opts: &FrameOptions) -> Result<Frame,
     let mut local: Option<[f64; 3]> = None;
     let mut m = Moments::default();
     while src.next_chunk(&mut chunk, DEFAULT_CHUNK_POINTS)? {
-        let Some(first) = chunk.xyz.first() else { continue };
+        let Some(first) = chunk.xyz.first() else {
+            continue;
+        };
         let o = *local.get_or_insert(*first);
         // Per sub-chunk two-pass moments, merged in a fixed order (deterministic).
-        let parts: Vec<Moments> =
-            chunk.xyz.par_chunks(8192).map(|p| Moments::of_f64_relative(p, o)).collect();
+        let parts: Vec<Moments> = chunk
+            .xyz
+            .par_chunks(8192)
+            .map(|p| Moments::of_f64_relative(p, o))
+            .collect();
         for part in &parts {
             m.merge(part);
         }

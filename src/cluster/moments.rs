@@ -144,7 +144,11 @@ impl Moments {
         m2[1][0] = m2[0][1];
         m2[2][0] = m2[0][2];
         m2[2][1] = m2[1][2];
-        Self { n: n as u64, mean, m2 }
+        Self {
+            n: n as u64,
+            mean,
+            m2,
+        }
     }
 
     /// Population covariance Σ/n, m².

@@ -1,1 +1,903 @@
-//! SMTP delivery (placeholder).
+//! Delivery of a built message: SMTP (STARTTLS, implicit TLS, or plain to localhost) or `.eml`
+//! files in an outbox folder.
+//!
+//! In: a validated [`Smtp`] configuration (from the raw [`SmtpConfig`]) and a lettre
+//! [`Message`]. Out: the server's final reply ([`ServerReply`]: code and text) once it accepted
+//! the message, or a [`SendError`] with the stage that failed, the server's exact code and text
+//! where it answered, and a [`FailureClass`]: `transient` (4xx, connection refused, timeouts,
+//! dropped connections: retry later, see [`backoff`]) or `permanent` (5xx, authentication
+//! refused, certificate or protocol problems: retrying will not help without a change).
+//!
+//! One [`Mailer`] is built at start-up: it reads the password (from `password_file`, else
+//! `$CREDENTIALS_DIRECTORY/smtp-password`, systemd's `LoadCredential=`) and the optional CA
+//! file once. The password lives in a [`Secret`], redacted in `Debug`, and never enters a log
+//! line or an error. Each send opens one connection, speaks the whole dialogue and closes it:
+//! the notifier marks an outbox row sent only after `Ok`.
+
+use std::fmt;
+use std::net::IpAddr;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use lettre::message::Mailbox;
+use lettre::transport::smtp::authentication::{Credentials, Mechanism};
+use lettre::transport::smtp::client::{
+    AsyncSmtpConnection, Certificate, CertificateStore, TlsParameters,
+};
+use lettre::transport::smtp::extension::ClientId;
+use lettre::transport::smtp::response::{Response, Severity};
+use lettre::{AsyncFileTransport, AsyncTransport, Message, Tokio1Executor};
+use serde::{Deserialize, Serialize};
+
+use super::{ConfigError, key, parse_duration_key};
+
+/// Name of the systemd credential holding the password.
+pub const CREDENTIAL_NAME: &str = "smtp-password";
+/// Longest accepted password file: anything larger is not a password.
+const MAX_PASSWORD_BYTES: u64 = 4096;
+/// Longest accepted CA file.
+const MAX_CA_BYTES: u64 = 1 << 20;
+
+/// How the connection is protected.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum TlsMode {
+    /// Plain connection upgraded with STARTTLS (port 587); refused if the server does not
+    /// offer it.
+    #[default]
+    Starttls,
+    /// Implicit TLS from the first byte (port 465).
+    Tls,
+    /// No encryption: only to localhost unless `allow_plain = true`.
+    None,
+}
+
+/// Where messages go.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum TransportKind {
+    /// An SMTP server.
+    #[default]
+    Smtp,
+    /// `.eml` files in `outbox_dir` (for the demo and for sites without mail).
+    File,
+}
+
+/// `[smtp.retry]`: exponential backoff of the notifier.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct RetryConfig {
+    /// First wait after a transient failure (default `"30s"`).
+    #[serde(default)]
+    pub initial: Option<String>,
+    /// Longest wait (default `"1h"`).
+    #[serde(default)]
+    pub max: Option<String>,
+    /// Growth factor per attempt, ≥ 1 (default 2).
+    #[serde(default)]
+    pub factor: Option<f64>,
+}
+
+/// `[smtp]` as written in the config file (raw, not yet validated).
+#[derive(Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SmtpConfig {
+    /// Server name or address (required for `transport = "smtp"`).
+    #[serde(default)]
+    pub host: Option<String>,
+    /// Port (default: 587 for starttls, 465 for tls, 25 for none).
+    #[serde(default)]
+    pub port: Option<u16>,
+    /// `starttls | tls | none`.
+    #[serde(default)]
+    pub tls: TlsMode,
+    /// Allow `tls = "none"` to a host other than localhost.
+    #[serde(default)]
+    pub allow_plain: bool,
+    /// PEM file of the CA that signed the server's certificate; when set, it is the only
+    /// trusted root (a site's own CA, or a test's).
+    #[serde(default)]
+    pub ca_file: Option<PathBuf>,
+    /// AUTH user name (no AUTH without it).
+    #[serde(default)]
+    pub username: Option<String>,
+    /// File holding the password (default: `$CREDENTIALS_DIRECTORY/smtp-password`).
+    #[serde(default)]
+    pub password_file: Option<PathBuf>,
+    /// Sender, e.g. `"damwatch <damwatch@dam.example.org>"`.
+    pub from: String,
+    /// `smtp | file`.
+    #[serde(default)]
+    pub transport: TransportKind,
+    /// Folder for `.eml` files (required for `transport = "file"`).
+    #[serde(default)]
+    pub outbox_dir: Option<PathBuf>,
+    /// Limit on each stage of the dialogue (connect, TLS, AUTH, message), default `"30s"`.
+    #[serde(default)]
+    pub timeout: Option<String>,
+    /// Retry policy of the notifier.
+    #[serde(default)]
+    pub retry: RetryConfig,
+}
+
+impl fmt::Debug for SmtpConfig {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        // No secret here (only the password's path), but keep the shape explicit.
+        f.debug_struct("SmtpConfig")
+            .field("host", &self.host)
+            .field("port", &self.port)
+            .field("tls", &self.tls)
+            .field("allow_plain", &self.allow_plain)
+            .field("ca_file", &self.ca_file)
+            .field("username", &self.username)
+            .field("password_file", &self.password_file)
+            .field("from", &self.from)
+            .field("transport", &self.transport)
+            .field("outbox_dir", &self.outbox_dir)
+            .field("timeout", &self.timeout)
+            .field("retry", &self.retry)
+            .finish()
+    }
+}
+
+/// Exponential backoff: wait `initial · factor^attempt`, at most `max`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RetryPolicy {
+    /// First wait.
+    pub initial: Duration,
+    /// Longest wait.
+    pub max: Duration,
+    /// Growth per attempt, ≥ 1.
+    pub factor: f64,
+}
+
+impl Default for RetryPolicy {
+    fn default() -> Self {
+        Self {
+            initial: Duration::from_secs(30),
+            max: Duration::from_secs(3600),
+            factor: 2.0,
+        }
+    }
+}
+
+/// The wait before retry number `attempt` (0 = the first retry): `initial · factor^attempt`,
+/// capped at `max`. Deterministic (no jitter: one daemon, one server).
+pub fn backoff(attempt: u32, policy: &RetryPolicy) -> Duration {
+    let secs = policy.initial.as_secs_f64() * policy.factor.powf(f64::from(attempt));
+    if !secs.is_finite() || secs >= policy.max.as_secs_f64() {
+        policy.max
+    } else {
+        Duration::from_secs_f64(secs.max(0.0))
+    }
+}
+
+/// The validated `[smtp]` section.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Smtp {
+    /// `smtp` or `file`.
+    pub transport: TransportKind,
+    /// Server (empty for the file transport).
+    pub host: String,
+    /// Port.
+    pub port: u16,
+    /// Protection.
+    pub tls: TlsMode,
+    /// CA file (only trusted root when set).
+    pub ca_file: Option<PathBuf>,
+    /// AUTH user.
+    pub username: Option<String>,
+    /// Password file (`None`: the systemd credential).
+    pub password_file: Option<PathBuf>,
+    /// Sender.
+    pub from: Mailbox,
+    /// Outbox folder of the file transport.
+    pub outbox_dir: Option<PathBuf>,
+    /// Limit on each stage of the dialogue.
+    pub timeout: Duration,
+    /// Notifier's backoff.
+    pub retry: RetryPolicy,
+}
+
+/// True for `localhost`, 127.0.0.0/8 and ::1.
+pub fn is_loopback_host(host: &str) -> bool {
+    let h = host.trim_end_matches('.');
+    if h.eq_ignore_ascii_case("localhost") {
+        return true;
+    }
+    let h = h.trim_start_matches('[').trim_end_matches(']');
+    h.parse::<IpAddr>().is_ok_and(|ip| ip.is_loopback())
+}
+
+impl SmtpConfig {
+    /// Validates the section (`at` is its key path, usually `smtp`). No I/O: the password and
+    /// CA files are read by [`Mailer::new`].
+    pub fn validate(&self, at: &str) -> Result<Smtp, ConfigError> {
+        let from: Mailbox = self.from.parse().map_err(|e| {
+            ConfigError::new(
+                key(at, "from"),
+                format!("invalid address {:?}: {e}", self.from),
+            )
+        })?;
+        let timeout = parse_duration_key(self.timeout.as_deref(), at, "timeout")?
+            .unwrap_or(Duration::from_secs(30));
+        if timeout.is_zero() {
+            return Err(ConfigError::new(key(at, "timeout"), "must be > 0"));
+        }
+        let rk = key(at, "retry");
+        let d = RetryPolicy::default();
+        let initial =
+            parse_duration_key(self.retry.initial.as_deref(), &rk, "initial")?.unwrap_or(d.initial);
+        let max = parse_duration_key(self.retry.max.as_deref(), &rk, "max")?.unwrap_or(d.max);
+        let factor = self.retry.factor.unwrap_or(d.factor);
+        if initial.is_zero() {
+            return Err(ConfigError::new(key(&rk, "initial"), "must be > 0"));
+        }
+        if max < initial {
+            return Err(ConfigError::new(
+                key(&rk, "max"),
+                format!("must be at least initial ({initial:?}), got {max:?}"),
+            ));
+        }
+        if !(factor.is_finite() && factor >= 1.0) {
+            return Err(ConfigError::new(
+                key(&rk, "factor"),
+                format!("must be a finite number ≥ 1, got {factor}"),
+            ));
+        }
+        if self.password_file.is_some() && self.username.is_none() {
+            return Err(ConfigError::new(
+                key(at, "password_file"),
+                "given without username: set username too (AUTH needs both)",
+            ));
+        }
+        if let Some(u) = &self.username
+            && u.is_empty()
+        {
+            return Err(ConfigError::new(key(at, "username"), "must not be empty"));
+        }
+        let (host, port) = match self.transport {
+            TransportKind::File => {
+                if self.outbox_dir.is_none() {
+                    return Err(ConfigError::new(
+                        key(at, "outbox_dir"),
+                        "required with transport = \"file\"",
+                    ));
+                }
+                (
+                    self.host.clone().unwrap_or_default(),
+                    self.port.unwrap_or(0),
+                )
+            }
+            TransportKind::Smtp => {
+                let host = match self.host.as_deref().map(str::trim) {
+                    Some(h) if !h.is_empty() => h.to_string(),
+                    _ => {
+                        return Err(ConfigError::new(
+                            key(at, "host"),
+                            "required with transport = \"smtp\"",
+                        ));
+                    }
+                };
+                if self.tls == TlsMode::None && !self.allow_plain && !is_loopback_host(&host) {
+                    return Err(ConfigError::new(
+                        key(at, "tls"),
+                        format!(
+                            "tls = \"none\" to {host} is refused: the alarms and the password would cross the network unencrypted; use starttls or tls, or set allow_plain = true"
+                        ),
+                    ));
+                }
+                let port = self.port.unwrap_or(match self.tls {
+                    TlsMode::Starttls => 587,
+                    TlsMode::Tls => 465,
+                    TlsMode::None => 25,
+                });
+                if port == 0 {
+                    return Err(ConfigError::new(key(at, "port"), "must not be 0"));
+                }
+                (host, port)
+            }
+        };
+        Ok(Smtp {
+            transport: self.transport,
+            host,
+            port,
+            tls: self.tls,
+            ca_file: self.ca_file.clone(),
+            username: self.username.clone(),
+            password_file: self.password_file.clone(),
+            from,
+            outbox_dir: self.outbox_dir.clone(),
+            timeout,
+            retry: RetryPolicy {
+                initial,
+                max,
+                factor,
+            },
+        })
+    }
+}
+
+/// A secret string: `Debug` and `Display` print `[redacted]`.
+#[derive(Clone, PartialEq, Eq)]
+pub struct Secret(String);
+
+impl Secret {
+    /// Wraps a secret.
+    pub fn new(s: String) -> Self {
+        Self(s)
+    }
+
+    /// The secret itself, for the one place that needs it.
+    pub fn expose(&self) -> &str {
+        &self.0
+    }
+}
+
+impl fmt::Debug for Secret {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str("[redacted]")
+    }
+}
+
+impl fmt::Display for Secret {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str("[redacted]")
+    }
+}
+
+/// Why a [`Mailer`] could not be set up (a start-up error).
+#[derive(Debug, thiserror::Error)]
+pub enum SetupError {
+    /// The password file is missing, unreadable, empty or too large.
+    #[error("smtp password {path}: {reason}")]
+    Password {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        reason: String,
+    },
+    /// A user name but no password source.
+    #[error(
+        "smtp.username is set but there is no password: set smtp.password_file, or run under systemd with LoadCredential={CREDENTIAL_NAME}:<file>"
+    )]
+    NoPassword,
+    /// The CA file is unreadable or not PEM.
+    #[error("smtp.ca_file {path}: {reason}")]
+    CaFile {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        reason: String,
+    },
+    /// TLS parameters could not be built.
+    #[error("smtp TLS setup for {host}: {reason}")]
+    Tls {
+        /// Server.
+        host: String,
+        /// Why.
+        reason: String,
+    },
+}
+
+/// Transient or permanent.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FailureClass {
+    /// Retry later with backoff (4xx, refused, timeout, dropped connection).
+    Transient,
+    /// Retrying will not help without a change (5xx, authentication, TLS, protocol).
+    Permanent,
+}
+
+impl fmt::Display for FailureClass {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            FailureClass::Transient => "transient",
+            FailureClass::Permanent => "permanent",
+        })
+    }
+}
+
+/// The dialogue stage that failed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Stage {
+    /// TCP connect, implicit TLS handshake, greeting, EHLO.
+    Connect,
+    /// STARTTLS and the handshake after it.
+    Starttls,
+    /// AUTH.
+    Auth,
+    /// MAIL FROM, RCPT TO, DATA and the message.
+    Message,
+    /// Writing the `.eml` file.
+    File,
+}
+
+impl fmt::Display for Stage {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Stage::Connect => "connect",
+            Stage::Starttls => "starttls",
+            Stage::Auth => "auth",
+            Stage::Message => "message",
+            Stage::File => "file",
+        })
+    }
+}
+
+/// What the server said when it accepted the message.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ServerReply {
+    /// Reply code (250 for SMTP; 250 for a written file too).
+    pub code: u16,
+    /// Reply text, lines joined by newlines (for the file transport: the file written).
+    pub text: String,
+}
+
+impl fmt::Display for ServerReply {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{} {}", self.code, self.text)
+    }
+}
+
+/// A failed delivery.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error, Serialize, Deserialize)]
+#[error("sending to {server} failed at {stage} ({class}): {}{text}", code.map_or_else(String::new, |c| format!("{c} ")))]
+pub struct SendError {
+    /// `host:port`, or the outbox folder.
+    pub server: String,
+    /// Stage that failed.
+    pub stage: Stage,
+    /// Retry or not.
+    pub class: FailureClass,
+    /// The server's reply code, when it answered.
+    pub code: Option<u16>,
+    /// The server's text, or the local reason.
+    pub text: String,
+}
+
+impl SendError {
+    /// True when the notifier should retry later.
+    pub fn is_transient(&self) -> bool {
+        self.class == FailureClass::Transient
+    }
+}
+
+/// Sends messages with one validated configuration.
+pub struct Mailer {
+    smtp: Smtp,
+    password: Option<Secret>,
+    tls: Option<TlsParameters>,
+}
+
+impl fmt::Debug for Mailer {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Mailer")
+            .field("smtp", &self.smtp)
+            .field("password", &self.password)
+            .field("tls", &self.tls.is_some())
+            .finish()
+    }
+}
+
+fn read_small(path: &Path, max: u64) -> Result<Vec<u8>, String> {
+    let meta = std::fs::metadata(path).map_err(|e| e.to_string())?;
+    if meta.len() > max {
+        return Err(format!("{} bytes, more than the {max} allowed", meta.len()));
+    }
+    std::fs::read(path).map_err(|e| e.to_string())
+}
+
+fn read_password(path: &Path) -> Result<Secret, SetupError> {
+    let err = |reason: String| SetupError::Password {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let bytes = read_small(path, MAX_PASSWORD_BYTES).map_err(err)?;
+    let mut s = String::from_utf8(bytes).map_err(|_| err("not UTF-8".to_string()))?;
+    // Files written by editors and `echo` end with a newline that is not part of the password.
+    if s.ends_with('\n') {
+        s.pop();
+        if s.ends_with('\r') {
+            s.pop();
+        }
+    }
+    if s.is_empty() {
+        return Err(err("empty".to_string()));
+    }
+    Ok(Secret::new(s))
+}
+
+impl Mailer {
+    /// Sets up delivery: reads the password (from `password_file`, else
+    /// `$CREDENTIALS_DIRECTORY/smtp-password`) and the CA file.
+    pub fn new(smtp: &Smtp) -> Result<Self, SetupError> {
+        let dir = std::env::var_os("CREDENTIALS_DIRECTORY").map(PathBuf::from);
+        Self::with_credentials_directory(smtp, dir.as_deref())
+    }
+
+    /// As [`Mailer::new`], with the credentials directory given (tests; no environment).
+    pub fn with_credentials_directory(
+        smtp: &Smtp,
+        credentials_directory: Option<&Path>,
+    ) -> Result<Self, SetupError> {
+        let password = match (&smtp.username, &smtp.password_file, credentials_directory) {
+            (None, _, _) => None,
+            (Some(_), Some(p), _) => Some(read_password(p)?),
+            (Some(_), None, Some(dir)) => Some(read_password(&dir.join(CREDENTIAL_NAME))?),
+            (Some(_), None, None) => return Err(SetupError::NoPassword),
+        };
+        let tls = if smtp.transport == TransportKind::Smtp && smtp.tls != TlsMode::None {
+            let mut b = TlsParameters::builder(smtp.host.clone());
+            if let Some(ca) = &smtp.ca_file {
+                let pem = read_small(ca, MAX_CA_BYTES).map_err(|reason| SetupError::CaFile {
+                    path: ca.clone(),
+                    reason,
+                })?;
+                let cert = Certificate::from_pem(&pem).map_err(|e| SetupError::CaFile {
+                    path: ca.clone(),
+                    reason: format!("not a PEM certificate: {e}"),
+                })?;
+                b = b
+                    .certificate_store(CertificateStore::None)
+                    .add_root_certificate(cert);
+            }
+            Some(b.build_rustls().map_err(|e| SetupError::Tls {
+                host: smtp.host.clone(),
+                reason: e.to_string(),
+            })?)
+        } else {
+            None
+        };
+        Ok(Self {
+            smtp: smtp.clone(),
+            password,
+            tls,
+        })
+    }
+
+    /// The configuration this mailer sends with.
+    pub fn config(&self) -> &Smtp {
+        &self.smtp
+    }
+
+    fn server(&self) -> String {
+        match self.smtp.transport {
+            TransportKind::File => self
+                .smtp
+                .outbox_dir
+                .as_deref()
+                .map_or_else(String::new, |d| d.display().to_string()),
+            TransportKind::Smtp => {
+                if self.smtp.host.contains(':') {
+                    format!("[{}]:{}", self.smtp.host, self.smtp.port)
+                } else {
+                    format!("{}:{}", self.smtp.host, self.smtp.port)
+                }
+            }
+        }
+    }
+
+    /// Delivers `message` to its envelope recipients. `Ok` only after the server's final
+    /// positive reply to the message data (or after the file is written).
+    pub async fn send(&self, message: &Message) -> Result<ServerReply, SendError> {
+        match self.smtp.transport {
+            TransportKind::File => self.send_file(message).await,
+            TransportKind::Smtp => self.send_smtp(message).await,
+        }
+    }
+
+    async fn send_file(&self, message: &Message) -> Result<ServerReply, SendError> {
+        let fail = |text: String| SendError {
+            server: self.server(),
+            stage: Stage::File,
+            // A full disk or a missing folder is fixed by a person, but the row must not be
+            // lost: transient, so the notifier keeps it and retries.
+            class: FailureClass::Transient,
+            code: None,
+            text,
+        };
+        let dir = self
+            .smtp
+            .outbox_dir
+            .as_deref()
+            .ok_or_else(|| fail("no outbox_dir configured".to_string()))?;
+        tokio::fs::create_dir_all(dir)
+            .await
+            .map_err(|e| fail(format!("cannot create the outbox folder: {e}")))?;
+        let transport = AsyncFileTransport::<Tokio1Executor>::new(dir);
+        let id = transport
+            .send(message.clone())
+            .await
+            .map_err(|e| fail(e.to_string()))?;
+        Ok(ServerReply {
+            code: 250,
+            text: format!("written to {}", dir.join(format!("{id}.eml")).display()),
+        })
+    }
+
+    async fn send_smtp(&self, message: &Message) -> Result<ServerReply, SendError> {
+        let limit = self.smtp.timeout;
+        let hello = ClientId::default();
+        let implicit = match self.smtp.tls {
+            TlsMode::Tls => self.tls.clone(),
+            TlsMode::Starttls | TlsMode::None => None,
+        };
+        let mut conn = self
+            .stage(
+                Stage::Connect,
+                AsyncSmtpConnection::connect_tokio1(
+                    (self.smtp.host.as_str(), self.smtp.port),
+                    Some(limit),
+                    &hello,
+                    implicit,
+                    None,
+                ),
+            )
+            .await?;
+        let result = self.dialogue(&mut conn, &hello, message).await;
+        match &result {
+            // The message is accepted: QUIT is a courtesy, its failure changes nothing.
+            Ok(_) => {
+                let _ = tokio::time::timeout(limit, conn.quit()).await;
+            }
+            Err(_) => {
+                let _ = tokio::time::timeout(limit, conn.abort()).await;
+            }
+        }
+        result
+    }
+
+    async fn dialogue(
+        &self,
+        conn: &mut AsyncSmtpConnection,
+        hello: &ClientId,
+        message: &Message,
+    ) -> Result<ServerReply, SendError> {
+        if self.smtp.tls == TlsMode::Starttls {
+            let Some(params) = self.tls.clone() else {
+                return Err(self.local(Stage::Starttls, "no TLS parameters (internal)"));
+            };
+            if !conn.can_starttls() {
+                return Err(self.local(
+                    Stage::Starttls,
+                    "the server does not offer STARTTLS: refusing to continue unencrypted (set tls = \"tls\" for implicit TLS, or tls = \"none\" for a local relay)",
+                ));
+            }
+            self.stage(Stage::Starttls, conn.starttls(params, hello))
+                .await?;
+        }
+        if let (Some(user), Some(password)) = (&self.smtp.username, &self.password) {
+            let creds = Credentials::new(user.clone(), password.expose().to_string());
+            self.stage(
+                Stage::Auth,
+                conn.auth(&[Mechanism::Plain, Mechanism::Login], &creds),
+            )
+            .await?;
+        }
+        let bytes = message.formatted();
+        let response = self
+            .stage(Stage::Message, conn.send(message.envelope(), &bytes))
+            .await?;
+        Ok(reply(&response))
+    }
+
+    fn local(&self, stage: Stage, text: &str) -> SendError {
+        SendError {
+            server: self.server(),
+            stage,
+            class: FailureClass::Permanent,
+            code: None,
+            text: text.to_string(),
+        }
+    }
+
+    /// Runs one stage under the timeout and classifies its failure.
+    async fn stage<T>(
+        &self,
+        stage: Stage,
+        fut: impl Future<Output = Result<T, lettre::transport::smtp::Error>>,
+    ) -> Result<T, SendError> {
+        match tokio::time::timeout(self.smtp.timeout, fut).await {
+            Ok(Ok(v)) => Ok(v),
+            Ok(Err(e)) => Err(classify(self.server(), stage, &e)),
+            Err(_) => Err(SendError {
+                server: self.server(),
+                stage,
+                class: FailureClass::Transient,
+                code: None,
+                text: format!("no answer within {:?}", self.smtp.timeout),
+            }),
+        }
+    }
+}
+
+fn reply(r: &Response) -> ServerReply {
+    ServerReply {
+        code: u16::from(r.code()),
+        text: r.message().collect::<Vec<_>>().join("\n"),
+    }
+}
+
+/// The full chain of an error's sources, `: `-joined (lettre puts the server text there).
+fn chain(e: &dyn std::error::Error) -> String {
+    let mut parts = Vec::new();
+    let mut cur = e.source();
+    while let Some(s) = cur {
+        parts.push(s.to_string());
+        cur = s.source();
+    }
+    parts.join(": ")
+}
+
+/// Classifies a lettre error at `stage` (see the module doc for the rule).
+fn classify(server: String, stage: Stage, e: &lettre::transport::smtp::Error) -> SendError {
+    let (class, code, text) = if let Some(code) = e.status() {
+        // The server answered with a negative reply: its first digit decides.
+        let class = match code.severity {
+            Severity::TransientNegativeCompletion => FailureClass::Transient,
+            _ => FailureClass::Permanent,
+        };
+        (class, Some(u16::from(code)), chain(e))
+    } else if e.is_timeout() {
+        (FailureClass::Transient, None, format!("timed out: {e}"))
+    } else if e.is_tls() {
+        (FailureClass::Permanent, None, format!("TLS: {e}"))
+    } else if e.is_client() {
+        (FailureClass::Permanent, None, e.to_string())
+    } else {
+        // Connection refused, reset, closed mid-dialogue, unparsable reply: the network or the
+        // server is having a bad moment.
+        (FailureClass::Transient, None, e.to_string())
+    };
+    SendError {
+        server,
+        stage,
+        class,
+        code,
+        text,
+    }
+}
+
+/// Builds and sends a test message to `to` (the function behind `damwatch test-email`).
+/// Returns the server's final reply.
+pub async fn send_test(config: &SmtpConfig, to: &str) -> anyhow::Result<ServerReply> {
+    let smtp = config.validate("smtp")?;
+    let to: Mailbox = to
+        .parse()
+        .map_err(|e| anyhow::anyhow!("test-email recipient {to:?}: {e}"))?;
+    let mailer = Mailer::new(&smtp)?;
+    let now = chrono::Utc::now();
+    let message = Message::builder()
+        .from(smtp.from.clone())
+        .to(to)
+        .subject(format!(
+            "[TEST] damwatch mail delivery ({})",
+            now.format("%Y-%m-%d %H:%M UTC")
+        ))
+        .message_id(Some(format!(
+            "<damwatch.test.{}@{}>",
+            now.timestamp_millis(),
+            smtp.from.email.domain()
+        )))
+        .user_agent(format!("damwatch {}", env!("CARGO_PKG_VERSION")))
+        .body(format!(
+            "This is a test message from damwatch {}.\nIf you read it, alarm emails reach you.\n",
+            env!("CARGO_PKG_VERSION")
+        ))
+        .map_err(|e| anyhow::anyhow!("test-email: cannot build the message: {e}"))?;
+    Ok(mailer.send(&message).await?)
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, clippy::expect_used)]
+    use super::*;
+
+    fn base() -> SmtpConfig {
+        SmtpConfig {
+            host: Some("mail.example.org".into()),
+            port: None,
+            tls: TlsMode::Starttls,
+            allow_plain: false,
+            ca_file: None,
+            username: None,
+            password_file: None,
+            from: "damwatch <dw@dam.example.org>".into(),
+            transport: TransportKind::Smtp,
+            outbox_dir: None,
+            timeout: None,
+            retry: RetryConfig::default(),
+        }
+    }
+
+    #[test]
+    fn backoff_grows_by_the_factor_and_stops_at_the_cap() {
+        let p = RetryPolicy {
+            initial: Duration::from_secs(30),
+            max: Duration::from_secs(600),
+            factor: 2.0,
+        };
+        // 30·2^k: 30, 60, 120, 240, 480, then 960 > 600 is capped.
+        let got: Vec<u64> = (0..7).map(|a| backoff(a, &p).as_secs()).collect();
+        assert_eq!(got, [30, 60, 120, 240, 480, 600, 600]);
+        assert_eq!(backoff(u32::MAX, &p), p.max);
+    }
+
+    #[test]
+    fn plain_smtp_only_to_loopback_unless_allowed() {
+        for h in [
+            "localhost",
+            "127.0.0.1",
+            "127.4.5.6",
+            "::1",
+            "[::1]",
+            "LOCALHOST.",
+        ] {
+            assert!(is_loopback_host(h), "{h}");
+        }
+        for h in [
+            "mail.example.org",
+            "10.0.0.1",
+            "128.0.0.1",
+            "localhost.example.org",
+        ] {
+            assert!(!is_loopback_host(h), "{h}");
+        }
+        let mut c = base();
+        c.tls = TlsMode::None;
+        let e = c.validate("smtp").unwrap_err();
+        assert_eq!(e.key, "smtp.tls");
+        assert!(e.reason.contains("mail.example.org"), "{e}");
+        c.allow_plain = true;
+        assert_eq!(c.validate("smtp").unwrap().port, 25);
+        c.allow_plain = false;
+        c.host = Some("127.0.0.1".into());
+        assert!(c.validate("smtp").is_ok());
+    }
+
+    #[test]
+    fn validation_names_keys() {
+        let mut c = base();
+        c.from = "nobody".into();
+        assert_eq!(c.validate("smtp").unwrap_err().key, "smtp.from");
+        let mut c = base();
+        c.transport = TransportKind::File;
+        assert_eq!(c.validate("smtp").unwrap_err().key, "smtp.outbox_dir");
+        let mut c = base();
+        c.retry.factor = Some(0.5);
+        assert_eq!(c.validate("smtp").unwrap_err().key, "smtp.retry.factor");
+        let mut c = base();
+        c.retry.initial = Some("2h".into());
+        assert_eq!(c.validate("smtp").unwrap_err().key, "smtp.retry.max");
+        let mut c = base();
+        c.password_file = Some("/nonexistent".into());
+        assert_eq!(c.validate("smtp").unwrap_err().key, "smtp.password_file");
+        assert_eq!(base().validate("smtp").unwrap().port, 587);
+        let toml_err = toml::from_str::<SmtpConfig>("from = \"a@b.c\"\npasword = \"x\"\n");
+        assert!(toml_err.unwrap_err().to_string().contains("pasword"));
+    }
+
+    #[test]
+    fn password_is_read_trimmed_and_never_shown() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join(CREDENTIAL_NAME), "s3cr3t-PW\n").unwrap();
+        let mut c = base();
+        c.username = Some("dw".into());
+        let smtp = c.validate("smtp").unwrap();
+        let m = Mailer::with_credentials_directory(&smtp, Some(dir.path())).unwrap();
+        assert_eq!(m.password.as_ref().unwrap().expose(), "s3cr3t-PW");
+        let shown = format!("{m:?}");
+        assert!(!shown.contains("s3cr3t"), "{shown}");
+        assert!(shown.contains("[redacted]"));
+        assert!(matches!(
+            Mailer::with_credentials_directory(&smtp, None),
+            Err(SetupError::NoPassword)
+        ));
+        std::fs::write(dir.path().join(CREDENTIAL_NAME), "\n").unwrap();
+        let e = Mailer::with_credentials_directory(&smtp, Some(dir.path())).unwrap_err();
+        assert!(e.to_string().contains("empty"), "{e}");
+    }
+}

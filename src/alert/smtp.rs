@@ -643,9 +643,13 @@ impl Mailer {
             Ok(_) => {
                 let _ = tokio::time::timeout(limit, conn.quit()).await;
             }
-            Err(_) => {
+            // The server answered with a refusal: the stream is intact, say QUIT politely.
+            Err(e) if e.code.is_some() => {
                 let _ = tokio::time::timeout(limit, conn.abort()).await;
             }
+            // A broken stream (a failed TLS upgrade leaves none at all): just close it, since
+            // writing QUIT into it is at best useless.
+            Err(_) => drop(conn),
         }
         result
     }
@@ -732,6 +736,23 @@ fn chain(e: &dyn std::error::Error) -> String {
     parts.join(": ")
 }
 
+/// True when an I/O error in the chain is the TLS layer's refusal (a certificate not trusted,
+/// a name mismatch, no common protocol): rustls reports those through tokio-rustls as
+/// `InvalidData`, which lettre files under its connection errors. TCP trouble (refused, reset,
+/// timed out) has other kinds, so it stays transient.
+fn is_tls_refusal(e: &lettre::transport::smtp::Error) -> bool {
+    let mut cur: Option<&(dyn std::error::Error + 'static)> = std::error::Error::source(e);
+    while let Some(s) = cur {
+        if let Some(io) = s.downcast_ref::<std::io::Error>()
+            && io.kind() == std::io::ErrorKind::InvalidData
+        {
+            return true;
+        }
+        cur = s.source();
+    }
+    false
+}
+
 /// Classifies a lettre error at `stage` (see the module doc for the rule).
 fn classify(server: String, stage: Stage, e: &lettre::transport::smtp::Error) -> SendError {
     let (class, code, text) = if let Some(code) = e.status() {
@@ -743,7 +764,7 @@ fn classify(server: String, stage: Stage, e: &lettre::transport::smtp::Error) ->
         (class, Some(u16::from(code)), chain(e))
     } else if e.is_timeout() {
         (FailureClass::Transient, None, format!("timed out: {e}"))
-    } else if e.is_tls() {
+    } else if e.is_tls() || is_tls_refusal(e) {
         (FailureClass::Permanent, None, format!("TLS: {e}"))
     } else if e.is_client() {
         (FailureClass::Permanent, None, e.to_string())

@@ -10,6 +10,7 @@ fi
 # half-made venv where the tests look for one.
 tmp=".venv.tmp.$$"
 rm -rf "$tmp"
+trap 'rm -rf "$tmp"' EXIT
 python3 -m venv "$tmp"
 "$tmp/bin/pip" install --quiet --disable-pip-version-check -r requirements.txt
 rm -rf .venv

@@ -16,6 +16,7 @@ use rayon::prelude::*;
 
 use crate::cluster::fit::{FieldPoints, collect_fields, fit_epoch_with_points};
 use crate::cluster::frame::FrameOptions;
+use crate::cluster::grid::{NamedRect, Rect};
 use crate::cluster::{
     ClusterError, CompareParams, Comparison, EpochFit, FieldComparison, FieldDef, FieldFit,
     FitParams, Frame, Grid, Layout, Surface, build_frame, compare, fit_epoch,
@@ -77,6 +78,56 @@ impl std::str::FromStr for Vec3 {
     }
 }
 
+/// A rectangle `U0,V0,U1,V1` in frame metres.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RectArg(pub Rect);
+
+impl std::str::FromStr for RectArg {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let v: Vec<f64> = s
+            .split(',')
+            .map(|t| {
+                t.trim()
+                    .parse::<f64>()
+                    .map_err(|_| format!("{t:?} is not a number"))
+            })
+            .collect::<Result<_, _>>()?;
+        match v[..] {
+            [u0, v0, u1, v1] if u1 > u0 && v1 > v0 && v.iter().all(|x| x.is_finite()) => {
+                Ok(RectArg(Rect { u0, v0, u1, v1 }))
+            }
+            _ => Err(format!(
+                "expected U0,V0,U1,V1 with U1 > U0 and V1 > V0, got {s:?}"
+            )),
+        }
+    }
+}
+
+/// A named rectangle `NAME:U0,V0,U1,V1`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NamedArg(pub NamedRect);
+
+impl std::str::FromStr for NamedArg {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let (name, rect) = s
+            .split_once(':')
+            .ok_or_else(|| format!("expected NAME:U0,V0,U1,V1, got {s:?}"))?;
+        let ok = !name.is_empty()
+            && name
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
+        if !ok {
+            return Err(format!("field name {name:?}: use letters, digits, _ and -"));
+        }
+        Ok(NamedArg(NamedRect {
+            name: name.to_string(),
+            rect: rect.parse::<RectArg>()?.0,
+        }))
+    }
+}
+
 /// Output format of `analyze` and `report`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum OutputFormat {
@@ -122,6 +173,17 @@ pub struct AnalyzeArgs {
     /// Drop points farther than this (metres) from the reference plane.
     #[arg(long)]
     pub max_offset: Option<f64>,
+    /// A named field analysed alongside the grid: `NAME:U0,V0,U1,V1` (metres in the structure
+    /// frame, from its origin at the minimum u, v of the reference). Repeatable.
+    #[arg(long = "field", value_name = "NAME:U0,V0,U1,V1")]
+    pub named: Vec<NamedArg>,
+    /// Remove the points of a rectangle `U0,V0,U1,V1` (frame metres) before any step: windows,
+    /// cornices, a stair. Repeatable.
+    #[arg(long = "exclude", value_name = "U0,V0,U1,V1")]
+    pub exclude: Vec<RectArg>,
+    /// Analyse only the named fields, not the grid.
+    #[arg(long)]
+    pub no_grid: bool,
     /// Turn off residual clipping: the paper's exact procedure.
     #[arg(long)]
     pub no_robust: bool,
@@ -186,6 +248,9 @@ impl AnalyzeArgs {
         let mut layout = Layout::square(1.0);
         layout.field_size = self.field_size.0;
         layout.max_offset = self.max_offset;
+        layout.grid = !self.no_grid;
+        layout.named = self.named.iter().map(|n| n.0.clone()).collect();
+        layout.exclusions = self.exclude.iter().map(|r| r.0).collect();
         AnalysisOptions {
             frame: FrameOptions {
                 outward: self.outward.map(|v| v.0),

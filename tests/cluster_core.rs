@@ -542,3 +542,110 @@ fn fill_and_coverage_rejections() {
     assert_eq!(st("001_003").0, FieldStatus::NoData);
     assert_eq!(st("000_001").1, FieldStatus::Ok);
 }
+
+/// Named rectangles are analysed alongside the grid (a point may be in both); exclusion
+/// rectangles and the `max_offset` crop remove points before any step.
+#[test]
+fn named_fields_exclusions_and_crop() {
+    use damwatch::cluster::grid::{NamedRect, Rect};
+    let mut wall = Surface::wall(0.0, [8.0, 4.0], 0.04, 0.002, 2.0);
+    let reference = wall.points(1);
+    wall.deform.insert(
+        (1, 0),
+        Deform {
+            offset: 0.01,
+            ..Default::default()
+        },
+    );
+    let mut current = wall.points(2);
+    // A person standing 1.5 m in front of field 000_003: far off the surface.
+    for k in 0..400 {
+        let q = [
+            6.5 + 0.001 * f64::from(k % 20),
+            0.2 + 0.08 * f64::from(k / 20),
+            1.5,
+        ];
+        current.push(wall.to_world(q));
+    }
+    let mut o = options(2.0, wall.w);
+    o.frame.origin = Some(wall.origin);
+    o.layout.named = vec![
+        NamedRect {
+            name: "entire".into(),
+            rect: Rect {
+                u0: 0.0,
+                v0: 0.0,
+                u1: 8.0,
+                v1: 4.0,
+            },
+        },
+        NamedRect {
+            name: "fragment".into(),
+            rect: Rect {
+                u0: 2.0,
+                v0: 0.0,
+                u1: 4.0,
+                v1: 2.0,
+            },
+        },
+    ];
+    // A window in field 001_000.
+    o.layout.exclusions = vec![Rect {
+        u0: 0.5,
+        v0: 2.5,
+        u1: 1.5,
+        v1: 3.5,
+    }];
+    o.layout.max_offset = Some(0.5);
+    // Count independently what "entire" must hold: inside it, outside the window, within 0.5 m.
+    let expected_entire = current
+        .iter()
+        .filter(|p| {
+            let d = [
+                p[0] - wall.origin[0],
+                p[1] - wall.origin[1],
+                p[2] - wall.origin[2],
+            ];
+            let dot = |a: [f64; 3]| d[0] * a[0] + d[1] * a[1] + d[2] * a[2];
+            let (u, v, w) = (dot(wall.u), dot(wall.v), dot(wall.w));
+            let window = (0.5..=1.5).contains(&u) && (2.5..=3.5).contains(&v);
+            (0.0..=8.0).contains(&u) && (0.0..=4.0).contains(&v) && !window && w.abs() <= 0.5
+        })
+        .count() as u64;
+    let a = analyze(
+        &MemoryCloud::new(reference, None),
+        &MemoryCloud::new(current, None),
+        &o,
+    )
+    .unwrap();
+    assert_eq!(a.grid.n_cells, 8);
+    assert_eq!(a.grid.fields.len(), 10);
+    let idx = |id: &str| a.grid.index_of(id).unwrap();
+    // The fragment is exactly cell 000_001: the same points, the same offset.
+    let (frag, cell) = (idx("fragment"), idx("000_001"));
+    assert_eq!(a.current.fields[frag].points, a.current.fields[cell].points);
+    let off = a.comparison.fields[frag].offset_m;
+    assert!((off - 0.01).abs() <= 4.0 * a.comparison.fields[frag].sigma_offset_m);
+    assert_eq!(
+        a.comparison.fields[frag].offset_m,
+        a.comparison.fields[cell].offset_m
+    );
+    // "entire" holds every point inside it once, the window and the person removed. (The grid
+    // ends at the reference's extent, so it may hold a few points fewer.)
+    assert_eq!(a.current.fields[idx("entire")].points, expected_entire);
+    let grid_points: u64 = a.current.fields[..8].iter().map(|f| f.points).sum();
+    assert!(grid_points <= expected_entire && grid_points + 200 > expected_entire);
+    // The window's 1 m² of 16 m² is gone from field 001_000: about 1/4 of its 4 m².
+    let w = &a.reference.fields[idx("001_000")];
+    let full = &a.reference.fields[idx("001_001")];
+    let ratio = w.points as f64 / full.points as f64;
+    // Expected 0.75; the lattice jitter moves the edge counts by a few rows of points.
+    assert!((ratio - 0.75).abs() < 0.02, "window ratio {ratio}");
+    // The person is cropped: field 000_003 has as many points as its neighbours, and its plane
+    // is unchanged.
+    let p = &a.comparison.fields[idx("000_003")];
+    assert!(!p.significant || p.change_n_m < 0.005, "{p:?}");
+    assert!(
+        a.current.fields[idx("000_003")].points <= a.reference.fields[idx("000_003")].points + 100
+    );
+}

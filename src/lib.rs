@@ -3,14 +3,18 @@
 //! The numerical core ([`cluster`], [`trend`]) is pure and synchronous: points in, values out.
 //! [`cloud`] reads point-cloud files in chunks; [`simulate`] writes synthetic epochs with known
 //! deformations; [`analyze`] runs the algorithm end to end on two files; [`render`] draws the
-//! change-N raster and trend plots.
+//! change-N raster and trend plots. [`config`] reads the configuration file; [`ingest`] runs the
+//! epoch pipeline into the SQLite [`store`], which `report`, `trend` and `export` read.
 
 #![warn(missing_docs)]
 
 pub mod analyze;
 pub mod cloud;
 pub mod cluster;
+pub mod config;
 pub mod info;
+pub mod ingest;
 pub mod render;
 pub mod simulate;
+pub mod store;
 pub mod trend;

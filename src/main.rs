@@ -8,6 +8,9 @@ use clap::{Parser, Subcommand};
 #[derive(Debug, Parser)]
 #[command(name = "damwatch", version, about, long_about = None)]
 struct Cli {
+    /// The configuration file (used by ingest, report, trend, export and rebaseline).
+    #[arg(long, global = true, default_value = damwatch::config::DEFAULT_PATH)]
+    config: std::path::PathBuf,
     #[command(subcommand)]
     command: Command,
 }
@@ -23,6 +26,25 @@ enum Command {
     Simulate(damwatch::simulate::SimulateArgs),
     /// Show what a point-cloud file holds: format, points, bounds, scans, scanner positions.
     Info(damwatch::info::InfoArgs),
+    /// Process one scan of a configured structure and store its results and trends.
+    #[command(
+        after_help = "Examples:\n  damwatch ingest scans/2026-12-12T08-00.las --structure dam-downstream\n  damwatch --config ./damwatch.toml ingest scan.xyz --structure slope --columns 0,1,2"
+    )]
+    Ingest(damwatch::ingest::IngestArgs),
+    /// Show an epoch's per-field results (vs the reference and the previous epoch).
+    #[command(
+        after_help = "Examples:\n  damwatch report --structure dam-downstream\n  damwatch report --structure dam-downstream --epoch 12 --format json"
+    )]
+    Report(damwatch::store::report::ReportArgs),
+    /// Show the trend of a metric per field over the epochs.
+    #[command(
+        after_help = "Examples:\n  damwatch trend --structure dam-downstream --metric angle\n  damwatch trend --structure dam-downstream --field 002_005 --format json --plot trend.png"
+    )]
+    Trend(damwatch::store::report::TrendArgs),
+    /// Export every field result of a structure as CSV or GeoJSON.
+    Export(damwatch::store::report::ExportArgs),
+    /// Make another accepted epoch the reference (recorded with the reason).
+    Rebaseline(damwatch::ingest::RebaselineArgs),
 }
 
 fn main() -> ExitCode {
@@ -38,6 +60,11 @@ fn main() -> ExitCode {
         Command::Analyze(a) => damwatch::analyze::run(a),
         Command::Simulate(a) => damwatch::simulate::run(a),
         Command::Info(a) => damwatch::info::run(a),
+        Command::Ingest(a) => damwatch::ingest::run_ingest(&cli.config, a),
+        Command::Report(a) => damwatch::store::report::run_report(&cli.config, a),
+        Command::Trend(a) => damwatch::store::report::run_trend(&cli.config, a),
+        Command::Export(a) => damwatch::store::report::run_export(&cli.config, a),
+        Command::Rebaseline(a) => damwatch::ingest::run_rebaseline(&cli.config, a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

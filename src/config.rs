@@ -1,0 +1,999 @@
+//! The configuration file: TOML in, a validated [`Config`] out.
+//!
+//! Two stages (raw, then validated): the file is deserialised into `Raw*` structs that reject
+//! unknown keys (a typo is an error, not a silently ignored setting), then [`Config::validate`]
+//! checks ranges, resolves relative paths against the file's directory, parses durations and
+//! fills defaults. Every error names the file and the key (`structure[klimkowka].min_fill`).
+//!
+//! The shape (DESIGN.md, Configuration): `version = 1`, `[store]`, `[daemon]`, `[smtp]`, and
+//! `[[structure]]` with its `recipients` and `[[structure.rule]]`. The store and the structures'
+//! analysis keys are used by `ingest`, `report` and `trend`; `[daemon]`, `[smtp]`, recipients and
+//! rules are validated here for the daemon.
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use serde::Deserialize;
+
+use crate::analyze::AnalysisOptions;
+use crate::cluster::frame::FrameOptions;
+use crate::cluster::{CompareParams, FitParams, Layout, Surface};
+use crate::store::Metric;
+
+/// Where the daemon and the CLI look for the configuration by default.
+pub const DEFAULT_PATH: &str = "/etc/damwatch/damwatch.toml";
+
+/// Where the database lives unless `[store] path` says otherwise.
+pub const DEFAULT_STORE_PATH: &str = "/var/lib/damwatch/damwatch.db";
+
+/// Why a configuration file is unusable.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file cannot be read.
+    #[error("cannot read the configuration {}: {source}", path.display())]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// The underlying error.
+        source: std::io::Error,
+    },
+    /// The file is not valid TOML, or has an unknown key or a value of the wrong type.
+    #[error("{}: {message}", path.display())]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// The parser's message (it names the key, line and column).
+        message: String,
+    },
+    /// A value is out of range or inconsistent.
+    #[error("{}: {key}: {reason}", path.display())]
+    Invalid {
+        /// The file.
+        path: PathBuf,
+        /// The key, e.g. `structure[dam-a].min_fill`.
+        key: String,
+        /// What is wrong, with the offending value.
+        reason: String,
+    },
+}
+
+// ---------------------------------------------------------------------------------------------
+// Raw: exactly what the file says.
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawConfig {
+    version: Option<i64>,
+    store: Option<RawStore>,
+    daemon: Option<RawDaemon>,
+    smtp: Option<RawSmtp>,
+    #[serde(default)]
+    structure: Vec<RawStructure>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawStore {
+    path: Option<PathBuf>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawDaemon {
+    settle: Option<String>,
+    rescan_every: Option<String>,
+    on_done: Option<String>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawSmtp {
+    host: Option<String>,
+    port: Option<u16>,
+    tls: Option<String>,
+    username: Option<String>,
+    password_file: Option<PathBuf>,
+    /// Accepted only to give a precise error: passwords never go inline.
+    password: Option<toml::Value>,
+    from: Option<String>,
+    transport: Option<String>,
+    outbox_dir: Option<PathBuf>,
+    allow_plain: Option<bool>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawStructure {
+    name: Option<String>,
+    drop: Option<PathBuf>,
+    reference: Option<PathBuf>,
+    surface: Option<String>,
+    field_size: Option<toml::Value>,
+    outward: Option<Vec<f64>>,
+    min_fill: Option<f64>,
+    min_coverage: Option<f64>,
+    rms_max: Option<f64>,
+    sor_k: Option<i64>,
+    sor_std: Option<f64>,
+    max_offset: Option<f64>,
+    robust: Option<bool>,
+    registration_gon: Option<f64>,
+    registration_m: Option<f64>,
+    expect_every: Option<String>,
+    #[serde(default)]
+    control_fields: Vec<String>,
+    recipients: Option<RawRecipients>,
+    #[serde(default)]
+    rule: Vec<RawRule>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawRecipients {
+    #[serde(default)]
+    warning: Vec<String>,
+    #[serde(default)]
+    alarm: Vec<String>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawRule {
+    metric: Option<String>,
+    level: Option<String>,
+    above: Option<f64>,
+    clear_below: Option<f64>,
+    persistence: Option<i64>,
+    min_elapsed: Option<String>,
+    require_significant: Option<bool>,
+    max_p: Option<f64>,
+    min_epochs: Option<i64>,
+}
+
+// ---------------------------------------------------------------------------------------------
+// Validated.
+
+/// The validated configuration.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Config {
+    /// The file it was read from.
+    pub source: PathBuf,
+    /// `[store]`.
+    pub store: StoreConfig,
+    /// `[daemon]` (defaults when absent).
+    pub daemon: DaemonConfig,
+    /// `[smtp]`, if configured.
+    pub smtp: Option<SmtpConfig>,
+    /// `[[structure]]`, in file order.
+    pub structures: Vec<StructureConfig>,
+}
+
+/// `[store]`.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct StoreConfig {
+    /// The SQLite database file (resolved against the config file's directory).
+    pub path: PathBuf,
+}
+
+/// What the daemon does with a processed file.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum OnDone {
+    /// Leave it in the drop folder.
+    Keep,
+    /// Move it to `archive/`.
+    Archive,
+}
+
+/// `[daemon]`.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct DaemonConfig {
+    /// A file's size and mtime must be stable this long before it is taken.
+    pub settle: Duration,
+    /// Full rescan of the drop folders, in case events were lost.
+    pub rescan_every: Duration,
+    /// Keep or archive processed files.
+    pub on_done: OnDone,
+}
+
+impl Default for DaemonConfig {
+    fn default() -> Self {
+        Self {
+            settle: Duration::from_secs(30),
+            rescan_every: Duration::from_secs(600),
+            on_done: OnDone::Keep,
+        }
+    }
+}
+
+/// SMTP transport security.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Tls {
+    /// STARTTLS on a plain connection (port 587).
+    Starttls,
+    /// TLS from the first byte (port 465).
+    Tls,
+    /// No encryption (localhost only unless `allow_plain`).
+    None,
+}
+
+/// How emails leave.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Transport {
+    /// An SMTP server.
+    Smtp,
+    /// `.eml` files in `outbox_dir` (the demo).
+    File,
+}
+
+/// `[smtp]`. Holds no secret: the password is read from `password_file` when sending.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct SmtpConfig {
+    /// Server host name.
+    pub host: String,
+    /// Server port.
+    pub port: u16,
+    /// Transport security.
+    pub tls: Tls,
+    /// Login name, if the server needs one.
+    pub username: Option<String>,
+    /// File holding the password (or a systemd credential path).
+    pub password_file: Option<PathBuf>,
+    /// The From header.
+    pub from: String,
+    /// SMTP or files.
+    pub transport: Transport,
+    /// Where the file transport writes.
+    pub outbox_dir: Option<PathBuf>,
+    /// Allow `tls = "none"` to a host other than localhost.
+    pub allow_plain: bool,
+}
+
+/// `[structure.recipients]`.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct Recipients {
+    /// Addresses for warnings.
+    pub warning: Vec<String>,
+    /// Addresses for alarms.
+    pub alarm: Vec<String>,
+}
+
+/// What a rule looks at.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case", tag = "kind", content = "metric")]
+pub enum RuleMetric {
+    /// The metric versus the reference.
+    Epoch(Metric),
+    /// The metric versus the previous epoch (`step:<m>`).
+    Step(Metric),
+    /// The Sen slope of the metric per year (`trend:<m>`).
+    Trend(Metric),
+}
+
+impl std::str::FromStr for RuleMetric {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        if let Some(m) = s.strip_prefix("step:") {
+            Ok(RuleMetric::Step(m.parse()?))
+        } else if let Some(m) = s.strip_prefix("trend:") {
+            Ok(RuleMetric::Trend(m.parse()?))
+        } else {
+            Ok(RuleMetric::Epoch(s.parse()?))
+        }
+    }
+}
+
+/// Alert level.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Level {
+    /// Tell the engineer.
+    Warning,
+    /// Tell everyone on the alarm list.
+    Alarm,
+}
+
+/// `[[structure.rule]]`.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Rule {
+    /// What it looks at.
+    pub metric: RuleMetric,
+    /// Warning or alarm.
+    pub level: Level,
+    /// Fires above this (metres, gon, or per year for trends).
+    pub above: f64,
+    /// Clears below this (hysteresis); equal to `above` when not set.
+    pub clear_below: f64,
+    /// Consecutive epochs over the limit before firing.
+    pub persistence: u32,
+    /// Minimum time over the limit before firing, besides `persistence`.
+    pub min_elapsed: Option<Duration>,
+    /// Also require the change to be significant (over its 95 % level of detection).
+    pub require_significant: bool,
+    /// Trend rules: the Mann–Kendall p-value must be below this.
+    pub max_p: Option<f64>,
+    /// Trend rules: epochs needed before the rule can fire.
+    pub min_epochs: Option<usize>,
+}
+
+/// `[[structure]]`, validated.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct StructureConfig {
+    /// `[a-z0-9-]+`: used in paths and email subjects.
+    pub name: String,
+    /// The drop folder (required by the daemon, not by `ingest`).
+    pub drop: Option<PathBuf>,
+    /// A reference file to use instead of the first epoch that arrives.
+    pub reference: Option<PathBuf>,
+    /// Concrete or earth (selects the change-N formula).
+    pub surface: Surface,
+    /// Field size (du, dv), metres.
+    pub field_size_m: [f64; 2],
+    /// Approximate outward normal, world frame.
+    pub outward: Option<[f64; 3]>,
+    /// Minimum fill.
+    pub min_fill: f64,
+    /// Minimum share of occupied 4 × 4 sub-cells.
+    pub min_coverage: f64,
+    /// RMS above which SOR runs, metres.
+    pub rms_max_m: f64,
+    /// SOR neighbours.
+    pub sor_k: usize,
+    /// SOR threshold, standard deviations.
+    pub sor_std: f64,
+    /// Crop: points farther than this from the reference plane are dropped, metres.
+    pub max_offset_m: Option<f64>,
+    /// Residual clipping (ALGORITHM.md step 4).
+    pub robust: bool,
+    /// Registration error between epochs, angular, gon (1σ).
+    pub registration_gon: f64,
+    /// Registration error between epochs, linear, metres (1σ).
+    pub registration_m: f64,
+    /// An epoch is overdue after this long without one.
+    pub expect_every: Option<Duration>,
+    /// Fields known to be stable (misregistration check).
+    pub control_fields: Vec<String>,
+    /// Who gets which emails.
+    pub recipients: Recipients,
+    /// Alert rules.
+    pub rules: Vec<Rule>,
+}
+
+impl StructureConfig {
+    /// A structure with the defaults of every optional key (tests and tools).
+    pub fn new(name: &str, surface: Surface, field_size_m: [f64; 2]) -> Self {
+        Self {
+            name: name.to_string(),
+            drop: None,
+            reference: None,
+            surface,
+            field_size_m,
+            outward: None,
+            min_fill: 0.75,
+            min_coverage: 0.75,
+            rms_max_m: default_rms_max(surface),
+            sor_k: 20,
+            sor_std: 2.0,
+            max_offset_m: None,
+            robust: true,
+            registration_gon: 0.0,
+            registration_m: 0.0,
+            expect_every: None,
+            control_fields: Vec::new(),
+            recipients: Recipients::default(),
+            rules: Vec::new(),
+        }
+    }
+
+    /// The algorithm's options for this structure.
+    pub fn analysis_options(&self) -> AnalysisOptions {
+        let mut layout = Layout::square(1.0);
+        layout.field_size = self.field_size_m;
+        layout.max_offset = self.max_offset_m;
+        AnalysisOptions {
+            frame: FrameOptions {
+                outward: self.outward,
+                max_offset: self.max_offset_m,
+                origin: None,
+            },
+            layout,
+            fit: FitParams {
+                min_fill: self.min_fill,
+                min_coverage: self.min_coverage,
+                rms_max: self.rms_max_m,
+                sor_k: self.sor_k,
+                sor_std: self.sor_std,
+                clip_rounds: if self.robust {
+                    FitParams::default().clip_rounds
+                } else {
+                    0
+                },
+                ..FitParams::default()
+            },
+            compare: CompareParams {
+                surface: self.surface,
+                registration_angular_gon: self.registration_gon,
+                registration_linear_m: self.registration_m,
+                ..CompareParams::default()
+            },
+            c2c: true,
+        }
+    }
+}
+
+/// The RMS limit when `rms_max` is not configured (as `damwatch analyze`): 25 mm on concrete,
+/// 10 cm on vegetated earth.
+pub fn default_rms_max(surface: Surface) -> f64 {
+    match surface {
+        Surface::Concrete => 0.025,
+        Surface::Earth => 0.10,
+    }
+}
+
+/// Parses `30s`, `10m`, `2h`, `14d`, `1w` (an integer and one unit).
+pub fn parse_duration(s: &str) -> Result<Duration, String> {
+    let s = s.trim();
+    let split = s
+        .find(|c: char| !c.is_ascii_digit())
+        .ok_or_else(|| format!("{s:?} has no unit: use s, m, h, d or w (e.g. \"30s\")"))?;
+    let (n, unit) = s.split_at(split);
+    let n: u64 = n
+        .parse()
+        .map_err(|_| format!("{s:?} does not start with a whole number"))?;
+    let secs = match unit.trim() {
+        "s" => 1,
+        "m" => 60,
+        "h" => 3600,
+        "d" => 86_400,
+        "w" => 604_800,
+        other => {
+            return Err(format!(
+                "{s:?}: unknown unit {other:?}: use s, m, h, d or w"
+            ));
+        }
+    };
+    n.checked_mul(secs)
+        .map(Duration::from_secs)
+        .ok_or_else(|| format!("{s:?} is too long"))
+}
+
+/// True for `[a-z0-9-]+`.
+pub fn valid_name(s: &str) -> bool {
+    !s.is_empty()
+        && s.bytes()
+            .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-')
+}
+
+struct Checker<'a> {
+    path: &'a Path,
+    base: PathBuf,
+}
+
+impl Checker<'_> {
+    fn err(&self, key: impl Into<String>, reason: impl Into<String>) -> ConfigError {
+        ConfigError::Invalid {
+            path: self.path.to_path_buf(),
+            key: key.into(),
+            reason: reason.into(),
+        }
+    }
+
+    fn resolve(&self, p: &Path) -> PathBuf {
+        if p.is_absolute() {
+            p.to_path_buf()
+        } else {
+            self.base.join(p)
+        }
+    }
+
+    fn in_range(&self, key: &str, v: f64, lo: f64, hi: f64) -> Result<f64, ConfigError> {
+        if v.is_finite() && v >= lo && v <= hi {
+            Ok(v)
+        } else {
+            Err(self.err(key, format!("must be between {lo} and {hi}, got {v}")))
+        }
+    }
+
+    fn positive(&self, key: &str, v: f64) -> Result<f64, ConfigError> {
+        if v.is_finite() && v > 0.0 {
+            Ok(v)
+        } else {
+            Err(self.err(key, format!("must be a positive number, got {v}")))
+        }
+    }
+
+    fn duration(&self, key: &str, s: &str) -> Result<Duration, ConfigError> {
+        parse_duration(s).map_err(|e| self.err(key, e))
+    }
+}
+
+impl Config {
+    /// Reads and validates a configuration file.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::from_toml(&text, path)
+    }
+
+    /// Validates configuration text as if read from `path` (relative paths resolve against its
+    /// directory).
+    pub fn from_toml(text: &str, path: &Path) -> Result<Self, ConfigError> {
+        let raw: RawConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: path.to_path_buf(),
+            message: e.to_string().trim_end().to_string(),
+        })?;
+        Self::validate(raw, path)
+    }
+
+    fn validate(raw: RawConfig, path: &Path) -> Result<Self, ConfigError> {
+        let base = path
+            .parent()
+            .map(Path::to_path_buf)
+            .unwrap_or_else(|| PathBuf::from("."));
+        let ck = Checker { path, base };
+        match raw.version {
+            Some(1) => {}
+            Some(v) => {
+                return Err(ck.err("version", format!("unsupported version {v}: expected 1")));
+            }
+            None => {
+                return Err(ck.err("version", "missing: the file must start with `version = 1`"));
+            }
+        }
+        let store = StoreConfig {
+            path: raw
+                .store
+                .and_then(|s| s.path)
+                .map(|p| ck.resolve(&p))
+                .unwrap_or_else(|| PathBuf::from(DEFAULT_STORE_PATH)),
+        };
+        let daemon = match raw.daemon {
+            None => DaemonConfig::default(),
+            Some(d) => {
+                let def = DaemonConfig::default();
+                DaemonConfig {
+                    settle: match d.settle {
+                        Some(s) => ck.duration("daemon.settle", &s)?,
+                        None => def.settle,
+                    },
+                    rescan_every: match d.rescan_every {
+                        Some(s) => ck.duration("daemon.rescan_every", &s)?,
+                        None => def.rescan_every,
+                    },
+                    on_done: match d.on_done.as_deref() {
+                        None | Some("keep") => OnDone::Keep,
+                        Some("archive") => OnDone::Archive,
+                        Some(o) => {
+                            return Err(
+                                ck.err("daemon.on_done", format!("{o:?}: use keep or archive"))
+                            );
+                        }
+                    },
+                }
+            }
+        };
+        let smtp = raw.smtp.map(|s| validate_smtp(&ck, s)).transpose()?;
+        let mut structures: Vec<StructureConfig> = Vec::new();
+        for (i, s) in raw.structure.into_iter().enumerate() {
+            let st = validate_structure(&ck, i, s)?;
+            if structures.iter().any(|o| o.name == st.name) {
+                return Err(ck.err(
+                    format!("structure[{}].name", st.name),
+                    "the name is used by two structures",
+                ));
+            }
+            structures.push(st);
+        }
+        Ok(Config {
+            source: path.to_path_buf(),
+            store,
+            daemon,
+            smtp,
+            structures,
+        })
+    }
+
+    /// The structure called `name`, or an error that lists the configured ones.
+    pub fn structure(&self, name: &str) -> Result<&StructureConfig, ConfigError> {
+        self.structures
+            .iter()
+            .find(|s| s.name == name)
+            .ok_or_else(|| ConfigError::Invalid {
+                path: self.source.clone(),
+                key: "structure".into(),
+                reason: format!(
+                    "no structure is named {name:?} (configured: {})",
+                    if self.structures.is_empty() {
+                        "none".to_string()
+                    } else {
+                        self.structures
+                            .iter()
+                            .map(|s| s.name.as_str())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    }
+                ),
+            })
+    }
+}
+
+fn validate_smtp(ck: &Checker<'_>, s: RawSmtp) -> Result<SmtpConfig, ConfigError> {
+    if s.password.is_some() {
+        return Err(ck.err(
+            "smtp.password",
+            "passwords are not accepted inline: put it in a file readable only by damwatch and set smtp.password_file",
+        ));
+    }
+    let transport = match s.transport.as_deref() {
+        None | Some("smtp") => Transport::Smtp,
+        Some("file") => Transport::File,
+        Some(o) => {
+            return Err(ck.err("smtp.transport", format!("{o:?}: use smtp or file")));
+        }
+    };
+    let tls = match s.tls.as_deref() {
+        None | Some("starttls") => Tls::Starttls,
+        Some("tls") => Tls::Tls,
+        Some("none") => Tls::None,
+        Some(o) => {
+            return Err(ck.err("smtp.tls", format!("{o:?}: use starttls, tls or none")));
+        }
+    };
+    let host = s.host.unwrap_or_else(|| "localhost".into());
+    let allow_plain = s.allow_plain.unwrap_or(false);
+    let local = matches!(host.as_str(), "localhost" | "127.0.0.1" | "::1");
+    if transport == Transport::Smtp && tls == Tls::None && !local && !allow_plain {
+        return Err(ck.err(
+            "smtp.tls",
+            format!("\"none\" sends the password in clear to {host}: use starttls or tls, or set allow_plain = true"),
+        ));
+    }
+    let outbox_dir = s.outbox_dir.map(|p| ck.resolve(&p));
+    if transport == Transport::File && outbox_dir.is_none() {
+        return Err(ck.err("smtp.outbox_dir", "required when transport = \"file\""));
+    }
+    let from = s
+        .from
+        .ok_or_else(|| ck.err("smtp.from", "missing: the sender address"))?;
+    Ok(SmtpConfig {
+        port: s.port.unwrap_or(match tls {
+            Tls::Tls => 465,
+            Tls::Starttls => 587,
+            Tls::None => 25,
+        }),
+        host,
+        tls,
+        username: s.username,
+        password_file: s.password_file.map(|p| ck.resolve(&p)),
+        from,
+        transport,
+        outbox_dir,
+        allow_plain,
+    })
+}
+
+fn validate_structure(
+    ck: &Checker<'_>,
+    index: usize,
+    s: RawStructure,
+) -> Result<StructureConfig, ConfigError> {
+    let name = s
+        .name
+        .ok_or_else(|| ck.err(format!("structure[{index}].name"), "missing"))?;
+    if !valid_name(&name) {
+        return Err(ck.err(
+            format!("structure[{index}].name"),
+            format!("{name:?} must be lowercase letters, digits and '-' only"),
+        ));
+    }
+    let key = |k: &str| format!("structure[{name}].{k}");
+    let surface: Surface = match s.surface.as_deref() {
+        None => return Err(ck.err(key("surface"), "missing: concrete or earth")),
+        Some(x) => x.parse().map_err(|e: String| ck.err(key("surface"), e))?,
+    };
+    let field_size_m = match &s.field_size {
+        None => {
+            return Err(ck.err(key("field_size"), "missing: metres, e.g. 5.0 or [5.0, 5.0]"));
+        }
+        Some(v) => field_size(v).map_err(|e| ck.err(key("field_size"), e))?,
+    };
+    let outward = match s.outward {
+        None => None,
+        Some(v) => {
+            let a: [f64; 3] = v.as_slice().try_into().map_err(|_| {
+                ck.err(
+                    key("outward"),
+                    format!("expected [x, y, z], got {} numbers", v.len()),
+                )
+            })?;
+            if !a.iter().all(|x| x.is_finite()) || a == [0.0; 3] {
+                return Err(ck.err(key("outward"), "must be a finite, non-zero vector"));
+            }
+            Some(a)
+        }
+    };
+    let mut st = StructureConfig::new(&name, surface, field_size_m);
+    st.drop = s.drop.map(|p| ck.resolve(&p));
+    st.reference = s.reference.map(|p| ck.resolve(&p));
+    st.outward = outward;
+    if let Some(v) = s.min_fill {
+        st.min_fill = ck.in_range(&key("min_fill"), v, 0.0, 10.0)?;
+    }
+    if let Some(v) = s.min_coverage {
+        st.min_coverage = ck.in_range(&key("min_coverage"), v, 0.0, 1.0)?;
+    }
+    if let Some(v) = s.rms_max {
+        st.rms_max_m = ck.positive(&key("rms_max"), v)?;
+    }
+    if let Some(k) = s.sor_k {
+        if !(1..=1000).contains(&k) {
+            return Err(ck.err(key("sor_k"), format!("must be 1 to 1000, got {k}")));
+        }
+        st.sor_k = k as usize;
+    }
+    if let Some(v) = s.sor_std {
+        st.sor_std = ck.positive(&key("sor_std"), v)?;
+    }
+    if let Some(v) = s.max_offset {
+        st.max_offset_m = Some(ck.positive(&key("max_offset"), v)?);
+    }
+    if let Some(r) = s.robust {
+        st.robust = r;
+    }
+    if let Some(v) = s.registration_gon {
+        st.registration_gon = ck.in_range(&key("registration_gon"), v, 0.0, 100.0)?;
+    }
+    if let Some(v) = s.registration_m {
+        st.registration_m = ck.in_range(&key("registration_m"), v, 0.0, 100.0)?;
+    }
+    if let Some(e) = &s.expect_every {
+        st.expect_every = Some(ck.duration(&key("expect_every"), e)?);
+    }
+    st.control_fields = s.control_fields;
+    if let Some(r) = s.recipients {
+        for (lvl, list) in [("warning", &r.warning), ("alarm", &r.alarm)] {
+            if let Some(bad) = list.iter().find(|a| !a.contains('@')) {
+                return Err(ck.err(
+                    key(&format!("recipients.{lvl}")),
+                    format!("{bad:?} is not an email address"),
+                ));
+            }
+        }
+        st.recipients = Recipients {
+            warning: r.warning,
+            alarm: r.alarm,
+        };
+    }
+    for (j, r) in s.rule.into_iter().enumerate() {
+        st.rules
+            .push(validate_rule(ck, &key(&format!("rule[{j}]")), r)?);
+    }
+    Ok(st)
+}
+
+fn field_size(v: &toml::Value) -> Result<[f64; 2], String> {
+    let num = |x: &toml::Value| -> Result<f64, String> {
+        let f = match x {
+            toml::Value::Float(f) => *f,
+            toml::Value::Integer(i) => *i as f64,
+            other => return Err(format!("{other} is not a number of metres")),
+        };
+        if f.is_finite() && f > 0.0 {
+            Ok(f)
+        } else {
+            Err(format!("must be positive metres, got {f}"))
+        }
+    };
+    match v {
+        toml::Value::Array(a) if a.len() == 2 => Ok([num(&a[0])?, num(&a[1])?]),
+        toml::Value::Array(a) => Err(format!("expected [du, dv], got {} values", a.len())),
+        x => {
+            let f = num(x)?;
+            Ok([f, f])
+        }
+    }
+}
+
+fn validate_rule(ck: &Checker<'_>, key: &str, r: RawRule) -> Result<Rule, ConfigError> {
+    let k = |s: &str| format!("{key}.{s}");
+    let metric: RuleMetric = r
+        .metric
+        .as_deref()
+        .ok_or_else(|| ck.err(k("metric"), "missing"))?
+        .parse()
+        .map_err(|e: String| ck.err(k("metric"), e))?;
+    let level = match r.level.as_deref() {
+        Some("warning") => Level::Warning,
+        Some("alarm") => Level::Alarm,
+        Some(o) => return Err(ck.err(k("level"), format!("{o:?}: use warning or alarm"))),
+        None => return Err(ck.err(k("level"), "missing: warning or alarm")),
+    };
+    let above = r.above.ok_or_else(|| ck.err(k("above"), "missing"))?;
+    if !above.is_finite() {
+        return Err(ck.err(k("above"), format!("must be finite, got {above}")));
+    }
+    let clear_below = r.clear_below.unwrap_or(above);
+    if !clear_below.is_finite() || clear_below > above {
+        return Err(ck.err(
+            k("clear_below"),
+            format!("must be at most above = {above}, got {clear_below}"),
+        ));
+    }
+    let persistence = match r.persistence {
+        None => 1,
+        Some(p) if (1..=1000).contains(&p) => p as u32,
+        Some(p) => return Err(ck.err(k("persistence"), format!("must be 1 to 1000, got {p}"))),
+    };
+    let is_trend = matches!(metric, RuleMetric::Trend(_));
+    if !is_trend && (r.max_p.is_some() || r.min_epochs.is_some()) {
+        return Err(ck.err(
+            if r.max_p.is_some() {
+                k("max_p")
+            } else {
+                k("min_epochs")
+            },
+            "only trend:<metric> rules take max_p and min_epochs",
+        ));
+    }
+    let max_p = match r.max_p {
+        None if is_trend => Some(0.05),
+        None => None,
+        Some(p) => Some(ck.in_range(&k("max_p"), p, 1e-12, 1.0)?),
+    };
+    let min_epochs = match r.min_epochs {
+        None if is_trend => Some(crate::trend::MIN_EPOCHS),
+        None => None,
+        Some(n) if n >= crate::trend::MIN_EPOCHS as i64 && n <= 100_000 => Some(n as usize),
+        Some(n) => {
+            return Err(ck.err(
+                k("min_epochs"),
+                format!(
+                    "must be at least {} (Mann–Kendall's normal approximation), got {n}",
+                    crate::trend::MIN_EPOCHS
+                ),
+            ));
+        }
+    };
+    Ok(Rule {
+        metric,
+        level,
+        above,
+        clear_below,
+        persistence,
+        min_elapsed: r
+            .min_elapsed
+            .as_deref()
+            .map(|s| ck.duration(&k("min_elapsed"), s))
+            .transpose()?,
+        require_significant: r.require_significant.unwrap_or(false),
+        max_p,
+        min_epochs,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn load(text: &str) -> Result<Config, ConfigError> {
+        Config::from_toml(text, Path::new("/etc/damwatch/test.toml"))
+    }
+
+    const FULL: &str = r#"
+version = 1
+[store]
+path = "damwatch.db"
+[daemon]
+settle = "30s"
+rescan_every = "10m"
+on_done = "archive"
+[smtp]
+host = "mail.example.org"
+port = 587
+tls = "starttls"
+username = "damwatch"
+password_file = "/etc/damwatch/smtp-password"
+from = "damwatch <damwatch@dam.example.org>"
+transport = "smtp"
+[[structure]]
+name = "klimkowka-downstream"
+drop = "/srv/damwatch/drop/klimkowka-downstream"
+surface = "earth"
+field_size = [5.0, 5.0]
+outward = [0.0, 0.99, -0.05]
+min_fill = 0.75
+rms_max = 0.10
+expect_every = "14d"
+control_fields = ["000_000"]
+  [structure.recipients]
+  warning = ["engineer@dam.example.org"]
+  alarm = ["engineer@dam.example.org", "safety@dam.example.org"]
+  [[structure.rule]]
+  metric = "change_n"
+  level = "warning"
+  above = 0.03
+  clear_below = 0.025
+  persistence = 2
+  require_significant = true
+  [[structure.rule]]
+  metric = "trend:angle"
+  level = "alarm"
+  above = 0.10
+  max_p = 0.05
+  min_epochs = 6
+"#;
+
+    #[test]
+    fn the_design_example_validates() {
+        let c = load(FULL).unwrap();
+        assert_eq!(c.store.path, PathBuf::from("/etc/damwatch/damwatch.db"));
+        assert_eq!(c.daemon.settle, Duration::from_secs(30));
+        assert_eq!(c.daemon.on_done, OnDone::Archive);
+        let s = &c.structures[0];
+        assert_eq!(s.surface, Surface::Earth);
+        assert_eq!(s.field_size_m, [5.0, 5.0]);
+        assert_eq!(s.expect_every, Some(Duration::from_secs(14 * 86_400)));
+        assert_eq!(s.rules.len(), 2);
+        assert_eq!(s.rules[1].metric, RuleMetric::Trend(Metric::Angle));
+        assert_eq!(s.rules[1].min_epochs, Some(6));
+        assert_eq!(s.recipients.alarm.len(), 2);
+        assert!(c.smtp.is_some());
+    }
+
+    #[test]
+    fn errors_name_the_file_and_key() {
+        let e = load("version = 1\n[[structure]]\nname = \"a\"\nsurface = \"concrete\"\nfield_size = 2\nmin_fill = -1\n")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("test.toml") && e.contains("structure[a].min_fill"),
+            "{e}"
+        );
+        let e = load("version = 1\n[[structure]]\nname = \"Dam A\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("structure[0].name"), "{e}");
+        let e = load("version = 1\n[[structure]]\nname = \"a\"\nsurface = \"concrete\"\nfield_size = 2\nfeild = 3\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("test.toml") && e.contains("feild"), "{e}");
+        let e = load("version = 2\n").unwrap_err().to_string();
+        assert!(e.contains("version"), "{e}");
+        let e = load("version = 1\n[smtp]\nfrom = \"a@b\"\npassword = \"x\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("smtp.password") && e.contains("password_file"),
+            "{e}"
+        );
+        let e = load("version = 1\n[[structure]]\nname = \"a\"\nsurface = \"concrete\"\nfield_size = 2\n[[structure.rule]]\nmetric = \"change_m\"\nlevel = \"warning\"\nabove = 1\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("structure[a].rule[0].metric"), "{e}");
+    }
+
+    #[test]
+    fn field_size_number_or_pair() {
+        let c = load("version = 1\n[[structure]]\nname = \"a\"\nsurface = \"concrete\"\nfield_size = 2\n[[structure]]\nname = \"b\"\nsurface = \"concrete\"\nfield_size = [2, 3.5]\n").unwrap();
+        assert_eq!(c.structures[0].field_size_m, [2.0, 2.0]);
+        assert_eq!(c.structures[1].field_size_m, [2.0, 3.5]);
+        assert_eq!(c.structures[0].rms_max_m, 0.025);
+        let e = load("version = 1\n[[structure]]\nname = \"a\"\nsurface = \"concrete\"\nfield_size = [1, 2, 3]\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("structure[a].field_size"), "{e}");
+    }
+
+    #[test]
+    fn durations() {
+        assert_eq!(parse_duration("30s"), Ok(Duration::from_secs(30)));
+        assert_eq!(parse_duration("2h"), Ok(Duration::from_secs(7200)));
+        assert!(parse_duration("30").is_err());
+        assert!(parse_duration("3x").is_err());
+        assert!(parse_duration("99999999999999999999w").is_err());
+    }
+}

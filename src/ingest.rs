@@ -1,0 +1,1199 @@
+//! The epoch pipeline: one scan in, one committed transaction of results out.
+//!
+//! In: a structure's configuration, the epoch's points (a [`Replay`]) and its metadata
+//! ([`EpochMeta`]: hash, size, acquisition time and where it came from, sidecar values). Out: an
+//! [`IngestOutcome`], and in the store, all or nothing: the epoch row, its per-field results, its
+//! comparisons with the reference and with the previous accepted epoch, a new "previous"
+//! comparison for the epoch after it (when a late, older epoch lands between two others), and
+//! the trends of every field and metric over the time-ordered series.
+//!
+//! Three steps, so that the numerical work never holds the database's write lock:
+//! 1. [`prepare`] reads what it needs (structure, frozen frame, the reference's stored fit), then
+//!    runs the pure core ([`crate::cluster`]) synchronously: the first epoch of a structure builds
+//!    and freezes the frame and becomes the reference; later ones are fitted in the frozen frame
+//!    and compared with the reference's stored fit.
+//! 2. [`write`] writes everything inside a caller's [`StoreTx`], re-checking what step 1 assumed
+//!    (the hash is still new, the reference unchanged). The daemon adds its alert transitions and
+//!    outbox rows to the same transaction before committing.
+//! 3. The caller commits. [`ingest`] does all three.
+//!
+//! An epoch whose points cannot be read or fitted is recorded as `failed` with the error; the
+//! same content hash again is a no-op.
+
+use std::collections::HashMap;
+use std::io::Read;
+use std::path::{Path, PathBuf};
+
+use chrono::{DateTime, NaiveDate, NaiveDateTime, NaiveTime, Utc};
+use serde_json::json;
+use sha2::{Digest, Sha256};
+
+use crate::analyze::{AnalysisOptions, detail_changed_fields};
+use crate::cloud::ReadOptions;
+use crate::cloud::spill::{FileCloud, Replay};
+use crate::cluster::{
+    ClusterError, CompareParams, Comparison, EpochFit, FieldFit, Frame, Grid, build_frame, compare,
+    fit_epoch,
+};
+use crate::config::StructureConfig;
+use crate::store::results::Against;
+use crate::store::trends::NewTrend;
+use crate::store::{
+    self, EpochRow, EpochStatus, FailAt, Metric, NewEpoch, Store, StoreError, StoreTx, TimeSource,
+    epochs, results, structures,
+};
+use crate::trend;
+
+/// The program version recorded with every epoch.
+pub const VERSION: &str = env!("CARGO_PKG_VERSION");
+
+/// Why an ingest could not run (a bad scan is not an error: it is a failed epoch).
+#[derive(Debug, thiserror::Error)]
+pub enum IngestError {
+    /// The store failed.
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    /// The file could not be read for hashing or its metadata.
+    #[error("cannot read {}: {source}", path.display())]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The underlying error.
+        source: std::io::Error,
+    },
+    /// The sidecar JSON is invalid.
+    #[error("sidecar {}: {reason}", path.display())]
+    Sidecar {
+        /// The sidecar file.
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
+    /// The configuration contradicts what is stored (e.g. the layout changed after the frame
+    /// was frozen).
+    #[error("structure {structure}: {reason}")]
+    Config {
+        /// The structure.
+        structure: String,
+        /// What is wrong.
+        reason: String,
+    },
+    /// Something changed between preparing and writing (another process ingested or
+    /// rebaselined meanwhile); ingesting again resolves it.
+    #[error("structure {structure}: {reason}; ingest the file again")]
+    Conflict {
+        /// The structure.
+        structure: String,
+        /// What changed.
+        reason: String,
+    },
+    /// A structure or an epoch asked for does not exist, or cannot be used as asked.
+    #[error("{0}")]
+    NotFound(String),
+}
+
+/// What is known about an epoch's file besides its points.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpochMeta {
+    /// The file (recorded as given).
+    pub path: PathBuf,
+    /// Lowercase hex SHA-256 of its bytes.
+    pub sha256: String,
+    /// Size, bytes.
+    pub size_bytes: u64,
+    /// Acquisition time.
+    pub acquired_at: DateTime<Utc>,
+    /// Where the acquisition time came from.
+    pub time_source: TimeSource,
+    /// Water level from the sidecar, metres.
+    pub water_level_m: Option<f64>,
+    /// Air temperature from the sidecar, °C.
+    pub temperature_c: Option<f64>,
+    /// Notes from the sidecar.
+    pub notes: Option<String>,
+}
+
+/// The sidecar `NAME.json` beside a scan (DESIGN.md, drop-folder protocol).
+#[derive(Debug, Clone, Default, PartialEq, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Sidecar {
+    /// RFC 3339 (`2026-12-12T08:00:00+01:00`), or without offset, read as UTC.
+    pub acquired_at: Option<String>,
+    /// Reservoir water level, metres.
+    pub water_level: Option<f64>,
+    /// Air temperature, °C.
+    pub temperature: Option<f64>,
+    /// Free text.
+    pub notes: Option<String>,
+}
+
+/// The sidecar of `file`: `scan.las.json` first, then `scan.json`.
+pub fn sidecar_path(file: &Path) -> Option<PathBuf> {
+    let name = file.file_name()?.to_string_lossy().into_owned();
+    let full = file.with_file_name(format!("{name}.json"));
+    if full.is_file() {
+        return Some(full);
+    }
+    let stem = file.with_extension("json");
+    (stem != file && stem.is_file()).then_some(stem)
+}
+
+/// Sidecar files are a few lines; anything bigger is not one.
+const MAX_SIDECAR_BYTES: u64 = 1 << 20;
+
+/// Reads and checks the sidecar of `file`, if there is one.
+pub fn read_sidecar(file: &Path) -> Result<Option<(PathBuf, Sidecar)>, IngestError> {
+    let Some(path) = sidecar_path(file) else {
+        return Ok(None);
+    };
+    let io = |source| IngestError::Io {
+        path: path.clone(),
+        source,
+    };
+    let len = std::fs::metadata(&path).map_err(io)?.len();
+    if len > MAX_SIDECAR_BYTES {
+        return Err(IngestError::Sidecar {
+            path,
+            reason: format!("{len} bytes is too large for a sidecar (limit {MAX_SIDECAR_BYTES})"),
+        });
+    }
+    let text = std::fs::read_to_string(&path).map_err(io)?;
+    let s: Sidecar = serde_json::from_str(&text).map_err(|e| IngestError::Sidecar {
+        path: path.clone(),
+        reason: e.to_string(),
+    })?;
+    for (k, v) in [
+        ("water_level", s.water_level),
+        ("temperature", s.temperature),
+    ] {
+        if v.is_some_and(|v| !v.is_finite()) {
+            return Err(IngestError::Sidecar {
+                path,
+                reason: format!("{k} must be a finite number"),
+            });
+        }
+    }
+    Ok(Some((path, s)))
+}
+
+/// Parses a time given by a person: RFC 3339, or `YYYY-MM-DD[T ]HH:MM[:SS]` / `YYYY-MM-DD` read
+/// as UTC.
+pub fn parse_time(s: &str) -> Option<DateTime<Utc>> {
+    let s = s.trim();
+    if let Ok(t) = DateTime::parse_from_rfc3339(s) {
+        return Some(t.with_timezone(&Utc));
+    }
+    for f in [
+        "%Y-%m-%dT%H:%M:%S%.f",
+        "%Y-%m-%dT%H:%M",
+        "%Y-%m-%d %H:%M:%S%.f",
+        "%Y-%m-%d %H:%M",
+    ] {
+        if let Ok(t) = NaiveDateTime::parse_from_str(s, f) {
+            return Some(t.and_utc());
+        }
+    }
+    NaiveDate::parse_from_str(s, "%Y-%m-%d")
+        .ok()
+        .map(|d| d.and_time(NaiveTime::MIN).and_utc())
+}
+
+/// A timestamp in a file name: `2026-12-12T08-00`, optionally with seconds (`T08-00-30`); `:`
+/// also separates the time. Read as UTC.
+pub fn time_from_name(name: &str) -> Option<DateTime<Utc>> {
+    let b = name.as_bytes();
+    let digits = |s: &[u8]| s.iter().all(u8::is_ascii_digit);
+    let num = |s: &[u8]| -> Option<u32> { std::str::from_utf8(s).ok()?.parse().ok() };
+    for i in 0..b.len() {
+        let w = &b[i..];
+        if w.len() < 16
+            || !(digits(&w[0..4])
+                && w[4] == b'-'
+                && digits(&w[5..7])
+                && w[7] == b'-'
+                && digits(&w[8..10])
+                && (w[10] == b'T' || w[10] == b't')
+                && digits(&w[11..13])
+                && (w[13] == b'-' || w[13] == b':')
+                && digits(&w[14..16]))
+        {
+            continue;
+        }
+        let sec = if w.len() >= 19 && (w[16] == b'-' || w[16] == b':') && digits(&w[17..19]) {
+            num(&w[17..19])?
+        } else {
+            0
+        };
+        let date = NaiveDate::from_ymd_opt(
+            i32::try_from(num(&w[0..4])?).ok()?,
+            num(&w[5..7])?,
+            num(&w[8..10])?,
+        )?;
+        let time = NaiveTime::from_hms_opt(num(&w[11..13])?, num(&w[14..16])?, sec)?;
+        return Some(date.and_time(time).and_utc());
+    }
+    None
+}
+
+/// SHA-256 (lowercase hex) and size of a file, read in 1 MiB blocks.
+pub fn hash_file(path: &Path) -> Result<(String, u64), IngestError> {
+    let io = |source| IngestError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    let mut f = std::fs::File::open(path).map_err(io)?;
+    let mut h = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    let mut size = 0u64;
+    loop {
+        let n = match f.read(&mut buf) {
+            Ok(0) => break,
+            Ok(n) => n,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+            Err(e) => return Err(io(e)),
+        };
+        h.update(&buf[..n]);
+        size += n as u64;
+    }
+    let hex: String = h.finalize().iter().map(|b| format!("{b:02x}")).collect();
+    Ok((hex, size))
+}
+
+/// The metadata of an epoch file. Acquisition time, first source that has one: the sidecar, the
+/// file itself (as its reader reports it), a timestamp in the name, the file's mtime.
+pub fn epoch_meta(path: &Path, points: &dyn Replay) -> Result<EpochMeta, IngestError> {
+    let (sha256, size_bytes) = hash_file(path)?;
+    let sidecar = read_sidecar(path)?;
+    let mut meta = EpochMeta {
+        path: path.to_path_buf(),
+        sha256,
+        size_bytes,
+        acquired_at: DateTime::<Utc>::UNIX_EPOCH,
+        time_source: TimeSource::Mtime,
+        water_level_m: None,
+        temperature_c: None,
+        notes: None,
+    };
+    let mut from_sidecar = None;
+    if let Some((spath, s)) = sidecar {
+        meta.water_level_m = s.water_level;
+        meta.temperature_c = s.temperature;
+        meta.notes = s.notes;
+        if let Some(t) = &s.acquired_at {
+            from_sidecar = Some(parse_time(t).ok_or_else(|| IngestError::Sidecar {
+                path: spath,
+                reason: format!(
+                    "acquired_at {t:?} is not a time (use RFC 3339, e.g. 2026-12-12T08:00:00Z)"
+                ),
+            })?);
+        }
+    }
+    // A file that cannot be opened still gets a time, so that its failure can be recorded.
+    let from_file = || points.open().ok().and_then(|s| s.info().acquired_at);
+    let from_name = || {
+        path.file_name()
+            .and_then(|n| time_from_name(&n.to_string_lossy()))
+    };
+    (meta.acquired_at, meta.time_source) = if let Some(t) = from_sidecar {
+        (t, TimeSource::Sidecar)
+    } else if let Some(t) = from_file() {
+        (t, TimeSource::File)
+    } else if let Some(t) = from_name() {
+        (t, TimeSource::Name)
+    } else {
+        let m = std::fs::metadata(path)
+            .and_then(|m| m.modified())
+            .map_err(|source| IngestError::Io {
+                path: path.to_path_buf(),
+                source,
+            })?;
+        (DateTime::<Utc>::from(m), TimeSource::Mtime)
+    };
+    Ok(meta)
+}
+
+/// Options of one ingest.
+#[derive(Clone)]
+pub struct IngestOptions<'a> {
+    /// Failure injection (tests); [`FailAt::never`] otherwise.
+    pub fail_at: FailAt,
+    /// The reference epoch's points, for the C2C detail of significantly changed fields; `None`
+    /// skips C2C.
+    pub reference_points: Option<&'a dyn Replay>,
+    /// Rows per multi-row INSERT.
+    pub batch_rows: usize,
+}
+
+impl Default for IngestOptions<'_> {
+    fn default() -> Self {
+        Self {
+            fail_at: FailAt::never(),
+            reference_points: None,
+            batch_rows: store::DEFAULT_BATCH_ROWS,
+        }
+    }
+}
+
+impl std::fmt::Debug for IngestOptions<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("IngestOptions")
+            .field("fail_at", &self.fail_at)
+            .field("reference_points", &self.reference_points.is_some())
+            .field("batch_rows", &self.batch_rows)
+            .finish()
+    }
+}
+
+/// What an ingest did.
+#[derive(Debug, Clone, PartialEq)]
+pub enum IngestOutcome {
+    /// Stored.
+    Accepted(IngestSummary),
+    /// The same content was ingested before: nothing was written.
+    Duplicate {
+        /// The structure.
+        structure: String,
+        /// The existing epoch.
+        epoch_id: i64,
+        /// Its status (`accepted`, `failed`, ...).
+        status: String,
+        /// Its file as recorded.
+        file_path: String,
+    },
+    /// The points could not be read or fitted; recorded as a failed epoch.
+    Failed {
+        /// The structure.
+        structure: String,
+        /// The failed epoch's id.
+        epoch_id: i64,
+        /// Why.
+        error: String,
+    },
+}
+
+/// What an accepted ingest stored.
+#[derive(Debug, Clone, PartialEq)]
+pub struct IngestSummary {
+    /// The structure.
+    pub structure: String,
+    /// The new epoch.
+    pub epoch_id: i64,
+    /// Its acquisition time.
+    pub acquired_at: DateTime<Utc>,
+    /// Where that came from.
+    pub time_source: TimeSource,
+    /// True when this epoch became the (first) reference and froze the frame.
+    pub is_reference: bool,
+    /// The reference it was compared with (itself when it is the reference).
+    pub reference_epoch_id: i64,
+    /// The previous accepted epoch by acquisition time.
+    pub previous_epoch_id: Option<i64>,
+    /// The next accepted epoch, re-compared with this one (a late, older epoch).
+    pub next_epoch_id: Option<i64>,
+    /// Points read.
+    pub points: u64,
+    /// Fields in the grid.
+    pub fields: usize,
+    /// Fields usable in this epoch.
+    pub usable: usize,
+    /// Fields whose change against the reference is significant.
+    pub significant: usize,
+    /// Fields with a computed trend (enough epochs) for change N.
+    pub trends_ok: usize,
+    /// Rows written in the transaction.
+    pub rows_written: usize,
+    /// Why C2C did not run, if it did not.
+    pub c2c_note: Option<String>,
+}
+
+impl std::fmt::Display for IngestOutcome {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            IngestOutcome::Accepted(s) => {
+                write!(
+                    f,
+                    "{}: epoch {} accepted (acquired {} from {}), {} points",
+                    s.structure,
+                    s.epoch_id,
+                    store::ts(s.acquired_at),
+                    s.time_source.name(),
+                    s.points
+                )?;
+                if s.is_reference {
+                    write!(
+                        f,
+                        "\n  this is the reference: frame frozen, {} fields, {} usable",
+                        s.fields, s.usable
+                    )?;
+                } else {
+                    write!(
+                        f,
+                        "\n  vs reference epoch {}: {} fields, {} usable, {} significant",
+                        s.reference_epoch_id, s.fields, s.usable, s.significant
+                    )?;
+                    match s.previous_epoch_id {
+                        Some(p) => write!(f, "\n  vs previous epoch {p}")?,
+                        None => write!(f, "\n  no earlier accepted epoch")?,
+                    }
+                    if let Some(n) = s.next_epoch_id {
+                        write!(
+                            f,
+                            "\n  placed before epoch {n}, which was compared with it again"
+                        )?;
+                    }
+                    write!(
+                        f,
+                        "\n  trends: {} of {} fields have enough epochs",
+                        s.trends_ok, s.fields
+                    )?;
+                }
+                if let Some(n) = &s.c2c_note {
+                    write!(f, "\n  C2C skipped: {n}")?;
+                }
+                write!(f, "\n  {} rows written", s.rows_written)
+            }
+            IngestOutcome::Duplicate {
+                structure,
+                epoch_id,
+                status,
+                file_path,
+            } => write!(
+                f,
+                "{structure}: already ingested as epoch {epoch_id} ({status}, {file_path}): same content hash, nothing to do"
+            ),
+            IngestOutcome::Failed {
+                structure,
+                epoch_id,
+                error,
+            } => write!(
+                f,
+                "{structure}: epoch {epoch_id} failed and was recorded as failed: {error}"
+            ),
+        }
+    }
+}
+
+/// The result of [`prepare`]: everything [`write`] needs.
+#[derive(Debug, Clone)]
+pub struct Prepared {
+    structure: String,
+    config_json: String,
+    parameters_json: String,
+    compare: CompareParams,
+    meta: EpochMeta,
+    /// The reference `prepare` saw (None: none yet).
+    expected_reference: Option<i64>,
+    work: Work,
+}
+
+#[derive(Debug, Clone)]
+#[allow(clippy::large_enum_variant)]
+enum Work {
+    Duplicate(EpochRow),
+    Reference {
+        frame: Frame,
+        grid: Grid,
+        fit: EpochFit,
+    },
+    Compared {
+        frame: Frame,
+        grid: Grid,
+        fit: EpochFit,
+        vs_reference: Comparison,
+        c2c_note: Option<String>,
+    },
+    Failed {
+        error: String,
+    },
+}
+
+impl Prepared {
+    /// True when the epoch's content was already ingested (nothing to write).
+    pub fn is_duplicate(&self) -> bool {
+        matches!(self.work, Work::Duplicate(_))
+    }
+}
+
+/// The parameters recorded with an epoch (provenance: enough to re-run it).
+fn parameters_json(opts: &AnalysisOptions) -> String {
+    json!({
+        "frame": { "outward": opts.frame.outward, "max_offset_m": opts.frame.max_offset, "origin": opts.frame.origin },
+        "layout": opts.layout,
+        "fit": opts.fit,
+        "compare": opts.compare,
+        "c2c": opts.c2c,
+        "trend_min_epochs": trend::MIN_EPOCHS,
+    })
+    .to_string()
+}
+
+fn epoch_fit(
+    frame: &Frame,
+    grid: &Grid,
+    opts: &AnalysisOptions,
+    fields: Vec<FieldFit>,
+) -> EpochFit {
+    // A stored fit carries only what `compare` reads (fields and grid); the counts belong to the
+    // epoch row.
+    EpochFit {
+        frame: *frame,
+        grid: grid.clone(),
+        params: opts.fit.clone(),
+        density_per_m2: f64::NAN,
+        points_read: 0,
+        points_in_fields: 0,
+        fields,
+    }
+}
+
+fn fit_reference(
+    points: &dyn Replay,
+    opts: &AnalysisOptions,
+) -> Result<(Frame, Grid, EpochFit), ClusterError> {
+    let frame = build_frame(points, &opts.frame)?;
+    let grid = Grid::new(&frame, &opts.layout)?;
+    let fit = fit_epoch(points, &frame, &grid, &opts.fit, None)?;
+    Ok((frame, grid, fit))
+}
+
+/// Step 1: reads what the epoch needs from the store and runs the numerical core (synchronously,
+/// without holding a write lock).
+pub async fn prepare(
+    store: &Store,
+    cfg: &StructureConfig,
+    points: &dyn Replay,
+    meta: &EpochMeta,
+    reference_points: Option<&dyn Replay>,
+) -> Result<Prepared, IngestError> {
+    let opts = cfg.analysis_options();
+    let config_json = serde_json::to_string(cfg).map_err(|e| IngestError::Config {
+        structure: cfg.name.clone(),
+        reason: format!("the configuration does not serialise: {e}"),
+    })?;
+    let mut prepared = Prepared {
+        structure: cfg.name.clone(),
+        config_json,
+        parameters_json: parameters_json(&opts),
+        compare: opts.compare.clone(),
+        meta: meta.clone(),
+        expected_reference: None,
+        work: Work::Failed {
+            error: String::new(),
+        },
+    };
+    let mut conn = store.conn().await?;
+    let srow = structures::by_name(&mut conn, &cfg.name).await?;
+    if let Some(s) = &srow
+        && let Some(e) = epochs::by_hash(&mut conn, s.id, &meta.sha256).await?
+    {
+        prepared.work = Work::Duplicate(e);
+        return Ok(prepared);
+    }
+    let frozen = match &srow {
+        Some(s) => s.frame_grid()?,
+        None => None,
+    };
+    prepared.expected_reference = srow.as_ref().and_then(|s| s.reference_epoch_id);
+    let Some((frame, grid)) = frozen else {
+        drop(conn);
+        prepared.work = match fit_reference(points, &opts) {
+            Ok((frame, grid, fit)) => Work::Reference { frame, grid, fit },
+            Err(e) => Work::Failed {
+                error: e.to_string(),
+            },
+        };
+        return Ok(prepared);
+    };
+    let Some(ref_id) = prepared.expected_reference else {
+        return Err(StoreError::Corrupt(format!(
+            "structure {} has a frame but no reference epoch",
+            cfg.name
+        ))
+        .into());
+    };
+    if grid.layout.field_size != opts.layout.field_size
+        || grid.layout.max_offset != opts.layout.max_offset
+    {
+        return Err(IngestError::Config {
+            structure: cfg.name.clone(),
+            reason: format!(
+                "the configured layout (field_size {:?} m, max_offset {:?} m) differs from the one frozen with the reference (field_size {:?} m, max_offset {:?} m); a new layout needs a new structure name",
+                opts.layout.field_size,
+                opts.layout.max_offset,
+                grid.layout.field_size,
+                grid.layout.max_offset
+            ),
+        });
+    }
+    let reference = epochs::by_id(&mut conn, ref_id)
+        .await?
+        .ok_or_else(|| StoreError::Corrupt(format!("reference epoch {ref_id} is missing")))?;
+    let ref_fields = results::fit_of(&mut conn, ref_id).await?;
+    drop(conn);
+    if ref_fields.len() != grid.fields.len() {
+        return Err(StoreError::Corrupt(format!(
+            "reference epoch {ref_id} has {} field results, the grid has {} fields",
+            ref_fields.len(),
+            grid.fields.len()
+        ))
+        .into());
+    }
+    let density = reference.density_per_m2;
+    let fit = match fit_epoch(points, &frame, &grid, &opts.fit, density) {
+        Ok(f) => f,
+        Err(e) => {
+            prepared.work = Work::Failed {
+                error: e.to_string(),
+            };
+            return Ok(prepared);
+        }
+    };
+    let ref_fit = epoch_fit(&frame, &grid, &opts, ref_fields);
+    let mut vs_reference = compare(&ref_fit, &fit, &opts.compare);
+    let c2c_note = match reference_points {
+        None => Some("the reference points are not available".to_string()),
+        Some(rp) if opts.c2c => {
+            detail_changed_fields(rp, points, &frame, &grid, &mut vs_reference, |f| {
+                f.significant
+            })
+            .err()
+            .map(|e| format!("reading the reference again failed: {e}"))
+        }
+        Some(_) => None,
+    };
+    prepared.work = Work::Compared {
+        frame,
+        grid,
+        fit,
+        vs_reference,
+        c2c_note,
+    };
+    Ok(prepared)
+}
+
+fn years_between(t0: DateTime<Utc>, t: DateTime<Utc>) -> f64 {
+    // Julian years: the unit of "per year" in every trend.
+    (t - t0).num_milliseconds() as f64 / (365.25 * 86_400_000.0)
+}
+
+/// Step 2: writes a prepared epoch inside `tx` (which the caller commits).
+pub async fn write(
+    tx: &mut StoreTx,
+    p: &Prepared,
+    batch_rows: usize,
+) -> Result<IngestOutcome, IngestError> {
+    let now = store::now();
+    let s = tx
+        .upsert_structure(&p.structure, &p.config_json, &now)
+        .await?;
+    let duplicate = |e: EpochRow| IngestOutcome::Duplicate {
+        structure: p.structure.clone(),
+        epoch_id: e.id,
+        status: e.status,
+        file_path: e.file_path,
+    };
+    if let Some(e) = tx.epoch_by_hash(s.id, &p.meta.sha256).await? {
+        return Ok(duplicate(e));
+    }
+    let conflict = |reason: String| IngestError::Conflict {
+        structure: p.structure.clone(),
+        reason,
+    };
+    if !matches!(p.work, Work::Failed { .. }) && s.reference_epoch_id != p.expected_reference {
+        return Err(conflict(format!(
+            "the reference changed from {:?} to {:?} while the epoch was processed",
+            p.expected_reference, s.reference_epoch_id
+        )));
+    }
+    let m = &p.meta;
+    let mut new = NewEpoch {
+        structure_id: s.id,
+        file_path: m.path.display().to_string(),
+        sha256: m.sha256.clone(),
+        size_bytes: m.size_bytes,
+        point_count: None,
+        points_in_fields: None,
+        density_per_m2: None,
+        acquired_at: store::ts(m.acquired_at),
+        acquired_at_source: m.time_source,
+        water_level_m: m.water_level_m,
+        temperature_c: m.temperature_c,
+        notes: m.notes.clone(),
+        status: EpochStatus::Accepted,
+        error: None,
+        parameters_json: p.parameters_json.clone(),
+        damwatch_version: VERSION.to_string(),
+        reference_epoch_id: p.expected_reference,
+        processed_at: now.clone(),
+    };
+    let mut rows = 0usize;
+    let summary = |epoch_id: i64, fit: &EpochFit| IngestSummary {
+        structure: p.structure.clone(),
+        epoch_id,
+        acquired_at: m.acquired_at,
+        time_source: m.time_source,
+        is_reference: false,
+        reference_epoch_id: epoch_id,
+        previous_epoch_id: None,
+        next_epoch_id: None,
+        points: fit.points_read,
+        fields: fit.fields.len(),
+        usable: fit.fields.iter().filter(|f| f.status.usable()).count(),
+        significant: 0,
+        trends_ok: 0,
+        rows_written: 0,
+        c2c_note: None,
+    };
+    match &p.work {
+        Work::Duplicate(e) => Ok(duplicate(e.clone())),
+        Work::Failed { error } => {
+            new.status = EpochStatus::Failed;
+            new.error = Some(error.clone());
+            let e = tx.insert_epoch(&new).await?;
+            Ok(IngestOutcome::Failed {
+                structure: p.structure.clone(),
+                epoch_id: e.id,
+                error: error.clone(),
+            })
+        }
+        Work::Reference { frame, grid, fit } => {
+            if s.frame_json.is_some() {
+                return Err(conflict(
+                    "another epoch became the reference while this one was processed".into(),
+                ));
+            }
+            new.point_count = Some(fit.points_read);
+            new.points_in_fields = Some(fit.points_in_fields);
+            new.density_per_m2 = Some(fit.density_per_m2);
+            new.reference_epoch_id = None;
+            let e = tx.insert_epoch(&new).await?;
+            rows += 1;
+            rows += tx
+                .insert_field_results(e.id, &fit.fields, batch_rows)
+                .await?;
+            tx.freeze_frame(s.id, frame, grid, e.id, &now).await?;
+            rows += 1;
+            let mut sum = summary(e.id, fit);
+            sum.is_reference = true;
+            sum.rows_written = rows;
+            Ok(IngestOutcome::Accepted(sum))
+        }
+        Work::Compared {
+            frame,
+            grid,
+            fit,
+            vs_reference,
+            c2c_note,
+        } => {
+            let ref_id = p
+                .expected_reference
+                .ok_or_else(|| conflict("the structure has no reference".into()))?;
+            new.point_count = Some(fit.points_read);
+            new.points_in_fields = Some(fit.points_in_fields);
+            new.density_per_m2 = Some(fit.density_per_m2);
+            let e = tx.insert_epoch(&new).await?;
+            rows += 1;
+            rows += tx
+                .insert_field_results(e.id, &fit.fields, batch_rows)
+                .await?;
+            rows += tx
+                .insert_comparisons(
+                    e.id,
+                    Against::Reference,
+                    ref_id,
+                    e.id,
+                    &vs_reference.fields,
+                    batch_rows,
+                )
+                .await?;
+            let opts_fit = AnalysisOptions {
+                frame: Default::default(),
+                layout: grid.layout.clone(),
+                fit: fit.params.clone(),
+                compare: p.compare.clone(),
+                c2c: false,
+            };
+            let mut sum = summary(e.id, fit);
+            sum.reference_epoch_id = ref_id;
+            sum.significant = vs_reference.fields.iter().filter(|f| f.significant).count();
+            sum.c2c_note = c2c_note.clone();
+            // The previous accepted epoch by acquisition time.
+            if let Some(prev) = tx.previous_accepted(&e).await? {
+                let prev_fit = epoch_fit(frame, grid, &opts_fit, tx.fit_of(prev.id).await?);
+                let step = compare(&prev_fit, fit, &p.compare);
+                rows += tx
+                    .insert_comparisons(
+                        e.id,
+                        Against::Previous,
+                        prev.id,
+                        e.id,
+                        &step.fields,
+                        batch_rows,
+                    )
+                    .await?;
+                sum.previous_epoch_id = Some(prev.id);
+            }
+            // A late, older epoch: the one after it now has it as its previous epoch.
+            if let Some(next) = tx.next_accepted(&e).await? {
+                let next_fit = epoch_fit(frame, grid, &opts_fit, tx.fit_of(next.id).await?);
+                let step = compare(fit, &next_fit, &p.compare);
+                rows += tx
+                    .insert_comparisons(
+                        next.id,
+                        Against::Previous,
+                        e.id,
+                        e.id,
+                        &step.fields,
+                        batch_rows,
+                    )
+                    .await?;
+                sum.next_epoch_id = Some(next.id);
+            }
+            let (n, ok) = update_trends(tx, s.id, ref_id, e.id, grid, &now, batch_rows).await?;
+            rows += n;
+            sum.trends_ok = ok;
+            sum.rows_written = rows;
+            Ok(IngestOutcome::Accepted(sum))
+        }
+    }
+}
+
+/// Recomputes the trends of every field and metric over the time-ordered series against
+/// `reference_id` and appends them; returns (rows written, fields with a change-N trend).
+async fn update_trends(
+    tx: &mut StoreTx,
+    structure_id: i64,
+    reference_id: i64,
+    computed_at_epoch: i64,
+    grid: &Grid,
+    now: &str,
+    batch_rows: usize,
+) -> Result<(usize, usize), IngestError> {
+    let reference = tx
+        .epoch_by_id(reference_id)
+        .await?
+        .ok_or_else(|| StoreError::Corrupt(format!("reference epoch {reference_id} is missing")))?;
+    let t0 = store::parse_ts(&reference.acquired_at)?;
+    let series = tx.series(structure_id, reference_id).await?;
+    let mut times: HashMap<i64, f64> = HashMap::new();
+    let mut by_field: HashMap<&str, Vec<(f64, [f64; 5])>> = HashMap::new();
+    for r in &series {
+        if !results::parse_status(&r.status)?.usable() {
+            continue;
+        }
+        let t = match times.get(&r.epoch_id) {
+            Some(t) => *t,
+            None => {
+                let t = years_between(t0, store::parse_ts(&r.acquired_at)?);
+                times.insert(r.epoch_id, t);
+                t
+            }
+        };
+        let u = store::unnum;
+        by_field.entry(r.field_id.as_str()).or_default().push((
+            t,
+            [
+                u(r.change_n_m),
+                u(r.angle_gon),
+                u(r.offset_m),
+                u(r.tilt_u_gon),
+                u(r.tilt_v_gon),
+            ],
+        ));
+    }
+    let mut trends = Vec::with_capacity(grid.fields.len() * Metric::ALL.len());
+    let mut ok = 0;
+    let empty = Vec::new();
+    for def in &grid.fields {
+        let s = by_field.get(def.id.as_str()).unwrap_or(&empty);
+        for (k, metric) in Metric::ALL.into_iter().enumerate() {
+            let samples: Vec<(f64, f64)> = s.iter().map(|(t, v)| (*t, v[k])).collect();
+            let stats = trend::trend(&samples, trend::MIN_EPOCHS);
+            if metric == Metric::ChangeN && stats.status == trend::TrendStatus::Ok {
+                ok += 1;
+            }
+            trends.push(NewTrend {
+                field_id: def.id.clone(),
+                metric,
+                stats,
+            });
+        }
+    }
+    let n = tx
+        .insert_trends(
+            structure_id,
+            reference_id,
+            computed_at_epoch,
+            now,
+            &reference.acquired_at,
+            &trends,
+            batch_rows,
+        )
+        .await?;
+    Ok((n, ok))
+}
+
+/// Prepares, writes and commits one epoch.
+pub async fn ingest(
+    store: &Store,
+    cfg: &StructureConfig,
+    points: &dyn Replay,
+    meta: &EpochMeta,
+    opts: &IngestOptions<'_>,
+) -> Result<IngestOutcome, IngestError> {
+    let p = prepare(store, cfg, points, meta, opts.reference_points).await?;
+    if let Work::Duplicate(e) = &p.work {
+        return Ok(IngestOutcome::Duplicate {
+            structure: p.structure.clone(),
+            epoch_id: e.id,
+            status: e.status.clone(),
+            file_path: e.file_path.clone(),
+        });
+    }
+    let mut tx = store.begin(opts.fail_at.clone()).await?;
+    let out = write(&mut tx, &p, opts.batch_rows).await?;
+    if matches!(out, IngestOutcome::Duplicate { .. }) {
+        tx.rollback().await?;
+    } else {
+        tx.commit().await?;
+    }
+    Ok(out)
+}
+
+/// Ingests a file: its metadata (hash, sidecar, acquisition time), the configured reference
+/// first when the structure has none yet, and C2C against the reference's kept file. Returns one
+/// outcome per epoch ingested (two when the configured reference went first).
+pub async fn ingest_file(
+    store: &Store,
+    cfg: &StructureConfig,
+    path: &Path,
+    read: &ReadOptions,
+) -> Result<Vec<IngestOutcome>, IngestError> {
+    let mut out = Vec::new();
+    let points = FileCloud::new(path, read.clone());
+    let meta = epoch_meta(path, &points)?;
+    if let Some(ref_path) = &cfg.reference {
+        let mut conn = store.conn().await?;
+        let has_reference = structures::by_name(&mut conn, &cfg.name)
+            .await?
+            .is_some_and(|s| s.reference_epoch_id.is_some());
+        drop(conn);
+        if !has_reference {
+            let ref_points = FileCloud::new(ref_path, read.clone());
+            let ref_meta = epoch_meta(ref_path, &ref_points)?;
+            if ref_meta.sha256 != meta.sha256 {
+                let o = ingest(
+                    store,
+                    cfg,
+                    &ref_points,
+                    &ref_meta,
+                    &IngestOptions::default(),
+                )
+                .await?;
+                let failed = !matches!(o, IngestOutcome::Accepted(_));
+                out.push(o);
+                if failed {
+                    return Err(IngestError::Config {
+                        structure: cfg.name.clone(),
+                        reason: format!(
+                            "the configured reference {} could not be ingested, so {} was not",
+                            ref_path.display(),
+                            path.display()
+                        ),
+                    });
+                }
+            }
+        }
+    }
+    // The reference's file, kept for the C2C detail of changed fields.
+    let mut conn = store.conn().await?;
+    let reference_id = structures::by_name(&mut conn, &cfg.name)
+        .await?
+        .and_then(|s| s.reference_epoch_id);
+    let ref_file = match reference_id {
+        Some(r) => epochs::by_id(&mut conn, r)
+            .await?
+            .map(|e| PathBuf::from(e.file_path)),
+        None => None,
+    };
+    drop(conn);
+    let ref_cloud = ref_file
+        .filter(|p| p.is_file())
+        .map(|p| FileCloud::new(&p, read.clone()));
+    let opts = IngestOptions {
+        reference_points: ref_cloud.as_ref().map(|c| c as &dyn Replay),
+        ..IngestOptions::default()
+    };
+    out.push(ingest(store, cfg, &points, &meta, &opts).await?);
+    Ok(out)
+}
+
+/// Makes an accepted epoch the structure's reference, recorded with the reason and who did it.
+/// Returns the rebaseline id and the old reference.
+pub async fn rebaseline(
+    store: &Store,
+    structure: &str,
+    epoch_id: i64,
+    reason: &str,
+    done_by: &str,
+    fail_at: FailAt,
+) -> Result<(i64, Option<i64>), IngestError> {
+    if reason.trim().is_empty() {
+        return Err(IngestError::NotFound(
+            "rebaseline: --reason must say why (repairs, a new scanner set-up, ...)".into(),
+        ));
+    }
+    let mut tx = store.begin(fail_at).await?;
+    let s = tx
+        .structure_by_name(structure)
+        .await?
+        .ok_or_else(|| IngestError::NotFound(format!("no structure {structure:?} in the store")))?;
+    let e = tx
+        .epoch_by_id(epoch_id)
+        .await?
+        .filter(|e| e.structure_id == s.id)
+        .ok_or_else(|| {
+            IngestError::NotFound(format!(
+                "rebaseline: structure {structure} has no epoch {epoch_id}"
+            ))
+        })?;
+    if !e.accepted() {
+        return Err(IngestError::NotFound(format!(
+            "rebaseline: epoch {epoch_id} is {}, only an accepted epoch can be the reference",
+            e.status
+        )));
+    }
+    if s.reference_epoch_id == Some(epoch_id) {
+        return Err(IngestError::NotFound(format!(
+            "rebaseline: epoch {epoch_id} already is the reference of {structure}"
+        )));
+    }
+    let now = store::now();
+    let id = tx
+        .rebaseline(
+            s.id,
+            s.reference_epoch_id,
+            epoch_id,
+            reason.trim(),
+            done_by,
+            &now,
+        )
+        .await?;
+    tx.commit().await?;
+    Ok((id, s.reference_epoch_id))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn times_in_names() {
+        let t = time_from_name("dam_2026-12-12T08-00.las").unwrap();
+        assert_eq!(store::ts(t), "2026-12-12T08:00:00.000Z");
+        let t = time_from_name("scan-2027-01-31T23-59-30-final.laz").unwrap();
+        assert_eq!(store::ts(t), "2027-01-31T23:59:30.000Z");
+        assert!(time_from_name("scan-2026-13-12T08-00.las").is_none());
+        assert!(time_from_name("scan.las").is_none());
+        assert!(time_from_name("2026-12-12").is_none());
+    }
+
+    #[test]
+    fn person_times() {
+        let t = parse_time("2026-12-12T09:00:00+01:00").unwrap();
+        assert_eq!(store::ts(t), "2026-12-12T08:00:00.000Z");
+        assert_eq!(
+            store::ts(parse_time("2026-12-12 08:00").unwrap()),
+            "2026-12-12T08:00:00.000Z"
+        );
+        assert!(parse_time("yesterday").is_none());
+    }
+}
+
+/// `damwatch ingest` options.
+#[derive(Debug, Clone, clap::Args)]
+pub struct IngestArgs {
+    /// The scan file (LAS, LAZ, E57, PTX, PTS, PLY or XYZ/CSV). A sidecar `FILE.json` beside it
+    /// supplies the acquisition time, water level, temperature and notes.
+    pub file: PathBuf,
+    /// The configured structure it belongs to.
+    #[arg(long)]
+    pub structure: String,
+    /// ASCII input: zero-based columns of x, y, z, e.g. `1,2,3`.
+    #[arg(long, value_delimiter = ',', num_args = 3)]
+    pub columns: Option<Vec<usize>>,
+}
+
+/// `damwatch rebaseline` options.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RebaselineArgs {
+    /// The structure.
+    pub structure: String,
+    /// The accepted epoch (id, as `report` shows) that becomes the reference.
+    pub epoch: i64,
+    /// Why (repairs, a new scanner set-up, ...): recorded with the change.
+    #[arg(long)]
+    pub reason: String,
+    /// Who (default: $USER).
+    #[arg(long)]
+    pub by: Option<String>,
+}
+
+/// Runs `damwatch ingest`.
+pub fn run_ingest(config: &Path, args: &IngestArgs) -> anyhow::Result<()> {
+    crate::store::report::block_on(async {
+        let (cfg, store) = crate::store::report::open_configured(config, true).await?;
+        let st = cfg.structure(&args.structure)?;
+        let read = ReadOptions {
+            xyz_columns: args
+                .columns
+                .as_ref()
+                .and_then(|c| <[usize; 3]>::try_from(c.as_slice()).ok()),
+        };
+        let outcomes = ingest_file(&store, st, &args.file, &read).await;
+        store.close().await;
+        let outcomes = outcomes?;
+        let mut failed = None;
+        for o in &outcomes {
+            println!("{o}");
+            if let IngestOutcome::Failed { epoch_id, .. } = o {
+                failed = Some(*epoch_id);
+            }
+        }
+        match failed {
+            Some(id) => anyhow::bail!("{}: epoch {id} failed", args.file.display()),
+            None => Ok(()),
+        }
+    })?
+}
+
+/// Runs `damwatch rebaseline`.
+pub fn run_rebaseline(config: &Path, args: &RebaselineArgs) -> anyhow::Result<()> {
+    crate::store::report::block_on(async {
+        let (_, store) = crate::store::report::open_configured(config, false).await?;
+        let by = args
+            .by
+            .clone()
+            .or_else(|| std::env::var("USER").ok())
+            .unwrap_or_else(|| "unknown".into());
+        let r = rebaseline(
+            &store,
+            &args.structure,
+            args.epoch,
+            &args.reason,
+            &by,
+            FailAt::never(),
+        )
+        .await;
+        store.close().await;
+        let (id, old) = r?;
+        println!(
+            "{}: epoch {} is the reference now (was {}); rebaseline {id} recorded by {by}: {}",
+            args.structure,
+            args.epoch,
+            old.map_or("none".to_string(), |o| o.to_string()),
+            args.reason.trim()
+        );
+        Ok(())
+    })?
+}

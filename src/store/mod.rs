@@ -1,0 +1,300 @@
+//! The SQLite store: structures, epochs, per-field results, comparisons, trends, alerts, outbox.
+//!
+//! In: a database path (created if missing) and typed rows from the epoch pipeline
+//! ([`crate::ingest`]). Out: [`Store`], a cloneable handle on a connection pool, and
+//! [`StoreTx`], one write transaction. The schema lives in `migrations/` (embedded in the binary
+//! by [`MIGRATOR`] and applied by [`Store::open`]). One file per aggregate: [`structures`],
+//! [`epochs`], [`results`] (field results and comparisons), [`trends`], [`alerts`] (alerts,
+//! events, silences, outbox).
+//!
+//! Every connection runs with WAL, `foreign_keys = ON`, `synchronous = FULL` (a commit is on disk
+//! when it returns: a power cut never loses an accepted epoch) and a busy timeout (the daemon and
+//! a CLI command may write at the same time). Queries are runtime-checked `sqlx::query`, with
+//! portable SQL so the same statements can run on PostgreSQL (see the first migration's notes).
+//!
+//! Every statement of a [`StoreTx`] goes through [`StoreTx::conn`], which first asks the
+//! transaction's [`FailAt`]: tests make the k-th statement fail and check that nothing of the
+//! transaction remains.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Duration;
+
+use chrono::{DateTime, SecondsFormat, Utc};
+use sqlx::SqliteConnection;
+use sqlx::sqlite::{
+    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
+};
+
+pub mod alerts;
+pub mod epochs;
+pub mod report;
+pub mod results;
+pub mod structures;
+pub mod trends;
+
+pub use epochs::{EpochRow, EpochStatus, NewEpoch, TimeSource};
+pub use results::ComparisonRow;
+pub use structures::{RebaselineRow, StructureRow};
+pub use trends::{Metric, TrendRow};
+
+/// The schema migrations, embedded at build time from `migrations/`.
+pub static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
+
+/// How long a statement waits for another writer's lock before failing.
+pub const BUSY_TIMEOUT: Duration = Duration::from_secs(30);
+
+/// Rows per multi-row INSERT unless told otherwise. SQLite accepts 32 766 bound values per
+/// statement; the widest table (field_results, 41 columns) fits 799 rows, so every batch is
+/// additionally capped by that limit (see [`rows_per_statement`]).
+pub const DEFAULT_BATCH_ROWS: usize = 500;
+
+/// Bound values SQLite accepts in one statement (since 3.32; PostgreSQL accepts 65 535).
+const MAX_BIND_VALUES: usize = 32_766;
+
+/// Rows of `columns` values that fit one statement, at most `batch_rows` (and at least 1).
+pub fn rows_per_statement(batch_rows: usize, columns: usize) -> usize {
+    batch_rows.min(MAX_BIND_VALUES / columns.max(1)).max(1)
+}
+
+/// Why a store operation failed.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    /// The database file could not be opened or created.
+    #[error("cannot open the database {}: {source}", path.display())]
+    Open {
+        /// The database file.
+        path: PathBuf,
+        /// The underlying error.
+        source: sqlx::Error,
+    },
+    /// The embedded migrations could not be applied.
+    #[error("cannot apply the migrations to {}: {source}", path.display())]
+    Migrate {
+        /// The database file.
+        path: PathBuf,
+        /// The underlying error.
+        source: sqlx::migrate::MigrateError,
+    },
+    /// A statement failed.
+    #[error("database error while {what}: {source}")]
+    Sql {
+        /// What was being done.
+        what: &'static str,
+        /// The underlying error.
+        source: sqlx::Error,
+    },
+    /// A stored value does not parse (a corrupt or hand-edited row).
+    #[error("stored data is invalid: {0}")]
+    Corrupt(String),
+    /// A statement failed on purpose ([`FailAt`], tests only).
+    #[error("injected failure before statement {0}")]
+    Injected(u64),
+}
+
+/// Adds "what was being done" to a sqlx error.
+pub(crate) trait SqlContext<T> {
+    /// Wraps the error in [`StoreError::Sql`].
+    fn ctx(self, what: &'static str) -> Result<T, StoreError>;
+}
+
+impl<T> SqlContext<T> for Result<T, sqlx::Error> {
+    fn ctx(self, what: &'static str) -> Result<T, StoreError> {
+        self.map_err(|source| StoreError::Sql { what, source })
+    }
+}
+
+/// A failure-injection hook: counts the statements of a transaction and fails the one with a
+/// given zero-based index (the commit counts as the last statement). Cloning shares the counter.
+#[derive(Debug, Clone, Default)]
+pub struct FailAt {
+    at: Option<u64>,
+    seen: Arc<AtomicU64>,
+}
+
+impl FailAt {
+    /// Never fails; still counts, so a test can learn how many statements a transaction has.
+    pub fn never() -> Self {
+        Self::default()
+    }
+
+    /// Fails statement `k` (zero-based).
+    pub fn at(k: u64) -> Self {
+        Self {
+            at: Some(k),
+            seen: Arc::default(),
+        }
+    }
+
+    /// Statements checked so far.
+    pub fn count(&self) -> u64 {
+        self.seen.load(Ordering::SeqCst)
+    }
+
+    /// Called before every statement.
+    fn check(&self) -> Result<(), StoreError> {
+        let n = self.seen.fetch_add(1, Ordering::SeqCst);
+        if self.at == Some(n) {
+            Err(StoreError::Injected(n))
+        } else {
+            Ok(())
+        }
+    }
+}
+
+/// The database: a cloneable handle on a connection pool.
+#[derive(Debug, Clone)]
+pub struct Store {
+    pool: SqlitePool,
+    path: PathBuf,
+}
+
+impl Store {
+    /// Opens (creating if missing) the database at `path`, sets WAL, foreign keys, synchronous
+    /// FULL and the busy timeout on every connection, and applies the pending migrations.
+    pub async fn open(path: &Path) -> Result<Self, StoreError> {
+        let store = Self::open_unmigrated(path).await?;
+        MIGRATOR
+            .run(&store.pool)
+            .await
+            .map_err(|source| StoreError::Migrate {
+                path: path.to_path_buf(),
+                source,
+            })?;
+        Ok(store)
+    }
+
+    /// Opens the database without applying migrations (tests of the migrations themselves).
+    pub async fn open_unmigrated(path: &Path) -> Result<Self, StoreError> {
+        let options = SqliteConnectOptions::new()
+            .filename(path)
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            .foreign_keys(true)
+            .synchronous(SqliteSynchronous::Full)
+            .busy_timeout(BUSY_TIMEOUT);
+        let pool = SqlitePoolOptions::new()
+            .max_connections(4)
+            .connect_with(options)
+            .await
+            .map_err(|source| StoreError::Open {
+                path: path.to_path_buf(),
+                source,
+            })?;
+        Ok(Self {
+            pool,
+            path: path.to_path_buf(),
+        })
+    }
+
+    /// The connection pool, for queries this module does not wrap.
+    pub fn pool(&self) -> &SqlitePool {
+        &self.pool
+    }
+
+    /// The database file.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Begins a write transaction. `BEGIN IMMEDIATE` takes SQLite's write lock at once, so a
+    /// transaction that reads and then writes never fails half-way on a lock upgrade (the busy
+    /// timeout applies to the BEGIN instead).
+    pub async fn begin(&self, fail_at: FailAt) -> Result<StoreTx, StoreError> {
+        fail_at.check()?;
+        let tx = self
+            .pool
+            .begin_with("BEGIN IMMEDIATE")
+            .await
+            .ctx("beginning a transaction")?;
+        Ok(StoreTx { tx, fail_at })
+    }
+
+    /// A pooled connection for reads.
+    pub async fn conn(&self) -> Result<sqlx::pool::PoolConnection<sqlx::Sqlite>, StoreError> {
+        self.pool.acquire().await.ctx("acquiring a connection")
+    }
+
+    /// Closes the pool (waits for connections to be returned).
+    pub async fn close(&self) {
+        self.pool.close().await;
+    }
+}
+
+/// One write transaction. Dropped without [`StoreTx::commit`], it rolls back.
+#[derive(Debug)]
+pub struct StoreTx {
+    tx: sqlx::Transaction<'static, sqlx::Sqlite>,
+    fail_at: FailAt,
+}
+
+impl StoreTx {
+    /// The connection for the next statement, after the [`FailAt`] check. Every statement of the
+    /// transaction must be run on what this returns.
+    pub fn conn(&mut self) -> Result<&mut SqliteConnection, StoreError> {
+        self.fail_at.check()?;
+        Ok(&mut self.tx)
+    }
+
+    /// Commits (itself a statement for [`FailAt`]).
+    pub async fn commit(self) -> Result<(), StoreError> {
+        self.fail_at.check()?;
+        self.tx.commit().await.ctx("committing")
+    }
+
+    /// Rolls back explicitly.
+    pub async fn rollback(self) -> Result<(), StoreError> {
+        self.tx.rollback().await.ctx("rolling back")
+    }
+}
+
+/// A timestamp as stored: RFC 3339 UTC, milliseconds, `Z` (fixed width, so text order is time
+/// order).
+pub fn ts(t: DateTime<Utc>) -> String {
+    t.to_rfc3339_opts(SecondsFormat::Millis, true)
+}
+
+/// The current time as stored.
+pub fn now() -> String {
+    ts(Utc::now())
+}
+
+/// Parses a stored timestamp.
+pub fn parse_ts(s: &str) -> Result<DateTime<Utc>, StoreError> {
+    DateTime::parse_from_rfc3339(s)
+        .map(|t| t.with_timezone(&Utc))
+        .map_err(|e| StoreError::Corrupt(format!("timestamp {s:?}: {e}")))
+}
+
+/// A float as stored: NaN (not computed) becomes NULL; infinities are kept.
+#[inline]
+pub(crate) fn num(v: f64) -> Option<f64> {
+    (!v.is_nan()).then_some(v)
+}
+
+/// A stored float back: NULL becomes NaN.
+#[inline]
+pub(crate) fn unnum(v: Option<f64>) -> f64 {
+    v.unwrap_or(f64::NAN)
+}
+
+/// An unsigned count as stored (SQLite integers are i64).
+#[inline]
+pub(crate) fn count(v: u64) -> i64 {
+    i64::try_from(v).unwrap_or(i64::MAX)
+}
+
+/// A stored count back (a negative value, which the code never writes, reads as 0).
+#[inline]
+pub(crate) fn uncount(v: i64) -> u64 {
+    u64::try_from(v).unwrap_or(0)
+}
+
+/// Parses a stored JSON column.
+pub(crate) fn parse_json<T: serde::de::DeserializeOwned>(
+    what: &str,
+    s: &str,
+) -> Result<T, StoreError> {
+    serde_json::from_str(s).map_err(|e| StoreError::Corrupt(format!("{what}: {e}")))
+}

@@ -1,0 +1,477 @@
+//! Per-field results and comparisons.
+//!
+//! In: an epoch's [`FieldFit`]s and the [`FieldComparison`]s computed against the reference and
+//! against the previous epoch. Out: the same values read back exactly (f64 round-trips through
+//! SQLite's 8-byte REAL; NaN is stored as NULL and read back as NaN), so a stored epoch can be
+//! compared again without its file, and the time series the trends are computed from.
+
+use sqlx::{QueryBuilder, Sqlite, SqliteConnection};
+
+use crate::cluster::c2c::C2c;
+use crate::cluster::{FieldComparison, FieldFit, FieldStatus, OlsPlane};
+
+use super::{
+    SqlContext, StoreError, StoreTx, count, num, parse_json, rows_per_statement, uncount, unnum,
+};
+
+/// Parses a stored field status.
+pub fn parse_status(s: &str) -> Result<FieldStatus, StoreError> {
+    Ok(match s {
+        "ok" => FieldStatus::Ok,
+        "high_rms" => FieldStatus::HighRms,
+        "rejected" => FieldStatus::Rejected,
+        "no_data" => FieldStatus::NoData,
+        "error" => FieldStatus::Error,
+        other => {
+            return Err(StoreError::Corrupt(format!(
+                "unknown field status {other:?}"
+            )));
+        }
+    })
+}
+
+/// Which epoch a comparison is against.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Against {
+    /// The structure's reference.
+    Reference,
+    /// The previous accepted epoch by acquisition time.
+    Previous,
+}
+
+impl Against {
+    /// The stored name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Against::Reference => "reference",
+            Against::Previous => "previous",
+        }
+    }
+}
+
+/// One row of `field_results`.
+#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
+#[allow(missing_docs)] // one column per FieldFit member, documented there and in the migration
+pub struct FieldResultRow {
+    pub id: i64,
+    pub epoch_id: i64,
+    pub field_id: String,
+    pub field_index: i64,
+    pub status: String,
+    pub reason: String,
+    pub points: i64,
+    pub points_after_sor: i64,
+    pub points_clipped: i64,
+    pub sor_rounds: i64,
+    pub points_used: i64,
+    pub fill: Option<f64>,
+    pub coverage: Option<f64>,
+    pub centroid_x: Option<f64>,
+    pub centroid_y: Option<f64>,
+    pub centroid_z: Option<f64>,
+    pub normal_x: Option<f64>,
+    pub normal_y: Option<f64>,
+    pub normal_z: Option<f64>,
+    pub centroid_u: Option<f64>,
+    pub centroid_v: Option<f64>,
+    pub centroid_w: Option<f64>,
+    pub normal_u: Option<f64>,
+    pub normal_v: Option<f64>,
+    pub normal_w: Option<f64>,
+    pub rms_m: Option<f64>,
+    pub rms_initial_m: Option<f64>,
+    pub lambda1_m2: Option<f64>,
+    pub lambda2_m2: Option<f64>,
+    pub ols_a: Option<f64>,
+    pub ols_b: Option<f64>,
+    pub ols_c_m: Option<f64>,
+    pub ols_cov_00: Option<f64>,
+    pub ols_cov_01: Option<f64>,
+    pub ols_cov_02: Option<f64>,
+    pub ols_cov_10: Option<f64>,
+    pub ols_cov_11: Option<f64>,
+    pub ols_cov_12: Option<f64>,
+    pub ols_cov_20: Option<f64>,
+    pub ols_cov_21: Option<f64>,
+    pub ols_cov_22: Option<f64>,
+}
+
+impl FieldResultRow {
+    /// The stored fit.
+    pub fn to_fit(&self) -> Result<FieldFit, StoreError> {
+        let u = unnum;
+        Ok(FieldFit {
+            id: self.field_id.clone(),
+            status: parse_status(&self.status)?,
+            reason: self.reason.clone(),
+            points: uncount(self.points),
+            points_after_sor: uncount(self.points_after_sor),
+            points_clipped: uncount(self.points_clipped),
+            sor_rounds: u32::try_from(self.sor_rounds).unwrap_or(0),
+            points_used: uncount(self.points_used),
+            fill: u(self.fill),
+            coverage: u(self.coverage),
+            centroid: [u(self.centroid_x), u(self.centroid_y), u(self.centroid_z)],
+            normal: [u(self.normal_x), u(self.normal_y), u(self.normal_z)],
+            centroid_frame: [u(self.centroid_u), u(self.centroid_v), u(self.centroid_w)],
+            normal_frame: [u(self.normal_u), u(self.normal_v), u(self.normal_w)],
+            rms_m: u(self.rms_m),
+            rms_initial_m: u(self.rms_initial_m),
+            lambda: [u(self.lambda1_m2), u(self.lambda2_m2)],
+            ols: OlsPlane {
+                a: u(self.ols_a),
+                b: u(self.ols_b),
+                c: u(self.ols_c_m),
+                cov: [
+                    [u(self.ols_cov_00), u(self.ols_cov_01), u(self.ols_cov_02)],
+                    [u(self.ols_cov_10), u(self.ols_cov_11), u(self.ols_cov_12)],
+                    [u(self.ols_cov_20), u(self.ols_cov_21), u(self.ols_cov_22)],
+                ],
+            },
+        })
+    }
+}
+
+/// One row of `comparisons`.
+#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
+#[allow(missing_docs)] // one column per FieldComparison member, documented there
+pub struct ComparisonRow {
+    pub id: i64,
+    pub epoch_id: i64,
+    pub field_id: String,
+    /// `reference` or `previous`.
+    pub against: String,
+    /// The epoch compared with.
+    pub other_epoch_id: i64,
+    /// The ingest that computed this row.
+    pub computed_in_epoch_id: i64,
+    pub status: String,
+    pub reason: String,
+    pub angle_gon: Option<f64>,
+    pub tilt_u_gon: Option<f64>,
+    pub tilt_v_gon: Option<f64>,
+    pub centroid_distance_m: Option<f64>,
+    pub offset_m: Option<f64>,
+    pub change_n_m: Option<f64>,
+    pub diagonal_m: Option<f64>,
+    pub sigma_tilt_u_gon: Option<f64>,
+    pub sigma_tilt_v_gon: Option<f64>,
+    pub sigma_offset_m: Option<f64>,
+    pub lod95_change_n_m: Option<f64>,
+    pub chi2: Option<f64>,
+    pub significant: bool,
+    pub c2c_points: Option<i64>,
+    pub c2c_pct_within_change: Option<f64>,
+    pub c2c_median_m: Option<f64>,
+    pub c2c_histogram_json: Option<String>,
+}
+
+#[derive(serde::Serialize, serde::Deserialize)]
+struct Histogram {
+    edges_m: Vec<f64>,
+    counts: Vec<u64>,
+}
+
+impl ComparisonRow {
+    /// The stored comparison.
+    pub fn to_comparison(&self) -> Result<FieldComparison, StoreError> {
+        let u = unnum;
+        let c2c = match (&self.c2c_histogram_json, self.c2c_points) {
+            (Some(h), Some(points)) => {
+                let h: Histogram = parse_json("c2c histogram", h)?;
+                Some(C2c {
+                    points: uncount(points),
+                    pct_within_change: u(self.c2c_pct_within_change),
+                    median_m: u(self.c2c_median_m),
+                    edges_m: h.edges_m,
+                    counts: h.counts,
+                })
+            }
+            _ => None,
+        };
+        Ok(FieldComparison {
+            id: self.field_id.clone(),
+            status: parse_status(&self.status)?,
+            reason: self.reason.clone(),
+            angle_gon: u(self.angle_gon),
+            tilt_u_gon: u(self.tilt_u_gon),
+            tilt_v_gon: u(self.tilt_v_gon),
+            centroid_distance_m: u(self.centroid_distance_m),
+            offset_m: u(self.offset_m),
+            change_n_m: u(self.change_n_m),
+            diagonal_m: u(self.diagonal_m),
+            sigma_tilt_u_gon: u(self.sigma_tilt_u_gon),
+            sigma_tilt_v_gon: u(self.sigma_tilt_v_gon),
+            sigma_offset_m: u(self.sigma_offset_m),
+            lod95_change_n_m: u(self.lod95_change_n_m),
+            chi2: u(self.chi2),
+            significant: self.significant,
+            c2c,
+        })
+    }
+}
+
+/// One sample of the trend series: a field's comparison with the reference in one epoch.
+#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
+pub struct SeriesRow {
+    /// The epoch.
+    pub epoch_id: i64,
+    /// Its acquisition time (RFC 3339 UTC).
+    pub acquired_at: String,
+    /// The field.
+    pub field_id: String,
+    /// Comparison status (only usable ones enter a trend).
+    pub status: String,
+    /// Change N, metres.
+    pub change_n_m: Option<f64>,
+    /// Angle, gon.
+    pub angle_gon: Option<f64>,
+    /// Offset, metres.
+    pub offset_m: Option<f64>,
+    /// Tilt about u, gon.
+    pub tilt_u_gon: Option<f64>,
+    /// Tilt about v, gon.
+    pub tilt_v_gon: Option<f64>,
+}
+
+/// The fit of an epoch, in grid order.
+pub async fn fit_of(
+    conn: &mut SqliteConnection,
+    epoch_id: i64,
+) -> Result<Vec<FieldFit>, StoreError> {
+    let rows = sqlx::query_as::<_, FieldResultRow>(
+        "SELECT * FROM field_results WHERE epoch_id = ? ORDER BY field_index",
+    )
+    .bind(epoch_id)
+    .fetch_all(conn)
+    .await
+    .ctx("reading field results")?;
+    rows.iter().map(FieldResultRow::to_fit).collect()
+}
+
+/// Every field result of a structure's epochs, by acquisition time then grid order.
+pub async fn results_of_structure(
+    conn: &mut SqliteConnection,
+    structure_id: i64,
+) -> Result<Vec<FieldResultRow>, StoreError> {
+    sqlx::query_as::<_, FieldResultRow>(
+        "SELECT r.* FROM field_results r JOIN epochs e ON e.id = r.epoch_id \
+         WHERE e.structure_id = ? ORDER BY e.acquired_at, e.id, r.field_index",
+    )
+    .bind(structure_id)
+    .fetch_all(conn)
+    .await
+    .ctx("reading field results")
+}
+
+/// The comparisons of an epoch against one kind of epoch, in the order they were stored (grid
+/// order). `other`: a specific epoch; `None`: the most recently computed set.
+pub async fn comparisons_of(
+    conn: &mut SqliteConnection,
+    epoch_id: i64,
+    against: Against,
+    other: Option<i64>,
+) -> Result<Vec<ComparisonRow>, StoreError> {
+    let other = match other {
+        Some(o) => o,
+        None => {
+            let latest: Option<i64> = sqlx::query_scalar(
+                "SELECT other_epoch_id FROM comparisons WHERE epoch_id = ? AND against = ? \
+                 ORDER BY id DESC LIMIT 1",
+            )
+            .bind(epoch_id)
+            .bind(against.name())
+            .fetch_optional(&mut *conn)
+            .await
+            .ctx("reading comparisons")?;
+            match latest {
+                Some(o) => o,
+                None => return Ok(Vec::new()),
+            }
+        }
+    };
+    sqlx::query_as::<_, ComparisonRow>(
+        "SELECT * FROM comparisons WHERE epoch_id = ? AND against = ? AND other_epoch_id = ? \
+         ORDER BY id",
+    )
+    .bind(epoch_id)
+    .bind(against.name())
+    .bind(other)
+    .fetch_all(conn)
+    .await
+    .ctx("reading comparisons")
+}
+
+/// The trend series of a structure: every accepted epoch's comparison with `reference`, by
+/// acquisition time (ties by id), all fields.
+pub async fn series(
+    conn: &mut SqliteConnection,
+    structure_id: i64,
+    reference_epoch_id: i64,
+) -> Result<Vec<SeriesRow>, StoreError> {
+    sqlx::query_as::<_, SeriesRow>(
+        "SELECT c.epoch_id, e.acquired_at, c.field_id, c.status, c.change_n_m, c.angle_gon, \
+         c.offset_m, c.tilt_u_gon, c.tilt_v_gon \
+         FROM comparisons c JOIN epochs e ON e.id = c.epoch_id \
+         WHERE e.structure_id = ? AND e.status = 'accepted' AND c.against = 'reference' \
+         AND c.other_epoch_id = ? ORDER BY e.acquired_at, e.id, c.id",
+    )
+    .bind(structure_id)
+    .bind(reference_epoch_id)
+    .fetch_all(conn)
+    .await
+    .ctx("reading the trend series")
+}
+
+/// Columns of one `field_results` insert.
+const FIELD_RESULT_COLUMNS: usize = 40;
+/// Columns of one `comparisons` insert.
+const COMPARISON_COLUMNS: usize = 24;
+
+impl StoreTx {
+    /// Inserts an epoch's field results (multi-row statements of at most `batch_rows` rows);
+    /// returns the number of rows.
+    pub async fn insert_field_results(
+        &mut self,
+        epoch_id: i64,
+        fits: &[FieldFit],
+        batch_rows: usize,
+    ) -> Result<usize, StoreError> {
+        let per = rows_per_statement(batch_rows, FIELD_RESULT_COLUMNS);
+        for (k, chunk) in fits.chunks(per).enumerate() {
+            let mut qb = QueryBuilder::<Sqlite>::new(
+                "INSERT INTO field_results (epoch_id, field_id, field_index, status, reason, \
+                 points, points_after_sor, points_clipped, sor_rounds, points_used, fill, \
+                 coverage, centroid_x, centroid_y, centroid_z, normal_x, normal_y, normal_z, \
+                 centroid_u, centroid_v, centroid_w, normal_u, normal_v, normal_w, rms_m, \
+                 rms_initial_m, lambda1_m2, lambda2_m2, ols_a, ols_b, ols_c_m, ols_cov_00, \
+                 ols_cov_01, ols_cov_02, ols_cov_10, ols_cov_11, ols_cov_12, ols_cov_20, \
+                 ols_cov_21, ols_cov_22) ",
+            );
+            let base = k * per;
+            qb.push_values(chunk.iter().enumerate(), |mut b, (i, f)| {
+                b.push_bind(epoch_id)
+                    .push_bind(f.id.as_str())
+                    .push_bind((base + i) as i64)
+                    .push_bind(f.status.name())
+                    .push_bind(f.reason.as_str())
+                    .push_bind(count(f.points))
+                    .push_bind(count(f.points_after_sor))
+                    .push_bind(count(f.points_clipped))
+                    .push_bind(i64::from(f.sor_rounds))
+                    .push_bind(count(f.points_used))
+                    .push_bind(num(f.fill))
+                    .push_bind(num(f.coverage));
+                for v in f
+                    .centroid
+                    .iter()
+                    .chain(&f.normal)
+                    .chain(&f.centroid_frame)
+                    .chain(&f.normal_frame)
+                {
+                    b.push_bind(num(*v));
+                }
+                b.push_bind(num(f.rms_m))
+                    .push_bind(num(f.rms_initial_m))
+                    .push_bind(num(f.lambda[0]))
+                    .push_bind(num(f.lambda[1]))
+                    .push_bind(num(f.ols.a))
+                    .push_bind(num(f.ols.b))
+                    .push_bind(num(f.ols.c));
+                for v in f.ols.cov.iter().flatten() {
+                    b.push_bind(num(*v));
+                }
+            });
+            qb.build()
+                .execute(self.conn()?)
+                .await
+                .ctx("inserting field results")?;
+        }
+        Ok(fits.len())
+    }
+
+    /// Inserts one set of comparisons of `epoch_id` against `other_epoch_id`; returns the number
+    /// of rows.
+    pub async fn insert_comparisons(
+        &mut self,
+        epoch_id: i64,
+        against: Against,
+        other_epoch_id: i64,
+        computed_in_epoch_id: i64,
+        fields: &[FieldComparison],
+        batch_rows: usize,
+    ) -> Result<usize, StoreError> {
+        let per = rows_per_statement(batch_rows, COMPARISON_COLUMNS);
+        for chunk in fields.chunks(per) {
+            let hist: Vec<Option<String>> = chunk
+                .iter()
+                .map(|f| {
+                    f.c2c.as_ref().and_then(|c| {
+                        serde_json::to_string(&Histogram {
+                            edges_m: c.edges_m.clone(),
+                            counts: c.counts.clone(),
+                        })
+                        .ok()
+                    })
+                })
+                .collect();
+            let mut qb = QueryBuilder::<Sqlite>::new(
+                "INSERT INTO comparisons (epoch_id, field_id, against, other_epoch_id, \
+                 computed_in_epoch_id, status, reason, angle_gon, tilt_u_gon, tilt_v_gon, \
+                 centroid_distance_m, offset_m, change_n_m, diagonal_m, sigma_tilt_u_gon, \
+                 sigma_tilt_v_gon, sigma_offset_m, lod95_change_n_m, chi2, significant, \
+                 c2c_points, c2c_pct_within_change, c2c_median_m, c2c_histogram_json) ",
+            );
+            qb.push_values(chunk.iter().zip(&hist), |mut b, (f, h)| {
+                b.push_bind(epoch_id)
+                    .push_bind(f.id.as_str())
+                    .push_bind(against.name())
+                    .push_bind(other_epoch_id)
+                    .push_bind(computed_in_epoch_id)
+                    .push_bind(f.status.name())
+                    .push_bind(f.reason.as_str());
+                for v in [
+                    f.angle_gon,
+                    f.tilt_u_gon,
+                    f.tilt_v_gon,
+                    f.centroid_distance_m,
+                    f.offset_m,
+                    f.change_n_m,
+                    f.diagonal_m,
+                    f.sigma_tilt_u_gon,
+                    f.sigma_tilt_v_gon,
+                    f.sigma_offset_m,
+                    f.lod95_change_n_m,
+                    f.chi2,
+                ] {
+                    b.push_bind(num(v));
+                }
+                b.push_bind(f.significant)
+                    .push_bind(f.c2c.as_ref().map(|c| count(c.points)))
+                    .push_bind(f.c2c.as_ref().and_then(|c| num(c.pct_within_change)))
+                    .push_bind(f.c2c.as_ref().and_then(|c| num(c.median_m)))
+                    .push_bind(h.as_deref());
+            });
+            qb.build()
+                .execute(self.conn()?)
+                .await
+                .ctx("inserting comparisons")?;
+        }
+        Ok(fields.len())
+    }
+
+    /// The fit of an epoch, inside the transaction.
+    pub async fn fit_of(&mut self, epoch_id: i64) -> Result<Vec<FieldFit>, StoreError> {
+        fit_of(self.conn()?, epoch_id).await
+    }
+
+    /// The trend series, inside the transaction (sees its own inserts).
+    pub async fn series(
+        &mut self,
+        structure_id: i64,
+        reference_epoch_id: i64,
+    ) -> Result<Vec<SeriesRow>, StoreError> {
+        series(self.conn()?, structure_id, reference_epoch_id).await
+    }
+}

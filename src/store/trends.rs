@@ -1,0 +1,250 @@
+//! Trend rows: one field and metric over the epochs compared with one reference.
+//!
+//! In: [`TrendStats`] computed by [`crate::trend::trend`] over a stored series. Out: [`TrendRow`],
+//! the latest per field being the current trend. Every ingest appends a full set, so the history
+//! of how a trend developed is kept.
+
+use sqlx::{QueryBuilder, Sqlite, SqliteConnection};
+
+use crate::cluster::FieldComparison;
+use crate::trend::{TrendStats, TrendStatus};
+
+use super::{SqlContext, StoreError, StoreTx, count, num, rows_per_statement};
+
+/// A per-epoch metric of a comparison that trends and rules follow.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Metric {
+    /// Change N, metres.
+    ChangeN,
+    /// Angle between the normals, gon.
+    Angle,
+    /// Offset along the reference normal, metres.
+    Offset,
+    /// Tilt about u, gon.
+    TiltU,
+    /// Tilt about v, gon.
+    TiltV,
+}
+
+impl Metric {
+    /// Every metric, in the stored order.
+    pub const ALL: [Metric; 5] = [
+        Metric::ChangeN,
+        Metric::Angle,
+        Metric::Offset,
+        Metric::TiltU,
+        Metric::TiltV,
+    ];
+
+    /// The name used in the config, the database and JSON.
+    pub fn name(self) -> &'static str {
+        match self {
+            Metric::ChangeN => "change_n",
+            Metric::Angle => "angle",
+            Metric::Offset => "offset",
+            Metric::TiltU => "tilt_u",
+            Metric::TiltV => "tilt_v",
+        }
+    }
+
+    /// The unit of the metric's values (trend slopes are this per year).
+    pub fn unit(self) -> &'static str {
+        match self {
+            Metric::ChangeN | Metric::Offset => "m",
+            Metric::Angle | Metric::TiltU | Metric::TiltV => "gon",
+        }
+    }
+
+    /// The metric's value in a comparison.
+    pub fn of(self, c: &FieldComparison) -> f64 {
+        match self {
+            Metric::ChangeN => c.change_n_m,
+            Metric::Angle => c.angle_gon,
+            Metric::Offset => c.offset_m,
+            Metric::TiltU => c.tilt_u_gon,
+            Metric::TiltV => c.tilt_v_gon,
+        }
+    }
+}
+
+impl std::str::FromStr for Metric {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Metric::ALL
+            .into_iter()
+            .find(|m| m.name() == s)
+            .ok_or_else(|| {
+                format!("unknown metric {s:?}: use change_n, angle, offset, tilt_u or tilt_v")
+            })
+    }
+}
+
+impl std::fmt::Display for Metric {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// A trend to insert.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NewTrend {
+    /// The field.
+    pub field_id: String,
+    /// The metric.
+    pub metric: Metric,
+    /// The statistics.
+    pub stats: TrendStats,
+}
+
+/// One row of `trends`.
+#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
+#[allow(missing_docs)] // one column per TrendStats member, documented there
+pub struct TrendRow {
+    pub id: i64,
+    pub structure_id: i64,
+    pub field_id: String,
+    pub metric: String,
+    /// The reference the series was compared with.
+    pub reference_epoch_id: i64,
+    /// The ingest that computed it.
+    pub computed_at_epoch_id: i64,
+    pub computed_at: String,
+    /// t = 0 of the intercepts (the reference's acquisition time).
+    pub t0: String,
+    pub n: i64,
+    pub status: String,
+    pub sen_slope_per_year: Option<f64>,
+    pub sen_intercept: Option<f64>,
+    pub sen_ci_lo_per_year: Option<f64>,
+    pub sen_ci_hi_per_year: Option<f64>,
+    pub mk_s: Option<f64>,
+    pub mk_var_s: Option<f64>,
+    pub mk_z: Option<f64>,
+    pub mk_p: Option<f64>,
+    pub kendall_tau: Option<f64>,
+    pub ols_slope_per_year: Option<f64>,
+    pub ols_intercept: Option<f64>,
+    pub ols_se_per_year: Option<f64>,
+}
+
+impl TrendRow {
+    /// The stored statistics.
+    pub fn to_stats(&self) -> Result<TrendStats, StoreError> {
+        let u = super::unnum;
+        Ok(TrendStats {
+            status: match self.status.as_str() {
+                "ok" => TrendStatus::Ok,
+                "insufficient_data" => TrendStatus::InsufficientData,
+                other => {
+                    return Err(StoreError::Corrupt(format!(
+                        "unknown trend status {other:?}"
+                    )));
+                }
+            },
+            n: usize::try_from(self.n).unwrap_or(0),
+            sen_slope_per_year: u(self.sen_slope_per_year),
+            sen_intercept: u(self.sen_intercept),
+            sen_ci_per_year: [u(self.sen_ci_lo_per_year), u(self.sen_ci_hi_per_year)],
+            mk_s: u(self.mk_s),
+            mk_var_s: u(self.mk_var_s),
+            mk_z: u(self.mk_z),
+            mk_p: u(self.mk_p),
+            kendall_tau: u(self.kendall_tau),
+            ols_slope_per_year: u(self.ols_slope_per_year),
+            ols_intercept: u(self.ols_intercept),
+            ols_se_per_year: u(self.ols_se_per_year),
+        })
+    }
+}
+
+/// The name stored for a trend status.
+pub fn status_name(s: TrendStatus) -> &'static str {
+    match s {
+        TrendStatus::Ok => "ok",
+        TrendStatus::InsufficientData => "insufficient_data",
+    }
+}
+
+/// The current trend of every field for one metric and reference (the latest row per field),
+/// by field id.
+pub async fn current(
+    conn: &mut SqliteConnection,
+    structure_id: i64,
+    reference_epoch_id: i64,
+    metric: Metric,
+) -> Result<Vec<TrendRow>, StoreError> {
+    sqlx::query_as::<_, TrendRow>(
+        "SELECT t.* FROM trends t WHERE t.structure_id = ? AND t.reference_epoch_id = ? \
+         AND t.metric = ? AND t.id = (SELECT MAX(t2.id) FROM trends t2 \
+         WHERE t2.structure_id = t.structure_id AND t2.reference_epoch_id = t.reference_epoch_id \
+         AND t2.metric = t.metric AND t2.field_id = t.field_id) ORDER BY t.field_id",
+    )
+    .bind(structure_id)
+    .bind(reference_epoch_id)
+    .bind(metric.name())
+    .fetch_all(conn)
+    .await
+    .ctx("reading trends")
+}
+
+/// Columns of one `trends` insert.
+const TREND_COLUMNS: usize = 21;
+
+impl StoreTx {
+    /// Appends one set of trends; returns the number of rows.
+    #[allow(clippy::too_many_arguments)]
+    pub async fn insert_trends(
+        &mut self,
+        structure_id: i64,
+        reference_epoch_id: i64,
+        computed_at_epoch_id: i64,
+        computed_at: &str,
+        t0: &str,
+        trends: &[NewTrend],
+        batch_rows: usize,
+    ) -> Result<usize, StoreError> {
+        let per = rows_per_statement(batch_rows, TREND_COLUMNS);
+        for chunk in trends.chunks(per) {
+            let mut qb = QueryBuilder::<Sqlite>::new(
+                "INSERT INTO trends (structure_id, field_id, metric, reference_epoch_id, \
+                 computed_at_epoch_id, computed_at, t0, n, status, sen_slope_per_year, \
+                 sen_intercept, sen_ci_lo_per_year, sen_ci_hi_per_year, mk_s, mk_var_s, mk_z, \
+                 mk_p, kendall_tau, ols_slope_per_year, ols_intercept, ols_se_per_year) ",
+            );
+            qb.push_values(chunk, |mut b, t| {
+                let s = &t.stats;
+                b.push_bind(structure_id)
+                    .push_bind(t.field_id.as_str())
+                    .push_bind(t.metric.name())
+                    .push_bind(reference_epoch_id)
+                    .push_bind(computed_at_epoch_id)
+                    .push_bind(computed_at)
+                    .push_bind(t0)
+                    .push_bind(count(s.n as u64))
+                    .push_bind(status_name(s.status));
+                for v in [
+                    s.sen_slope_per_year,
+                    s.sen_intercept,
+                    s.sen_ci_per_year[0],
+                    s.sen_ci_per_year[1],
+                    s.mk_s,
+                    s.mk_var_s,
+                    s.mk_z,
+                    s.mk_p,
+                    s.kendall_tau,
+                    s.ols_slope_per_year,
+                    s.ols_intercept,
+                    s.ols_se_per_year,
+                ] {
+                    b.push_bind(num(v));
+                }
+            });
+            qb.build()
+                .execute(self.conn()?)
+                .await
+                .ctx("inserting trends")?;
+        }
+        Ok(trends.len())
+    }
+}

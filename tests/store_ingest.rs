@@ -1,0 +1,476 @@
+//! The epoch pipeline into a real SQLite file: the reference freezes the frame, later epochs are
+//! compared with it and with their predecessor by acquisition time (late, older epochs included),
+//! re-ingesting is a no-op, rebaselines are recorded, and an ingest is all or nothing at every
+//! statement.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod store_support;
+
+use damwatch::analyze::{analyze, field_json};
+use damwatch::cloud::spill::MemoryCloud;
+use damwatch::ingest::{self, IngestError, IngestOptions, IngestOutcome, IngestSummary};
+use damwatch::store::report::{EpochSel, epoch_report, field_trends};
+use damwatch::store::results::Against;
+use damwatch::store::{FailAt, Metric, StoreError, StoreTx, alerts, epochs, results};
+use store_support::{Wall, counts, epoch, meta, still, structure, temp_store};
+
+/// 6 m × 4 m in 2 m fields: 3 × 2 = 6 fields, small enough to fail every statement in turn.
+const SMALL: Wall = Wall {
+    width_m: 6.0,
+    height_m: 4.0,
+    points: 2400,
+    sigma_m: 0.002,
+};
+
+fn accepted(o: IngestOutcome) -> IngestSummary {
+    match o {
+        IngestOutcome::Accepted(s) => s,
+        other => panic!("expected an accepted epoch, got {other:?}"),
+    }
+}
+
+async fn put(
+    store: &damwatch::store::Store,
+    cfg: &damwatch::config::StructureConfig,
+    cloud: &MemoryCloud,
+    tag: &str,
+    days: i64,
+) -> IngestSummary {
+    accepted(
+        ingest::ingest(
+            store,
+            cfg,
+            cloud,
+            &meta(tag, days),
+            &IngestOptions::default(),
+        )
+        .await
+        .unwrap(),
+    )
+}
+
+/// Moves a whole epoch 5 mm outward (+y): a clear, significant offset in every field.
+fn pushed(p: [f64; 3]) -> [f64; 3] {
+    let _ = p;
+    [0.0, 0.005, 0.0]
+}
+
+#[tokio::test]
+async fn report_json_has_the_analyze_keys_and_values_plus_previous() {
+    let (_dir, store) = temp_store().await;
+    let cfg = structure("wall-a", 2.0);
+    let r = epoch(&SMALL, 1, still);
+    let c1 = epoch(&SMALL, 2, still);
+    let c2 = epoch(&SMALL, 3, pushed);
+    let s0 = put(&store, &cfg, &r, "r", 0).await;
+    assert!(s0.is_reference);
+    assert_eq!(s0.fields, 6);
+    put(&store, &cfg, &c1, "c1", 30).await;
+    let opts = IngestOptions {
+        reference_points: Some(&r),
+        ..IngestOptions::default()
+    };
+    let s2 = accepted(
+        ingest::ingest(&store, &cfg, &c2, &meta("c2", 60), &opts)
+            .await
+            .unwrap(),
+    );
+    assert_eq!(s2.reference_epoch_id, s0.epoch_id);
+    assert_eq!(s2.previous_epoch_id, Some(s0.epoch_id + 1));
+    // 5 mm against σ_offset ≈ 2 mm/sqrt(400)·sqrt(2) = 0.14 mm: every field is significant.
+    assert_eq!(s2.significant, 6);
+
+    // The same computation in memory, without the store.
+    let a = analyze(&r, &c2, &cfg.analysis_options()).unwrap();
+    let direct = a.to_json();
+    let rep = epoch_report(&store, "wall-a", EpochSel::Latest)
+        .await
+        .unwrap();
+    let json = rep.to_json();
+    assert_eq!(json["structure"], "wall-a");
+    assert_eq!(json["epoch"]["id"], s2.epoch_id);
+    assert_eq!(json["epoch"]["acquired_at_source"], "sidecar");
+    assert_eq!(json["epoch"]["previous_epoch"], s2.epoch_id - 1);
+    assert_eq!(json["frame"], direct["frame"]);
+    let fields = json["fields"].as_array().unwrap();
+    let dfields = direct["fields"].as_array().unwrap();
+    assert_eq!(fields.len(), dfields.len());
+    for (f, d) in fields.iter().zip(dfields) {
+        let mut f = f.as_object().unwrap().clone();
+        let prev = f.remove("previous").unwrap();
+        // Same keys and, since f64 round-trips through SQLite exactly, the same values.
+        assert_eq!(&serde_json::Value::Object(f), d);
+        assert_eq!(prev["epoch"], s2.epoch_id - 1);
+        for k in ["change_n_m", "offset_m", "angle_gon", "chi2", "significant"] {
+            assert!(prev.get(k).is_some(), "previous lacks {k}");
+        }
+        assert_eq!(prev["significant"], true);
+    }
+    // field_json is the shared definition: check one key list explicitly against it.
+    let keys: Vec<String> = field_json(
+        &a.grid.fields[0],
+        &a.reference.fields[0],
+        &a.current.fields[0],
+        &a.comparison.fields[0],
+    )
+    .as_object()
+    .unwrap()
+    .keys()
+    .cloned()
+    .collect();
+    let mut got: Vec<String> = fields[0].as_object().unwrap().keys().cloned().collect();
+    got.retain(|k| k != "previous");
+    assert_eq!(got, keys);
+}
+
+#[tokio::test]
+async fn the_same_content_twice_is_a_no_op() {
+    let (_dir, store) = temp_store().await;
+    let cfg = structure("wall-b", 2.0);
+    let r = epoch(&SMALL, 1, still);
+    let c = epoch(&SMALL, 2, still);
+    put(&store, &cfg, &r, "r", 0).await;
+    let s = put(&store, &cfg, &c, "c", 10).await;
+    let before = counts(&store).await;
+    for tag in ["c", "r"] {
+        let o = ingest::ingest(&store, &cfg, &c, &meta(tag, 99), &IngestOptions::default())
+            .await
+            .unwrap();
+        match &o {
+            IngestOutcome::Duplicate { epoch_id, .. } => {
+                assert_eq!(*epoch_id, if tag == "c" { s.epoch_id } else { 1 })
+            }
+            other => panic!("expected a duplicate, got {other:?}"),
+        }
+        assert!(o.to_string().contains("nothing to do"), "{o}");
+    }
+    assert_eq!(counts(&store).await, before);
+}
+
+#[tokio::test]
+async fn a_failed_first_epoch_is_recorded_and_the_next_becomes_the_reference() {
+    let (_dir, store) = temp_store().await;
+    let cfg = structure("wall-c", 2.0);
+    let empty = MemoryCloud::new(Vec::new(), None);
+    let o = ingest::ingest(
+        &store,
+        &cfg,
+        &empty,
+        &meta("empty", 0),
+        &IngestOptions::default(),
+    )
+    .await
+    .unwrap();
+    let IngestOutcome::Failed {
+        epoch_id, error, ..
+    } = o
+    else {
+        panic!("expected a failed epoch, got {o:?}");
+    };
+    assert!(error.contains("no points"), "{error}");
+    let mut c = store.conn().await.unwrap();
+    let e = epochs::by_id(&mut c, epoch_id).await.unwrap().unwrap();
+    assert_eq!(e.status, "failed");
+    assert_eq!(e.error.as_deref(), Some(error.as_str()));
+    drop(c);
+    let r = epoch(&SMALL, 1, still);
+    let s = put(&store, &cfg, &r, "r", 1).await;
+    assert!(s.is_reference);
+}
+
+#[tokio::test]
+async fn a_late_older_epoch_is_placed_by_acquisition_time() {
+    let (_dir, store) = temp_store().await;
+    let cfg = structure("wall-d", 2.0);
+    let r = epoch(&SMALL, 1, still);
+    let e2 = epoch(&SMALL, 2, still);
+    let e1 = epoch(&SMALL, 3, pushed);
+    let sr = put(&store, &cfg, &r, "r", 0).await;
+    let s2 = put(&store, &cfg, &e2, "e2", 180).await;
+    assert_eq!(s2.previous_epoch_id, Some(sr.epoch_id));
+    // Arrives last, acquired in between.
+    let s1 = put(&store, &cfg, &e1, "e1", 90).await;
+    assert_eq!(s1.previous_epoch_id, Some(sr.epoch_id));
+    assert_eq!(s1.next_epoch_id, Some(s2.epoch_id));
+
+    let mut c = store.conn().await.unwrap();
+    // e2 keeps its old 'previous' comparison (against r) and gains one against e1.
+    let old = results::comparisons_of(&mut c, s2.epoch_id, Against::Previous, Some(sr.epoch_id))
+        .await
+        .unwrap();
+    let new = results::comparisons_of(&mut c, s2.epoch_id, Against::Previous, None)
+        .await
+        .unwrap();
+    assert_eq!(old.len(), 6);
+    assert_eq!(new.len(), 6);
+    assert!(new.iter().all(|x| x.other_epoch_id == s1.epoch_id));
+    assert!(new.iter().all(|x| x.computed_in_epoch_id == s1.epoch_id));
+    // e1 is pushed 5 mm out, e2 is not: e2 against e1 shows the 5 mm going back in; against r
+    // it shows none. Tolerance: 5σ of the offset difference, σ = 2 mm/sqrt(400 points)·sqrt(2).
+    let tol = 5.0 * 0.002 / 400f64.sqrt() * 2f64.sqrt();
+    for (o, n) in old.iter().zip(&new) {
+        assert!(o.offset_m.unwrap().abs() < tol, "{o:?}");
+        assert!((n.offset_m.unwrap() + 0.005).abs() < tol, "{n:?}");
+    }
+    drop(c);
+
+    let rep = epoch_report(&store, "wall-d", EpochSel::Id(s2.epoch_id))
+        .await
+        .unwrap();
+    assert_eq!(rep.previous.as_ref().unwrap().0, s1.epoch_id);
+
+    // The trend series is in acquisition order: e1 (day 90) before e2 (day 180).
+    let (_, reference, trends) = field_trends(&store, "wall-d", Metric::Offset, None)
+        .await
+        .unwrap();
+    assert_eq!(reference, sr.epoch_id);
+    for t in &trends {
+        let order: Vec<i64> = t.series.iter().map(|s| s.0).collect();
+        assert_eq!(order, vec![s1.epoch_id, s2.epoch_id], "{}", t.id);
+        assert_eq!(t.stats.n, 2);
+    }
+}
+
+#[tokio::test]
+async fn rebaseline_records_a_new_reference_and_later_epochs_use_it() {
+    let (_dir, store) = temp_store().await;
+    let cfg = structure("wall-e", 2.0);
+    let r = epoch(&SMALL, 1, still);
+    let repaired = epoch(&SMALL, 2, pushed);
+    let later = epoch(&SMALL, 3, pushed);
+    let sr = put(&store, &cfg, &r, "r", 0).await;
+    let sp = put(&store, &cfg, &repaired, "p", 30).await;
+    let frame_before = store_support::frame_grid(&store, "wall-e").await;
+
+    for (epoch_id, reason, what) in [
+        (sp.epoch_id, "  ", "reason"),
+        (999, "repairs", "no epoch 999"),
+        (sr.epoch_id, "repairs", "already is the reference"),
+    ] {
+        let e = ingest::rebaseline(
+            &store,
+            "wall-e",
+            epoch_id,
+            reason,
+            "tester",
+            FailAt::never(),
+        )
+        .await
+        .unwrap_err();
+        assert!(e.to_string().contains(what), "{e}");
+    }
+    let (id, old) = ingest::rebaseline(
+        &store,
+        "wall-e",
+        sp.epoch_id,
+        "face repaired in May",
+        "tester",
+        FailAt::never(),
+    )
+    .await
+    .unwrap();
+    assert_eq!(old, Some(sr.epoch_id));
+
+    let sl = put(&store, &cfg, &later, "l", 60).await;
+    assert_eq!(sl.reference_epoch_id, sp.epoch_id);
+    let mut c = store.conn().await.unwrap();
+    // Both pushed epochs agree: against the new reference no field moved, where against the old
+    // one each moved 5 mm. Tolerance: 5σ of an offset difference, 2 mm/sqrt(400)·sqrt(2).
+    let tol = 5.0 * 0.002 / 400f64.sqrt() * 2f64.sqrt();
+    let vs_new = results::comparisons_of(&mut c, sl.epoch_id, Against::Reference, None)
+        .await
+        .unwrap();
+    assert_eq!(vs_new.len(), 6);
+    for x in &vs_new {
+        assert_eq!(x.other_epoch_id, sp.epoch_id);
+        assert!(x.offset_m.unwrap().abs() < tol, "{x:?}");
+    }
+    let s = damwatch::store::structures::by_name(&mut c, "wall-e")
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(s.reference_epoch_id, Some(sp.epoch_id));
+    let hist = damwatch::store::structures::rebaselines(&mut c, s.id)
+        .await
+        .unwrap();
+    assert_eq!(hist.len(), 1);
+    assert_eq!(hist[0].id, id);
+    assert_eq!(hist[0].old_reference_epoch_id, Some(sr.epoch_id));
+    assert_eq!(hist[0].reason, "face repaired in May");
+    assert_eq!(hist[0].done_by, "tester");
+    // History is kept: the repaired epoch's comparison with the old reference is still there.
+    let kept = results::comparisons_of(&mut c, sp.epoch_id, Against::Reference, Some(sr.epoch_id))
+        .await
+        .unwrap();
+    assert_eq!(kept.len(), 6);
+    let e = epochs::by_id(&mut c, sl.epoch_id).await.unwrap().unwrap();
+    assert_eq!(e.reference_epoch_id, Some(sp.epoch_id));
+    drop(c);
+    // The frame stays frozen.
+    assert_eq!(
+        store_support::frame_grid(&store, "wall-e").await,
+        frame_before
+    );
+}
+
+/// What the daemon does: the ingest, an alert, its event and an email, all in one transaction.
+async fn ingest_with_alert(
+    store: &damwatch::store::Store,
+    cfg: &damwatch::config::StructureConfig,
+    cloud: &MemoryCloud,
+    tag: &str,
+    days: i64,
+    fail_at: FailAt,
+) -> Result<IngestOutcome, IngestError> {
+    let p = ingest::prepare(store, cfg, cloud, &meta(tag, days), None).await?;
+    let mut tx: StoreTx = store.begin(fail_at).await?;
+    let out = ingest::write(&mut tx, &p, 2).await?;
+    if let IngestOutcome::Accepted(s) = &out {
+        let structure_id = tx
+            .structure_by_name(&cfg.name)
+            .await?
+            .map(|s| s.id)
+            .unwrap();
+        let now = damwatch::store::now();
+        let alert = tx
+            .insert_alert(&alerts::NewAlert {
+                structure_id,
+                field_id: "000_000".into(),
+                rule_key: "offset>0.003:warning".into(),
+                metric: "offset".into(),
+                level: "warning".into(),
+                state: "firing".into(),
+                value: 0.005,
+                consecutive: 1,
+                epoch_id: Some(s.epoch_id),
+                at: now.clone(),
+            })
+            .await?;
+        let ev = tx
+            .insert_alert_event(&alerts::NewAlertEvent {
+                alert_id: alert,
+                epoch_id: Some(s.epoch_id),
+                from_state: None,
+                to_state: "firing".into(),
+                level: "warning".into(),
+                value: 0.005,
+                message: "offset 5 mm".into(),
+                at: now.clone(),
+            })
+            .await?;
+        let mail = tx
+            .insert_outbox(&alerts::NewOutbox {
+                structure_id: Some(structure_id),
+                epoch_id: Some(s.epoch_id),
+                message_id: format!("<{tag}@damwatch.test>"),
+                recipients: vec!["engineer@dam.example.org".into()],
+                subject: "warning".into(),
+                body_text: "offset 5 mm".into(),
+                body_html: None,
+                at: now,
+            })
+            .await?;
+        tx.link_outbox_event(mail, ev).await?;
+    }
+    tx.commit().await?;
+    Ok(out)
+}
+
+/// Fails every statement of one ingest in turn and checks that nothing of it remains; then lets
+/// it run and checks that all of it is there.
+async fn all_or_nothing(
+    store: &damwatch::store::Store,
+    cfg: &damwatch::config::StructureConfig,
+    cloud: &MemoryCloud,
+    tag: &str,
+    days: i64,
+) -> IngestSummary {
+    // How many statements the transaction has: run it once in a throw-away copy of the database.
+    let probe_dir = tempfile::tempdir().unwrap();
+    let probe_path = probe_dir.path().join("probe.db");
+    sqlx::query("VACUUM INTO ?")
+        .bind(probe_path.display().to_string())
+        .execute(store.pool())
+        .await
+        .unwrap();
+    let probe = damwatch::store::Store::open(&probe_path).await.unwrap();
+    let counter = FailAt::never();
+    ingest_with_alert(&probe, cfg, cloud, tag, days, counter.clone())
+        .await
+        .unwrap();
+    let statements = counter.count();
+    probe.close().await;
+    assert!(statements > 10, "only {statements} statements?");
+
+    let before = counts(store).await;
+    for k in 0..statements {
+        let e = ingest_with_alert(store, cfg, cloud, tag, days, FailAt::at(k))
+            .await
+            .unwrap_err();
+        assert!(
+            matches!(e, IngestError::Store(StoreError::Injected(n)) if n == k),
+            "statement {k}: {e}"
+        );
+        assert_eq!(
+            counts(store).await,
+            before,
+            "statement {k} left rows behind"
+        );
+    }
+    let out = ingest_with_alert(store, cfg, cloud, tag, days, FailAt::never())
+        .await
+        .unwrap();
+    let after = counts(store).await;
+    let s = accepted(out);
+    let delta = |t: &str| {
+        let get = |v: &Vec<(&str, i64)>| v.iter().find(|x| x.0 == t).unwrap().1;
+        get(&after) - get(&before)
+    };
+    assert_eq!(delta("epochs"), 1);
+    assert_eq!(delta("field_results"), 6);
+    assert_eq!(delta("alerts"), 1);
+    assert_eq!(delta("alert_events"), 1);
+    assert_eq!(delta("outbox"), 1);
+    assert_eq!(delta("outbox_events"), 1);
+    let comparisons = if s.is_reference {
+        0
+    } else {
+        6 * (1 + i64::from(s.previous_epoch_id.is_some()) + i64::from(s.next_epoch_id.is_some()))
+    };
+    assert_eq!(delta("comparisons"), comparisons);
+    assert_eq!(
+        delta("trends"),
+        if s.is_reference { 0 } else { 6 * 5 },
+        "a trend per field and metric"
+    );
+    eprintln!("{tag}: {statements} statements, each failed in turn");
+    s
+}
+
+#[tokio::test]
+async fn an_ingest_is_all_or_nothing_at_every_statement() {
+    let (_dir, store) = temp_store().await;
+    let cfg = structure("wall-f", 2.0);
+    let r = epoch(&SMALL, 1, still);
+    let e2 = epoch(&SMALL, 2, still);
+    let e1 = epoch(&SMALL, 3, pushed);
+    // The reference (frame frozen in the same transaction), a normal epoch, and a late older
+    // one (which also writes the next epoch's new 'previous' comparison).
+    let sr = all_or_nothing(&store, &cfg, &r, "r", 0).await;
+    assert!(sr.is_reference);
+    let s2 = all_or_nothing(&store, &cfg, &e2, "e2", 100).await;
+    assert_eq!(s2.previous_epoch_id, Some(sr.epoch_id));
+    let s1 = all_or_nothing(&store, &cfg, &e1, "e1", 50).await;
+    assert_eq!(s1.next_epoch_id, Some(s2.epoch_id));
+
+    // And the database file reopens with everything in it.
+    let path = store.path().to_path_buf();
+    store.close().await;
+    let again = damwatch::store::Store::open(&path).await.unwrap();
+    let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM epochs")
+        .fetch_one(again.pool())
+        .await
+        .unwrap();
+    assert_eq!(n, 3);
+}

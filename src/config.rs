@@ -1,7 +1,7 @@
 //! The configuration file: TOML in, a validated [`Config`] out.
 //!
 //! Two stages (raw, then validated): the file is deserialised into `Raw*` structs that reject
-//! unknown keys (a typo is an error, not a silently ignored setting), then [`Config::validate`]
+//! unknown keys (a typo is an error, not a silently ignored setting), then validation
 //! checks ranges, resolves relative paths against the file's directory, parses durations and
 //! fills defaults. Every error names the file and the key (`structure[klimkowka].min_fill`).
 //!

@@ -12,7 +12,7 @@
 //!    runs the pure core ([`crate::cluster`]) synchronously: the first epoch of a structure builds
 //!    and freezes the frame and becomes the reference; later ones are fitted in the frozen frame
 //!    and compared with the reference's stored fit.
-//! 2. [`write`] writes everything inside a caller's [`StoreTx`], re-checking what step 1 assumed
+//! 2. [`write()`] writes everything inside a caller's [`StoreTx`], re-checking what step 1 assumed
 //!    (the hash is still new, the reference unchanged). The daemon adds its alert transitions and
 //!    outbox rows to the same transaction before committing.
 //! 3. The caller commits. [`ingest`] does all three.
@@ -87,9 +87,10 @@ pub enum IngestError {
         /// What changed.
         reason: String,
     },
-    /// A structure or an epoch asked for does not exist, or cannot be used as asked.
+    /// A request that cannot be carried out as asked (an unknown structure or epoch, a
+    /// rebaseline without a reason, ...).
     #[error("{0}")]
-    NotFound(String),
+    Refused(String),
 }
 
 /// What is known about an epoch's file besides its points.
@@ -473,7 +474,7 @@ impl std::fmt::Display for IngestOutcome {
     }
 }
 
-/// The result of [`prepare`]: everything [`write`] needs.
+/// The result of [`prepare`]: everything [`write()`] needs.
 #[derive(Debug, Clone)]
 pub struct Prepared {
     structure: String,
@@ -1039,7 +1040,7 @@ pub async fn rebaseline(
     fail_at: FailAt,
 ) -> Result<(i64, Option<i64>), IngestError> {
     if reason.trim().is_empty() {
-        return Err(IngestError::NotFound(
+        return Err(IngestError::Refused(
             "rebaseline: --reason must say why (repairs, a new scanner set-up, ...)".into(),
         ));
     }
@@ -1047,24 +1048,24 @@ pub async fn rebaseline(
     let s = tx
         .structure_by_name(structure)
         .await?
-        .ok_or_else(|| IngestError::NotFound(format!("no structure {structure:?} in the store")))?;
+        .ok_or_else(|| IngestError::Refused(format!("no structure {structure:?} in the store")))?;
     let e = tx
         .epoch_by_id(epoch_id)
         .await?
         .filter(|e| e.structure_id == s.id)
         .ok_or_else(|| {
-            IngestError::NotFound(format!(
+            IngestError::Refused(format!(
                 "rebaseline: structure {structure} has no epoch {epoch_id}"
             ))
         })?;
     if !e.accepted() {
-        return Err(IngestError::NotFound(format!(
+        return Err(IngestError::Refused(format!(
             "rebaseline: epoch {epoch_id} is {}, only an accepted epoch can be the reference",
             e.status
         )));
     }
     if s.reference_epoch_id == Some(epoch_id) {
-        return Err(IngestError::NotFound(format!(
+        return Err(IngestError::Refused(format!(
             "rebaseline: epoch {epoch_id} already is the reference of {structure}"
         )));
     }

@@ -81,7 +81,10 @@ fn report_trend_export_and_rebaseline_from_the_command_line() {
     let (dir, cfg) = setup();
 
     // report, JSON: the analyze keys plus `previous`.
-    let o = damwatch(&cfg, &["report", "--structure", "cli-wall", "--format", "json"]);
+    let o = damwatch(
+        &cfg,
+        &["report", "--structure", "cli-wall", "--format", "json"],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let v: Value = serde_json::from_str(&stdout(&o)).unwrap();
     assert_eq!(v["epoch"]["id"], 5);
@@ -89,13 +92,31 @@ fn report_trend_export_and_rebaseline_from_the_command_line() {
     let fields = v["fields"].as_array().unwrap();
     assert_eq!(fields.len(), 6);
     for f in fields {
-        for k in ["id", "status", "change_n_m", "offset_m", "lod95_change_n_m", "reference"] {
+        for k in [
+            "id",
+            "status",
+            "change_n_m",
+            "offset_m",
+            "lod95_change_n_m",
+            "reference",
+        ] {
             assert!(f.get(k).is_some(), "report field lacks {k}");
         }
         assert_eq!(f["previous"]["epoch"], 4);
     }
     // The reference itself: fits, no comparison.
-    let o = damwatch(&cfg, &["report", "--structure", "cli-wall", "--epoch", "1", "--format", "json"]);
+    let o = damwatch(
+        &cfg,
+        &[
+            "report",
+            "--structure",
+            "cli-wall",
+            "--epoch",
+            "1",
+            "--format",
+            "json",
+        ],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let v: Value = serde_json::from_str(&stdout(&o)).unwrap();
     assert!(v["fields"][0]["change_n_m"].is_null());
@@ -104,17 +125,34 @@ fn report_trend_export_and_rebaseline_from_the_command_line() {
     let o = damwatch(&cfg, &["report"]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stdout(&o).contains("cli-wall: epoch 5"), "{}", stdout(&o));
-    let o = damwatch(&cfg, &["report", "--structure", "cli-wall", "--format", "csv"]);
+    let o = damwatch(
+        &cfg,
+        &["report", "--structure", "cli-wall", "--format", "csv"],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let csv = stdout(&o);
     assert_eq!(csv.lines().count(), 7, "{csv}");
     assert!(csv.starts_with("structure,epoch,acquired_at,id,"), "{csv}");
-    let o = damwatch(&cfg, &["report", "--structure", "cli-wall", "--epoch", "77"]);
+    let o = damwatch(
+        &cfg,
+        &["report", "--structure", "cli-wall", "--epoch", "77"],
+    );
     assert!(!o.status.success());
     assert!(stderr(&o).contains("no epoch 77"), "{}", stderr(&o));
 
     // trend, JSON shape.
-    let o = damwatch(&cfg, &["trend", "--structure", "cli-wall", "--metric", "offset", "--format", "json"]);
+    let o = damwatch(
+        &cfg,
+        &[
+            "trend",
+            "--structure",
+            "cli-wall",
+            "--metric",
+            "offset",
+            "--format",
+            "json",
+        ],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let v: Value = serde_json::from_str(&stdout(&o)).unwrap();
     assert_eq!(v["structure"], "cli-wall");
@@ -131,34 +169,82 @@ fn report_trend_export_and_rebaseline_from_the_command_line() {
         }
         assert_eq!(f["sen_ci_per_year"].as_array().unwrap().len(), 2);
         for k in [
-            "id", "sen_slope_per_year", "mk_s", "mk_var_s", "mk_z", "mk_p", "kendall_tau",
-            "ols_slope_per_year", "ols_se_per_year",
+            "id",
+            "sen_slope_per_year",
+            "mk_s",
+            "mk_var_s",
+            "mk_z",
+            "mk_p",
+            "kendall_tau",
+            "ols_slope_per_year",
+            "ols_se_per_year",
         ] {
             assert!(f.get(k).is_some(), "trend field lacks {k}");
         }
     }
-    let o = damwatch(&cfg, &["trend", "--structure", "cli-wall", "--field", "001_002", "--format", "csv"]);
+    let o = damwatch(
+        &cfg,
+        &[
+            "trend",
+            "--structure",
+            "cli-wall",
+            "--field",
+            "001_002",
+            "--format",
+            "csv",
+        ],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     assert_eq!(stdout(&o).lines().count(), 2);
-    let o = damwatch(&cfg, &["trend", "--structure", "cli-wall", "--field", "nope"]);
+    let o = damwatch(
+        &cfg,
+        &["trend", "--structure", "cli-wall", "--field", "nope"],
+    );
     assert!(!o.status.success());
     assert!(stderr(&o).contains("no field \"nope\""), "{}", stderr(&o));
 
     // trend --plot: prints the table, then draws or reports cleanly why it cannot.
     let png = dir.path().join("trend.png");
-    let o = damwatch(&cfg, &["trend", "--structure", "cli-wall", "--plot", png.to_str().unwrap()]);
-    assert!(stdout(&o).contains("field"), "the table comes first: {}", stdout(&o));
+    let o = damwatch(
+        &cfg,
+        &[
+            "trend",
+            "--structure",
+            "cli-wall",
+            "--plot",
+            png.to_str().unwrap(),
+        ],
+    );
+    assert!(
+        stdout(&o).contains("field"),
+        "the table comes first: {}",
+        stdout(&o)
+    );
     if o.status.success() {
         assert!(std::fs::read(&png).unwrap().starts_with(b"\x89PNG"));
     } else {
-        assert_eq!(o.status.code(), Some(1), "an error exit, not a panic: {}", stderr(&o));
+        assert_eq!(
+            o.status.code(),
+            Some(1),
+            "an error exit, not a panic: {}",
+            stderr(&o)
+        );
         let e = stderr(&o);
-        assert!(e.contains("cannot draw the trend plot") && e.contains("trend.png"), "{e}");
-        eprintln!("trend --plot reported (renderer not merged yet): {}", e.trim());
+        assert!(
+            e.contains("cannot draw the trend plot") && e.contains("trend.png"),
+            "{e}"
+        );
+        eprintln!(
+            "trend --plot reported (renderer not merged yet): {}",
+            e.trim()
+        );
     }
 
     // export: every field result, GeoJSON polygons in world coordinates on the wall.
-    let o = damwatch(&cfg, &["export", "--structure", "cli-wall", "--format", "geojson"]);
+    let o = damwatch(
+        &cfg,
+        &["export", "--structure", "cli-wall", "--format", "geojson"],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let v: Value = serde_json::from_str(&stdout(&o)).unwrap();
     assert_eq!(v["type"], "FeatureCollection");
@@ -169,7 +255,12 @@ fn report_trend_export_and_rebaseline_from_the_command_line() {
         assert_eq!(ring.len(), 5);
         assert_eq!(ring[0], ring[4], "closed ring");
         for p in ring {
-            let p: Vec<f64> = p.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+            let p: Vec<f64> = p
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap())
+                .collect();
             // The wall is the plane y = 0 (noise 2 mm; the fitted frame is within a fraction of
             // that), 0 ≤ x ≤ 6 m, 0 ≤ z ≤ 4 m.
             assert!(p[1].abs() < 0.002, "{p:?}");
@@ -177,18 +268,39 @@ fn report_trend_export_and_rebaseline_from_the_command_line() {
             assert!((-1e-6..=4.0 + 1e-6).contains(&p[2]), "{p:?}");
         }
     }
-    let o = damwatch(&cfg, &["export", "--structure", "cli-wall", "--format", "csv"]);
+    let o = damwatch(
+        &cfg,
+        &["export", "--structure", "cli-wall", "--format", "csv"],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     assert_eq!(stdout(&o).lines().count(), 1 + 5 * 6);
 
     // rebaseline.
     let o = damwatch(&cfg, &["rebaseline", "cli-wall", "3"]);
     assert_eq!(o.status.code(), Some(2), "--reason is required");
-    let o = damwatch(&cfg, &["rebaseline", "cli-wall", "3", "--reason", "repairs", "--by", "tester"]);
+    let o = damwatch(
+        &cfg,
+        &[
+            "rebaseline",
+            "cli-wall",
+            "3",
+            "--reason",
+            "repairs",
+            "--by",
+            "tester",
+        ],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
-    assert!(stdout(&o).contains("epoch 3 is the reference now (was 1)"), "{}", stdout(&o));
+    assert!(
+        stdout(&o).contains("epoch 3 is the reference now (was 1)"),
+        "{}",
+        stdout(&o)
+    );
     // After it, no epoch is compared with the new reference yet: no trend.
-    let o = damwatch(&cfg, &["trend", "--structure", "cli-wall", "--format", "json"]);
+    let o = damwatch(
+        &cfg,
+        &["trend", "--structure", "cli-wall", "--format", "json"],
+    );
     let v: Value = serde_json::from_str(&stdout(&o)).unwrap();
     assert_eq!(v["fields"][0]["status"], "insufficient_data");
     assert_eq!(v["reference_epoch"], 3);
@@ -202,10 +314,17 @@ fn a_missing_database_or_structure_is_a_clear_error() {
     let o = damwatch(&cfg, &["report"]);
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("no database at"), "{}", stderr(&o));
-    assert!(!dir.path().join("absent.db").exists(), "report must not create a database");
+    assert!(
+        !dir.path().join("absent.db").exists(),
+        "report must not create a database"
+    );
     let o = damwatch(&cfg, &["ingest", "x.las", "--structure", "other"]);
     assert_eq!(o.status.code(), Some(1));
-    assert!(stderr(&o).contains("no structure is named \"other\""), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("no structure is named \"other\""),
+        "{}",
+        stderr(&o)
+    );
     let o = damwatch(&dir.path().join("nope.toml"), &["report"]);
     assert!(stderr(&o).contains("nope.toml"), "{}", stderr(&o));
 }
@@ -229,12 +348,18 @@ fn ingest_files_with_sidecars() {
     // An unreadable file becomes a failed epoch, whatever the readers can do.
     let junk = dir.path().join("junk.xyz");
     std::fs::write(&junk, "this is not a point cloud\n").unwrap();
-    let o = damwatch(&cfg, &["ingest", junk.to_str().unwrap(), "--structure", "cli-files"]);
+    let o = damwatch(
+        &cfg,
+        &["ingest", junk.to_str().unwrap(), "--structure", "cli-files"],
+    );
     assert_eq!(o.status.code(), Some(1), "{}", stdout(&o));
     assert!(stdout(&o).contains("recorded as failed"), "{}", stdout(&o));
     assert!(stderr(&o).contains("junk.xyz"), "{}", stderr(&o));
     // And the same bytes again are a no-op.
-    let o = damwatch(&cfg, &["ingest", junk.to_str().unwrap(), "--structure", "cli-files"]);
+    let o = damwatch(
+        &cfg,
+        &["ingest", junk.to_str().unwrap(), "--structure", "cli-files"],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stdout(&o).contains("nothing to do"), "{}", stdout(&o));
 
@@ -251,16 +376,38 @@ fn ingest_files_with_sidecars() {
         r#"{"acquired_at": "2026-05-01T09:30:00+02:00", "water_level": 231.25, "notes": "after rain"}"#,
     )
     .unwrap();
-    let o = damwatch(&cfg, &["ingest", first.to_str().unwrap(), "--structure", "cli-files"]);
+    let o = damwatch(
+        &cfg,
+        &[
+            "ingest",
+            first.to_str().unwrap(),
+            "--structure",
+            "cli-files",
+        ],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let out = stdout(&o);
     assert!(out.contains("this is the reference"), "{out}");
     assert!(out.contains("2026-04-01T10:00:00.000Z from name"), "{out}");
-    let o = damwatch(&cfg, &["ingest", second.to_str().unwrap(), "--structure", "cli-files"]);
+    let o = damwatch(
+        &cfg,
+        &[
+            "ingest",
+            second.to_str().unwrap(),
+            "--structure",
+            "cli-files",
+        ],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let out = stdout(&o);
-    assert!(out.contains("2026-05-01T07:30:00.000Z from sidecar"), "{out}");
-    let o = damwatch(&cfg, &["report", "--structure", "cli-files", "--format", "json"]);
+    assert!(
+        out.contains("2026-05-01T07:30:00.000Z from sidecar"),
+        "{out}"
+    );
+    let o = damwatch(
+        &cfg,
+        &["report", "--structure", "cli-files", "--format", "json"],
+    );
     let v: Value = serde_json::from_str(&stdout(&o)).unwrap();
     assert_eq!(v["epoch"]["water_level_m"], 231.25);
     assert_eq!(v["epoch"]["notes"], "after rain");

@@ -5,7 +5,7 @@
 //! [`StoreTx`], one write transaction. The schema lives in `migrations/` (embedded in the binary
 //! by [`MIGRATOR`] and applied by [`Store::open`]). One file per aggregate: [`structures`],
 //! [`epochs`], [`results`] (field results and comparisons), [`trends`], [`alerts`] (alerts,
-//! events, silences, outbox).
+//! events, silences, outbox); [`report`] reads them back for `report`, `trend` and `export`.
 //!
 //! Every connection runs with WAL, `foreign_keys = ON`, `synchronous = FULL` (a commit is on disk
 //! when it returns: a power cut never loses an accepted epoch) and a busy timeout (the daemon and
@@ -46,7 +46,7 @@ pub static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
 pub const BUSY_TIMEOUT: Duration = Duration::from_secs(30);
 
 /// Rows per multi-row INSERT unless told otherwise. SQLite accepts 32 766 bound values per
-/// statement; the widest table (field_results, 41 columns) fits 799 rows, so every batch is
+/// statement; the widest insert (field_results, 40 columns) fits 819 rows, so every batch is
 /// additionally capped by that limit (see [`rows_per_statement`]).
 pub const DEFAULT_BATCH_ROWS: usize = 500;
 

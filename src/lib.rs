@@ -4,7 +4,8 @@
 //! [`cloud`] reads point-cloud files in chunks; [`simulate`] writes synthetic epochs with known
 //! deformations; [`analyze`] runs the algorithm end to end on two files; [`render`] draws the
 //! change-N raster and trend plots; [`alert`] turns comparisons and trends into alert
-//! transitions and delivers the emails.
+//! transitions and delivers the emails. [`config`] reads the configuration file; [`ingest`] runs
+//! the epoch pipeline into the SQLite [`store`], which `report`, `trend` and `export` read.
 
 #![warn(missing_docs)]
 
@@ -12,7 +13,10 @@ pub mod alert;
 pub mod analyze;
 pub mod cloud;
 pub mod cluster;
+pub mod config;
 pub mod info;
+pub mod ingest;
 pub mod render;
 pub mod simulate;
+pub mod store;
 pub mod trend;

@@ -164,6 +164,15 @@ pub fn replay_file(path: &Path, options: &ReadOptions) -> Result<Box<dyn Replay>
     })
 }
 
+/// Like [`replay_file`], but infallible: a file whose format cannot be detected is returned as a
+/// plain [`FileCloud`], whose first `open` then reports why.
+pub fn replay_for(path: &Path, options: &ReadOptions) -> Box<dyn Replay> {
+    match super::detect(path) {
+        Ok(Format::Las) | Err(_) => Box::new(FileCloud::new(path, options.clone())),
+        Ok(_) => Box::new(SpillCloud::new(path, options.clone(), None)),
+    }
+}
+
 impl Replay for SpillCloud {
     fn open(&self) -> Result<Box<dyn PointSource>, CloudError> {
         let guard = self.state.lock().map_err(|_| {

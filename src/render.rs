@@ -27,7 +27,9 @@
 use std::collections::HashMap;
 use std::sync::OnceLock;
 
-use chrono::{DateTime, Duration, Utc};
+use chrono::{DateTime, Datelike, Duration, TimeZone, Utc};
+use plotters::coord::combinators::BindKeyPoints;
+use plotters::coord::ranged1d::{DefaultFormatting, KeyPointHint, Ranged};
 use plotters::prelude::*;
 use plotters::style::FontStyle;
 use plotters::style::colors::colormaps::{ColorMap, DerivedColorMap, ViridisRGB};
@@ -175,22 +177,13 @@ fn fmt_num(v: f64, d: usize) -> String {
     }
 }
 
-/// A value for a cell or legend label: three significant digits, at most three decimals.
-fn fmt_value(v: f64) -> String {
-    if !v.is_finite() {
-        return "–".to_string();
+/// Decimals that give three significant digits to numbers of the size of `magnitude`.
+fn sig_decimals(magnitude: f64) -> usize {
+    let m = magnitude.abs();
+    if !(m.is_finite() && m > 0.0) {
+        return 0;
     }
-    let a = v.abs();
-    let d = if a >= 100.0 {
-        0
-    } else if a >= 10.0 {
-        1
-    } else if a >= 1.0 {
-        2
-    } else {
-        3
-    };
-    fmt_num(v, d)
+    (2.0 - m.log10().floor()).clamp(0.0, 9.0) as usize
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -586,7 +579,7 @@ pub fn change_n_raster(
 const MARGIN: i32 = 16;
 const TITLE_SIZE: u32 = 24;
 const TITLE_H: i32 = 40;
-const AXIS_LABEL_SIZE: u32 = 17;
+const AXIS_LABEL_SIZE: u32 = 18;
 const TICK_SIZE: u32 = 16;
 /// Row above the plot holding "v [m]".
 const VLABEL_H: i32 = 28;
@@ -601,7 +594,8 @@ const PLOT_W_MAX: f64 = 1150.0;
 const PLOT_H_MAX: f64 = 760.0;
 /// Narrowest picture: the legend needs this much.
 const MIN_W: i32 = 820;
-const CELL_TEXT: u32 = 13;
+const CELL_TEXT: u32 = 14;
+const CELL_TEXT_LARGE: u32 = 16;
 const LEGEND_SIZE: u32 = 16;
 const LEGEND_ROW: i32 = 30;
 const BAR_H: i32 = 22;
@@ -766,7 +760,7 @@ fn flow(entries: &[Entry], max_w: i32) -> (Vec<(i32, i32)>, i32) {
 
 /// Colour range [lo, hi] and its ticks.
 fn colour_range(values: &[f64], style: &RasterStyle) -> ([f64; 2], Vec<f64>, f64) {
-    const BAR_TICKS: usize = 6;
+    const BAR_TICKS: usize = 8;
     if let Some([a, b]) = style.range
         && a.is_finite()
         && b.is_finite()
@@ -794,8 +788,10 @@ fn colour_range(values: &[f64], style: &RasterStyle) -> ([f64; 2], Vec<f64>, f64
         };
     }
     let step = nice_step(hi - lo, BAR_TICKS);
-    let lo = (lo / step - 1e-9).floor() * step;
-    let hi = (hi / step + 1e-9).ceil() * step;
+    // Widen to whole steps; the tolerance keeps a bound that is already a multiple (0, or a
+    // value like 10 mm) from gaining a needless extra step through round-off.
+    let lo = (lo / step + 1e-9).floor() * step;
+    let hi = (hi / step - 1e-9).ceil() * step;
     let (t, step) = ticks(lo, hi, BAR_TICKS);
     ([lo, hi], t, step)
 }
@@ -834,6 +830,8 @@ pub fn metric_raster(
         .collect();
     let ([lo, hi], bar_ticks, bar_step) = colour_range(&usable, style);
     let to_t = |v: f64| (v - lo) / (hi - lo);
+    // Values one decimal finer than the colour bar's ticks.
+    let value_decimals = decimals(bar_step) + 1;
 
     // Legend entries (only what occurs), and a summary of the extreme field.
     let mut missing_counts: HashMap<Missing, usize> = HashMap::new();
@@ -890,7 +888,7 @@ pub fn metric_raster(
         };
         summary.push_str(&format!(
             "; {what} {} {} in {}",
-            fmt_value(v),
+            fmt_num(v, value_decimals),
             style.unit,
             grid.fields[i].id
         ));
@@ -908,14 +906,38 @@ pub fn metric_raster(
 
     // Cells.
     let [px0, py0, px1, py1] = lay.plot;
+    // Cell text: larger where the nominal cell has room for it. Even sizes only: plotters puts
+    // the baseline half a size below the anchor, and an odd size rounds glyphs unevenly.
+    let nominal_px = [
+        grid.field_size[0] * lay.px_per_m,
+        grid.field_size[1] * lay.px_per_m,
+    ];
+    let cell_text = if nominal_px[0] >= 130.0 && nominal_px[1] >= 90.0 {
+        CELL_TEXT_LARGE
+    } else {
+        CELL_TEXT
+    };
     let mut labels: Vec<(i32, i32, String, String, Rgb)> = Vec::new();
-    let id_w = cells
-        .first()
-        .map(|&i| text_width(&grid.fields[i].id, CELL_TEXT, false))
-        .unwrap_or(0);
+    // Significant cells by (row, column): small cells get one outline around each connected
+    // group instead of a frame each, which would turn the group into a black mesh.
+    let significant_at: std::collections::HashSet<(u32, u32)> = cells
+        .iter()
+        .filter(|&&i| value_of(i).significant)
+        .filter_map(|&i| Some((grid.fields[i].row?, grid.fields[i].col?)))
+        .collect();
+    let is_sig = |r: Option<u32>, c: Option<u32>, dr: i64, dc: i64| -> bool {
+        match (r, c) {
+            (Some(r), Some(c)) => {
+                let (r, c) = (r as i64 + dr, c as i64 + dc);
+                r >= 0 && c >= 0 && significant_at.contains(&(r as u32, c as u32))
+            }
+            _ => false,
+        }
+    };
     for &i in &cells {
         let f = value_of(i);
-        let [x0, y0, x1, y1] = lay.span(&grid.fields[i].rect);
+        let def = &grid.fields[i];
+        let [x0, y0, x1, y1] = lay.span(&def.rect);
         let (w, h) = (x1 - x0, y1 - y0);
         // White 1 px gaps between cells once cells are big enough for the gap not to dominate.
         let gap = i32::from(w >= 8 && h >= 8);
@@ -924,59 +946,86 @@ pub fn metric_raster(
             Some(_) => NO_VALUE_GREY,
             None => colour_at(style.scale, to_t(f.value)),
         };
-        cv.fill(x0, y0, x1 - gap, y1 - gap, fill);
+        let (xe, ye) = (x1 - gap, y1 - gap);
+        cv.fill(x0, y0, xe, ye, fill);
         if let Some(m) = f.missing() {
-            cv.hatch(
-                [x0, y0, x1 - gap, y1 - gap],
-                (cx, cy),
-                m.hatch(),
-                HATCH_GREY,
-            );
+            cv.hatch([x0, y0, xe, ye], (cx, cy), m.hatch(), HATCH_GREY);
         }
         if f.significant {
-            // Black outside, white inside: visible on dark and on light colours.
-            let t = ((w.min(h)) / 10).clamp(1, 3);
-            cv.frame(x0, y0, x1 - gap, y1 - gap, t, BLACKISH);
-            if w.min(h) >= 12 {
-                cv.frame(x0 + t, y0 + t, x1 - gap - t, y1 - gap - t, 1, WHITE);
+            if w.min(h) >= 24 || def.row.is_none() {
+                // Black outside, white inside: visible on dark and on light colours.
+                let t = (w.min(h) / 10).clamp(1, 3);
+                cv.frame(x0, y0, xe, ye, t, BLACKISH);
+                if w.min(h) >= 12 {
+                    cv.frame(x0 + t, y0 + t, xe - t, ye - t, 1, WHITE);
+                }
+            } else {
+                // Only the sides facing a cell that is not significant (rows count up in v,
+                // which is up in the picture). The gap is covered so the line is unbroken.
+                let t = if w.min(h) >= 6 { 2 } else { 1 };
+                let (r, c) = (def.row, def.col);
+                if !is_sig(r, c, 1, 0) {
+                    cv.fill(x0, y0, x1, y0 + t, BLACKISH);
+                }
+                if !is_sig(r, c, -1, 0) {
+                    cv.fill(x0, y1 - t, x1, y1, BLACKISH);
+                }
+                if !is_sig(r, c, 0, -1) {
+                    cv.fill(x0, y0, x0 + t, y1, BLACKISH);
+                }
+                if !is_sig(r, c, 0, 1) {
+                    cv.fill(x1 - t, y0, x1, y1, BLACKISH);
+                }
             }
         }
         // Two text lines, one above and one below the centre, leaving the centre pixel clear.
-        let need_h = 2 * (CELL_TEXT as i32 + 6);
-        if h >= need_h && w >= id_w + 10 {
-            let second = match f.missing() {
-                Some(m) => m.short().to_string(),
-                None => fmt_value(f.value),
-            };
-            if text_width(&second, CELL_TEXT, false) <= w - 6 {
-                let ink = if luminance(fill) > 0.5 {
-                    BLACKISH
-                } else {
-                    WHITE
-                };
-                if f.missing().is_some() {
-                    // A plain box under the text so the hatch does not cross the letters; it
-                    // stops 2 px short of the centre row.
-                    let bw = id_w.max(text_width(&second, CELL_TEXT, false)) + 6;
-                    let half = CELL_TEXT as i32 + 3;
-                    cv.fill(
-                        cx - bw / 2,
-                        cy - half - 2,
-                        cx + bw / 2,
-                        cy - 2,
-                        NO_VALUE_GREY,
-                    );
-                    cv.fill(
-                        cx - bw / 2,
-                        cy + 3,
-                        cx + bw / 2,
-                        cy + half + 3,
-                        NO_VALUE_GREY,
-                    );
-                }
-                labels.push((cx, cy, grid.fields[i].id.clone(), second, ink));
-            }
+        let need_h = 2 * (cell_text as i32 + 6);
+        if h < need_h {
+            continue;
         }
+        let id_w = text_width(&def.id, cell_text, false);
+        let second = match f.missing() {
+            Some(m) => m.short().to_string(),
+            None => {
+                let v = fmt_num(f.value, value_decimals);
+                let with_unit = format!("{v} {}", style.unit);
+                if text_width(&with_unit, cell_text, false) <= w - 8 {
+                    with_unit
+                } else {
+                    v
+                }
+            }
+        };
+        let second_w = text_width(&second, cell_text, false);
+        if id_w.max(second_w) > w - 8 {
+            continue;
+        }
+        let ink = if luminance(fill) > 0.5 {
+            BLACKISH
+        } else {
+            WHITE
+        };
+        if f.missing().is_some() {
+            // A plain box under each line so the hatch does not cross the letters; both stop
+            // 2 px short of the centre row.
+            let bw = id_w.max(second_w) + 8;
+            let half = cell_text as i32 + 3;
+            cv.fill(
+                cx - bw / 2,
+                cy - half - 2,
+                cx + bw / 2,
+                cy - 2,
+                NO_VALUE_GREY,
+            );
+            cv.fill(
+                cx - bw / 2,
+                cy + 3,
+                cx + bw / 2,
+                cy + half + 3,
+                NO_VALUE_GREY,
+            );
+        }
+        labels.push((cx, cy, def.id.clone(), second, ink));
     }
     // Named rectangles, outlined over the grid.
     let mut named_labels: Vec<(i32, i32, String)> = Vec::new();
@@ -986,7 +1035,7 @@ pub fn metric_raster(
         let f = value_of(i);
         let v = match f.missing() {
             Some(m) => m.short().to_string(),
-            None => format!("{} {}", fmt_value(f.value), style.unit),
+            None => format!("{} {}", fmt_num(f.value, value_decimals), style.unit),
         };
         named_labels.push((x0 + 2, y0 + 2, format!("{}: {v}", grid.fields[i].id)));
     }
@@ -994,7 +1043,7 @@ pub fn metric_raster(
     cv.frame(px0 - 1, py0 - 1, px1 + 1, py1 + 1, 1, AXIS);
     let e = lay.extent;
     let (uticks, ustep) = ticks(e.u0, e.u1, ((px1 - px0) / 90).clamp(2, 12) as usize);
-    let (vticks, vstep) = ticks(e.v0, e.v1, ((py1 - py0) / 50).clamp(2, 12) as usize);
+    let (vticks, vstep) = ticks(e.v0, e.v1, ((py1 - py0) / 40).clamp(2, 12) as usize);
     for &u in &uticks {
         let x = lay.pixel(u, e.v0).0.round() as i32;
         cv.fill(x, py1 + 1, x + 1, py1 + 7, AXIS);
@@ -1116,20 +1165,20 @@ pub fn metric_raster(
             Txt(AXIS_LABEL_SIZE, false, BLACKISH, Align::Right),
         )?;
         for (cx, cy, id, second, ink) in &labels {
-            let off = CELL_TEXT as i32 / 2 + 3;
+            let off = cell_text as i32 / 2 + 3;
             draw_label(
                 &root,
                 id,
                 *cx,
                 cy - off,
-                Txt(CELL_TEXT, false, *ink, Align::Centre),
+                Txt(cell_text, false, *ink, Align::Centre),
             )?;
             draw_label(
                 &root,
                 second,
                 *cx,
                 cy + off + 1,
-                Txt(CELL_TEXT, false, *ink, Align::Centre),
+                Txt(cell_text, false, *ink, Align::Centre),
             )?;
         }
         for (x, y, s) in &named_labels {
@@ -1283,13 +1332,106 @@ fn clip_y(poly: &[(f64, f64)], lo: f64, hi: f64) -> Vec<(f64, f64)> {
     clip(&a, &|y| y <= hi, hi)
 }
 
-/// Label format of the time axis for a span of `span` seconds.
-fn date_format(span_s: f64) -> &'static str {
-    if span_s > 3.0 * 86_400.0 {
-        "%Y-%m-%d"
-    } else {
-        "%m-%d %H:%M"
+/// The value axis of the trend plot: linear, with the ticks chosen here (so their labels can be
+/// given exactly the decimals the step needs).
+struct ValueAxis {
+    lo: f64,
+    hi: f64,
+    ticks: Vec<f64>,
+}
+
+impl Ranged for ValueAxis {
+    type FormatOption = DefaultFormatting;
+    type ValueType = f64;
+
+    fn map(&self, v: &f64, limit: (i32, i32)) -> i32 {
+        let t = (v - self.lo) / (self.hi - self.lo);
+        let t = if t.is_finite() {
+            t.clamp(-1.0, 2.0)
+        } else {
+            0.5
+        };
+        limit.0 + ((limit.1 - limit.0) as f64 * t).round() as i32
     }
+
+    fn key_points<Hint: KeyPointHint>(&self, hint: Hint) -> Vec<f64> {
+        // Light (minor) grid lines are not drawn; bold ones and labels at the ticks.
+        if hint.weight().allow_light_points() {
+            Vec::new()
+        } else {
+            self.ticks.clone()
+        }
+    }
+
+    fn range(&self) -> std::ops::Range<f64> {
+        self.lo..self.hi
+    }
+}
+
+/// Ticks on the time axis at round times (whole hours, days, month or year starts in UTC), at
+/// most `max` of them, and the label format that suits their spacing.
+fn time_ticks(
+    lo: DateTime<Utc>,
+    hi: DateTime<Utc>,
+    max: usize,
+) -> (Vec<DateTime<Utc>>, &'static str) {
+    let max = max.max(2);
+    // Fixed steps, seconds: 1, 2, 3, 6, 12 h; 1, 2, 7, 14 days.
+    const H: i64 = 3600;
+    const D: i64 = 86_400;
+    for (step, fmt) in [
+        (H, "%m-%d %H:%M"),
+        (2 * H, "%m-%d %H:%M"),
+        (3 * H, "%m-%d %H:%M"),
+        (6 * H, "%m-%d %H:%M"),
+        (12 * H, "%m-%d %H:%M"),
+        (D, "%Y-%m-%d"),
+        (2 * D, "%Y-%m-%d"),
+        (7 * D, "%Y-%m-%d"),
+        (14 * D, "%Y-%m-%d"),
+    ] {
+        let (a, b) = (lo.timestamp(), hi.timestamp());
+        if (b - a) / step + 1 > max as i64 {
+            continue;
+        }
+        let first = a.div_euclid(step) + i64::from(a.rem_euclid(step) != 0);
+        let t: Vec<_> = (0..=max as i64)
+            .map(|k| (first + k) * step)
+            .take_while(|&x| x <= b)
+            .filter_map(|x| DateTime::from_timestamp(x, 0))
+            .collect();
+        return (t, fmt);
+    }
+    // Month starts every 1, 2, 3, 6 months, then every 1, 2, 5, 10, … years.
+    let month_index = |t: DateTime<Utc>| t.year() as i64 * 12 + t.month0() as i64;
+    let (ma, mb) = (month_index(lo), month_index(hi));
+    let mut step = 1i64;
+    let mut k = 0;
+    loop {
+        if (mb - ma) / step < max as i64 {
+            break;
+        }
+        step = [
+            1, 2, 3, 6, 12, 24, 60, 120, 240, 600, 1200, 2400, 6000, 12000,
+        ]
+        .get(k + 1)
+        .copied()
+        .unwrap_or(step * 10);
+        k += 1;
+    }
+    let fmt = if step >= 12 { "%Y" } else { "%Y-%m" };
+    let first = ma.div_euclid(step) * step;
+    let t: Vec<_> = (0..=max as i64 + 1)
+        .map(|j| first + j * step)
+        .take_while(|&m| m <= mb)
+        .filter_map(|m| {
+            let (y, mo) = (m.div_euclid(12), m.rem_euclid(12) as u32 + 1);
+            Utc.with_ymd_and_hms(i32::try_from(y).ok()?, mo, 1, 0, 0, 0)
+                .single()
+        })
+        .filter(|&t| t >= lo && t <= hi)
+        .collect();
+    (t, fmt)
 }
 
 /// Draws trend series (value over time, with Sen lines and bands); PNG bytes.
@@ -1385,9 +1527,9 @@ pub fn trend_plot(series: &[PlotSeries], title: &str, unit: &str) -> anyhow::Res
             1.0
         };
         let (y_lo, y_hi) = (y_lo - pad_y, y_hi + pad_y);
-        let (yticks_unused, ystep) = ticks(y_lo, y_hi, 8);
-        let _ = yticks_unused;
+        let (yticks, ystep) = ticks(y_lo, y_hi, 8);
         let yd = decimals(ystep);
+        let (tticks, fmt) = time_ticks(t_lo, t_hi, 7);
 
         let (chart_area, legend_area) = root.split_horizontally(W - LEGEND_W);
         let mut chart = ChartBuilder::on(&chart_area)
@@ -1395,13 +1537,19 @@ pub fn trend_plot(series: &[PlotSeries], title: &str, unit: &str) -> anyhow::Res
             .margin_top(MARGIN as u32 + TITLE_H as u32 + 8)
             .x_label_area_size(58)
             .y_label_area_size(96)
-            .build_cartesian_2d(t_lo..t_hi, y_lo..y_hi)
+            .build_cartesian_2d(
+                (t_lo..t_hi).with_key_points(tticks),
+                ValueAxis {
+                    lo: y_lo,
+                    hi: y_hi,
+                    ticks: yticks,
+                },
+            )
             .map_err(|e| pe(&e))?;
-        let fmt = date_format((t_hi - t_lo).num_seconds() as f64);
         let x_fmt = |d: &DateTime<Utc>| d.format(fmt).to_string();
         let y_fmt = |v: &f64| fmt_num(*v, yd);
-        let grid_light = RGBColor(238, 238, 238);
-        let grid_bold = RGBColor(214, 214, 214);
+        let grid_light = RGBColor(255, 255, 255).mix(0.0);
+        let grid_bold = RGBColor(222, 222, 222);
         chart
             .configure_mesh()
             .light_line_style(grid_light)
@@ -1496,7 +1644,7 @@ pub fn trend_plot(series: &[PlotSeries], title: &str, unit: &str) -> anyhow::Res
         // Legend column.
         let lx = 12;
         let mut y = MARGIN + TITLE_H + 20;
-        let row_h = 46;
+        let row_h = 66;
         let slope_unit = bracket_unit(unit).unwrap_or("units");
         let max_rows = ((H as i32 - y - 60) / row_h).max(1) as usize;
         let shown = if series.len() > max_rows {
@@ -1529,26 +1677,31 @@ pub fn trend_plot(series: &[PlotSeries], title: &str, unit: &str) -> anyhow::Res
                 yc,
                 Txt(LEGEND_SIZE, true, BLACKISH, Align::Left),
             )?;
-            let detail = match s.sen.filter(SenLine::finite) {
+            let (line2, line3) = match s.sen.filter(SenLine::finite) {
                 Some(l) => {
                     let [a, b] = l.ci_per_year;
-                    format!(
-                        "{} {slope_unit}/yr (95 %: {} … {})",
-                        signed(l.slope_per_year),
-                        signed(a),
-                        signed(b)
+                    let d = sig_decimals(l.slope_per_year.abs().max(a.abs()).max(b.abs()));
+                    (
+                        format!("slope {} {slope_unit}/yr", signed(l.slope_per_year, d)),
+                        format!("95 %: {} … {}", signed(a, d), signed(b, d)),
                     )
                 }
-                None => format!("{} epochs, no trend line", pts[i].len()),
+                None => (
+                    format!("{} epochs, no trend line", pts[i].len()),
+                    String::new(),
+                ),
             };
-            let detail = fit_text(&detail, 14, false, LEGEND_W as i32 - lx - 50);
-            draw_label(
-                &legend_area,
-                &detail,
-                lx + 44,
-                yc + 19,
-                Txt(14, false, AXIS, Align::Left),
-            )?;
+            for (k, line) in [line2, line3].iter().enumerate() {
+                let line = fit_text(line, 14, false, LEGEND_W as i32 - lx - 50);
+                let yl = yc + 19 * (k as i32 + 1);
+                draw_label(
+                    &legend_area,
+                    &line,
+                    lx + 44,
+                    yl,
+                    Txt(14, false, AXIS, Align::Left),
+                )?;
+            }
             y += row_h;
         }
         if shown < series.len() {
@@ -1590,10 +1743,10 @@ pub fn trend_plot(series: &[PlotSeries], title: &str, unit: &str) -> anyhow::Res
     encode_png(&buf, W, H)
 }
 
-/// A number with three significant digits and an explicit sign.
-fn signed(v: f64) -> String {
-    let s = fmt_value(v);
-    if v > 0.0 && !s.starts_with('-') {
+/// A number with `d` decimals and an explicit sign.
+fn signed(v: f64, d: usize) -> String {
+    let s = fmt_num(v, d);
+    if v > 0.0 && !s.starts_with('-') && s.chars().any(|c| c.is_ascii_digit() && c != '0') {
         format!("+{s}")
     } else {
         s

@@ -248,6 +248,7 @@ fn measured_aspect(su: f64, sv: f64) -> (f64, f64, u32, u32) {
     assert_eq!(g.n_cells, 1);
     let c = comparison(&g, |_| (FieldStatus::NoData, f64::NAN, false));
     let png_bytes = render::change_n_raster(&g, &c, "aspect").unwrap();
+    keep(&format!("aspect_{su}x{sv}.png"), &png_bytes);
     let img = decode(&png_bytes);
     let (x, y) = centre_px(&g, 0);
     assert!(is_neutral_grey(img.px(x, y)));
@@ -276,6 +277,35 @@ fn very_wide_and_very_tall_structures_keep_their_aspect() {
         // Everything fits in a picture an e-mail can show.
         assert!(iw <= 1400 && ih <= 1100, "picture {iw} × {ih}");
     }
+}
+
+#[test]
+fn a_wall_with_mixed_fields_renders() {
+    // A 100 m × 20 m wall in 2.5 m fields (40 × 8) with a narrower last row: a bulge around
+    // u = 60 m, a strip without data at the bottom, some rejected and one error field.
+    let g = grid(100.0, 21.0, 2.5, 2.5);
+    let cols = g.cols();
+    let c = comparison(&g, |i| {
+        let (r, col) = (i / cols, i % cols);
+        let (u, v) = (col as f64 * 2.5 + 1.25, r as f64 * 2.5 + 1.25);
+        let bulge = 0.012 * (-((u - 60.0) / 12.0).powi(2) - ((v - 12.0) / 5.0).powi(2)).exp();
+        match (r, col) {
+            (0, 10..=14) => (FieldStatus::NoData, f64::NAN, false),
+            (7, 3) | (6, 30) => (FieldStatus::Rejected, 0.0, false),
+            (2, 38) => (FieldStatus::Error, 2.0, false),
+            _ => (FieldStatus::Ok, 0.0008 + bulge, bulge > 0.006),
+        }
+    });
+    let png_bytes = render::change_n_raster(&g, &c, "change N: epoch 2024-05 vs 2023-05").unwrap();
+    keep("raster_wall.png", &png_bytes);
+    let img = decode(&png_bytes);
+    let lay = raster_layout(&g);
+    assert_eq!(img.w, lay.width);
+    // The error field is grey, its neighbour is on the map.
+    let (x, y) = centre_px(&g, 2 * cols + 38);
+    assert!(is_neutral_grey(img.px(x, y)));
+    let (x, y) = centre_px(&g, 2 * cols + 37);
+    assert!(viridis_position(img.px(x, y)).1 <= 6);
 }
 
 #[test]

@@ -837,12 +837,16 @@ pub fn metric_raster(
     let mut missing_counts: HashMap<Missing, usize> = HashMap::new();
     let mut n_sig = 0;
     let mut extreme: Option<(f64, usize)> = None;
-    for &i in cells.iter().chain(&named) {
+    // Hatches and outlines are drawn on cells only; named rectangles show their status in their
+    // label, but take part in the search for the extreme value.
+    let tagged = cells
+        .iter()
+        .map(|&i| (i, true))
+        .chain(named.iter().map(|&i| (i, false)));
+    for (i, is_cell) in tagged {
         let f = value_of(i);
         match f.missing() {
-            Some(m) if cells.contains(&i) || named.is_empty() => {
-                *missing_counts.entry(m).or_default() += 1
-            }
+            Some(m) if is_cell => *missing_counts.entry(m).or_default() += 1,
             Some(_) => {}
             None => {
                 let key = match style.scale {
@@ -854,7 +858,7 @@ pub fn metric_raster(
                 }
             }
         }
-        if f.significant {
+        if f.significant && is_cell {
             n_sig += 1;
         }
     }
@@ -920,16 +924,28 @@ pub fn metric_raster(
     let mut labels: Vec<(i32, i32, String, String, Rgb)> = Vec::new();
     // Significant cells by (row, column): small cells get one outline around each connected
     // group instead of a frame each, which would turn the group into a black mesh.
-    let significant_at: std::collections::HashSet<(u32, u32)> = cells
-        .iter()
-        .filter(|&&i| value_of(i).significant)
-        .filter_map(|&i| Some((grid.fields[i].row?, grid.fields[i].col?)))
-        .collect();
+    let (n_rows, n_cols) = (grid.rows(), grid.cols());
+    let mut significant_at = vec![false; n_rows.saturating_mul(n_cols)];
+    for &i in &cells {
+        if let (true, Some(r), Some(c)) = (
+            value_of(i).significant,
+            grid.fields[i].row,
+            grid.fields[i].col,
+        ) && (r as usize) < n_rows
+            && (c as usize) < n_cols
+        {
+            significant_at[r as usize * n_cols + c as usize] = true;
+        }
+    }
     let is_sig = |r: Option<u32>, c: Option<u32>, dr: i64, dc: i64| -> bool {
         match (r, c) {
             (Some(r), Some(c)) => {
                 let (r, c) = (r as i64 + dr, c as i64 + dc);
-                r >= 0 && c >= 0 && significant_at.contains(&(r as u32, c as u32))
+                r >= 0
+                    && c >= 0
+                    && (r as usize) < n_rows
+                    && (c as usize) < n_cols
+                    && significant_at[r as usize * n_cols + c as usize]
             }
             _ => false,
         }
@@ -951,7 +967,8 @@ pub fn metric_raster(
         if let Some(m) = f.missing() {
             cv.hatch([x0, y0, xe, ye], (cx, cy), m.hatch(), HATCH_GREY);
         }
-        if f.significant {
+        // Cells under 3 px cannot carry an outline that leaves any of their colour visible.
+        if f.significant && w.min(h) >= 3 {
             if w.min(h) >= 24 || def.row.is_none() {
                 // Black outside, white inside: visible on dark and on light colours.
                 let t = (w.min(h) / 10).clamp(1, 3);

@@ -11,9 +11,13 @@
 //! their value on a sequential map (viridis) or, for signed metrics, a diverging blue–white–red
 //! map centred on zero. Fields without a usable value (no data, rejected, error, or a value that
 //! is not finite) are neutral grey with a hatch pattern per reason, listed in the legend with their
-//! counts. Fields flagged significant get a black-and-white outline. Named rectangles are outlined
-//! and labelled over the grid (drawn as cells only when there is no grid). Cell ids and values
-//! are written into cells large enough to hold them.
+//! counts. Fields flagged significant are outlined: each cell with a black-and-white frame where
+//! cells are 24 px or more, otherwise one black line around each connected group (no outline
+//! below 3 px, where it would hide the colour). Named rectangles are outlined in orange and
+//! labelled with their value over the grid (drawn as cells only when there is no grid). Cell ids
+//! and values are written into cells large enough to hold them. The colour range runs from zero
+//! (sequential) or is symmetric about zero (diverging), widened to a round tick, unless
+//! [`RasterStyle::range`] fixes it.
 //!
 //! Every mark (hatch, label, outline) keeps clear of the cell's centre pixel, so the centre of a
 //! cell larger than a few pixels always shows its fill colour; [`raster_layout`] gives the pixel

@@ -222,13 +222,9 @@ pub fn detect(path: &Path) -> Result<Format, CloudError> {
         .map(|e| e.to_ascii_lowercase())
         .unwrap_or_default();
     if head.starts_with(b"LASF") {
-        // LAS and LAZ share the signature; the compression bit of the point format byte (or the
-        // laszip VLR) decides, which the LAS reader checks. The extension is only a hint here.
-        return Ok(if las::is_compressed_header(head) || ext == "laz" {
-            Format::Laz
-        } else {
-            Format::Las
-        });
+        // LAS and LAZ share the signature; the compression bits of the point format byte (past
+        // the 64 bytes read here) decide, not the extension.
+        return las::detect_las_or_laz(path);
     }
     if head.starts_with(b"ASTM-E57") {
         return Ok(Format::E57);

@@ -23,10 +23,11 @@
 //! - While reading, the bytes the crate has pulled from the file are compared with the records it
 //!   has delivered. The crate decodes each stream of a data packet into a queue and only yields
 //!   a point once every queue has a value; a crafted file that feeds one stream and starves
-//!   another would grow that queue with the file. More than 10 % plus 1 MiB beyond the bytes the
-//!   delivered records need stops the read with an error. All known writers (libE57Format, the
-//!   `e57` crate) fill packets of about 64 KiB with every stream in proportion, which stays far
-//!   inside that allowance.
+//!   another would grow that queue with the file. More than 5 % plus 1 MiB beyond the bytes the
+//!   delivered records need stops the read with an error. Known writers (libE57Format, the
+//!   `e57` crate) fill packets of about 64 KiB with every stream in proportion and stay within
+//!   1 %. What a crafted file can still make the crate queue is bounded by that allowance: at
+//!   worst 128 bytes of queue per byte of 1-bit fields, so about 6× the file size plus 128 MiB.
 //!
 //! # What is held in memory
 //! The XML section is held whole while the file is open (the crate parses it into a document;
@@ -37,8 +38,8 @@
 //! # Threads
 //! The crate's point iterator borrows its reader, so both cannot live in one struct. Each open
 //! file therefore gets one worker thread that owns the crate's reader and fills the caller's
-//! buffer on request; the two exchange the buffer through rendezvous channels, so at most one
-//! chunk is in flight. A panic inside the crate ends only the worker, and the caller gets an
+//! buffer on request; the two hand the buffer back and forth through one-slot channels, so at
+//! most one chunk is in flight and no point is decoded ahead of the caller. A panic inside the crate ends only the worker, and the caller gets an
 //! error naming the file instead.
 //!
 //! # Time
@@ -74,9 +75,10 @@ pub const MAX_XML_BYTES: u64 = 50 * 1024 * 1024;
 /// Bytes the crate may read beyond what the delivered records need before the read is stopped
 /// (see the module docs): 16 data packets of 64 KiB, plus a page.
 const READ_AHEAD_SLACK_BYTES: f64 = 1024.0 * 1024.0;
-/// Relative allowance for packet headers, page checksums and alignment on top of the records'
-/// own bytes. Real files spend well under 1 %.
-const READ_OVERHEAD_FACTOR: f64 = 1.10;
+/// Relative allowance for packet headers, page checksums (0.4 %) and alignment on top of the
+/// records' own bytes. Files of libE57Format and the `e57` crate, with packets of about 64 KiB,
+/// spend about 0.5 %.
+const READ_OVERHEAD_FACTOR: f64 = 1.05;
 
 /// GPS epoch (1980-01-06T00:00:00Z) as Unix seconds.
 const GPS_EPOCH_UNIX_S: i64 = 315_964_800;
@@ -280,6 +282,15 @@ pub(crate) fn part_path(path: &Path) -> PathBuf {
 ///
 /// The file is written as `path` + `.part` and renamed when complete; on error the part file is
 /// removed. Returns the number of points written. Non-finite coordinates or poses are errors.
+///
+/// A simulator with world points and a scanner position:
+/// ```no_run
+/// use damwatch::cloud::e57::{self, WriterScan};
+/// let world = vec![[10.0, 0.0, 1.0], [10.0, 0.5, 1.2]];
+/// let origin = [0.0, 0.0, 1.5];
+/// e57::write(std::path::Path::new("epoch.e57"), [WriterScan::from_world(world, origin)])?;
+/// # Ok::<(), damwatch::cloud::CloudError>(())
+/// ```
 pub fn write<S, P>(path: &Path, scans: S) -> Result<u64, CloudError>
 where
     S: IntoIterator<Item = WriterScan<P>>,
@@ -366,6 +377,11 @@ where
         pc.finalize().map_err(|e| werr("scan", e))?;
     }
     writer.finalize().map_err(|e| werr("XML section", e))?;
+    drop(writer);
+    // On disk before the rename makes it visible under its final name.
+    File::open(part)
+        .and_then(|f| f.sync_all())
+        .map_err(|e| CloudError::io(path, e))?;
     Ok(total)
 }
 
@@ -861,22 +877,6 @@ pub struct E57Source {
     worker: Option<JoinHandle<()>>,
     /// Set once the end was reached (`Some(false)`) or an error was returned (`Some(true)`).
     finished: Option<bool>,
-}
-
-impl std::fmt::Debug for Request {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Request").field("max", &self.max).finish()
-    }
-}
-
-impl std::fmt::Debug for Filled {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Filled")
-            .field("points", &self.buf.len())
-            .field("scan", &self.scan)
-            .field("done", &self.done)
-            .finish()
-    }
 }
 
 impl E57Source {

@@ -283,7 +283,8 @@ impl Parser {
     fn parse_count(&self, n: u64, line: &[u8], what: &str) -> Result<u64, CloudError> {
         std::str::from_utf8(line)
             .ok()
-            .map(str::trim)
+            // A byte-order mark may precede the first line (Windows tools).
+            .map(|s| s.trim().trim_start_matches('\u{feff}'))
             .and_then(|s| s.parse::<u64>().ok())
             .ok_or_else(|| {
                 self.bad(
@@ -583,6 +584,13 @@ impl PointSource for PtxSource {
 /// scan's iterator does not report its exact length, the column count is written as a padded
 /// placeholder and filled in after the points. The file is written as `path` + `.part` and
 /// renamed when complete. Returns the number of points written.
+///
+/// ```no_run
+/// use damwatch::cloud::{e57::WriterScan, ptx};
+/// let world = (0..1000).map(|i| [20.0, i as f64 * 0.01, 3.0]);
+/// ptx::write(std::path::Path::new("epoch.ptx"), [WriterScan::from_world(world, [0.0; 3])])?;
+/// # Ok::<(), damwatch::cloud::CloudError>(())
+/// ```
 pub fn write<S, P>(path: &Path, scans: S) -> Result<u64, CloudError>
 where
     S: IntoIterator<Item = WriterScan<P>>,

@@ -688,7 +688,8 @@ fn detect_layout(
     } else {
         0
     };
-    if header.is_none() {
+    if header.is_some() {
+        // `1,5;2,5;3,5` over `1.5;2.5;3.5` lines is a bad line, not a header.
         check_decimal_comma(blocks, sep, &sample[..1])?;
     }
     let names = header.or(comment_names);
@@ -700,30 +701,54 @@ fn detect_layout(
     Ok((layout_of(sep, cols), skip))
 }
 
-/// The separator used by the sample data lines.
+/// The separator used by the sample data lines: the one that splits most of them into at least
+/// three numbers (semicolon, then comma, then whitespace on a tie), so stray bytes further down
+/// do not decide it. If none does, a decimal comma is the likely cause and is reported.
 fn detect_sep(blocks: &TextBlocks, lines: &[(u64, &[u8])]) -> Result<Sep, CloudError> {
-    let sep = if lines.iter().any(|(_, l)| l.contains(&b';')) {
+    let score = |sep: Sep| {
+        lines
+            .iter()
+            .filter(|(_, l)| {
+                Fields::new(l, sep)
+                    .filter(|f| fast_float2::parse::<f64, _>(f).is_ok())
+                    .nth(2)
+                    .is_some()
+            })
+            .count()
+    };
+    let mut best = (0, Sep::Whitespace);
+    for sep in [Sep::Semicolon, Sep::Comma, Sep::Whitespace] {
+        let s = score(sep);
+        if s > best.0 {
+            best = (s, sep);
+        }
+    }
+    if best.0 > 0 {
+        return Ok(best.1);
+    }
+    // No separator gives numbers: say why if it is a decimal comma (`1,5 2,5 3,5`, `1,5;2,5`).
+    for &(no, l) in lines {
+        for sep in [Sep::Semicolon, Sep::Whitespace] {
+            if let Some(f) = Fields::new(l, sep).find(|f| looks_like_decimal_comma(f)) {
+                return Err(blocks.error_at(
+                    no,
+                    format!(
+                        "{} uses a decimal comma in {}: decimal commas are not supported, export with a decimal point",
+                        show(f),
+                        show(l)
+                    ),
+                ));
+            }
+        }
+    }
+    // Nothing numeric: the parser reports the first bad line with its reason.
+    Ok(if lines.iter().any(|(_, l)| l.contains(&b';')) {
         Sep::Semicolon
     } else if lines.iter().any(|(_, l)| l.contains(&b',')) {
-        // `1,5 2,5 3,5`: whitespace-separated fields that hold decimal commas.
-        if let Some(&(no, l)) = lines.iter().find(|(_, l)| {
-            let toks: Vec<&[u8]> = tokens(l).collect();
-            toks.len() >= 2 && toks.iter().any(|t| looks_like_decimal_comma(t))
-        }) {
-            return Err(blocks.error_at(
-                no,
-                format!(
-                    "{} uses decimal commas: decimal commas are not supported, export with a decimal point",
-                    show(l)
-                ),
-            ));
-        }
         Sep::Comma
     } else {
         Sep::Whitespace
-    };
-    check_decimal_comma(blocks, sep, lines)?;
-    Ok(sep)
+    })
 }
 
 /// With semicolon or whitespace separators, a comma inside a numeric field is a decimal comma.

@@ -660,7 +660,7 @@ fn detect_layout(
     let layout_of = |sep, cols: [usize; 3]| Layout {
         sep,
         cols,
-        need: cols.iter().copied().max().unwrap_or(0) + 1,
+        need: cols.iter().copied().max().unwrap_or(0).saturating_add(1),
     };
     let Some(&(first_no, first)) = sample.first() else {
         // No data at all: an empty (or comment-only) file has no points.
@@ -934,7 +934,7 @@ mod tests {
         Layout {
             sep,
             cols,
-            need: cols.iter().copied().max().unwrap_or(0) + 1,
+            need: cols.iter().copied().max().unwrap_or(0).saturating_add(1),
         }
     }
 

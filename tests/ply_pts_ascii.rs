@@ -626,6 +626,11 @@ fn ascii_hostile_input_gives_clear_errors() {
             .unwrap()
             .is_empty()
     );
+    // A text column in every line does not make the first line a header.
+    assert_eq!(
+        read_all(&write_bytes(d, "class.txt", b"1 2 3 ground\n4 5 6 wall\n")).unwrap(),
+        vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]
+    );
     // A PTS-style count line before the points is skipped.
     assert_eq!(
         read_all(&write_bytes(d, "count.txt", b"2\n1 2 3\n4 5 6\n"))

@@ -672,10 +672,15 @@ fn detect_layout(
         sample.clone()
     };
     let sep = detect_sep(blocks, &data_lines)?;
-    let numeric = |line: &[u8]| {
-        Fields::new(line, sep).all(|f| f.is_empty() || fast_float2::parse::<f64, _>(f).is_ok())
+    let is_number = |f: &[u8]| fast_float2::parse::<f64, _>(f).is_ok();
+    // The first line is a header if it has text where the data has numbers (a text column
+    // present in every line, like a class name, does not make it one).
+    let first_numeric = match sample.get(1) {
+        Some(&(_, second)) => !Fields::new(first, sep)
+            .zip(Fields::new(second, sep))
+            .any(|(a, b)| !a.is_empty() && !is_number(a) && is_number(b)),
+        None => Fields::new(first, sep).all(|f| f.is_empty() || is_number(f)),
     };
-    let first_numeric = numeric(first);
     // A single integer followed by wider lines is a point count (PTS-style), not data.
     let count_line = first_numeric
         && sample.len() > 1

@@ -586,6 +586,14 @@ fn absurd_point_counts_are_rejected_at_open() {
     std::fs::write(&p, &b).unwrap();
     assert_names_file(&LasSource::open(&p).unwrap_err(), &p, "disagree");
 
+    // Only the legacy count filled in (64-bit count zero): taken, and the points read.
+    let mut b = bytes.clone();
+    b[107..111].copy_from_slice(&50u32.to_le_bytes());
+    b[247..255].copy_from_slice(&0u64.to_le_bytes());
+    let p = dir.path().join("legacy_only.las");
+    std::fs::write(&p, &b).unwrap();
+    assert_eq!(open_and_read(&p).unwrap().1.len(), 50);
+
     // The same for LAZ: the chunk table cannot back the claim.
     let lp = dir.path().join("small.laz");
     write_file(&lp, &Spec::new((1, 4), 6), &coordinates(100, 1), 0.0);

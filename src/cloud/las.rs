@@ -45,10 +45,13 @@ const LAS_BLOCK_BYTES: usize = 512 << 10;
 /// Records per block of an uncompressed file, at most; also the smallest LAZ block.
 const LAS_BLOCK_POINTS: usize = 65_536;
 
-/// Upper bound of the decompressed bytes of one LAZ chunk (about 7 M points of format 7). The
-/// LAZ decoder allocates a whole chunk at a time; LASzip writers use 50 000 points per chunk and
+/// Upper bound of the decompressed bytes of one LAZ chunk (3.7 M points of format 7). The LAZ
+/// decoder allocates a whole chunk at a time; LASzip writers use 50 000 points per chunk and
 /// COPC nodes hold far fewer than this bound, so only forged chunk sizes exceed it.
-const MAX_LAZ_CHUNK_BYTES: u64 = 256 << 20;
+const MAX_LAZ_CHUNK_BYTES: u64 = 128 << 20;
+
+/// Upper bound of one LAZ block (the records decompressed per decoder call).
+const MAX_LAZ_BLOCK_BYTES: u64 = 32 << 20;
 
 /// The LASzip VLR: user id and record id.
 const LASZIP_USER_ID: &[u8] = b"laszip encoded";
@@ -222,13 +225,19 @@ fn parse_header(path: &Path, head: &[u8], file_size: u64) -> Result<Header, Clou
     let points = if version.1 >= 4 {
         // LAS 1.4 keeps the 32-bit legacy count for old readers and a 64-bit count; the legacy
         // one is zero when the count does not fit or the writer is not backward compatible.
+        // A writer that filled only the legacy field is taken at its word (the size check
+        // below still applies); two different non-zero counts are an error.
         let wide = u64_at(head, 247);
-        if legacy != 0 && legacy != wide {
-            return Err(bad(format!(
-                "the legacy point count {legacy} and the LAS 1.4 point count {wide} disagree"
-            )));
+        match (legacy, wide) {
+            (l, 0) => l,
+            (0, w) => w,
+            (l, w) if l == w => w,
+            (l, w) => {
+                return Err(bad(format!(
+                    "the legacy point count {l} and the LAS 1.4 point count {w} disagree"
+                )));
+            }
         }
-        wide
     } else {
         legacy
     };
@@ -655,8 +664,9 @@ fn acquisition_time(header: &Header, first_record: &[u8]) -> Option<DateTime<Utc
 
 /// Streaming LAS/LAZ reader.
 ///
-/// Memory stays bounded whatever the header says: one block of records (at most 8 MiB, or for
-/// LAZ a few chunks of at most 256 MiB each, bounded by the compressed file size as well).
+/// Memory stays bounded whatever the header says: one block of records (512 KiB for LAS; for
+/// LAZ at most 32 MiB, plus the decoder's copy of the compressed chunks in the block and the
+/// rest of one chunk of at most 128 MiB).
 pub struct LasSource {
     info: SourceInfo,
     scale: [f64; 3],
@@ -736,10 +746,10 @@ impl LasSource {
             } else {
                 let largest = check_chunks(path, &header, &info, &vlr, &mut reader, file_size)?;
                 // The parallel decoder only spreads work when a request spans several chunks:
-                // ask for two chunks per thread, capped like one chunk.
+                // ask for two chunks per thread, within a fixed bound.
                 let threads = rayon::current_num_threads().max(1) as u64;
                 let wanted = (2 * threads * largest).max(LAS_BLOCK_POINTS as u64);
-                block_points = wanted.min(MAX_LAZ_CHUNK_BYTES / rl).max(1) as usize;
+                block_points = wanted.min(MAX_LAZ_BLOCK_BYTES / rl).max(1) as usize;
                 reader
                     .seek(SeekFrom::Start(header.offset_to_point_data))
                     .map_err(io)?;

@@ -316,7 +316,17 @@ fn write_file(path: &Path, spec: &Spec, xyz: &[[f64; 3]], gps0: f64) {
 /// each coordinate comes back within half a scale step; 1e-9 m covers the f64 rounding of values
 /// near 5·10^6 (ulp 1e-9).
 fn assert_round_trip(path: &Path, xyz: &[[f64; 3]], max_points: usize, format: Format) {
-    let mut source = LasSource::open(path).unwrap();
+    assert_round_trip_with(path, xyz, max_points, format, LazDecoding::default());
+}
+
+fn assert_round_trip_with(
+    path: &Path,
+    xyz: &[[f64; 3]],
+    max_points: usize,
+    format: Format,
+    decoding: LazDecoding,
+) {
+    let mut source = LasSource::open_with(path, decoding).unwrap();
     assert_eq!(source.info().format, format);
     assert_eq!(source.info().declared_points, Some(xyz.len() as u64));
     assert_eq!(source.info().scans.len(), 1);
@@ -395,7 +405,9 @@ fn round_trip_laz() {
             .path()
             .join(format!("v{}{}_pf{format}_{n}.laz", version.0, version.1));
         write_file(&path, &Spec::new(version, format), &xyz, 0.0);
-        assert_round_trip(&path, &xyz, 5000, Format::Laz);
+        for decoding in [LazDecoding::Sequential, LazDecoding::Parallel] {
+            assert_round_trip_with(&path, &xyz, 5000, Format::Laz, decoding);
+        }
     }
 }
 
@@ -779,7 +791,15 @@ fn exercise(bytes: &[u8], name: &str) {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join(name);
     std::fs::write(&p, bytes).unwrap();
-    match LasSource::open(&p) {
+    exercise_with(&p, LazDecoding::Sequential);
+    if bytes.get(104).is_some_and(|b| b & 0xC0 != 0) {
+        exercise_with(&p, LazDecoding::Parallel);
+    }
+}
+
+fn exercise_with(p: &Path, decoding: LazDecoding) {
+    let p = p.to_path_buf();
+    match LasSource::open_with(&p, decoding) {
         Err(e) => assert_names_file(&e, &p, ""),
         Ok(mut source) => {
             let declared = source.info().declared_points.unwrap();

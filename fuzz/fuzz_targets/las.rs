@@ -9,6 +9,7 @@
 
 use std::io::Write;
 use std::sync::OnceLock;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use damwatch::cloud::las::LasSource;
 use damwatch::cloud::{PointChunk, PointSource};
@@ -26,7 +27,24 @@ fn scratch() -> &'static tempfile::TempPath {
     })
 }
 
+/// The laz decoder has debug assertions that corrupt data can trip (for one, `sym < (1 << 16)`
+/// in its arithmetic decoder); the reader catches such panics and returns an error. libFuzzer's
+/// panic hook would abort on them anyway, so it is replaced by one that only counts: a panic that
+/// escapes the reader still aborts, through libfuzzer-sys's own check around every input.
+fn quiet_caught_panics() {
+    static ONCE: OnceLock<()> = OnceLock::new();
+    ONCE.get_or_init(|| {
+        std::panic::set_hook(Box::new(|info| {
+            static SEEN: AtomicUsize = AtomicUsize::new(0);
+            if SEEN.fetch_add(1, Ordering::Relaxed) == 0 {
+                eprintln!("first panic inside a dependency (caught by the reader?): {info}");
+            }
+        }));
+    });
+}
+
 fuzz_target!(|data: &[u8]| {
+    quiet_caught_panics();
     let path = scratch();
     {
         let mut f = std::fs::File::create(path).expect("cannot rewrite the scratch file");

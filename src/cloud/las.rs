@@ -589,14 +589,17 @@ fn check_chunks(
 }
 
 /// Which LAZ decoder [`LasSource::open_with`] uses.
+///
+/// Sequential is the default: on the shared two-core development machine the parallel decoder
+/// was not faster (5 M format-6 points, 17.8 MB: 2.0–2.2 s parallel against 1.75–1.9 s
+/// sequential, with 15 % more CPU), and the daemon reads files while other work runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum LazDecoding {
-    /// Decompress several chunks at once on the rayon pool (the default): faster when cores are
-    /// free.
+    /// Decompress on the calling thread only.
     #[default]
-    Parallel,
-    /// Decompress on the calling thread only, for callers that already keep every core busy.
     Sequential,
+    /// Decompress several chunks at once on the rayon pool: worth it only when cores are idle.
+    Parallel,
 }
 
 /// The LAZ decoder, parallel or sequential.
@@ -700,7 +703,7 @@ impl LasSource {
     /// Opens the file, reads and checks its header and VLRs (and for LAZ the chunk table), and
     /// reads the first point's GPS time when it can give the acquisition time.
     pub fn open(path: &Path) -> Result<Self, CloudError> {
-        Self::open_with(path, LazDecoding::Parallel)
+        Self::open_with(path, LazDecoding::default())
     }
 
     /// Opens like [`LasSource::open`], with the given LAZ decoder (uncompressed files are read
@@ -746,8 +749,11 @@ impl LasSource {
             } else {
                 let largest = check_chunks(path, &header, &info, &vlr, &mut reader, file_size)?;
                 // The parallel decoder only spreads work when a request spans several chunks:
-                // ask for two chunks per thread, within a fixed bound.
-                let threads = rayon::current_num_threads().max(1) as u64;
+                // ask it for two chunks per thread, within a fixed bound.
+                let threads = match decoding {
+                    LazDecoding::Parallel => rayon::current_num_threads().max(1) as u64,
+                    LazDecoding::Sequential => 0,
+                };
                 let wanted = (2 * threads * largest).max(LAS_BLOCK_POINTS as u64);
                 block_points = wanted.min(MAX_LAZ_BLOCK_BYTES / rl).max(1) as usize;
                 reader

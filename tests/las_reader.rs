@@ -316,7 +316,17 @@ fn write_file(path: &Path, spec: &Spec, xyz: &[[f64; 3]], gps0: f64) {
 /// each coordinate comes back within half a scale step; 1e-9 m covers the f64 rounding of values
 /// near 5·10^6 (ulp 1e-9).
 fn assert_round_trip(path: &Path, xyz: &[[f64; 3]], max_points: usize, format: Format) {
-    let mut source = LasSource::open(path).unwrap();
+    assert_round_trip_with(path, xyz, max_points, format, LazDecoding::default());
+}
+
+fn assert_round_trip_with(
+    path: &Path,
+    xyz: &[[f64; 3]],
+    max_points: usize,
+    format: Format,
+    decoding: LazDecoding,
+) {
+    let mut source = LasSource::open_with(path, decoding).unwrap();
     assert_eq!(source.info().format, format);
     assert_eq!(source.info().declared_points, Some(xyz.len() as u64));
     assert_eq!(source.info().scans.len(), 1);
@@ -395,7 +405,9 @@ fn round_trip_laz() {
             .path()
             .join(format!("v{}{}_pf{format}_{n}.laz", version.0, version.1));
         write_file(&path, &Spec::new(version, format), &xyz, 0.0);
-        assert_round_trip(&path, &xyz, 5000, Format::Laz);
+        for decoding in [LazDecoding::Sequential, LazDecoding::Parallel] {
+            assert_round_trip_with(&path, &xyz, 5000, Format::Laz, decoding);
+        }
     }
 }
 
@@ -586,6 +598,14 @@ fn absurd_point_counts_are_rejected_at_open() {
     std::fs::write(&p, &b).unwrap();
     assert_names_file(&LasSource::open(&p).unwrap_err(), &p, "disagree");
 
+    // Only the legacy count filled in (64-bit count zero): taken, and the points read.
+    let mut b = bytes.clone();
+    b[107..111].copy_from_slice(&50u32.to_le_bytes());
+    b[247..255].copy_from_slice(&0u64.to_le_bytes());
+    let p = dir.path().join("legacy_only.las");
+    std::fs::write(&p, &b).unwrap();
+    assert_eq!(open_and_read(&p).unwrap().1.len(), 50);
+
     // The same for LAZ: the chunk table cannot back the claim.
     let lp = dir.path().join("small.laz");
     write_file(&lp, &Spec::new((1, 4), 6), &coordinates(100, 1), 0.0);
@@ -771,7 +791,15 @@ fn exercise(bytes: &[u8], name: &str) {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join(name);
     std::fs::write(&p, bytes).unwrap();
-    match LasSource::open(&p) {
+    exercise_with(&p, LazDecoding::Sequential);
+    if bytes.get(104).is_some_and(|b| b & 0xC0 != 0) {
+        exercise_with(&p, LazDecoding::Parallel);
+    }
+}
+
+fn exercise_with(p: &Path, decoding: LazDecoding) {
+    let p = p.to_path_buf();
+    match LasSource::open_with(&p, decoding) {
         Err(e) => assert_names_file(&e, &p, ""),
         Ok(mut source) => {
             let declared = source.info().declared_points.unwrap();

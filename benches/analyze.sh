@@ -35,7 +35,8 @@ measure() { # label, command... -> "seconds peak_kib"
 echo "| points/epoch | input | file MB (2 files) | cat s | damwatch s | M points/s | peak MB | peak / input | numpy s | speed-up |"
 echo "|---|---|---|---|---|---|---|---|---|---|"
 for n in "${sizes[@]}"; do
-  # 100 m × 20 m wall, 2 m fields; spacing from the point count.
+  # 100 m × 20 m wall, 2 m fields; spacing from the point count. 0.5 % of the points sit 2–30 cm
+  # in front of the wall (leaves, cables: ALGORITHM.md step 4), which residual clipping removes.
   spacing=$(python3 -c "print(f'{(2000.0/$n)**0.5:.6f}')")
   for ext in las laz; do
     for e in ref cur; do
@@ -44,7 +45,7 @@ for n in "${sizes[@]}"; do
       seed=1; tilt=()
       if [ "$e" = cur ]; then seed=2; tilt=(--tilt 003_010:u:0.05 --tilt 005_020:v:0.2 --offset 007_030:0.004); fi
       "$bin" simulate --kind wall --size 100x20 --spacing "$spacing" --field-size 2 \
-        --birds 0.005 --seed "$seed" "${tilt[@]}" --format "$ext" --out "$f" >/dev/null
+        --vegetation 0,0,100,20:0.005 --seed "$seed" "${tilt[@]}" --format "$ext" --out "$f" >/dev/null
     done
   done
   for ext in las laz; do

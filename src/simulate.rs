@@ -3,8 +3,9 @@
 //! In: a [`SimSpec`] (geometry, scan spacing, noise, outliers, holes, per-field deformations,
 //! acquisition time, seed). Out: a stream of world points ([`Simulation::points`],
 //! [`Simulation::samples`], or the [`Replay`] implementation that feeds the cluster algorithm
-//! without any file), or a LAS/LAZ file written by [`write_epoch`] with a `<stem>.truth.json`
-//! beside it ([`SimTruth`]) that states what a correct analysis must find.
+//! without any file), or a file in any format a scanner's software exports (LAS, LAZ, E57, PLY,
+//! XYZ, PTS, PTX: [`SimFormat`]) written by [`write_epoch`] with a `<stem>.truth.json` beside it
+//! ([`SimTruth`]) that states what a correct analysis must find.
 //!
 //! Geometry follows damwatch's structure frame ([`crate::cluster::frame`]): for the outward unit
 //! normal w, u = normalize(z_up × w) (horizontal, along the structure; within 5° of a horizontal
@@ -34,8 +35,11 @@ use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
 use rayon::prelude::*;
 
+use crate::cloud::ascii::{self, Separator};
+use crate::cloud::e57::{self, WriterScan};
 use crate::cloud::spill::Replay;
 use crate::cloud::{CloudError, Format, PointChunk, PointSource, ScanInfo, SourceInfo};
+use crate::cloud::{ply, pts, ptx};
 use crate::cluster::frame::{Frame, Orientation};
 use crate::cluster::grid::{Grid, Layout, Rect};
 
@@ -282,6 +286,15 @@ pub enum SimError {
         path: PathBuf,
         /// The underlying error.
         error: las::Error,
+    },
+    /// The writer of another format (E57, PLY, PTS, PTX, ASCII) failed; `message` is its error,
+    /// which names the hidden partial file the epoch was being written to.
+    #[error("cannot write {}: {message}", path.display())]
+    Write {
+        /// The file.
+        path: PathBuf,
+        /// The writer's error.
+        message: String,
     },
     /// A JSON spec or truth file is malformed (or the truth could not be serialised).
     #[error("{}: {error}", path.display())]
@@ -1003,10 +1016,11 @@ pub struct SimTruth {
     pub format: Option<SimFormat>,
     /// Points written, by kind.
     pub counts: Option<PointCounts>,
-    /// Minimum of the written coordinates, world, metres (the LAS header's, rounded outward to
-    /// the 0.1 mm grid).
+    /// Minimum of the written coordinates, world, metres: for LAS/LAZ the header's (on the
+    /// 0.1 mm grid), for XYZ/PTS the extremes rounded to [`TEXT_DECIMALS`], for E57/PLY/PTX the
+    /// extremes of the generated coordinates (which those files store to f64 or 1 µm).
     pub bounds_min: Option<[f64; 3]>,
-    /// Maximum of the written coordinates, world, metres (as the header states it).
+    /// Maximum of the written coordinates, world, metres (as for `bounds_min`).
     pub bounds_max: Option<[f64; 3]>,
     /// Every grid field by id, deformed or not.
     pub fields: BTreeMap<String, FieldTruth>,
@@ -1037,9 +1051,19 @@ pub fn truth_path(epoch: &Path) -> PathBuf {
 // Writing
 // ---------------------------------------------------------------------------------------------
 
-/// A file format the simulator writes. To add one (e57, ply, xyz, pts, ptx): add a variant, its
-/// name and extension below, and a `write_<format>(sim, path)` function beside `write_las` that
-/// streams [`Simulation::samples`] into the file; [`Simulation::write`] dispatches in one `match`.
+/// A file format the simulator writes. Every format gets the same points (the same spec and
+/// seed give the same generated coordinates); they differ only in what the file stores:
+///
+/// | format | coordinates stored | rounding of a world coordinate |
+/// |---|---|---|
+/// | `las`, `laz` | i32 × 0.1 mm around whole-metre offsets | ≤ 0.05 mm |
+/// | `e57` | f64, scanner-local, with a translation pose | none (f64 round trip) |
+/// | `ply` | f64 (`property double`), binary little-endian | none |
+/// | `xyz`, `pts` | text, [`TEXT_DECIMALS`] decimals | ≤ 0.05 mm (the LAS lattice) |
+/// | `ptx` | text, scanner-local, 6 decimals, with the scanner pose | ≤ 0.5 µm |
+///
+/// E57 and PTX carry the scanner position ([`SimSpec::scanner`]) as the scan's pose, so an
+/// analysis of them can orient the frame toward the scanner without `--outward`.
 #[derive(
     Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize, clap::ValueEnum,
 )]
@@ -1049,17 +1073,46 @@ pub enum SimFormat {
     Las,
     /// LAS 1.4, point format 6, LASzip-compressed.
     Laz,
+    /// ASTM E57: one scan, double-precision Cartesian coordinates relative to the scanner, the
+    /// scanner position as its pose, the acquisition time as its start.
+    E57,
+    /// PLY, binary little-endian, one `vertex` element of double x, y, z.
+    Ply,
+    /// ASCII `x y z` lines, [`TEXT_DECIMALS`] decimals, no header.
+    Xyz,
+    /// Leica PTS: a count line, then `x y z` lines with [`TEXT_DECIMALS`] decimals.
+    Pts,
+    /// Leica PTX: one scan with the scanner position and axes in its header, scanner-local
+    /// coordinates (6 decimals).
+    Ptx,
 }
+
+/// Decimals of the text formats (`xyz`, `pts`): 4 = 0.1 mm, the LAS lattice (whose offsets are
+/// whole metres), so those files store the same coordinates as a LAS file of the same epoch.
+pub const TEXT_DECIMALS: usize = 4;
 
 impl SimFormat {
     /// Every format, for help texts and extension lookup.
-    pub const ALL: [SimFormat; 2] = [SimFormat::Las, SimFormat::Laz];
+    pub const ALL: [SimFormat; 7] = [
+        SimFormat::Las,
+        SimFormat::Laz,
+        SimFormat::E57,
+        SimFormat::Ply,
+        SimFormat::Xyz,
+        SimFormat::Pts,
+        SimFormat::Ptx,
+    ];
 
     /// The lowercase name used on the command line and in JSON.
     pub fn name(self) -> &'static str {
         match self {
             SimFormat::Las => "las",
             SimFormat::Laz => "laz",
+            SimFormat::E57 => "e57",
+            SimFormat::Ply => "ply",
+            SimFormat::Xyz => "xyz",
+            SimFormat::Pts => "pts",
+            SimFormat::Ptx => "ptx",
         }
     }
 
@@ -1072,6 +1125,11 @@ impl SimFormat {
     pub fn from_path(path: &Path) -> Option<Self> {
         let ext = path.extension()?.to_str()?.to_ascii_lowercase();
         Self::ALL.into_iter().find(|f| f.extension() == ext)
+    }
+
+    /// Whether the file carries the scanner position (as the scan's pose).
+    pub fn has_scanner(self) -> bool {
+        matches!(self, SimFormat::E57 | SimFormat::Ptx)
     }
 }
 
@@ -1167,6 +1225,9 @@ impl Simulation {
         let written = match format {
             SimFormat::Las => write_las(self, &partial, path, false),
             SimFormat::Laz => write_las(self, &partial, path, true),
+            SimFormat::E57 | SimFormat::Ply | SimFormat::Xyz | SimFormat::Pts | SimFormat::Ptx => {
+                write_stream(self, &partial, path, format)
+            }
         };
         let written = match written {
             Ok(w) => w,
@@ -1396,6 +1457,89 @@ fn write_las(
     })
 }
 
+/// Writes the formats whose writers take a stream of world points (all but LAS/LAZ): the
+/// samples are generated in order on one thread, counted by kind and bounded on their way into
+/// the writer, so nothing holds the epoch. E57 and PTX get the points relative to the scanner
+/// with its position as the pose ([`WriterScan::from_world`]); E57 also the acquisition time.
+/// `file` is the (temporary) file written; errors name `path`, the file the user asked for.
+fn write_stream(
+    sim: &Simulation,
+    file: &Path,
+    path: &Path,
+    format: SimFormat,
+) -> Result<Written, SimError> {
+    let started = Instant::now();
+    let spec = &sim.inner.spec;
+    let mut counts = PointCounts::default();
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    // The bounds of what the file stores: the text formats round to TEXT_DECIMALS (the others
+    // store f64, or 1 µm around the scanner for PTX, which the bounds do not resolve).
+    let text = matches!(format, SimFormat::Xyz | SimFormat::Pts);
+    let scale = 10f64.powi(TEXT_DECIMALS as i32);
+    let points = sim.samples().map(|s| {
+        counts.add(s.kind);
+        for k in 0..3 {
+            let x = if text {
+                (s.xyz[k] * scale).round() / scale
+            } else {
+                s.xyz[k]
+            };
+            lo[k] = lo[k].min(x);
+            hi[k] = hi[k].max(x);
+        }
+        s.xyz
+    });
+    let fail = |message: String| SimError::Write {
+        path: path.to_path_buf(),
+        message,
+    };
+    let origin = sim.scanner();
+    let n = match format {
+        SimFormat::E57 => {
+            let mut scan = WriterScan::from_world(points, origin);
+            scan.acquired_at = Some(spec.acquired_at);
+            e57::write(file, [scan]).map_err(|e| fail(e.to_string()))?
+        }
+        SimFormat::Ptx => ptx::write(file, [WriterScan::from_world(points, origin)])
+            .map_err(|e| fail(e.to_string()))?,
+        SimFormat::Ply => ply::write(file, points, true).map_err(|e| fail(e.to_string()))?,
+        SimFormat::Xyz => ascii::write(file, points, Separator::Space, TEXT_DECIMALS)
+            .map_err(|e| fail(e.to_string()))?,
+        SimFormat::Pts => {
+            pts::write(file, points, TEXT_DECIMALS).map_err(|e| fail(e.to_string()))?
+        }
+        SimFormat::Las | SimFormat::Laz => {
+            return Err(fail(format!("{format} is written by the LAS writer")));
+        }
+    };
+    if n != counts.total {
+        return Err(fail(format!(
+            "the writer reports {n} points, the simulation generated {}",
+            counts.total
+        )));
+    }
+    if counts.total == 0 {
+        // No point, no extent: report the surface's corner rather than infinities.
+        let o = spec.origin;
+        (lo, hi) = (o, o);
+    }
+    let secs = started.elapsed().as_secs_f64();
+    tracing::debug!(
+        path = %path.display(),
+        format = format.name(),
+        points = counts.total,
+        seconds = secs,
+        points_per_s = counts.total as f64 / secs.max(1e-9),
+        "simulated epoch written"
+    );
+    Ok(Written {
+        counts,
+        bounds_min: lo,
+        bounds_max: hi,
+    })
+}
+
 // ---------------------------------------------------------------------------------------------
 // Command line
 // ---------------------------------------------------------------------------------------------
@@ -1612,13 +1756,22 @@ Examples:
       --vegetation 2,1,6,3:0.3 --birds 0.001 --out slope.laz
   damwatch simulate --origin=-120.5,-40,12 --hole 4,2,6,4 --out wall.las
   damwatch simulate --spec epoch.json --seed 7 --out e7.las
+  damwatch simulate --size 40x20 --scanner 500020,5599980,105 --out ref.e57
+
+Formats (from the extension of --out, or --format): las, laz (LAS 1.4, 0.1 mm integers);
+e57 (f64, scanner-local with the scanner position as pose, acquisition time); ply (binary
+little-endian, double x y z); xyz (ASCII x y z, 4 decimals = 0.1 mm); pts (count line, then
+x y z, 4 decimals); ptx (one scan with the scanner position in its header, local x y z, 6
+decimals). E57 and PTX carry the scanner, so `damwatch analyze` can orient the frame toward it
+without --outward.
 
 The truth (spec, frame axes, and every field's true tilt/offset/bulge) is written beside the
 file: ref.las -> ref.truth.json. Field ids are RRR_CCC: row along v (up the surface) from the
 bottom, column along u (along the structure, left to right seen from the front), zero-based.
 Tilt signs follow damwatch analyze: u positive = the upper part moved outward.")]
 pub struct SimulateArgs {
-    /// Output file (.las or .laz); the truth goes beside it as `STEM.truth.json`.
+    /// Output file (.las, .laz, .e57, .ply, .xyz, .pts or .ptx); the truth goes beside it as
+    /// `STEM.truth.json`.
     #[arg(long, required_unless_present = "print_spec")]
     pub out: Option<PathBuf>,
     /// Output format [default: from the extension of --out].
@@ -1788,8 +1941,11 @@ impl SimulateArgs {
             (Some(f), _) => Ok(f),
             (None, Some(e)) => Ok(e),
             (None, None) => anyhow::bail!(
-                "cannot tell the output format from {}: use a .las or .laz extension or --format",
-                out.display()
+                "cannot tell the output format from {}: use one of the extensions {} or --format",
+                out.display(),
+                SimFormat::ALL
+                    .map(|f| format!(".{}", f.extension()))
+                    .join(", ")
             ),
         }
     }

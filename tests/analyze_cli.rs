@@ -11,14 +11,26 @@ fn damwatch() -> Command {
 fn simulate(dir: &Path, name: &str, seed: u32, extra: &[&str]) -> std::path::PathBuf {
     let out = dir.join(name);
     let st = damwatch()
-        .args(["simulate", "--kind", "wall", "--size", "12x6", "--spacing", "0.03"])
+        .args([
+            "simulate",
+            "--kind",
+            "wall",
+            "--size",
+            "12x6",
+            "--spacing",
+            "0.03",
+        ])
         .args(["--azimuth", "100", "--field-size", "2", "--birds", "0.003"])
         .args(["--seed", &seed.to_string(), "--out"])
         .arg(&out)
         .args(extra)
         .output()
         .unwrap();
-    assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
     out
 }
 
@@ -38,7 +50,12 @@ fn las_reads(path: &Path) -> bool {
 fn analyze_json_finds_the_tilted_field() {
     let dir = tempfile::tempdir().unwrap();
     let r = simulate(dir.path(), "ref.las", 1, &[]);
-    let c = simulate(dir.path(), "cur.laz", 2, &["--tilt", "001_003:u:0.3", "--offset", "002_001:0.01"]);
+    let c = simulate(
+        dir.path(),
+        "cur.laz",
+        2,
+        &["--tilt", "001_003:u:0.3", "--offset", "002_001:0.01"],
+    );
     if !las_reads(&r) {
         eprintln!("skipped: the LAS reader is not available in this build");
         return;
@@ -50,19 +67,48 @@ fn analyze_json_finds_the_tilted_field() {
         .arg(format!("--outward={}", outward()))
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let fields = v["fields"].as_array().unwrap();
     assert_eq!(fields.len(), 18, "12 m × 6 m in 2 m fields");
     for key in [
-        "id", "row", "col", "status", "reason", "reference", "current", "angle_gon", "tilt_u_gon",
-        "tilt_v_gon", "centroid_distance_m", "offset_m", "change_n_m", "lod95_change_n_m",
-        "significant", "c2c_pct_within_change", "c2c_histogram",
+        "id",
+        "row",
+        "col",
+        "status",
+        "reason",
+        "reference",
+        "current",
+        "angle_gon",
+        "tilt_u_gon",
+        "tilt_v_gon",
+        "centroid_distance_m",
+        "offset_m",
+        "change_n_m",
+        "lod95_change_n_m",
+        "significant",
+        "c2c_pct_within_change",
+        "c2c_histogram",
     ] {
         assert!(fields[0].get(key).is_some(), "missing key {key}");
     }
-    for key in ["points", "points_after_sor", "fill", "coverage", "centroid", "normal", "rms_m"] {
-        assert!(fields[0]["reference"].get(key).is_some(), "missing reference.{key}");
+    for key in [
+        "points",
+        "points_after_sor",
+        "fill",
+        "coverage",
+        "centroid",
+        "normal",
+        "rms_m",
+    ] {
+        assert!(
+            fields[0]["reference"].get(key).is_some(),
+            "missing reference.{key}"
+        );
     }
     let f = |id: &str| fields.iter().find(|f| f["id"] == id).unwrap();
     let t = f("001_003");
@@ -71,10 +117,16 @@ fn analyze_json_finds_the_tilted_field() {
     // Within 4 σ of the true 0.3 gon (σ ≈ 0.01 gon for ~4 400 points with 3 mm noise).
     assert!((tu - 0.3).abs() <= 4.0 * s, "tilt_u {tu} ± {s}");
     assert_eq!(t["significant"], true);
-    assert!(t["c2c_pct_within_change"].as_f64().is_some(), "C2C runs on changed fields");
+    assert!(
+        t["c2c_pct_within_change"].as_f64().is_some(),
+        "C2C runs on changed fields"
+    );
     let o = f("002_001");
     let off = o["offset_m"].as_f64().unwrap();
-    assert!((off - 0.01).abs() <= 4.0 * o["sigma_offset_m"].as_f64().unwrap(), "offset {off}");
+    assert!(
+        (off - 0.01).abs() <= 4.0 * o["sigma_offset_m"].as_f64().unwrap(),
+        "offset {off}"
+    );
 }
 
 #[test]
@@ -87,16 +139,27 @@ fn analyze_table_csv_and_negative_outward_forms() {
         return;
     }
     let ow = outward();
-    for form in [vec![format!("--outward={ow}")], vec!["--outward".to_string(), ow.clone()]] {
+    for form in [
+        vec![format!("--outward={ow}")],
+        vec!["--outward".to_string(), ow.clone()],
+    ] {
         let out = damwatch()
             .arg("analyze")
             .args([&r, &c])
             .args(&form)
             .output()
             .unwrap();
-        assert!(out.status.success(), "{form:?}: {}", String::from_utf8_lossy(&out.stderr));
+        assert!(
+            out.status.success(),
+            "{form:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
         let text = String::from_utf8(out.stdout).unwrap();
-        assert_eq!(text.lines().count(), 1 + 18, "header and one line per field");
+        assert_eq!(
+            text.lines().count(),
+            1 + 18,
+            "header and one line per field"
+        );
         assert!(text.lines().next().unwrap().contains("angle[g]"));
     }
     let out = damwatch()
@@ -118,10 +181,7 @@ fn analyze_errors_are_one_clear_line() {
     let bad = dir.path().join("scan.las");
     std::fs::write(&bad, b"this is not a point cloud\n").unwrap();
     let missing = dir.path().join("missing.las");
-    for (a, b, want) in [
-        (&bad, &bad, "scan.las"),
-        (&missing, &bad, "missing.las"),
-    ] {
+    for (a, b, want) in [(&bad, &bad, "scan.las"), (&missing, &bad, "missing.las")] {
         let out = damwatch().arg("analyze").args([a, b]).output().unwrap();
         assert!(!out.status.success());
         let err = String::from_utf8_lossy(&out.stderr);

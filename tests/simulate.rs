@@ -938,7 +938,7 @@ fn cli_rejects_bad_arguments_clearly() {
     }
     damwatch()
         .args(["simulate", "--out"])
-        .arg(dir.path().join("x.xyz"))
+        .arg(dir.path().join("x.txt"))
         .assert()
         .failure()
         .stderr(predicates::str::contains("cannot tell the output format"));

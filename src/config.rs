@@ -15,10 +15,12 @@ use std::time::Duration;
 
 use serde::Deserialize;
 
+use crate::alert::mail::{RecipientLists, Recipients};
+use crate::alert::rules::{Rule, RuleConfig, StructureRules};
+use crate::alert::smtp::{Smtp, SmtpConfig};
 use crate::analyze::AnalysisOptions;
 use crate::cluster::frame::FrameOptions;
 use crate::cluster::{CompareParams, FitParams, Layout, Surface};
-use crate::store::Metric;
 
 /// Where the daemon and the CLI look for the configuration by default.
 pub const DEFAULT_PATH: &str = "/etc/damwatch/damwatch.toml";
@@ -66,7 +68,7 @@ struct RawConfig {
     version: Option<i64>,
     store: Option<RawStore>,
     daemon: Option<RawDaemon>,
-    smtp: Option<RawSmtp>,
+    smtp: Option<SmtpConfig>,
     #[serde(default)]
     structure: Vec<RawStructure>,
 }
@@ -83,22 +85,8 @@ struct RawDaemon {
     settle: Option<String>,
     rescan_every: Option<String>,
     on_done: Option<String>,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct RawSmtp {
-    host: Option<String>,
-    port: Option<u16>,
-    tls: Option<String>,
-    username: Option<String>,
-    password_file: Option<PathBuf>,
-    /// Accepted only to give a precise error: passwords never go inline.
-    password: Option<toml::Value>,
-    from: Option<String>,
-    transport: Option<String>,
-    outbox_dir: Option<PathBuf>,
-    allow_plain: Option<bool>,
+    poll: Option<bool>,
+    poll_every: Option<String>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -122,39 +110,16 @@ struct RawStructure {
     expect_every: Option<String>,
     #[serde(default)]
     control_fields: Vec<String>,
-    recipients: Option<RawRecipients>,
+    recipients: Option<Recipients>,
     #[serde(default)]
-    rule: Vec<RawRule>,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct RawRecipients {
-    #[serde(default)]
-    warning: Vec<String>,
-    #[serde(default)]
-    alarm: Vec<String>,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct RawRule {
-    metric: Option<String>,
-    level: Option<String>,
-    above: Option<f64>,
-    clear_below: Option<f64>,
-    persistence: Option<i64>,
-    min_elapsed: Option<String>,
-    require_significant: Option<bool>,
-    max_p: Option<f64>,
-    min_epochs: Option<i64>,
+    rule: Vec<RuleConfig>,
 }
 
 // ---------------------------------------------------------------------------------------------
 // Validated.
 
 /// The validated configuration.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Config {
     /// The file it was read from.
     pub source: PathBuf,
@@ -162,8 +127,8 @@ pub struct Config {
     pub store: StoreConfig,
     /// `[daemon]` (defaults when absent).
     pub daemon: DaemonConfig,
-    /// `[smtp]`, if configured.
-    pub smtp: Option<SmtpConfig>,
+    /// `[smtp]`, if configured (validated; the password is read when the mailer is built).
+    pub smtp: Option<Smtp>,
     /// `[[structure]]`, in file order.
     pub structures: Vec<StructureConfig>,
 }
@@ -194,6 +159,11 @@ pub struct DaemonConfig {
     pub rescan_every: Duration,
     /// Keep or archive processed files.
     pub on_done: OnDone,
+    /// Poll the drop folders instead of using inotify (NFS/SMB mounts, where inotify does not
+    /// see writes made by other hosts).
+    pub poll: bool,
+    /// How often the poll watcher looks (only with `poll = true`).
+    pub poll_every: Duration,
 }
 
 impl Default for DaemonConfig {
@@ -202,120 +172,10 @@ impl Default for DaemonConfig {
             settle: Duration::from_secs(30),
             rescan_every: Duration::from_secs(600),
             on_done: OnDone::Keep,
+            poll: false,
+            poll_every: Duration::from_secs(10),
         }
     }
-}
-
-/// SMTP transport security.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Tls {
-    /// STARTTLS on a plain connection (port 587).
-    Starttls,
-    /// TLS from the first byte (port 465).
-    Tls,
-    /// No encryption (localhost only unless `allow_plain`).
-    None,
-}
-
-/// How emails leave.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Transport {
-    /// An SMTP server.
-    Smtp,
-    /// `.eml` files in `outbox_dir` (the demo).
-    File,
-}
-
-/// `[smtp]`. Holds no secret: the password is read from `password_file` when sending.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
-pub struct SmtpConfig {
-    /// Server host name.
-    pub host: String,
-    /// Server port.
-    pub port: u16,
-    /// Transport security.
-    pub tls: Tls,
-    /// Login name, if the server needs one.
-    pub username: Option<String>,
-    /// File holding the password (or a systemd credential path).
-    pub password_file: Option<PathBuf>,
-    /// The From header.
-    pub from: String,
-    /// SMTP or files.
-    pub transport: Transport,
-    /// Where the file transport writes.
-    pub outbox_dir: Option<PathBuf>,
-    /// Allow `tls = "none"` to a host other than localhost.
-    pub allow_plain: bool,
-}
-
-/// `[structure.recipients]`.
-#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
-pub struct Recipients {
-    /// Addresses for warnings.
-    pub warning: Vec<String>,
-    /// Addresses for alarms.
-    pub alarm: Vec<String>,
-}
-
-/// What a rule looks at.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
-#[serde(rename_all = "snake_case", tag = "kind", content = "metric")]
-pub enum RuleMetric {
-    /// The metric versus the reference.
-    Epoch(Metric),
-    /// The metric versus the previous epoch (`step:<m>`).
-    Step(Metric),
-    /// The Sen slope of the metric per year (`trend:<m>`).
-    Trend(Metric),
-}
-
-impl std::str::FromStr for RuleMetric {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        if let Some(m) = s.strip_prefix("step:") {
-            Ok(RuleMetric::Step(m.parse()?))
-        } else if let Some(m) = s.strip_prefix("trend:") {
-            Ok(RuleMetric::Trend(m.parse()?))
-        } else {
-            Ok(RuleMetric::Epoch(s.parse()?))
-        }
-    }
-}
-
-/// Alert level.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, serde::Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Level {
-    /// Tell the engineer.
-    Warning,
-    /// Tell everyone on the alarm list.
-    Alarm,
-}
-
-/// `[[structure.rule]]`.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
-pub struct Rule {
-    /// What it looks at.
-    pub metric: RuleMetric,
-    /// Warning or alarm.
-    pub level: Level,
-    /// Fires above this (metres, gon, or per year for trends).
-    pub above: f64,
-    /// Clears below this (hysteresis); equal to `above` when not set.
-    pub clear_below: f64,
-    /// Consecutive epochs over the limit before firing.
-    pub persistence: u32,
-    /// Minimum time over the limit before firing, besides `persistence`.
-    pub min_elapsed: Option<Duration>,
-    /// Also require the change to be significant (over its 95 % level of detection).
-    pub require_significant: bool,
-    /// Trend rules: the Mann–Kendall p-value must be below this.
-    pub max_p: Option<f64>,
-    /// Trend rules: epochs needed before the rule can fire.
-    pub min_epochs: Option<usize>,
 }
 
 /// `[[structure]]`, validated.
@@ -355,10 +215,17 @@ pub struct StructureConfig {
     pub expect_every: Option<Duration>,
     /// Fields known to be stable (misregistration check).
     pub control_fields: Vec<String>,
-    /// Who gets which emails.
+    /// Who gets which emails, as written.
     pub recipients: Recipients,
-    /// Alert rules.
-    pub rules: Vec<Rule>,
+    /// The validated recipient lists (`None`: no address configured; alerts are recorded but
+    /// not emailed).
+    #[serde(skip)]
+    pub recipient_lists: Option<RecipientLists>,
+    /// Alert rules, as written (stored with the structure's configuration).
+    pub rules: Vec<RuleConfig>,
+    /// The validated rules, in file order.
+    #[serde(skip)]
+    pub alert_rules: Vec<Rule>,
 }
 
 impl StructureConfig {
@@ -383,7 +250,21 @@ impl StructureConfig {
             expect_every: None,
             control_fields: Vec::new(),
             recipients: Recipients::default(),
+            recipient_lists: None,
             rules: Vec::new(),
+            alert_rules: Vec::new(),
+        }
+    }
+
+    /// What the alert evaluation needs of this structure.
+    pub fn structure_rules(&self) -> StructureRules {
+        StructureRules {
+            structure: self.name.clone(),
+            rules: self.alert_rules.clone(),
+            control_fields: self.control_fields.clone(),
+            expect_every: self
+                .expect_every
+                .and_then(|d| chrono::TimeDelta::from_std(d).ok()),
         }
     }
 
@@ -432,31 +313,39 @@ pub fn default_rms_max(surface: Surface) -> f64 {
     }
 }
 
-/// Parses `30s`, `10m`, `2h`, `14d`, `1w` (an integer and one unit).
-pub fn parse_duration(s: &str) -> Result<Duration, String> {
-    let s = s.trim();
-    let split = s
-        .find(|c: char| !c.is_ascii_digit())
-        .ok_or_else(|| format!("{s:?} has no unit: use s, m, h, d or w (e.g. \"30s\")"))?;
-    let (n, unit) = s.split_at(split);
-    let n: u64 = n
-        .parse()
-        .map_err(|_| format!("{s:?} does not start with a whole number"))?;
-    let secs = match unit.trim() {
-        "s" => 1,
-        "m" => 60,
-        "h" => 3600,
-        "d" => 86_400,
-        "w" => 604_800,
-        other => {
-            return Err(format!(
-                "{s:?}: unknown unit {other:?}: use s, m, h, d or w"
-            ));
-        }
+/// Parses `500ms`, `30s`, `10m`, `2h`, `14d`, `1w` (a whole number and one unit): the alert
+/// module's parser, so every duration in the file reads the same way.
+pub use crate::alert::parse_duration;
+
+/// The commented example configuration (`damwatch print-config`).
+pub const EXAMPLE: &str = include_str!("../config/damwatch.example.toml");
+
+/// The environment variable that names the configuration file.
+pub const ENV_PATH: &str = "DAMWATCH_CONFIG";
+
+/// Which file to read: `--config` when given, else `$DAMWATCH_CONFIG` when set and not empty,
+/// else [`DEFAULT_PATH`]. The environment names the file only; it never overrides a key.
+pub fn resolve_path(cli: Option<&Path>, env: Option<&std::ffi::OsStr>) -> PathBuf {
+    match (cli, env) {
+        (Some(p), _) => p.to_path_buf(),
+        (None, Some(e)) if !e.is_empty() => PathBuf::from(e),
+        _ => PathBuf::from(DEFAULT_PATH),
+    }
+}
+
+/// The one line printed when no configuration file exists: where it looked.
+pub fn not_found_message(path: &Path, cli: bool, env: bool) -> String {
+    let how = if cli {
+        "given with --config"
+    } else if env {
+        "from $DAMWATCH_CONFIG"
+    } else {
+        "the default; set --config or $DAMWATCH_CONFIG"
     };
-    n.checked_mul(secs)
-        .map(Duration::from_secs)
-        .ok_or_else(|| format!("{s:?} is too long"))
+    format!(
+        "no configuration file at {} ({how}); `damwatch print-config` prints a commented example",
+        path.display()
+    )
 }
 
 /// True for `[a-z0-9-]+`.
@@ -478,6 +367,10 @@ impl Checker<'_> {
             key: key.into(),
             reason: reason.into(),
         }
+    }
+
+    fn alert(&self, e: crate::alert::ConfigError) -> ConfigError {
+        self.err(e.key, e.reason)
     }
 
     fn resolve(&self, p: &Path) -> PathBuf {
@@ -522,6 +415,16 @@ impl Config {
     /// Validates configuration text as if read from `path` (relative paths resolve against its
     /// directory).
     pub fn from_toml(text: &str, path: &Path) -> Result<Self, ConfigError> {
+        // Passwords never go inline: say so precisely instead of "unknown field".
+        if let Ok(table) = toml::from_str::<toml::Table>(text)
+            && table.get("smtp").and_then(|s| s.get("password")).is_some()
+        {
+            return Err(ConfigError::Invalid {
+                path: path.to_path_buf(),
+                key: "smtp.password".into(),
+                reason: "passwords are not accepted inline: put it in a file readable only by damwatch and set smtp.password_file (or use the systemd credential smtp-password)".into(),
+            });
+        }
         let raw: RawConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
             path: path.to_path_buf(),
             message: e.to_string().trim_end().to_string(),
@@ -564,6 +467,11 @@ impl Config {
                         Some(s) => ck.duration("daemon.rescan_every", &s)?,
                         None => def.rescan_every,
                     },
+                    poll: d.poll.unwrap_or(def.poll),
+                    poll_every: match d.poll_every {
+                        Some(s) => ck.duration("daemon.poll_every", &s)?,
+                        None => def.poll_every,
+                    },
                     on_done: match d.on_done.as_deref() {
                         None | Some("keep") => OnDone::Keep,
                         Some("archive") => OnDone::Archive,
@@ -576,7 +484,17 @@ impl Config {
                 }
             }
         };
-        let smtp = raw.smtp.map(|s| validate_smtp(&ck, s)).transpose()?;
+        let smtp = match raw.smtp {
+            None => None,
+            Some(s) => {
+                let mut v = s.validate("smtp").map_err(|e| ck.alert(e))?;
+                // Paths relative to the config file, like every other path in it.
+                v.outbox_dir = v.outbox_dir.map(|d| ck.resolve(&d));
+                v.password_file = v.password_file.map(|d| ck.resolve(&d));
+                v.ca_file = v.ca_file.map(|d| ck.resolve(&d));
+                Some(v)
+            }
+        };
         let mut structures: Vec<StructureConfig> = Vec::new();
         for (i, s) in raw.structure.into_iter().enumerate() {
             let st = validate_structure(&ck, i, s)?;
@@ -619,61 +537,6 @@ impl Config {
                 ),
             })
     }
-}
-
-fn validate_smtp(ck: &Checker<'_>, s: RawSmtp) -> Result<SmtpConfig, ConfigError> {
-    if s.password.is_some() {
-        return Err(ck.err(
-            "smtp.password",
-            "passwords are not accepted inline: put it in a file readable only by damwatch and set smtp.password_file",
-        ));
-    }
-    let transport = match s.transport.as_deref() {
-        None | Some("smtp") => Transport::Smtp,
-        Some("file") => Transport::File,
-        Some(o) => {
-            return Err(ck.err("smtp.transport", format!("{o:?}: use smtp or file")));
-        }
-    };
-    let tls = match s.tls.as_deref() {
-        None | Some("starttls") => Tls::Starttls,
-        Some("tls") => Tls::Tls,
-        Some("none") => Tls::None,
-        Some(o) => {
-            return Err(ck.err("smtp.tls", format!("{o:?}: use starttls, tls or none")));
-        }
-    };
-    let host = s.host.unwrap_or_else(|| "localhost".into());
-    let allow_plain = s.allow_plain.unwrap_or(false);
-    let local = matches!(host.as_str(), "localhost" | "127.0.0.1" | "::1");
-    if transport == Transport::Smtp && tls == Tls::None && !local && !allow_plain {
-        return Err(ck.err(
-            "smtp.tls",
-            format!("\"none\" sends the password in clear to {host}: use starttls or tls, or set allow_plain = true"),
-        ));
-    }
-    let outbox_dir = s.outbox_dir.map(|p| ck.resolve(&p));
-    if transport == Transport::File && outbox_dir.is_none() {
-        return Err(ck.err("smtp.outbox_dir", "required when transport = \"file\""));
-    }
-    let from = s
-        .from
-        .ok_or_else(|| ck.err("smtp.from", "missing: the sender address"))?;
-    Ok(SmtpConfig {
-        port: s.port.unwrap_or(match tls {
-            Tls::Tls => 465,
-            Tls::Starttls => 587,
-            Tls::None => 25,
-        }),
-        host,
-        tls,
-        username: s.username,
-        password_file: s.password_file.map(|p| ck.resolve(&p)),
-        from,
-        transport,
-        outbox_dir,
-        allow_plain,
-    })
 }
 
 fn validate_structure(
@@ -755,23 +618,14 @@ fn validate_structure(
     }
     st.control_fields = s.control_fields;
     if let Some(r) = s.recipients {
-        for (lvl, list) in [("warning", &r.warning), ("alarm", &r.alarm)] {
-            if let Some(bad) = list.iter().find(|a| !a.contains('@')) {
-                return Err(ck.err(
-                    key(&format!("recipients.{lvl}")),
-                    format!("{bad:?} is not an email address"),
-                ));
-            }
+        if !(r.warning.is_empty() && r.alarm.is_empty()) {
+            st.recipient_lists = Some(r.validate(&key("recipients")).map_err(|e| ck.alert(e))?);
         }
-        st.recipients = Recipients {
-            warning: r.warning,
-            alarm: r.alarm,
-        };
+        st.recipients = r;
     }
-    for (j, r) in s.rule.into_iter().enumerate() {
-        st.rules
-            .push(validate_rule(ck, &key(&format!("rule[{j}]")), r)?);
-    }
+    st.alert_rules = crate::alert::rules::validate_rules(&s.rule, &format!("structure[{name}]"))
+        .map_err(|e| ck.alert(e))?;
+    st.rules = s.rule;
     Ok(st)
 }
 
@@ -798,81 +652,109 @@ fn field_size(v: &toml::Value) -> Result<[f64; 2], String> {
     }
 }
 
-fn validate_rule(ck: &Checker<'_>, key: &str, r: RawRule) -> Result<Rule, ConfigError> {
-    let k = |s: &str| format!("{key}.{s}");
-    let metric: RuleMetric = r
-        .metric
-        .as_deref()
-        .ok_or_else(|| ck.err(k("metric"), "missing"))?
-        .parse()
-        .map_err(|e: String| ck.err(k("metric"), e))?;
-    let level = match r.level.as_deref() {
-        Some("warning") => Level::Warning,
-        Some("alarm") => Level::Alarm,
-        Some(o) => return Err(ck.err(k("level"), format!("{o:?}: use warning or alarm"))),
-        None => return Err(ck.err(k("level"), "missing: warning or alarm")),
-    };
-    let above = r.above.ok_or_else(|| ck.err(k("above"), "missing"))?;
-    if !above.is_finite() {
-        return Err(ck.err(k("above"), format!("must be finite, got {above}")));
-    }
-    let clear_below = r.clear_below.unwrap_or(above);
-    if !clear_below.is_finite() || clear_below > above {
-        return Err(ck.err(
-            k("clear_below"),
-            format!("must be at most above = {above}, got {clear_below}"),
-        ));
-    }
-    let persistence = match r.persistence {
-        None => 1,
-        Some(p) if (1..=1000).contains(&p) => p as u32,
-        Some(p) => return Err(ck.err(k("persistence"), format!("must be 1 to 1000, got {p}"))),
-    };
-    let is_trend = matches!(metric, RuleMetric::Trend(_));
-    if !is_trend && (r.max_p.is_some() || r.min_epochs.is_some()) {
-        return Err(ck.err(
-            if r.max_p.is_some() {
-                k("max_p")
-            } else {
-                k("min_epochs")
+impl Config {
+    /// A human summary: what the daemon would watch and alert on.
+    pub fn summary(&self) -> String {
+        use std::fmt::Write as _;
+        let mut s = String::new();
+        let d = &self.daemon;
+        let _ = writeln!(s, "{}: valid", self.source.display());
+        let _ = writeln!(s, "database: {}", self.store.path.display());
+        let _ = writeln!(
+            s,
+            "daemon: settle {:?}, rescan every {:?}, processed files: {}, watcher: {}",
+            d.settle,
+            d.rescan_every,
+            match d.on_done {
+                OnDone::Keep => "kept",
+                OnDone::Archive => "moved to archive/",
             },
-            "only trend:<metric> rules take max_p and min_epochs",
-        ));
-    }
-    let max_p = match r.max_p {
-        None if is_trend => Some(0.05),
-        None => None,
-        Some(p) => Some(ck.in_range(&k("max_p"), p, 1e-12, 1.0)?),
-    };
-    let min_epochs = match r.min_epochs {
-        None if is_trend => Some(crate::trend::MIN_EPOCHS),
-        None => None,
-        Some(n) if n >= crate::trend::MIN_EPOCHS as i64 && n <= 100_000 => Some(n as usize),
-        Some(n) => {
-            return Err(ck.err(
-                k("min_epochs"),
-                format!(
-                    "must be at least {} (Mann–Kendall's normal approximation), got {n}",
-                    crate::trend::MIN_EPOCHS
-                ),
-            ));
+            if d.poll {
+                format!("polling every {:?}", d.poll_every)
+            } else {
+                "inotify".to_string()
+            }
+        );
+        match &self.smtp {
+            None => {
+                let _ = writeln!(s, "email: none configured (alerts are recorded, not sent)");
+            }
+            Some(m) => {
+                let _ = match m.transport {
+                    crate::alert::smtp::TransportKind::File => writeln!(
+                        s,
+                        "email: .eml files in {} from {}",
+                        m.outbox_dir
+                            .as_deref()
+                            .map_or_else(String::new, |p| p.display().to_string()),
+                        m.from
+                    ),
+                    crate::alert::smtp::TransportKind::Smtp => writeln!(
+                        s,
+                        "email: {}:{} ({:?}) from {}",
+                        m.host, m.port, m.tls, m.from
+                    ),
+                };
+            }
         }
-    };
-    Ok(Rule {
-        metric,
-        level,
-        above,
-        clear_below,
-        persistence,
-        min_elapsed: r
-            .min_elapsed
-            .as_deref()
-            .map(|s| ck.duration(&k("min_elapsed"), s))
-            .transpose()?,
-        require_significant: r.require_significant.unwrap_or(false),
-        max_p,
-        min_epochs,
-    })
+        for st in &self.structures {
+            let _ = writeln!(
+                s,
+                "structure {}: watching {}",
+                st.name,
+                st.drop.as_deref().map_or_else(
+                    || "nothing (no drop folder)".to_string(),
+                    |p| p.display().to_string()
+                )
+            );
+            if let Some(e) = st.expect_every {
+                let _ = writeln!(s, "  overdue after {e:?} without an epoch");
+            }
+            if !st.control_fields.is_empty() {
+                let _ = writeln!(s, "  control fields: {}", st.control_fields.join(", "));
+            }
+            for r in &st.alert_rules {
+                let _ = writeln!(
+                    s,
+                    "  rule {}: {} {} above {} (clear below {}), persistence {}{}",
+                    r.id,
+                    r.level.name(),
+                    r.metric,
+                    r.above,
+                    r.clear_below,
+                    r.persistence,
+                    if r.require_significant {
+                        ", significant only"
+                    } else {
+                        ""
+                    }
+                );
+            }
+            match &st.recipient_lists {
+                None => {
+                    let _ = writeln!(s, "  no recipients: alerts are recorded, not emailed");
+                }
+                Some(l) => {
+                    let j = |v: &[lettre::message::Mailbox]| {
+                        v.iter()
+                            .map(|m| m.to_string())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    };
+                    let _ = writeln!(s, "  warnings to {}", j(&l.warning));
+                    let _ = writeln!(s, "  alarms to {}", j(&l.alarm));
+                }
+            }
+        }
+        s
+    }
+}
+
+/// `damwatch check-config`: validates the file and prints [`Config::summary`].
+pub fn check_config(path: &Path) -> anyhow::Result<()> {
+    let c = Config::load(path)?;
+    print!("{}", c.summary());
+    Ok(())
 }
 
 #[cfg(test)]
@@ -938,8 +820,9 @@ control_fields = ["000_000"]
         assert_eq!(s.field_size_m, [5.0, 5.0]);
         assert_eq!(s.expect_every, Some(Duration::from_secs(14 * 86_400)));
         assert_eq!(s.rules.len(), 2);
-        assert_eq!(s.rules[1].metric, RuleMetric::Trend(Metric::Angle));
-        assert_eq!(s.rules[1].min_epochs, Some(6));
+        assert_eq!(s.alert_rules[1].metric.to_string(), "trend:angle");
+        assert_eq!(s.alert_rules[1].min_epochs, 6);
+        assert_eq!(s.alert_rules[0].persistence, 2);
         assert_eq!(s.recipients.alarm.len(), 2);
         assert!(c.smtp.is_some());
     }
@@ -974,6 +857,10 @@ control_fields = ["000_000"]
             .unwrap_err()
             .to_string();
         assert!(e.contains("structure[a].rule[0].metric"), "{e}");
+        let e = load("version = 1\n[daemon]\nsettle = \"3 parsecs\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("daemon.settle"), "{e}");
     }
 
     #[test]
@@ -995,5 +882,42 @@ control_fields = ["000_000"]
         assert!(parse_duration("30").is_err());
         assert!(parse_duration("3x").is_err());
         assert!(parse_duration("99999999999999999999w").is_err());
+        assert_eq!(parse_duration("200ms"), Ok(Duration::from_millis(200)));
+    }
+
+    #[test]
+    fn the_path_comes_from_the_flag_then_the_environment_then_the_default() {
+        use std::ffi::OsStr;
+        let flag = Path::new("/tmp/a.toml");
+        assert_eq!(
+            resolve_path(Some(flag), Some(OsStr::new("/tmp/b.toml"))),
+            flag
+        );
+        assert_eq!(
+            resolve_path(None, Some(OsStr::new("/tmp/b.toml"))),
+            PathBuf::from("/tmp/b.toml")
+        );
+        // An empty variable is treated as unset (systemd's `Environment=DAMWATCH_CONFIG=`).
+        assert_eq!(
+            resolve_path(None, Some(OsStr::new(""))),
+            PathBuf::from(DEFAULT_PATH)
+        );
+        assert_eq!(resolve_path(None, None), PathBuf::from(DEFAULT_PATH));
+        let m = not_found_message(Path::new("/nowhere/x.toml"), false, true);
+        assert!(
+            m.contains("/nowhere/x.toml") && m.contains("DAMWATCH_CONFIG") && !m.contains('\n')
+        );
+    }
+
+    #[test]
+    fn the_example_file_parses_and_validates() {
+        let c = Config::from_toml(EXAMPLE, Path::new("/etc/damwatch/damwatch.toml")).unwrap();
+        assert!(c.smtp.is_some());
+        assert!(!c.structures.is_empty());
+        let s = &c.structures[0];
+        assert!(!s.alert_rules.is_empty());
+        assert!(s.recipient_lists.is_some());
+        assert!(s.expect_every.is_some());
+        assert!(!s.control_fields.is_empty());
     }
 }

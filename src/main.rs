@@ -8,9 +8,9 @@ use clap::{Parser, Subcommand};
 #[derive(Debug, Parser)]
 #[command(name = "damwatch", version, about, long_about = None)]
 struct Cli {
-    /// The configuration file (used by ingest, report, trend, export and rebaseline).
-    #[arg(long, global = true, default_value = damwatch::config::DEFAULT_PATH)]
-    config: std::path::PathBuf,
+    /// The configuration file [default: $DAMWATCH_CONFIG, else /etc/damwatch/damwatch.toml].
+    #[arg(long, global = true)]
+    config: Option<std::path::PathBuf>,
     #[command(subcommand)]
     command: Command,
 }
@@ -45,6 +45,10 @@ enum Command {
     Export(damwatch::store::report::ExportArgs),
     /// Make another accepted epoch the reference (recorded with the reason).
     Rebaseline(damwatch::ingest::RebaselineArgs),
+    /// Validate the configuration and say what would be watched and alerted on.
+    CheckConfig,
+    /// Print the commented example configuration.
+    PrintConfig,
 }
 
 fn main() -> ExitCode {
@@ -56,15 +60,37 @@ fn main() -> ExitCode {
         )
         .with_writer(std::io::stderr)
         .init();
+    let env = std::env::var_os(damwatch::config::ENV_PATH);
+    let config = damwatch::config::resolve_path(cli.config.as_deref(), env.as_deref());
+    if !matches!(
+        cli.command,
+        Command::Analyze(_) | Command::Simulate(_) | Command::Info(_) | Command::PrintConfig
+    ) && !config.exists()
+    {
+        eprintln!(
+            "damwatch: {}",
+            damwatch::config::not_found_message(
+                &config,
+                cli.config.is_some(),
+                env.is_some_and(|e| !e.is_empty())
+            )
+        );
+        return ExitCode::FAILURE;
+    }
     let result = match &cli.command {
         Command::Analyze(a) => damwatch::analyze::run(a),
         Command::Simulate(a) => damwatch::simulate::run(a),
         Command::Info(a) => damwatch::info::run(a),
-        Command::Ingest(a) => damwatch::ingest::run_ingest(&cli.config, a),
-        Command::Report(a) => damwatch::store::report::run_report(&cli.config, a),
-        Command::Trend(a) => damwatch::store::report::run_trend(&cli.config, a),
-        Command::Export(a) => damwatch::store::report::run_export(&cli.config, a),
-        Command::Rebaseline(a) => damwatch::ingest::run_rebaseline(&cli.config, a),
+        Command::Ingest(a) => damwatch::ingest::run_ingest(&config, a),
+        Command::Report(a) => damwatch::store::report::run_report(&config, a),
+        Command::Trend(a) => damwatch::store::report::run_trend(&config, a),
+        Command::Export(a) => damwatch::store::report::run_export(&config, a),
+        Command::Rebaseline(a) => damwatch::ingest::run_rebaseline(&config, a),
+        Command::CheckConfig => damwatch::config::check_config(&config),
+        Command::PrintConfig => {
+            print!("{}", damwatch::config::EXAMPLE);
+            Ok(())
+        }
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

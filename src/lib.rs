@@ -14,6 +14,7 @@ pub mod analyze;
 pub mod cloud;
 pub mod cluster;
 pub mod config;
+pub mod daemon;
 pub mod info;
 pub mod ingest;
 pub mod render;

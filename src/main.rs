@@ -45,6 +45,8 @@ enum Command {
     Export(damwatch::store::report::ExportArgs),
     /// Make another accepted epoch the reference (recorded with the reason).
     Rebaseline(damwatch::ingest::RebaselineArgs),
+    /// Run the daemon: watch the drop folders, process epochs, raise alerts, send emails.
+    Run,
     /// Validate the configuration and say what would be watched and alerted on.
     CheckConfig,
     /// Print the commented example configuration.
@@ -86,6 +88,7 @@ fn main() -> ExitCode {
         Command::Trend(a) => damwatch::store::report::run_trend(&config, a),
         Command::Export(a) => damwatch::store::report::run_export(&config, a),
         Command::Rebaseline(a) => damwatch::ingest::run_rebaseline(&config, a),
+        Command::Run => damwatch::daemon::run_main(&config),
         Command::CheckConfig => damwatch::config::check_config(&config),
         Command::PrintConfig => {
             print!("{}", damwatch::config::EXAMPLE);

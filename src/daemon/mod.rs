@@ -1,0 +1,233 @@
+//! The daemon: `damwatch run`.
+//!
+//! In: a validated [`Config`] and a shutdown future (main passes SIGTERM-or-SIGINT, tests a
+//! oneshot). Out: epochs processed from the drop folders into the store, alert transitions and
+//! emails. Stages: [`watcher`] decides which files are complete (events are hints; a full scan
+//! at start and every `rescan_every`), [`pipeline`] turns one file into one transaction, and
+//! [`notifier`] delivers the outbox; [`service`] talks to systemd.
+//!
+//! Per structure, files are processed one at a time, oldest acquisition first. Shutdown is
+//! checked only between files: the epoch in hand is committed whole, or (if the process is
+//! killed) not at all.
+
+pub mod notifier;
+pub mod pipeline;
+pub mod service;
+pub mod watcher;
+
+use std::future::Future;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context as _;
+use notify::RecursiveMode;
+use notify::event::{EventKind, ModifyKind};
+use tokio::sync::{Notify, mpsc, watch};
+use tracing::{error, info, warn};
+
+use crate::alert::smtp::Mailer;
+use crate::config::Config;
+use crate::store::Store;
+use pipeline::{FileOutcome, Pipeline};
+use watcher::Settler;
+
+struct Folder {
+    drop: PathBuf,
+    settler: Settler,
+    pipeline: Pipeline,
+}
+
+/// Oldest first: the time in the name, else the mtime (the sidecar's time is read later, by
+/// the pipeline; ordering by it would need every sidecar parsed here).
+fn order_key(p: &Path) -> (chrono::DateTime<chrono::Utc>, PathBuf) {
+    let t = p
+        .file_name()
+        .and_then(|n| n.to_str())
+        .and_then(crate::ingest::time_from_name)
+        .or_else(|| {
+            std::fs::metadata(p)
+                .and_then(|m| m.modified())
+                .ok()
+                .map(chrono::DateTime::<chrono::Utc>::from)
+        })
+        .unwrap_or_default();
+    (t, p.to_path_buf())
+}
+
+/// Runs the daemon until `shutdown` completes.
+pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::Result<()> {
+    let store = Store::open(&config.store.path)
+        .await
+        .with_context(|| format!("opening the database {}", config.store.path.display()))?;
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let wake = Arc::new(Notify::new());
+    let smtp = config.smtp.clone().map(Arc::new);
+    let notifier = match &smtp {
+        Some(s) => {
+            let mailer = Arc::new(Mailer::new(s).context("setting up email delivery")?);
+            // Poll at most as slowly as the first retry wait, so a short configured backoff
+            // (tests, a local relay) is honoured; at least every minute otherwise.
+            let poll = s.retry.initial.min(Duration::from_secs(60));
+            Some(tokio::spawn(notifier::run(
+                store.clone(),
+                mailer,
+                wake.clone(),
+                stop_rx.clone(),
+                poll,
+            )))
+        }
+        None => None,
+    };
+
+    let (ev_tx, mut ev_rx) = mpsc::unbounded_channel::<notify::Event>();
+    let handler = move |res: notify::Result<notify::Event>| match res {
+        Ok(ev) => {
+            let _ = ev_tx.send(ev);
+        }
+        Err(e) => warn!(error = %e, "file watcher error (the periodic rescan covers it)"),
+    };
+    let d = &config.daemon;
+    let mut fs_watcher: Box<dyn notify::Watcher + Send> = if d.poll {
+        Box::new(
+            notify::PollWatcher::new(
+                handler,
+                notify::Config::default().with_poll_interval(d.poll_every),
+            )
+            .context("starting the poll watcher")?,
+        )
+    } else {
+        Box::new(notify::recommended_watcher(handler).context("starting the file watcher")?)
+    };
+    let mut folders = Vec::new();
+    for st in &config.structures {
+        let Some(drop) = &st.drop else { continue };
+        if !drop.is_dir() {
+            anyhow::bail!(
+                "structure {}: the drop folder {} does not exist or is not a folder",
+                st.name,
+                drop.display()
+            );
+        }
+        fs_watcher
+            .watch(drop, RecursiveMode::NonRecursive)
+            .with_context(|| format!("watching {}", drop.display()))?;
+        folders.push(Folder {
+            drop: drop.clone(),
+            settler: Settler::new(d.settle),
+            pipeline: Pipeline {
+                store: store.clone(),
+                structure: Arc::new(st.clone()),
+                smtp: smtp.clone(),
+                on_done: d.on_done,
+            },
+        });
+    }
+    let rescan = |folders: &mut Vec<Folder>| {
+        let now = Instant::now();
+        for f in folders.iter_mut() {
+            match watcher::scan(&f.drop) {
+                Ok(files) => files.iter().for_each(|p| f.settler.saw(p, false, now)),
+                Err(e) => {
+                    warn!(folder = %f.drop.display(), error = %e, "cannot scan the drop folder")
+                }
+            }
+        }
+    };
+    rescan(&mut folders);
+    service::ready();
+    info!(folders = folders.len(), "damwatch running");
+
+    let check_every = (d.settle / 4).clamp(Duration::from_millis(20), Duration::from_secs(5));
+    let mut check = tokio::time::interval(check_every);
+    let mut rescan_tick = tokio::time::interval(d.rescan_every);
+    rescan_tick.tick().await;
+    let watchdog_every = service::watchdog_interval();
+    let mut watchdog = tokio::time::interval(watchdog_every.unwrap_or(Duration::from_secs(3600)));
+    let mut processed: u64 = 0;
+    tokio::pin!(shutdown);
+    loop {
+        tokio::select! {
+            () = &mut shutdown => break,
+            Some(ev) = ev_rx.recv() => {
+                let renamed = matches!(ev.kind, EventKind::Modify(ModifyKind::Name(_)));
+                let now = Instant::now();
+                for p in &ev.paths {
+                    if let Some(f) = folders.iter_mut().find(|f| p.parent() == Some(f.drop.as_path())) {
+                        f.settler.saw(p, renamed, now);
+                    }
+                }
+            }
+            _ = rescan_tick.tick() => rescan(&mut folders),
+            _ = watchdog.tick(), if watchdog_every.is_some() => service::watchdog(),
+            _ = check.tick() => {
+                for f in folders.iter_mut() {
+                    let mut ready = f.settler.ready(Instant::now());
+                    ready.sort_by_cached_key(|p| order_key(p));
+                    for p in ready {
+                        match f.pipeline.process(&p).await {
+                            Ok(o) => {
+                                processed += 1;
+                                match &o {
+                                    FileOutcome::Accepted { epoch_id, emails } => info!(path = %p.display(), epoch = epoch_id, emails, "epoch accepted"),
+                                    FileOutcome::Duplicate { epoch_id } => info!(path = %p.display(), epoch = epoch_id, "already processed (same content)"),
+                                    FileOutcome::Failed { epoch_id, reason } => warn!(path = %p.display(), epoch = epoch_id, reason = %reason, "epoch failed, file quarantined"),
+                                }
+                                if !p.exists() {
+                                    f.settler.forget(&p);
+                                }
+                                wake.notify_one();
+                                service::status(&format!("{processed} files processed; last {}", p.display()));
+                            }
+                            Err(e) => {
+                                // A database problem: the file stays, and is tried again when
+                                // it changes or after a restart.
+                                error!(path = %p.display(), error = %format!("{e:#}"), "epoch not processed");
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+    service::stopping();
+    info!("shutting down");
+    drop(fs_watcher);
+    let _ = stop_tx.send(true);
+    if let Some(n) = notifier {
+        let _ = n.await;
+    }
+    store.close().await;
+    Ok(())
+}
+
+/// `damwatch run`: loads the configuration and runs until SIGTERM or SIGINT.
+pub fn run_main(config_path: &Path) -> anyhow::Result<()> {
+    let config = Config::load(config_path)?;
+    let rt = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+    rt.block_on(async move {
+        let shutdown = async {
+            #[cfg(unix)]
+            {
+                let term =
+                    tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate());
+                match term {
+                    Ok(mut t) => {
+                        tokio::select! {
+                            _ = t.recv() => {}
+                            _ = tokio::signal::ctrl_c() => {}
+                        }
+                    }
+                    Err(_) => {
+                        let _ = tokio::signal::ctrl_c().await;
+                    }
+                }
+            }
+            #[cfg(not(unix))]
+            {
+                let _ = tokio::signal::ctrl_c().await;
+            }
+        };
+        run(config, shutdown).await
+    })
+}

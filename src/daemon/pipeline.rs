@@ -1,0 +1,448 @@
+//! One epoch file, from a complete file in the drop folder to one committed transaction.
+//!
+//! In: the path of a complete file and its structure's configuration. Out: the epoch's rows
+//! (results, trends or a failed epoch), the alert states and transitions they cause and the
+//! outbox row of the email reporting them, all in **one** transaction; then the file is kept,
+//! archived or quarantined (with `NAME.error.txt`). The numerical work (reading and fitting)
+//! runs on a blocking thread (`spawn_blocking`), never on the async executor; the database
+//! reads it needs run there too, through the runtime handle, and the write is async.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::Context as _;
+use chrono::{DateTime, Utc};
+use lettre::message::Mailbox;
+use tracing::{info, warn};
+
+use crate::alert::mail::{FieldSummary, MailInput, compose};
+use crate::alert::rules::{
+    self, AlertState, EpochInput, EpochOutcome, Evaluation, FieldInput, Phase,
+};
+use crate::alert::smtp::Smtp;
+use crate::cloud::ReadOptions;
+use crate::cloud::spill::replay_for;
+use crate::config::{OnDone, StructureConfig};
+use crate::ingest::{self, IngestOutcome, Prepared};
+use crate::store::alerts::NewOutbox;
+use crate::store::results::{self, Against};
+use crate::store::{self, EpochStatus, NewEpoch, Store, StoreTx, trends};
+
+/// What one structure's worker needs.
+#[derive(Debug, Clone)]
+pub struct Pipeline {
+    /// The database.
+    pub store: Store,
+    /// The structure.
+    pub structure: Arc<StructureConfig>,
+    /// The validated `[smtp]` (None: alerts are recorded, no email is queued).
+    pub smtp: Option<Arc<Smtp>>,
+    /// Keep or archive processed files.
+    pub on_done: OnDone,
+}
+
+/// How a file ended.
+#[derive(Debug, Clone, PartialEq)]
+pub enum FileOutcome {
+    /// Stored as an accepted epoch.
+    Accepted {
+        /// The epoch.
+        epoch_id: i64,
+        /// Emails queued (0 or 1).
+        emails: usize,
+    },
+    /// Its content was processed before: nothing written.
+    Duplicate {
+        /// The existing epoch.
+        epoch_id: i64,
+    },
+    /// Failed: recorded, quarantined, a system alert raised.
+    Failed {
+        /// The failed epoch.
+        epoch_id: i64,
+        /// Why.
+        reason: String,
+    },
+}
+
+enum Prep {
+    Ready(Box<Prepared>),
+    Unreadable {
+        sha256: String,
+        size: u64,
+        reason: String,
+    },
+}
+
+impl Pipeline {
+    /// Processes one complete file; only database problems are errors (the file stays where
+    /// it is and is tried again later).
+    pub async fn process(&self, path: &Path) -> anyhow::Result<FileOutcome> {
+        let prep = self.prepare(path).await?;
+        let mut tx = self.store.begin(store::FailAt::never()).await?;
+        let now = Utc::now();
+        let (epoch_id, input) = match &prep {
+            Prep::Unreadable {
+                sha256,
+                size,
+                reason,
+            } => {
+                let s = tx
+                    .upsert_structure(
+                        &self.structure.name,
+                        &serde_json::to_string(&*self.structure)?,
+                        &store::ts(now),
+                    )
+                    .await?;
+                if let Some(e) = tx.epoch_by_hash(s.id, sha256).await? {
+                    tx.rollback().await?;
+                    return Ok(FileOutcome::Duplicate { epoch_id: e.id });
+                }
+                let e = tx
+                    .insert_epoch(&NewEpoch {
+                        structure_id: s.id,
+                        file_path: path.display().to_string(),
+                        sha256: sha256.clone(),
+                        size_bytes: *size,
+                        point_count: None,
+                        points_in_fields: None,
+                        density_per_m2: None,
+                        acquired_at: store::ts(now),
+                        acquired_at_source: store::TimeSource::Mtime,
+                        water_level_m: None,
+                        temperature_c: None,
+                        notes: None,
+                        status: EpochStatus::Failed,
+                        error: Some(reason.clone()),
+                        parameters_json: "{}".into(),
+                        damwatch_version: env!("CARGO_PKG_VERSION").into(),
+                        reference_epoch_id: s.reference_epoch_id,
+                        processed_at: store::ts(now),
+                    })
+                    .await?;
+                (e.id, failed_input(e.id, now, reason))
+            }
+            Prep::Ready(p) => match ingest::write(&mut tx, p, store::DEFAULT_BATCH_ROWS).await? {
+                IngestOutcome::Duplicate { epoch_id, .. } => {
+                    tx.rollback().await?;
+                    return Ok(FileOutcome::Duplicate { epoch_id });
+                }
+                IngestOutcome::Failed {
+                    epoch_id, error, ..
+                } => (epoch_id, failed_input(epoch_id, now, &error)),
+                IngestOutcome::Accepted(sum) => {
+                    let input = accepted_input(&mut tx, &sum).await?;
+                    (sum.epoch_id, input)
+                }
+            },
+        };
+        let emails = self.alerts(&mut tx, &input, now).await?;
+        tx.commit().await?;
+        let outcome = match &input.outcome {
+            EpochOutcome::Accepted => FileOutcome::Accepted { epoch_id, emails },
+            EpochOutcome::Failed { reason } | EpochOutcome::Quarantined { reason } => {
+                FileOutcome::Failed {
+                    epoch_id,
+                    reason: reason.clone(),
+                }
+            }
+        };
+        // After the commit: a crash before the move leaves the file in place, and the hash check
+        // makes processing it again a no-op.
+        self.file_away(path, &outcome);
+        Ok(outcome)
+    }
+
+    async fn prepare(&self, path: &Path) -> anyhow::Result<Prep> {
+        let store = self.store.clone();
+        let cfg = self.structure.clone();
+        let path = path.to_path_buf();
+        let handle = tokio::runtime::Handle::current();
+        tokio::task::spawn_blocking(move || -> anyhow::Result<Prep> {
+            let read = ReadOptions::default();
+            let points = replay_for(&path, &read);
+            let meta = match ingest::epoch_meta(&path, points.as_ref()) {
+                Ok(m) => m,
+                Err(e) => return Ok(unreadable(&path, e.to_string())),
+            };
+            // The reference's file, kept for the C2C detail of changed fields.
+            let ref_file: Option<PathBuf> = handle.block_on(async {
+                let mut conn = store.conn().await?;
+                let Some(s) = store::structures::by_name(&mut conn, &cfg.name).await? else {
+                    return Ok::<_, anyhow::Error>(None);
+                };
+                let Some(r) = s.reference_epoch_id else {
+                    return Ok(None);
+                };
+                Ok(store::epochs::by_id(&mut conn, r)
+                    .await?
+                    .map(|e| PathBuf::from(e.file_path)))
+            })?;
+            let ref_cloud = ref_file
+                .filter(|p| p.is_file())
+                .map(|p| replay_for(&p, &read));
+            match handle.block_on(ingest::prepare(
+                &store,
+                &cfg,
+                points.as_ref(),
+                &meta,
+                ref_cloud.as_deref(),
+            )) {
+                Ok(p) => Ok(Prep::Ready(Box::new(p))),
+                Err(ingest::IngestError::Store(e)) => Err(e.into()),
+                Err(e) => Ok(unreadable(&path, e.to_string())),
+            }
+        })
+        .await
+        .context("the epoch's worker thread failed")?
+    }
+
+    /// Evaluates the rules, stores states and transitions, queues the email; returns the
+    /// number of emails queued.
+    async fn alerts(
+        &self,
+        tx: &mut StoreTx,
+        input: &EpochInput,
+        now: DateTime<Utc>,
+    ) -> anyhow::Result<usize> {
+        let st = &self.structure;
+        let srow = tx
+            .structure_by_name(&st.name)
+            .await?
+            .context("the structure row vanished inside its own transaction")?;
+        let previous = load_states(tx, srow.id).await?;
+        let ev: Evaluation = rules::evaluate(&st.structure_rules(), &previous, input, &[], now);
+        let at = store::ts(now);
+        for s in &ev.states {
+            sqlx::query(
+                "INSERT INTO alert_states (structure_id, field_id, alert, state_json, updated_at) \
+                 VALUES (?, ?, ?, ?, ?) ON CONFLICT (structure_id, field_id, alert) \
+                 DO UPDATE SET state_json = excluded.state_json, updated_at = excluded.updated_at",
+            )
+            .bind(srow.id)
+            .bind(s.field.clone().unwrap_or_default())
+            .bind(&s.alert)
+            .bind(serde_json::to_string(s)?)
+            .bind(&at)
+            .execute(tx.conn()?)
+            .await
+            .context("storing an alert state")?;
+        }
+        for t in &ev.transitions {
+            info!(structure = %st.name, field = ?t.field, alert = %t.alert, kind = t.kind.name(), notify = t.notify, "alert transition");
+            sqlx::query(
+                "INSERT INTO alert_transitions (structure_id, epoch_id, transition_json, notify, at) \
+                 VALUES (?, ?, ?, ?, ?)",
+            )
+            .bind(srow.id)
+            .bind(t.epoch_id)
+            .bind(serde_json::to_string(t)?)
+            .bind(t.notify)
+            .bind(&at)
+            .execute(tx.conn()?)
+            .await
+            .context("storing an alert transition")?;
+        }
+        if !ev.transitions.iter().any(|t| t.notify) {
+            return Ok(0);
+        }
+        let (Some(smtp), Some(lists)) = (&self.smtp, &st.recipient_lists) else {
+            warn!(structure = %st.name, "alerts to report but no [smtp] or no recipients: recorded only");
+            return Ok(0);
+        };
+        let still_firing: Vec<AlertState> = ev
+            .states
+            .iter()
+            .filter(|s| s.phase == Phase::Firing)
+            .filter(|s| {
+                !ev.transitions
+                    .iter()
+                    .any(|t| t.field == s.field && t.alert == s.alert)
+            })
+            .cloned()
+            .collect();
+        let fields: Vec<FieldSummary> = input
+            .fields
+            .iter()
+            .map(|f| FieldSummary::new(&f.vs_reference, f.trends.get(&rules::Metric::ChangeN)))
+            .collect();
+        let from: Mailbox = smtp.from.clone();
+        let sequence: u32 = sqlx::query_scalar::<_, i64>(
+            "SELECT COUNT(*) FROM outbox WHERE structure_id = ? AND epoch_id = ?",
+        )
+        .bind(srow.id)
+        .bind(input.epoch_id)
+        .fetch_one(tx.conn()?)
+        .await
+        .context("counting earlier emails")?
+        .try_into()
+        .unwrap_or(0);
+        let composed = compose(&MailInput {
+            structure: &st.name,
+            epoch_id: input.epoch_id,
+            acquired_at: input.acquired_at,
+            sequence,
+            transitions: &ev.transitions,
+            still_firing: &still_firing,
+            fields: &fields,
+            change_raster: Err("the daemon does not render the raster yet".into()),
+            trend_plot: Err("the daemon does not render the trend plot yet".into()),
+            from: &from,
+            recipients: lists,
+            date: now,
+        })?;
+        tx.insert_outbox(&NewOutbox {
+            structure_id: Some(srow.id),
+            epoch_id: Some(input.epoch_id),
+            message_id: composed.message_id.clone(),
+            recipients: composed.to.iter().map(|m| m.to_string()).collect(),
+            subject: composed.subject.clone(),
+            body_text: composed.text.clone(),
+            body_html: Some(composed.html.clone()),
+            at,
+        })
+        .await?;
+        Ok(1)
+    }
+
+    fn file_away(&self, path: &Path, outcome: &FileOutcome) {
+        let Some(dir) = path.parent() else { return };
+        let Some(name) = path.file_name() else { return };
+        let (sub, why) = match outcome {
+            FileOutcome::Failed { reason, .. } => ("quarantine", Some(reason)),
+            _ if self.on_done == OnDone::Archive => ("archive", None),
+            _ => return,
+        };
+        let target_dir = dir.join(sub);
+        let moved = std::fs::create_dir_all(&target_dir)
+            .and_then(|()| std::fs::rename(path, target_dir.join(name)));
+        if let Err(e) = moved {
+            warn!(path = %path.display(), error = %e, "cannot move the file to {sub}/");
+            return;
+        }
+        for side in [".json", ".done"] {
+            let mut s = path.as_os_str().to_owned();
+            s.push(side);
+            let s = PathBuf::from(s);
+            if s.is_file()
+                && let Some(n) = s.file_name()
+            {
+                let _ = std::fs::rename(&s, target_dir.join(n));
+            }
+        }
+        if let Some(why) = why {
+            let mut e = name.to_owned();
+            e.push(".error.txt");
+            if let Err(err) = std::fs::write(target_dir.join(e), format!("{why}\n")) {
+                warn!(path = %path.display(), error = %err, "cannot write the error note");
+            }
+        }
+    }
+}
+
+fn unreadable(path: &Path, reason: String) -> Prep {
+    let (sha256, size) = ingest::hash_file(path).unwrap_or_else(|e| {
+        // Unreadable even for hashing: key the failure by path and time so it is recorded once
+        // per attempt rather than lost.
+        (
+            format!(
+                "unreadable:{}:{}",
+                path.display(),
+                Utc::now().timestamp_millis()
+            ),
+            {
+                let _ = e;
+                0
+            },
+        )
+    });
+    Prep::Unreadable {
+        sha256,
+        size,
+        reason,
+    }
+}
+
+fn failed_input(epoch_id: i64, now: DateTime<Utc>, reason: &str) -> EpochInput {
+    EpochInput {
+        epoch_id,
+        acquired_at: now,
+        outcome: EpochOutcome::Quarantined {
+            reason: reason.to_string(),
+        },
+        fields: Vec::new(),
+    }
+}
+
+async fn load_states(tx: &mut StoreTx, structure_id: i64) -> anyhow::Result<Vec<AlertState>> {
+    let rows: Vec<String> =
+        sqlx::query_scalar("SELECT state_json FROM alert_states WHERE structure_id = ?")
+            .bind(structure_id)
+            .fetch_all(tx.conn()?)
+            .await
+            .context("reading alert states")?;
+    rows.iter()
+        .map(|r| serde_json::from_str(r).context("an alert state does not parse"))
+        .collect()
+}
+
+async fn accepted_input(
+    tx: &mut StoreTx,
+    sum: &ingest::IngestSummary,
+) -> anyhow::Result<EpochInput> {
+    let mut fields = Vec::new();
+    if !sum.is_reference {
+        let vs_ref =
+            results::comparisons_of(tx.conn()?, sum.epoch_id, Against::Reference, None).await?;
+        let vs_prev =
+            results::comparisons_of(tx.conn()?, sum.epoch_id, Against::Previous, None).await?;
+        let prev_status = match sum.previous_epoch_id {
+            Some(p) => results::comparisons_of(tx.conn()?, p, Against::Reference, None).await?,
+            None => Vec::new(),
+        };
+        let srow = tx
+            .structure_by_name(&sum.structure)
+            .await?
+            .context("the structure row vanished")?;
+        let mut trend_rows = Vec::new();
+        for m in store::Metric::ALL {
+            trend_rows.push((
+                m,
+                trends::current(tx.conn()?, srow.id, sum.reference_epoch_id, m).await?,
+            ));
+        }
+        for r in &vs_ref {
+            let c = r.to_comparison()?;
+            let mut tmap = std::collections::BTreeMap::new();
+            for (m, rows) in &trend_rows {
+                if let (Some(rm), Some(t)) = (
+                    rules::Metric::parse(m.name()),
+                    rows.iter().find(|t| t.field_id == c.id),
+                ) {
+                    tmap.insert(rm, t.to_stats()?);
+                }
+            }
+            let previous_status = match prev_status.iter().find(|p| p.field_id == c.id) {
+                Some(p) => Some(p.to_comparison()?.status),
+                None => None,
+            };
+            let vs_previous = match vs_prev.iter().find(|p| p.field_id == c.id) {
+                Some(p) => Some(p.to_comparison()?),
+                None => None,
+            };
+            fields.push(FieldInput {
+                field: c.id.clone(),
+                previous_status,
+                vs_reference: c,
+                vs_previous,
+                trends: tmap,
+            });
+        }
+    }
+    Ok(EpochInput {
+        epoch_id: sum.epoch_id,
+        acquired_at: sum.acquired_at,
+        outcome: EpochOutcome::Accepted,
+        fields,
+    })
+}

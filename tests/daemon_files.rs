@@ -92,13 +92,22 @@ fn count(dir: &Path, suffix: &str) -> usize {
 }
 
 async fn epochs(db: &Path) -> Vec<(String, String, i64)> {
-    let store = damwatch::store::Store::open(db).await.unwrap();
+    // Read-only and without migrations: the daemon owns the schema, and a second migrator
+    // racing it at start-up would be the test's fault, not the daemon's. Before the daemon
+    // created the tables the answer is "nothing yet".
+    if !db.exists() {
+        return Vec::new();
+    }
+    let url = format!("sqlite://{}?mode=ro", db.display());
+    let Ok(pool) = sqlx::SqlitePool::connect(&url).await else {
+        return Vec::new();
+    };
     let rows: Vec<(String, String, i64)> =
         sqlx::query_as("SELECT file_path, status, size_bytes FROM epochs ORDER BY id")
-            .fetch_all(store.pool())
+            .fetch_all(&pool)
             .await
-            .unwrap();
-    store.close().await;
+            .unwrap_or_default();
+    pool.close().await;
     rows
 }
 

@@ -95,6 +95,7 @@ async def main() -> None:
     ap.add_argument("--mode", choices=["plain", "starttls", "tls"], default="plain")
     ap.add_argument("--out", required=True, type=Path)
     ap.add_argument("--auth", help="USER:PASSWORD required before MAIL")
+    ap.add_argument("--port", type=int, default=0, help="port to listen on (default: a free one)")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
 
@@ -117,7 +118,7 @@ async def main() -> None:
     server = await loop.create_server(
         lambda: SMTP(handler, **kwargs),
         host="127.0.0.1",
-        port=0,
+        port=args.port,
         ssl=ctx if args.mode == "tls" else None,
     )
     port = server.sockets[0].getsockname()[1]

@@ -32,25 +32,26 @@ fn run_json(cmd: &mut Command) -> Value {
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
-/// Simulates one epoch of the pair (8 m × 4 m wall, 3 cm spacing, 2 m fields) in `format`.
-fn simulate(dir: &Path, stem: &str, format: &str, seed: u32, extra: &[&str]) -> PathBuf {
+/// Simulates one epoch of the pair (8 m × 4 m wall, 3 cm spacing, 2 m fields) in `format`,
+/// named by `--format` when `explicit`, else by the extension alone (`info` checks which).
+fn simulate(
+    dir: &Path,
+    stem: &str,
+    format: &str,
+    explicit: bool,
+    seed: u32,
+    extra: &[&str],
+) -> PathBuf {
     let out = dir.join(format!("{stem}.{format}"));
-    let st = damwatch()
-        .args([
-            "simulate",
-            "--kind",
-            "wall",
-            "--size",
-            "8x4",
-            "--spacing",
-            "0.03",
-        ])
-        .args(["--azimuth", &AZIMUTH_DEG.to_string(), "--field-size", "2"])
-        .args(["--seed", &seed.to_string(), "--format", format, "--out"])
-        .arg(&out)
-        .args(extra)
-        .output()
-        .unwrap();
+    let mut cmd = damwatch();
+    cmd.args(["simulate", "--kind", "wall", "--size", "8x4"])
+        .args(["--spacing", "0.03", "--field-size", "2"])
+        .args(["--azimuth", &AZIMUTH_DEG.to_string()])
+        .args(["--seed", &seed.to_string()]);
+    if explicit {
+        cmd.args(["--format", format]);
+    }
+    let st = cmd.arg("--out").arg(&out).args(extra).output().unwrap();
     assert!(
         st.status.success(),
         "simulate {format}: {}",
@@ -189,11 +190,12 @@ fn every_format_gives_the_las_results() {
     let dir = tempfile::tempdir().unwrap();
     let mut pairs = Vec::new();
     for format in FORMATS {
-        let r = simulate(dir.path(), &format!("ref_{format}"), format, 11, &[]);
+        let r = simulate(dir.path(), &format!("ref_{format}"), format, false, 11, &[]);
         let c = simulate(
             dir.path(),
             &format!("cur_{format}"),
             format,
+            true,
             12,
             &["--tilt", "000_001:u:0.3", "--offset", "001_002:0.005"],
         );

@@ -203,7 +203,7 @@ fn report_trend_export_and_rebaseline_from_the_command_line() {
     assert!(!o.status.success());
     assert!(stderr(&o).contains("no field \"nope\""), "{}", stderr(&o));
 
-    // trend --plot: prints the table, then draws or reports cleanly why it cannot.
+    // trend --plot: prints the table and draws the plot.
     let png = dir.path().join("trend.png");
     let o = damwatch(
         &cfg,
@@ -220,25 +220,8 @@ fn report_trend_export_and_rebaseline_from_the_command_line() {
         "the table comes first: {}",
         stdout(&o)
     );
-    if o.status.success() {
-        assert!(std::fs::read(&png).unwrap().starts_with(b"\x89PNG"));
-    } else {
-        assert_eq!(
-            o.status.code(),
-            Some(1),
-            "an error exit, not a panic: {}",
-            stderr(&o)
-        );
-        let e = stderr(&o);
-        assert!(
-            e.contains("cannot draw the trend plot") && e.contains("trend.png"),
-            "{e}"
-        );
-        eprintln!(
-            "trend --plot reported (renderer not merged yet): {}",
-            e.trim()
-        );
-    }
+    assert!(o.status.success(), "trend --plot: {}", stderr(&o));
+    assert!(std::fs::read(&png).unwrap().starts_with(b"\x89PNG"));
 
     // export: every field result, GeoJSON polygons in world coordinates on the wall.
     let o = damwatch(

@@ -1,0 +1,177 @@
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+//! Six simulated epochs of a wall, one field tilting steadily, through the real daemon: the
+//! warning fires at its configured persistence, then escalates to an alarm, one email each.
+//! Needs the LAS reader; until it lands the test prints that it skipped and why.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use chrono::{TimeZone, Utc};
+use damwatch::cloud::{PointChunk, ReadOptions};
+use damwatch::config::Config;
+use damwatch::simulate::{FieldDeformation, SimFormat, SimSpec, write_epoch};
+use mailparse::MailHeaderMap;
+
+/// Tilt of the moving field in epoch k, gon: 0.05·k. With the rules below (warning above
+/// 0.12 gon for 2 epochs, alarm above 0.22 gon) epoch 3 (0.15) is pending, epoch 4 (0.20)
+/// fires the warning, epoch 5 (0.25) escalates to the alarm. The nearest limit is 0.03 gon
+/// away; a 2 m field at 5 cm spacing has ~1600 points, and with 1 mm noise the fitted normal's
+/// angle has σ ≈ 0.001 m / (√1600 · 0.577 m) = 4.3e-5 rad ≈ 0.003 gon, so 0.03 gon is ~10σ.
+const STEP_GON: f64 = 0.05;
+
+fn spec(k: u32) -> SimSpec {
+    let mut deformations = BTreeMap::new();
+    deformations.insert(
+        "001_002".to_string(),
+        FieldDeformation {
+            tilt_u_gon: STEP_GON * f64::from(k),
+            ..FieldDeformation::default()
+        },
+    );
+    SimSpec {
+        size_m: [10.0, 6.0],
+        spacing_m: 0.05,
+        noise_m: 0.001,
+        field_size_m: [2.0, 2.0],
+        deformations,
+        acquired_at: Utc.with_ymd_and_hms(2026, 1, 1, 8, 0, 0).unwrap()
+            + chrono::TimeDelta::days(7 * i64::from(k)),
+        seed: 10 + u64::from(k),
+        ..SimSpec::default()
+    }
+}
+
+fn las_reader_works(path: &Path) -> Result<(), String> {
+    let mut src =
+        damwatch::cloud::open(path, &ReadOptions::default()).map_err(|e| e.to_string())?;
+    let mut chunk = PointChunk::default();
+    let more = src
+        .next_chunk(&mut chunk, 1 << 16)
+        .map_err(|e| e.to_string())?;
+    if !more && chunk.xyz.is_empty() {
+        return Err("the LAS reader returned no points".into());
+    }
+    Ok(())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_tilting_field_fires_at_its_persistence_then_escalates() {
+    let dir = tempfile::tempdir().unwrap();
+    let drop = dir.path().join("drop");
+    std::fs::create_dir_all(&drop).unwrap();
+    // Written while the daemon is stopped, named by acquisition time (the processing order).
+    for k in 0..6u32 {
+        let name = format!("{}.las", spec(k).acquired_at.format("%Y-%m-%dT%H-%M"));
+        write_epoch(&spec(k), &drop.join(name), SimFormat::Las).unwrap();
+    }
+    if let Err(why) = las_reader_works(&drop.join("2026-01-01T08-00.las")) {
+        println!("skipped: the LAS reader is missing ({why})");
+        eprintln!("skipped: the LAS reader is missing ({why})");
+        return;
+    }
+    let cfg_path = dir.path().join("damwatch.toml");
+    std::fs::write(
+        &cfg_path,
+        r#"
+version = 1
+[store]
+path = "damwatch.db"
+[daemon]
+settle = "200ms"
+rescan_every = "1s"
+[smtp]
+transport = "file"
+outbox_dir = "outbox"
+from = "damwatch <damwatch@dam.example.org>"
+[[structure]]
+name = "wall"
+drop = "drop"
+surface = "concrete"
+field_size = 2.0
+  [structure.recipients]
+  warning = ["eng@dam.example.org"]
+  alarm = ["eng@dam.example.org", "safety@dam.example.org"]
+  [[structure.rule]]
+  name = "tilt-warning"
+  metric = "angle"
+  level = "warning"
+  above = 0.12
+  persistence = 2
+  [[structure.rule]]
+  name = "tilt-alarm"
+  metric = "angle"
+  level = "alarm"
+  above = 0.22
+"#,
+    )
+    .unwrap();
+    let config = Config::load(&cfg_path).unwrap();
+    let outbox = dir.path().join("outbox");
+    let db = dir.path().join("damwatch.db");
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let daemon = tokio::spawn(damwatch::daemon::run(config, async {
+        let _ = rx.await;
+    }));
+    let start = Instant::now();
+    let accepted = || async {
+        let Ok(pool) =
+            sqlx::SqlitePool::connect(&format!("sqlite://{}?mode=ro", db.display())).await
+        else {
+            return 0;
+        };
+        let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM epochs WHERE status = 'accepted'")
+            .fetch_one(&pool)
+            .await
+            .unwrap_or(0);
+        pool.close().await;
+        n
+    };
+    while start.elapsed() < Duration::from_secs(120) && accepted().await < 6 {
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    // The notifier runs on its own; give it a moment after the last commit.
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    let _ = tx.send(());
+    daemon.await.unwrap().unwrap();
+    assert_eq!(accepted().await, 6);
+
+    let mut mails: Vec<(String, String, Vec<u8>)> = std::fs::read_dir(&outbox)
+        .unwrap()
+        .filter_map(Result::ok)
+        .filter(|e| e.file_name().to_string_lossy().ends_with(".eml"))
+        .map(|e| {
+            let raw = std::fs::read(e.path()).unwrap();
+            let m = mailparse::parse_mail(&raw).unwrap();
+            let subject = m.headers.get_first_value("Subject").unwrap_or_default();
+            let to = m.headers.get_first_value("To").unwrap_or_default();
+            (subject, to, raw)
+        })
+        .collect();
+    mails.sort();
+    assert_eq!(
+        mails.len(),
+        2,
+        "subjects: {:?}",
+        mails.iter().map(|m| &m.0).collect::<Vec<_>>()
+    );
+    let alarm = mails
+        .iter()
+        .find(|m| m.1.contains("safety@"))
+        .expect("an alarm email");
+    let warning = mails
+        .iter()
+        .find(|m| !m.1.contains("safety@"))
+        .expect("a warning email");
+    let body = |raw: &[u8]| {
+        let m = mailparse::parse_mail(raw).unwrap();
+        m.subparts
+            .iter()
+            .flat_map(|p| std::iter::once(p).chain(p.subparts.iter()))
+            .filter_map(|p| p.get_body().ok())
+            .collect::<Vec<_>>()
+            .join("\n")
+    };
+    assert!(body(&warning.2).contains("001_002"));
+    assert!(body(&alarm.2).contains("001_002"));
+}

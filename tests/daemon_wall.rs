@@ -172,6 +172,26 @@ field_size = 2.0
             .collect::<Vec<_>>()
             .join("\n")
     };
-    assert!(body(&warning.2).contains("001_002"));
-    assert!(body(&alarm.2).contains("001_002"));
+    let (wb, ab) = (body(&warning.2), body(&alarm.2));
+    assert!(wb.contains("001_002"), "{wb}");
+    assert!(ab.contains("001_002"), "{ab}");
+    assert!(
+        ab.contains("escalated"),
+        "the alarm email reports an escalation: {ab}"
+    );
+    assert!(!wb.contains("escalated"), "{wb}");
+    // The alarm email's row for the field shows the epoch-5 angle, 0.25 gon (±0.01 gon:
+    // ~3σ of the fit above, plus the 4-decimal rounding of the table).
+    let row = ab
+        .lines()
+        .find(|l| l.contains("001_002") && l.contains("escalated"))
+        .unwrap_or_else(|| panic!("no table row for 001_002: {ab}"));
+    let nums: Vec<f64> = row
+        .split(|c: char| c.is_whitespace() || c == '|')
+        .filter_map(|w| w.parse::<f64>().ok())
+        .collect();
+    assert!(
+        nums.iter().any(|v| (v - 0.25).abs() < 0.01),
+        "no angle near 0.25 gon in {row:?}"
+    );
 }

@@ -195,3 +195,77 @@ field_size = 2.0
         "no angle near 0.25 gon in {row:?}"
     );
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn after_a_corrupt_file_the_next_good_epoch_is_processed_normally() {
+    let dir = tempfile::tempdir().unwrap();
+    let drop = dir.path().join("drop");
+    std::fs::create_dir_all(&drop).unwrap();
+    let good = drop.join("2026-01-08T08-00.las");
+    write_epoch(&spec(0), &good, SimFormat::Las).unwrap();
+    if let Err(why) = las_reader_works(&good) {
+        println!("skipped: the LAS reader is missing ({why})");
+        return;
+    }
+    // Older by name, so it is taken first: a truncated copy of a real file.
+    let bytes = std::fs::read(&good).unwrap();
+    std::fs::write(drop.join("2026-01-01T08-00.las"), &bytes[..bytes.len() / 3]).unwrap();
+    let cfg_path = dir.path().join("damwatch.toml");
+    std::fs::write(
+        &cfg_path,
+        "version = 1\n[store]\npath = \"damwatch.db\"\n[daemon]\nsettle = \"200ms\"\n\
+         [[structure]]\nname = \"wall\"\ndrop = \"drop\"\nsurface = \"concrete\"\nfield_size = 2.0\n",
+    )
+    .unwrap();
+    let config = Config::load(&cfg_path).unwrap();
+    let db = dir.path().join("damwatch.db");
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let daemon = tokio::spawn(damwatch::daemon::run(config, async {
+        let _ = rx.await;
+    }));
+    let statuses = || async {
+        let Ok(pool) =
+            sqlx::SqlitePool::connect(&format!("sqlite://{}?mode=ro", db.display())).await
+        else {
+            return Vec::new();
+        };
+        let v: Vec<(String, String)> =
+            sqlx::query_as("SELECT file_path, status FROM epochs ORDER BY id")
+                .fetch_all(&pool)
+                .await
+                .unwrap_or_default();
+        pool.close().await;
+        v
+    };
+    let start = Instant::now();
+    while start.elapsed() < Duration::from_secs(60) && statuses().await.len() < 2 {
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let _ = tx.send(());
+    daemon.await.unwrap().unwrap();
+    let s = statuses().await;
+    assert_eq!(s.len(), 2, "{s:?}");
+    assert!(
+        s[0].0.ends_with("2026-01-01T08-00.las") && s[0].1 == "failed",
+        "{s:?}"
+    );
+    assert!(
+        s[1].0.ends_with("2026-01-08T08-00.las") && s[1].1 == "accepted",
+        "{s:?}"
+    );
+    let note =
+        std::fs::read_to_string(drop.join("quarantine/2026-01-01T08-00.las.error.txt")).unwrap();
+    assert!(!note.trim().is_empty());
+    assert!(good.exists(), "on_done = keep leaves the good file");
+    // The failure raised the system alert (recorded; no [smtp] here, so not emailed).
+    let pool = sqlx::SqlitePool::connect(&format!("sqlite://{}?mode=ro", db.display()))
+        .await
+        .unwrap();
+    let n: i64 = sqlx::query_scalar(
+        "SELECT COUNT(*) FROM alert_transitions WHERE transition_json LIKE '%system:epoch_failed%'",
+    )
+    .fetch_one(&pool)
+    .await
+    .unwrap();
+    assert_eq!(n, 1);
+}

@@ -194,6 +194,21 @@ field_size = 2.0
         nums.iter().any(|v| (v - 0.25).abs() < 0.01),
         "no angle near 0.25 gon in {row:?}"
     );
+    // The change-N raster travels inline and decodes as a PNG.
+    fn pngs(p: &mailparse::ParsedMail<'_>, out: &mut Vec<Vec<u8>>) {
+        if p.ctype.mimetype == "image/png" {
+            out.push(p.get_body_raw().unwrap());
+        }
+        for s in &p.subparts {
+            pngs(s, out);
+        }
+    }
+    let mut images = Vec::new();
+    pngs(&mailparse::parse_mail(&alarm.2).unwrap(), &mut images);
+    assert!(!images.is_empty(), "no PNG in the alarm email");
+    let decoder = png::Decoder::new(std::io::Cursor::new(&images[0]));
+    let info = decoder.read_info().unwrap().info().clone();
+    assert!(info.width > 0 && info.height > 0);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -583,13 +583,28 @@ impl Mailer {
     /// Delivers `message` to its envelope recipients. `Ok` only after the server's final
     /// positive reply to the message data (or after the file is written).
     pub async fn send(&self, message: &Message) -> Result<ServerReply, SendError> {
+        self.send_raw(message.envelope(), &message.formatted())
+            .await
+    }
+
+    /// Delivers an already formatted message (`bytes`, e.g. kept in the outbox so every retry
+    /// sends exactly the same email) to `envelope`. Same guarantees as [`Mailer::send`].
+    pub async fn send_raw(
+        &self,
+        envelope: &lettre::address::Envelope,
+        bytes: &[u8],
+    ) -> Result<ServerReply, SendError> {
         match self.smtp.transport {
-            TransportKind::File => self.send_file(message).await,
-            TransportKind::Smtp => self.send_smtp(message).await,
+            TransportKind::File => self.send_file(envelope, bytes).await,
+            TransportKind::Smtp => self.send_smtp(envelope, bytes).await,
         }
     }
 
-    async fn send_file(&self, message: &Message) -> Result<ServerReply, SendError> {
+    async fn send_file(
+        &self,
+        envelope: &lettre::address::Envelope,
+        bytes: &[u8],
+    ) -> Result<ServerReply, SendError> {
         let fail = |text: String| SendError {
             server: self.server(),
             stage: Stage::File,
@@ -609,7 +624,7 @@ impl Mailer {
             .map_err(|e| fail(format!("cannot create the outbox folder: {e}")))?;
         let transport = AsyncFileTransport::<Tokio1Executor>::new(dir);
         let id = transport
-            .send(message.clone())
+            .send_raw(envelope, bytes)
             .await
             .map_err(|e| fail(e.to_string()))?;
         Ok(ServerReply {
@@ -618,7 +633,11 @@ impl Mailer {
         })
     }
 
-    async fn send_smtp(&self, message: &Message) -> Result<ServerReply, SendError> {
+    async fn send_smtp(
+        &self,
+        envelope: &lettre::address::Envelope,
+        bytes: &[u8],
+    ) -> Result<ServerReply, SendError> {
         let limit = self.smtp.timeout;
         let hello = ClientId::default();
         let implicit = match self.smtp.tls {
@@ -637,7 +656,7 @@ impl Mailer {
                 ),
             )
             .await?;
-        let result = self.dialogue(&mut conn, &hello, message).await;
+        let result = self.dialogue(&mut conn, &hello, envelope, bytes).await;
         match &result {
             // The message is accepted: QUIT is a courtesy, its failure changes nothing.
             Ok(_) => {
@@ -658,7 +677,8 @@ impl Mailer {
         &self,
         conn: &mut AsyncSmtpConnection,
         hello: &ClientId,
-        message: &Message,
+        envelope: &lettre::address::Envelope,
+        bytes: &[u8],
     ) -> Result<ServerReply, SendError> {
         if self.smtp.tls == TlsMode::Starttls {
             let Some(params) = self.tls.clone() else {
@@ -681,9 +701,8 @@ impl Mailer {
             )
             .await?;
         }
-        let bytes = message.formatted();
         let response = self
-            .stage(Stage::Message, conn.send(message.envelope(), &bytes))
+            .stage(Stage::Message, conn.send(envelope, bytes))
             .await?;
         Ok(reply(&response))
     }

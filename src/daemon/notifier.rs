@@ -28,6 +28,7 @@ struct Row {
     body_text: String,
     body_html: Option<String>,
     attempts: i64,
+    raw_message: Option<Vec<u8>>,
 }
 
 /// Builds the message of a row (the same Message-ID on every attempt).
@@ -59,7 +60,7 @@ fn build(from: &Mailbox, row: &Row) -> anyhow::Result<Message> {
 pub async fn deliver_due(store: &Store, mailer: &Mailer) -> anyhow::Result<usize> {
     let now = store::now();
     let rows: Vec<Row> = sqlx::query_as(
-        "SELECT id, message_id, recipients_json, subject, body_text, body_html, attempts \
+        "SELECT id, message_id, recipients_json, subject, body_text, body_html, attempts, raw_message \
          FROM outbox WHERE status = 'pending' AND next_attempt_at <= ? ORDER BY id",
     )
     .bind(&now)
@@ -75,7 +76,13 @@ pub async fn deliver_due(store: &Store, mailer: &Mailer) -> anyhow::Result<usize
                 continue;
             }
         };
-        match mailer.send(&msg).await {
+        // The stored bytes when there are any (same email, pictures included); the envelope is
+        // the rebuilt message's (same sender and recipients).
+        let result = match &row.raw_message {
+            Some(raw) => mailer.send_raw(msg.envelope(), raw).await,
+            None => mailer.send(&msg).await,
+        };
+        match result {
             Ok(reply) => {
                 sqlx::query(
                     "UPDATE outbox SET status = 'sent', sent_at = ?, attempts = attempts + 1, \

@@ -277,6 +277,27 @@ impl Pipeline {
         .context("counting earlier emails")?
         .try_into()
         .unwrap_or(0);
+        // The change-N raster over the frozen grid (not for failed epochs: no comparison).
+        let change_raster = match srow.frame_grid() {
+            Ok(Some((_, grid))) if !input.fields.is_empty() => {
+                let comparison = crate::cluster::Comparison {
+                    params: st.analysis_options().compare,
+                    fields: input
+                        .fields
+                        .iter()
+                        .map(|f| f.vs_reference.clone())
+                        .collect(),
+                };
+                crate::render::change_n_raster(
+                    &grid,
+                    &comparison,
+                    &format!("{} epoch {}: change N", st.name, input.epoch_id),
+                )
+                .map_err(|e| format!("{e:#}"))
+            }
+            Ok(_) => Err("no comparison in this epoch".to_string()),
+            Err(e) => Err(e.to_string()),
+        };
         let composed = compose(&MailInput {
             structure: &st.name,
             epoch_id: input.epoch_id,
@@ -285,23 +306,31 @@ impl Pipeline {
             transitions: &ev.transitions,
             still_firing: &still_firing,
             fields: &fields,
-            change_raster: Err("the daemon does not render the raster yet".into()),
+            change_raster,
             trend_plot: Err("the daemon does not render the trend plot yet".into()),
             from: &from,
             recipients: lists,
             date: now,
         })?;
-        tx.insert_outbox(&NewOutbox {
-            structure_id: Some(srow.id),
-            epoch_id: Some(input.epoch_id),
-            message_id: composed.message_id.clone(),
-            recipients: composed.to.iter().map(|m| m.to_string()).collect(),
-            subject: composed.subject.clone(),
-            body_text: composed.text.clone(),
-            body_html: Some(composed.html.clone()),
-            at,
-        })
-        .await?;
+        let id = tx
+            .insert_outbox(&NewOutbox {
+                structure_id: Some(srow.id),
+                epoch_id: Some(input.epoch_id),
+                message_id: composed.message_id.clone(),
+                recipients: composed.to.iter().map(|m| m.to_string()).collect(),
+                subject: composed.subject.clone(),
+                body_text: composed.text.clone(),
+                body_html: Some(composed.html.clone()),
+                at,
+            })
+            .await?;
+        // The exact bytes, so every attempt sends the same email (pictures included).
+        sqlx::query("UPDATE outbox SET raw_message = ? WHERE id = ?")
+            .bind(composed.message.formatted())
+            .bind(id)
+            .execute(tx.conn()?)
+            .await
+            .context("storing the formatted email")?;
         Ok(1)
     }
 

@@ -15,6 +15,7 @@ pub mod cloud;
 pub mod cluster;
 pub mod config;
 pub mod daemon;
+pub mod demo;
 pub mod info;
 pub mod ingest;
 pub mod render;

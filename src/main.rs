@@ -51,6 +51,9 @@ enum Command {
     CheckConfig,
     /// Print the commented example configuration.
     PrintConfig,
+    /// Simulate a year of a wall and a slope into ./damwatch-demo/, run the daemon on it, show
+    /// the alerts, emails and report.
+    Demo(damwatch::demo::DemoArgs),
 }
 
 fn main() -> ExitCode {
@@ -66,7 +69,11 @@ fn main() -> ExitCode {
     let config = damwatch::config::resolve_path(cli.config.as_deref(), env.as_deref());
     if !matches!(
         cli.command,
-        Command::Analyze(_) | Command::Simulate(_) | Command::Info(_) | Command::PrintConfig
+        Command::Analyze(_)
+            | Command::Simulate(_)
+            | Command::Info(_)
+            | Command::PrintConfig
+            | Command::Demo(_)
     ) && !config.exists()
     {
         eprintln!(
@@ -90,6 +97,7 @@ fn main() -> ExitCode {
         Command::Rebaseline(a) => damwatch::ingest::run_rebaseline(&config, a),
         Command::Run => damwatch::daemon::run_main(&config),
         Command::CheckConfig => damwatch::config::check_config(&config),
+        Command::Demo(a) => damwatch::demo::run(a),
         Command::PrintConfig => {
             print!("{}", damwatch::config::EXAMPLE);
             Ok(())

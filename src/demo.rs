@@ -40,8 +40,14 @@ pub const TILT_GON_PER_MONTH: f64 = 0.04;
 pub const SEASONAL_M: f64 = 0.0015;
 /// Slide of the slope field per month along its normal, metres.
 pub const SLIDE_M_PER_MONTH: f64 = 0.003;
-/// Name of the truncated file dropped into the slope's folder.
+/// Name of the truncated file dropped into the slope's folder with the full demo (12 epochs).
 pub const CORRUPT_NAME: &str = "2026-06-15T12-00.las";
+
+/// Name of the truncated file for a demo of `epochs` months: mid-month after the first half of
+/// them (so it falls inside the simulated year, between two good epochs).
+pub fn corrupt_name(epochs: u32) -> String {
+    format!("2026-{:02}-15T12-00.las", (epochs / 2).clamp(1, 12))
+}
 
 /// `damwatch demo` options (all hidden: the default is the full demo).
 #[derive(Debug, Clone, clap::Args)]
@@ -555,16 +561,20 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
             // A transfer cut short: the first third of a real slope file, between two months.
             let bytes = std::fs::read(sd.join(&sn))
                 .with_context(|| format!("reading {}", sd.join(&sn).display()))?;
-            let bad = sd.join(CORRUPT_NAME);
+            let bad = sd.join(corrupt_name(args.epochs));
             std::fs::write(&bad, &bytes[..bytes.len() / 3])
                 .with_context(|| format!("writing {}", bad.display()))?;
-            expected.entry(SLOPE).or_default().push(CORRUPT_NAME.into());
+            expected
+                .entry(SLOPE)
+                .or_default()
+                .push(corrupt_name(args.epochs));
         }
         expected.entry(WALL).or_default().push(wn);
         expected.entry(SLOPE).or_default().push(sn);
     }
     println!(
-        "Simulated in {:.1} s. Running the daemon on {} ...",
+        "Simulated in {:.1} s. Running the daemon on {} \
+         (its warning about the truncated file is part of the demo) ...",
         started.elapsed().as_secs_f64(),
         cfg_path.display()
     );

@@ -61,7 +61,14 @@ fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+                // The demo prints its own summary; only the daemon's warnings go beside it.
+                .unwrap_or_else(|_| {
+                    tracing_subscriber::EnvFilter::new(if matches!(cli.command, Command::Demo(_)) {
+                        "warn"
+                    } else {
+                        "info"
+                    })
+                }),
         )
         .with_writer(std::io::stderr)
         .init();

@@ -5,7 +5,7 @@
 use std::path::Path;
 
 use assert_cmd::Command;
-use damwatch::demo::{CORRUPT_NAME, DIR_NAME, MARKER, SLOPE, WALL, WALL_TILT_FIELD};
+use damwatch::demo::{CORRUPT_NAME, DIR_NAME, MARKER, SLOPE, WALL, WALL_TILT_FIELD, corrupt_name};
 use mailparse::MailHeaderMap;
 
 fn demo(dir: &Path) -> assert_cmd::assert::Assert {
@@ -35,6 +35,7 @@ fn mail_text(raw: &[u8]) -> (String, String) {
 async fn the_demo_runs_the_daemon_over_a_year_and_leaves_alerts_and_a_quarantined_file() {
     let tmp = tempfile::tempdir().unwrap();
     let out = demo(tmp.path()).success();
+    assert_eq!(corrupt_name(12), CORRUPT_NAME);
     let stdout = String::from_utf8_lossy(&out.get_output().stdout).into_owned();
     let root = tmp.path().join(DIR_NAME);
     assert!(root.join(MARKER).is_file());
@@ -107,4 +108,21 @@ fn a_rerun_replaces_its_own_folder_but_refuses_a_foreign_one() {
     demo(tmp.path()).success();
     assert!(!root.join("precious.txt").exists());
     assert!(root.join("damwatch.toml").is_file());
+}
+
+#[test]
+fn a_daemon_that_does_not_finish_in_time_fails_the_demo_saying_what_is_missing() {
+    let tmp = tempfile::tempdir().unwrap();
+    // A zero timeout gives up at the first look, before the 200 ms settle time can have let
+    // the daemon take any file.
+    let out = Command::cargo_bin("damwatch")
+        .unwrap()
+        .current_dir(tmp.path())
+        .args(["demo", "--epochs", "3", "--small", "--timeout-s", "0"])
+        .timeout(std::time::Duration::from_secs(120))
+        .assert()
+        .failure();
+    let stderr = String::from_utf8_lossy(&out.get_output().stderr).into_owned();
+    assert!(stderr.contains("did not finish within 0 s"), "{stderr}");
+    assert!(stderr.contains("not processed"), "{stderr}");
 }

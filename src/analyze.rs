@@ -26,27 +26,33 @@ use crate::cluster::{
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FieldSize(pub [f64; 2]);
 
+/// Parses `A` (meaning `A×A`) or `AxB`: positive, finite metres. `what` starts the message for
+/// a value that is not positive (e.g. "field size must be positive").
+pub fn parse_positive_pair(s: &str, what: &str) -> Result<[f64; 2], String> {
+    let parse = |t: &str| -> Result<f64, String> {
+        let v: f64 = t
+            .trim()
+            .parse()
+            .map_err(|_| format!("{t:?} is not a number of metres"))?;
+        if v > 0.0 && v.is_finite() {
+            Ok(v)
+        } else {
+            Err(format!("{what}, got {v}"))
+        }
+    };
+    match s.split_once(['x', 'X', '×']) {
+        Some((a, b)) => Ok([parse(a)?, parse(b)?]),
+        None => {
+            let v = parse(s)?;
+            Ok([v, v])
+        }
+    }
+}
+
 impl std::str::FromStr for FieldSize {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        let parse = |t: &str| -> Result<f64, String> {
-            let v: f64 = t
-                .trim()
-                .parse()
-                .map_err(|_| format!("{t:?} is not a number of metres"))?;
-            if v > 0.0 && v.is_finite() {
-                Ok(v)
-            } else {
-                Err(format!("field size must be positive, got {v}"))
-            }
-        };
-        match s.split_once(['x', 'X', '×']) {
-            Some((a, b)) => Ok(FieldSize([parse(a)?, parse(b)?])),
-            None => {
-                let v = parse(s)?;
-                Ok(FieldSize([v, v]))
-            }
-        }
+        parse_positive_pair(s, "field size must be positive").map(FieldSize)
     }
 }
 

@@ -1551,24 +1551,7 @@ pub struct Pair(pub [f64; 2]);
 impl std::str::FromStr for Pair {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        let parse = |t: &str| -> Result<f64, String> {
-            let v: f64 = t
-                .trim()
-                .parse()
-                .map_err(|_| format!("{t:?} is not a number of metres"))?;
-            if v > 0.0 && v.is_finite() {
-                Ok(v)
-            } else {
-                Err(format!("must be positive metres, got {v}"))
-            }
-        };
-        match s.split_once(['x', 'X', '×']) {
-            Some((a, b)) => Ok(Pair([parse(a)?, parse(b)?])),
-            None => {
-                let v = parse(s)?;
-                Ok(Pair([v, v]))
-            }
-        }
+        crate::analyze::parse_positive_pair(s, "must be positive metres").map(Pair)
     }
 }
 

@@ -6,6 +6,14 @@
 //! 10 000 field results, 10 000 comparisons with the reference, 10 000 with the previous epoch
 //! and 50 000 trends) are timed separately; the store part is reported as time and rows/s.
 //!
+//! The target is relative: storing must take under 10 % of what `damwatch analyze` takes on a
+//! 5 M point epoch of the same layout. So the same run also simulates such a pair (200 m × 50 m
+//! at 4.47 cm spacing: 5.0 M points per epoch, 500 per field) and times the release binary's
+//! `analyze --field-size 1` on it (skip with `DAMWATCH_BENCH_ANALYZE=0`). Both are reported as
+//! wall time and as CPU time (user + system, all threads: from `/proc/self/stat` for the store,
+//! from `/usr/bin/time` for analyze), because CPU time is much less disturbed by other load on
+//! a shared machine than wall time.
+//!
 //! Run: `cargo bench --bench store` (add `--profile dev` for a quick run: the dependencies,
 //! SQLite and sqlx included, are optimised in the dev profile too).
 
@@ -46,6 +54,71 @@ fn wall(seed: u64) -> MemoryCloud {
     MemoryCloud::new(pts, None)
 }
 
+/// CPU time of this process so far (user + system, every thread), seconds; `/proc/self/stat`
+/// counts in clock ticks of 1/100 s on Linux (USER_HZ), so the resolution is 10 ms.
+fn cpu_s() -> f64 {
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+        return f64::NAN;
+    };
+    // Fields after the command name (which is in parentheses and may hold spaces).
+    let Some(rest) = stat.rsplit_once(')').map(|(_, r)| r) else {
+        return f64::NAN;
+    };
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    // utime and stime are fields 14 and 15 of the line, 12 and 13 after the name.
+    let tick = |i: usize| {
+        f.get(i)
+            .and_then(|v| v.parse::<f64>().ok())
+            .unwrap_or(f64::NAN)
+    };
+    (tick(11) + tick(12)) / 100.0
+}
+
+/// `damwatch analyze` on a simulated 5 M point pair of the bench layout: (wall s, CPU s).
+fn analyze_baseline(dir: &std::path::Path) -> Option<(f64, f64)> {
+    let bin = env!("CARGO_BIN_EXE_damwatch");
+    for (name, seed) in [("ref.las", "1"), ("cur.las", "2")] {
+        let st = std::process::Command::new(bin)
+            .args([
+                "simulate",
+                "--size",
+                "200x50",
+                "--spacing",
+                "0.0447",
+                "--seed",
+                seed,
+            ])
+            .arg("--out")
+            .arg(dir.join(name))
+            .stdout(std::process::Stdio::null())
+            .status()
+            .ok()?;
+        assert!(st.success(), "simulate failed");
+    }
+    let times = dir.join("time.txt");
+    let out = std::process::Command::new("/usr/bin/time")
+        .arg("-o")
+        .arg(&times)
+        .args(["-f", "%e %U %S", bin, "analyze"])
+        .arg(dir.join("ref.las"))
+        .arg(dir.join("cur.las"))
+        .args(["--field-size", "1", "--format", "json"])
+        .stdout(std::process::Stdio::null())
+        .status()
+        .ok()?;
+    assert!(out.success(), "analyze failed");
+    let t = std::fs::read_to_string(&times).ok()?;
+    let v: Vec<f64> = t
+        .lines()
+        .last()?
+        .split_whitespace()
+        .filter_map(|x| x.parse().ok())
+        .collect();
+    let _ = std::fs::remove_file(dir.join("ref.las"));
+    let _ = std::fs::remove_file(dir.join("cur.las"));
+    Some((*v.first()?, v.get(1)? + v.get(2)?))
+}
+
 fn meta(k: usize) -> EpochMeta {
     EpochMeta {
         path: format!("/bench/epoch-{k}.las").into(),
@@ -70,9 +143,20 @@ async fn main() {
     let store = Store::open(&dir.path().join("bench.db")).await.unwrap();
     let mut cfg = StructureConfig::new("bench-wall", Surface::Concrete, [1.0, 1.0]);
     cfg.outward = Some([0.0, 1.0, 0.0]);
+    let analyze = if std::env::var("DAMWATCH_BENCH_ANALYZE").as_deref() == Ok("0") {
+        None
+    } else {
+        analyze_baseline(dir.path())
+    };
+    if let Some((wall, cpu)) = analyze {
+        println!(
+            "analyze, 5.0 M points per epoch, 10 000 fields of 1 m: {wall:.2} s wall, {cpu:.2} s CPU"
+        );
+    }
     println!(
-        "epoch  fields   fit[s]  store[s]   rows   rows/s  (store: one transaction, synchronous=FULL)"
+        "epoch  fields   fit[s]  store[s]  cpu[s]   rows   rows/s  of analyze (wall / CPU)  (store: one transaction, synchronous=FULL)"
     );
+    let mut later = Vec::new();
     for k in 0..=epochs {
         let cloud = wall(k as u64);
         let t = Instant::now();
@@ -81,25 +165,58 @@ async fn main() {
             .unwrap();
         let fit_s = t.elapsed().as_secs_f64();
         let t = Instant::now();
+        let c0 = cpu_s();
         let mut tx = store.begin(FailAt::never()).await.unwrap();
         let out = ingest::write(&mut tx, &p, damwatch::store::DEFAULT_BATCH_ROWS)
             .await
             .unwrap();
         tx.commit().await.unwrap();
         let store_s = t.elapsed().as_secs_f64();
+        let cpu = cpu_s() - c0;
         let IngestOutcome::Accepted(s) = out else {
             panic!("epoch {k}: {out}");
         };
+        let share = match analyze {
+            Some((w, c)) => format!(
+                "{:>6.1} % / {:>5.1} %",
+                100.0 * store_s / w,
+                100.0 * cpu / c
+            ),
+            None => "-".into(),
+        };
         println!(
-            "{:>5} {:>7} {:>8.2} {:>9.3} {:>6} {:>8.0}{}",
+            "{:>5} {:>7} {:>8.2} {:>9.3} {:>7.2} {:>6} {:>8.0}  {share}{}",
             s.epoch_id,
             s.fields,
             fit_s,
             store_s,
+            cpu,
             s.rows_written,
             s.rows_written as f64 / store_s,
             if s.is_reference { "  (reference)" } else { "" }
         );
+        if !s.is_reference {
+            later.push((store_s, cpu));
+        }
+    }
+    if !later.is_empty() {
+        let n = later.len() as f64;
+        let (w, c) = later
+            .iter()
+            .fold((0.0, 0.0), |(a, b), (x, y)| (a + x, b + y));
+        print!(
+            "mean of the epochs after the reference: {:.3} s wall, {:.2} s CPU",
+            w / n,
+            c / n
+        );
+        match analyze {
+            Some((aw, ac)) => println!(
+                " = {:.1} % / {:.1} % of analyze (target: below 10 %)",
+                100.0 * w / n / aw,
+                100.0 * c / n / ac
+            ),
+            None => println!(),
+        }
     }
     // The reads inside each transaction: the previous epoch's fit and the whole trend series.
     let mut c = store.conn().await.unwrap();

@@ -38,10 +38,10 @@ use crate::cluster::{
 };
 use crate::config::StructureConfig;
 use crate::store::results::Against;
-use crate::store::trends::NewTrend;
+use crate::store::trends::NewFieldTrend;
 use crate::store::{
-    self, EpochRow, EpochStatus, FailAt, Metric, NewEpoch, Store, StoreError, StoreTx, TimeSource,
-    epochs, results, structures,
+    self, EpochRow, EpochStatus, FailAt, NewEpoch, Store, StoreError, StoreTx, TimeSource, epochs,
+    structures,
 };
 use crate::trend;
 
@@ -630,8 +630,8 @@ pub async fn prepare(
     let reference = epochs::by_id(&mut conn, ref_id)
         .await?
         .ok_or_else(|| StoreError::Corrupt(format!("reference epoch {ref_id} is missing")))?;
-    let ref_fields = results::fit_of(&mut conn, ref_id).await?;
     drop(conn);
+    let ref_fields = store.fit_of(ref_id).await?;
     if ref_fields.len() != grid.fields.len() {
         return Err(StoreError::Corrupt(format!(
             "reference epoch {ref_id} has {} field results, the grid has {} fields",
@@ -880,49 +880,40 @@ async fn update_trends(
         .ok_or_else(|| StoreError::Corrupt(format!("reference epoch {reference_id} is missing")))?;
     let t0 = store::parse_ts(&reference.acquired_at)?;
     let series = tx.series(structure_id, reference_id).await?;
-    let mut times: HashMap<i64, f64> = HashMap::new();
-    let mut by_field: HashMap<&str, Vec<(f64, [f64; 5])>> = HashMap::new();
-    for r in &series {
-        if !results::parse_status(&r.status)?.usable() {
-            continue;
+    let mut by_field: HashMap<u32, Vec<(f64, [f64; 5])>> = HashMap::new();
+    // In time order (the series is kept by acquisition time, then id).
+    for e in series.epochs.values() {
+        let t = years_between(t0, store::parse_ts(&e.acquired_at)?);
+        for v in &e.values {
+            by_field.entry(v.field).or_default().push((t, v.values));
         }
-        let t = match times.get(&r.epoch_id) {
-            Some(t) => *t,
-            None => {
-                let t = years_between(t0, store::parse_ts(&r.acquired_at)?);
-                times.insert(r.epoch_id, t);
-                t
-            }
-        };
-        let u = store::unnum;
-        by_field.entry(r.field_id.as_str()).or_default().push((
-            t,
-            [
-                u(r.change_n_m),
-                u(r.angle_gon),
-                u(r.offset_m),
-                u(r.tilt_u_gon),
-                u(r.tilt_v_gon),
-            ],
-        ));
     }
-    let mut trends = Vec::with_capacity(grid.fields.len() * Metric::ALL.len());
+    let field_index: HashMap<&str, u32> = series
+        .fields
+        .iter()
+        .enumerate()
+        .map(|(i, f)| (f.as_str(), u32::try_from(i).unwrap_or(u32::MAX)))
+        .collect();
+    let mut trends = Vec::with_capacity(grid.fields.len());
     let mut ok = 0;
     let empty = Vec::new();
     for def in &grid.fields {
-        let s = by_field.get(def.id.as_str()).unwrap_or(&empty);
-        for (k, metric) in Metric::ALL.into_iter().enumerate() {
+        let s = field_index
+            .get(def.id.as_str())
+            .and_then(|i| by_field.get(i))
+            .unwrap_or(&empty);
+        // The metrics in the order of Metric::ALL, as the series values are.
+        let stats = std::array::from_fn(|k| {
             let samples: Vec<(f64, f64)> = s.iter().map(|(t, v)| (*t, v[k])).collect();
-            let stats = trend::trend(&samples, trend::MIN_EPOCHS);
-            if metric == Metric::ChangeN && stats.status == trend::TrendStatus::Ok {
-                ok += 1;
-            }
-            trends.push(NewTrend {
-                field_id: def.id.clone(),
-                metric,
-                stats,
-            });
+            trend::trend(&samples, trend::MIN_EPOCHS)
+        });
+        if stats[0].status == trend::TrendStatus::Ok {
+            ok += 1;
         }
+        trends.push(NewFieldTrend {
+            field_id: def.id.clone(),
+            stats,
+        });
     }
     let n = tx
         .insert_trends(

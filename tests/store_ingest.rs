@@ -386,41 +386,30 @@ async fn all_or_nothing(
     tag: &str,
     days: i64,
 ) -> IngestSummary {
-    // How many statements the transaction has: run it once in a throw-away copy of the database.
-    let probe_dir = tempfile::tempdir().unwrap();
-    let probe_path = probe_dir.path().join("probe.db");
-    sqlx::query("VACUUM INTO ?")
-        .bind(probe_path.display().to_string())
-        .execute(store.pool())
-        .await
-        .unwrap();
-    let probe = damwatch::store::Store::open(&probe_path).await.unwrap();
-    let counter = FailAt::never();
-    ingest_with_alert(&probe, cfg, cloud, tag, days, counter.clone())
-        .await
-        .unwrap();
-    let statements = counter.count();
-    probe.close().await;
-    assert!(statements > 10, "only {statements} statements?");
-
+    // Fail statement 0, 1, 2, ... until an attempt gets through all of its statements and
+    // commits. The count is not known beforehand: the store keeps committed fits and series in
+    // memory, so a later attempt may read less than the first.
     let before = counts(store).await;
-    for k in 0..statements {
-        let e = ingest_with_alert(store, cfg, cloud, tag, days, FailAt::at(k))
-            .await
-            .unwrap_err();
-        assert!(
-            matches!(e, IngestError::Store(StoreError::Injected(n)) if n == k),
-            "statement {k}: {e}"
-        );
-        assert_eq!(
-            counts(store).await,
-            before,
-            "statement {k} left rows behind"
-        );
-    }
-    let out = ingest_with_alert(store, cfg, cloud, tag, days, FailAt::never())
-        .await
-        .unwrap();
+    let mut statements = 0u64;
+    let out = loop {
+        match ingest_with_alert(store, cfg, cloud, tag, days, FailAt::at(statements)).await {
+            Ok(out) => break out,
+            Err(e) => {
+                assert!(
+                    matches!(e, IngestError::Store(StoreError::Injected(n)) if n == statements),
+                    "statement {statements}: {e}"
+                );
+                assert_eq!(
+                    counts(store).await,
+                    before,
+                    "statement {statements} left rows behind"
+                );
+            }
+        }
+        statements += 1;
+        assert!(statements < 10_000, "the transaction never completes");
+    };
+    assert!(statements > 10, "only {statements} statements?");
     let after = counts(store).await;
     let s = accepted(out);
     let delta = |t: &str| {
@@ -440,9 +429,9 @@ async fn all_or_nothing(
     };
     assert_eq!(delta("comparisons"), comparisons);
     assert_eq!(
-        delta("trends"),
-        if s.is_reference { 0 } else { 6 * 5 },
-        "a trend per field and metric"
+        delta("field_trends"),
+        if s.is_reference { 0 } else { 6 },
+        "a trend row per field (the five metrics side by side)"
     );
     eprintln!("{tag}: {statements} statements, each failed in turn");
     s
@@ -473,4 +462,107 @@ async fn an_ingest_is_all_or_nothing_at_every_statement() {
         .await
         .unwrap();
     assert_eq!(n, 3);
+}
+
+/// Epoch, field, against, other epoch, computed in, change N, angle, offset, significant.
+type ComparisonDump = (
+    i64,
+    String,
+    String,
+    i64,
+    i64,
+    Option<f64>,
+    Option<f64>,
+    Option<f64>,
+    bool,
+);
+/// Field, computed at, n, status, and four of the statistics.
+type TrendDump = (
+    String,
+    i64,
+    i64,
+    String,
+    Option<f64>,
+    Option<f64>,
+    Option<f64>,
+    Option<f64>,
+);
+
+/// The store keeps committed fits and trend series in memory between transactions. A handle
+/// that has seen every epoch must store exactly what a fresh handle (cold memo, everything read
+/// from the database) stores, also when another handle wrote an epoch in between (the memo
+/// must notice) and when a late, older epoch arrives.
+#[tokio::test]
+async fn the_in_memory_memo_stores_exactly_what_a_cold_store_stores() {
+    let cfg = structure("wall-memo", 2.0);
+    // (tag, days after t0, seed, deformation): the reference, three later epochs, one late
+    // epoch older than the last two, one more after it.
+    let tilt = |p: [f64; 3]| [0.0, 0.002 * p[2], 0.0];
+    let plan: Vec<(&str, i64, u64, bool)> = vec![
+        ("m0", 0, 10, false),
+        ("m1", 30, 11, false),
+        ("m2", 60, 12, true),
+        ("m4", 120, 13, true),
+        ("m3", 90, 14, true),
+        ("m5", 150, 15, false),
+        ("m6", 180, 16, true),
+    ];
+    let (_warm_dir, warm) = temp_store().await;
+    let (cold_dir, _) = temp_store().await;
+    let cold_path = cold_dir.path().join("cold.db");
+    let other = damwatch::store::Store::open(&cold_path).await.unwrap();
+    drop(other);
+    for (k, (tag, days, seed, tilted)) in plan.iter().enumerate() {
+        let cloud = if *tilted {
+            epoch(&SMALL, *seed, tilt)
+        } else {
+            epoch(&SMALL, *seed, still)
+        };
+        if k == 4 {
+            // Written through a second handle of the warm database: the warm handle's memo
+            // has not seen it.
+            let side = damwatch::store::Store::open(warm.path()).await.unwrap();
+            put(&side, &cfg, &cloud, tag, *days).await;
+            side.close().await;
+        } else {
+            put(&warm, &cfg, &cloud, tag, *days).await;
+        }
+        let cold = damwatch::store::Store::open(&cold_path).await.unwrap();
+        put(&cold, &cfg, &cloud, tag, *days).await;
+        cold.close().await;
+    }
+    let cold = damwatch::store::Store::open(&cold_path).await.unwrap();
+    // Every stored number, without row ids and processing times.
+    let dump = |store: damwatch::store::Store| async move {
+        let cmp: Vec<ComparisonDump> = sqlx::query_as(
+            "SELECT epoch_id, field_id, against, other_epoch_id, computed_in_epoch_id, \
+                 change_n_m, angle_gon, offset_m, significant FROM comparisons \
+                 ORDER BY epoch_id, against, other_epoch_id, field_id",
+        )
+        .fetch_all(store.pool())
+        .await
+        .unwrap();
+        let tr: Vec<TrendDump> = sqlx::query_as(
+            "SELECT field_id, computed_at_epoch_id, change_n_n, change_n_status, \
+                 change_n_sen_slope_per_year, change_n_mk_p, tilt_v_sen_slope_per_year, \
+                 offset_ols_slope_per_year FROM field_trends \
+                 ORDER BY computed_at_epoch_id, field_id",
+        )
+        .fetch_all(store.pool())
+        .await
+        .unwrap();
+        (cmp, tr)
+    };
+    let (wc, wt) = dump(warm.clone()).await;
+    let (cc, ct) = dump(cold.clone()).await;
+    assert_eq!(wc.len(), cc.len());
+    assert!(!wc.is_empty() && !wt.is_empty());
+    assert_eq!(
+        wc, cc,
+        "comparisons differ between the warm and the cold store"
+    );
+    assert_eq!(wt, ct, "trends differ between the warm and the cold store");
+    // The last trend saw six epochs (every one after the reference) in both.
+    let last = wt.iter().map(|t| t.1).max().unwrap();
+    assert!(wt.iter().filter(|t| t.1 == last).all(|t| t.2 == 6));
 }

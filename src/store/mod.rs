@@ -29,6 +29,7 @@ use sqlx::sqlite::{
 
 pub mod alerts;
 pub mod epochs;
+pub mod memo;
 pub mod report;
 pub mod results;
 pub mod structures;
@@ -41,6 +42,9 @@ pub use trends::{Metric, TrendRow};
 
 /// The schema migrations, embedded at build time from `migrations/`.
 pub static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
+
+/// The page cache of each connection, KiB.
+pub const CACHE_KIB: u32 = 32 * 1024;
 
 /// How long a statement waits for another writer's lock before failing.
 pub const BUSY_TIMEOUT: Duration = Duration::from_secs(30);
@@ -148,6 +152,7 @@ impl FailAt {
 pub struct Store {
     pool: SqlitePool,
     path: PathBuf,
+    memo: memo::SharedMemo,
 }
 
 impl Store {
@@ -173,7 +178,11 @@ impl Store {
             .journal_mode(SqliteJournalMode::Wal)
             .foreign_keys(true)
             .synchronous(SqliteSynchronous::Full)
-            .busy_timeout(BUSY_TIMEOUT);
+            .busy_timeout(BUSY_TIMEOUT)
+            // One epoch of a large structure (10 000 fields) writes about 12 MB of pages in one
+            // transaction; with SQLite's default 2 MB page cache it spills dirty pages to the WAL
+            // half-way and reads them back. The cache grows only as pages are used.
+            .pragma("cache_size", format!("-{}", CACHE_KIB));
         let pool = SqlitePoolOptions::new()
             .max_connections(4)
             .connect_with(options)
@@ -185,6 +194,7 @@ impl Store {
         Ok(Self {
             pool,
             path: path.to_path_buf(),
+            memo: memo::SharedMemo::default(),
         })
     }
 
@@ -208,7 +218,26 @@ impl Store {
             .begin_with("BEGIN IMMEDIATE")
             .await
             .ctx("beginning a transaction")?;
-        Ok(StoreTx { tx, fail_at })
+        Ok(StoreTx {
+            tx,
+            fail_at,
+            memo: self.memo.clone(),
+            pending: memo::Pending::default(),
+        })
+    }
+
+    /// The fit of a committed epoch in grid order, from the memo when it has it.
+    pub async fn fit_of(&self, epoch_id: i64) -> Result<Vec<crate::cluster::FieldFit>, StoreError> {
+        if let Some(f) = self.memo.fit(epoch_id) {
+            return Ok((*f).clone());
+        }
+        let mut c = self.conn().await?;
+        let f = results::fit_of(&mut c, epoch_id).await?;
+        self.memo.commit(memo::Pending {
+            fits: vec![(epoch_id, Arc::new(f.clone()))],
+            series: Vec::new(),
+        });
+        Ok(f)
     }
 
     /// A pooled connection for reads.
@@ -227,6 +256,9 @@ impl Store {
 pub struct StoreTx {
     tx: sqlx::Transaction<'static, sqlx::Sqlite>,
     fail_at: FailAt,
+    memo: memo::SharedMemo,
+    /// Handed to the memo only once the commit succeeded.
+    pending: memo::Pending,
 }
 
 impl StoreTx {
@@ -240,7 +272,9 @@ impl StoreTx {
     /// Commits (itself a statement for [`FailAt`]).
     pub async fn commit(self) -> Result<(), StoreError> {
         self.fail_at.check()?;
-        self.tx.commit().await.ctx("committing")
+        self.tx.commit().await.ctx("committing")?;
+        self.memo.commit(self.pending);
+        Ok(())
     }
 
     /// Rolls back explicitly.

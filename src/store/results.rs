@@ -10,6 +10,10 @@ use sqlx::{QueryBuilder, Sqlite, SqliteConnection};
 use crate::cluster::c2c::C2c;
 use crate::cluster::{FieldComparison, FieldFit, FieldStatus, OlsPlane};
 
+use std::collections::{BTreeMap, HashMap};
+use std::sync::Arc;
+
+use super::memo::{Series, SeriesEpoch, SeriesValue};
 use super::{
     SqlContext, StoreError, StoreTx, count, num, parse_json, rows_per_statement, uncount, unnum,
 };
@@ -399,6 +403,9 @@ impl StoreTx {
         fits: &[FieldFit],
         batch_rows: usize,
     ) -> Result<usize, StoreError> {
+        // What a read of these rows would give back (every column maps back to its field; NaN
+        // round-trips as NULL), for the next epoch's comparison with this one.
+        self.pending.fits.push((epoch_id, Arc::new(fits.to_vec())));
         let per = rows_per_statement(batch_rows, FIELD_RESULT_COLUMNS);
         for (k, chunk) in fits.chunks(per).enumerate() {
             let mut qb = QueryBuilder::<Sqlite>::new(
@@ -522,17 +529,114 @@ impl StoreTx {
         Ok(fields.len())
     }
 
-    /// The fit of an epoch, inside the transaction.
+    /// The fit of an epoch, inside the transaction (from the memo when it has it).
     pub async fn fit_of(&mut self, epoch_id: i64) -> Result<Vec<FieldFit>, StoreError> {
-        fit_of(self.conn()?, epoch_id).await
+        if let Some(f) = self.memo.fit(epoch_id) {
+            return Ok((*f).clone());
+        }
+        let f = fit_of(self.conn()?, epoch_id).await?;
+        self.pending.fits.push((epoch_id, Arc::new(f.clone())));
+        Ok(f)
     }
 
-    /// The trend series, inside the transaction (sees its own inserts).
+    /// The trend series against `reference_epoch_id`, inside the transaction (sees its own
+    /// inserts). Only the accepted epochs the memo lacks are read (see [`super::memo`]).
     pub async fn series(
         &mut self,
         structure_id: i64,
         reference_epoch_id: i64,
-    ) -> Result<Vec<SeriesRow>, StoreError> {
-        series(self.conn()?, structure_id, reference_epoch_id).await
+    ) -> Result<Arc<Series>, StoreError> {
+        let key = (structure_id, reference_epoch_id);
+        let accepted: Vec<(i64, String)> = sqlx::query_as(
+            "SELECT id, acquired_at FROM epochs WHERE structure_id = ? AND status = 'accepted'",
+        )
+        .bind(structure_id)
+        .fetch_all(self.conn()?)
+        .await
+        .ctx("listing accepted epochs")?;
+        let mut series = match self.memo.series(key) {
+            Some(m)
+                if m.covered
+                    .iter()
+                    .all(|e| accepted.iter().any(|(a, _)| a == e)) =>
+            {
+                (*m).clone()
+            }
+            Some(_) => {
+                self.memo.forget_series(key);
+                Series::default()
+            }
+            None => Series::default(),
+        };
+        let mut index: HashMap<String, u32> = series
+            .fields
+            .iter()
+            .enumerate()
+            .map(|(i, f)| (f.clone(), u32::try_from(i).unwrap_or(u32::MAX)))
+            .collect();
+        let missing: Vec<&(i64, String)> = accepted
+            .iter()
+            .filter(|(id, _)| !series.covered.contains(id))
+            .collect();
+        // Few missing epochs (the usual case: this transaction's own) are read one by one
+        // through the unique index; a cold memo reads the whole series at once.
+        let rows: Vec<SeriesRow> = if missing.len() > 4 || series.covered.is_empty() {
+            self::series(self.conn()?, structure_id, reference_epoch_id).await?
+        } else {
+            let mut rows = Vec::new();
+            for (id, _) in &missing {
+                rows.extend(
+                    sqlx::query_as::<_, SeriesRow>(
+                        "SELECT c.epoch_id, e.acquired_at, c.field_id, c.status, c.change_n_m, \
+                         c.angle_gon, c.offset_m, c.tilt_u_gon, c.tilt_v_gon \
+                         FROM comparisons c JOIN epochs e ON e.id = c.epoch_id \
+                         WHERE c.epoch_id = ? AND c.against = 'reference' \
+                         AND c.other_epoch_id = ? ORDER BY c.id",
+                    )
+                    .bind(id)
+                    .bind(reference_epoch_id)
+                    .fetch_all(self.conn()?)
+                    .await
+                    .ctx("reading the trend series")?,
+                );
+            }
+            rows
+        };
+        if missing.len() > 4 || series.covered.is_empty() {
+            series = Series::default();
+            index.clear();
+        }
+        let mut by_epoch: BTreeMap<(String, i64), SeriesEpoch> = BTreeMap::new();
+        for r in &rows {
+            let usable = parse_status(&r.status)?.usable();
+            let field = series.field_index(&r.field_id, &mut index);
+            let e = by_epoch
+                .entry((r.acquired_at.clone(), r.epoch_id))
+                .or_insert_with(|| SeriesEpoch {
+                    epoch_id: r.epoch_id,
+                    acquired_at: r.acquired_at.clone(),
+                    values: Vec::new(),
+                });
+            if usable {
+                let u = super::unnum;
+                e.values.push(SeriesValue {
+                    field,
+                    values: [
+                        u(r.change_n_m),
+                        u(r.angle_gon),
+                        u(r.offset_m),
+                        u(r.tilt_u_gon),
+                        u(r.tilt_v_gon),
+                    ],
+                });
+            }
+        }
+        for (k, e) in by_epoch {
+            series.epochs.insert(k, Arc::new(e));
+        }
+        series.covered = accepted.iter().map(|(id, _)| *id).collect();
+        let series = Arc::new(series);
+        self.pending.series.push((key, series.clone()));
+        Ok(series)
     }
 }

@@ -1,8 +1,9 @@
 //! Trend rows: one field and metric over the epochs compared with one reference.
 //!
 //! In: [`TrendStats`] computed by [`crate::trend::trend`] over a stored series. Out: [`TrendRow`],
-//! the latest per field being the current trend. Every ingest appends a full set, so the history
-//! of how a trend developed is kept.
+//! the latest per field being the current trend. Every ingest appends a full set (table
+//! `field_trends`, one row per field with the five metrics side by side), so the history of how a
+//! trend developed is kept.
 
 use sqlx::{QueryBuilder, Sqlite, SqliteConnection};
 
@@ -86,18 +87,16 @@ impl std::fmt::Display for Metric {
     }
 }
 
-/// A trend to insert.
+/// The trends of one field to insert: every metric, in the order of [`Metric::ALL`].
 #[derive(Debug, Clone, PartialEq)]
-pub struct NewTrend {
+pub struct NewFieldTrend {
     /// The field.
     pub field_id: String,
-    /// The metric.
-    pub metric: Metric,
-    /// The statistics.
-    pub stats: TrendStats,
+    /// The statistics per metric, in the order of [`Metric::ALL`].
+    pub stats: [TrendStats; 5],
 }
 
-/// One row of `trends`.
+/// The trend of one field and metric, as stored in a row of `field_trends`.
 #[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
 pub struct TrendRow {
     /// Row id.
@@ -184,6 +183,24 @@ pub fn status_name(s: TrendStatus) -> &'static str {
     }
 }
 
+/// The statistics columns of one metric in `field_trends` are `<metric>_<statistic>`.
+const STATISTICS: [&str; 14] = [
+    "n",
+    "status",
+    "sen_slope_per_year",
+    "sen_intercept",
+    "sen_ci_lo_per_year",
+    "sen_ci_hi_per_year",
+    "mk_s",
+    "mk_var_s",
+    "mk_z",
+    "mk_p",
+    "kendall_tau",
+    "ols_slope_per_year",
+    "ols_intercept",
+    "ols_se_per_year",
+];
+
 /// The current trend of every field for one metric and reference (the latest row per field),
 /// by field id.
 pub async fn current(
@@ -192,25 +209,34 @@ pub async fn current(
     reference_epoch_id: i64,
     metric: Metric,
 ) -> Result<Vec<TrendRow>, StoreError> {
-    sqlx::query_as::<_, TrendRow>(
-        "SELECT t.* FROM trends t WHERE t.structure_id = ? AND t.reference_epoch_id = ? \
-         AND t.metric = ? AND t.id = (SELECT MAX(t2.id) FROM trends t2 \
+    let m = metric.name();
+    let columns: Vec<String> = STATISTICS
+        .iter()
+        .map(|c| format!("t.{m}_{c} AS {c}"))
+        .collect();
+    // The metric's name comes from the fixed list of [`Metric`], never from input.
+    let sql = format!(
+        "SELECT t.id, t.structure_id, t.field_id, '{m}' AS metric, t.reference_epoch_id, \
+         t.computed_at_epoch_id, t.computed_at, t.t0, {} FROM field_trends t \
+         WHERE t.structure_id = ? AND t.reference_epoch_id = ? \
+         AND t.id = (SELECT MAX(t2.id) FROM field_trends t2 \
          WHERE t2.structure_id = t.structure_id AND t2.reference_epoch_id = t.reference_epoch_id \
-         AND t2.metric = t.metric AND t2.field_id = t.field_id) ORDER BY t.field_id",
-    )
-    .bind(structure_id)
-    .bind(reference_epoch_id)
-    .bind(metric.name())
-    .fetch_all(conn)
-    .await
-    .ctx("reading trends")
+         AND t2.field_id = t.field_id) ORDER BY t.field_id",
+        columns.join(", ")
+    );
+    sqlx::query_as::<_, TrendRow>(sqlx::AssertSqlSafe(sql))
+        .bind(structure_id)
+        .bind(reference_epoch_id)
+        .fetch_all(conn)
+        .await
+        .ctx("reading trends")
 }
 
-/// Columns of one `trends` insert.
-const TREND_COLUMNS: usize = 21;
+/// Columns of one `field_trends` insert.
+const TREND_COLUMNS: usize = 6 + 5 * STATISTICS.len();
 
 impl StoreTx {
-    /// Appends one set of trends; returns the number of rows.
+    /// Appends one set of trends (a row per field); returns the number of rows.
     #[allow(clippy::too_many_arguments)]
     pub async fn insert_trends(
         &mut self,
@@ -219,43 +245,51 @@ impl StoreTx {
         computed_at_epoch_id: i64,
         computed_at: &str,
         t0: &str,
-        trends: &[NewTrend],
+        trends: &[NewFieldTrend],
         batch_rows: usize,
     ) -> Result<usize, StoreError> {
         let per = rows_per_statement(batch_rows, TREND_COLUMNS);
+        let mut head = String::from(
+            "INSERT INTO field_trends (structure_id, field_id, reference_epoch_id, \
+             computed_at_epoch_id, computed_at, t0",
+        );
+        for m in Metric::ALL {
+            for c in STATISTICS {
+                head.push_str(", ");
+                head.push_str(m.name());
+                head.push('_');
+                head.push_str(c);
+            }
+        }
+        head.push_str(") ");
         for chunk in trends.chunks(per) {
-            let mut qb = QueryBuilder::<Sqlite>::new(
-                "INSERT INTO trends (structure_id, field_id, metric, reference_epoch_id, \
-                 computed_at_epoch_id, computed_at, t0, n, status, sen_slope_per_year, \
-                 sen_intercept, sen_ci_lo_per_year, sen_ci_hi_per_year, mk_s, mk_var_s, mk_z, \
-                 mk_p, kendall_tau, ols_slope_per_year, ols_intercept, ols_se_per_year) ",
-            );
+            let mut qb = QueryBuilder::<Sqlite>::new(head.clone());
             qb.push_values(chunk, |mut b, t| {
-                let s = &t.stats;
                 b.push_bind(structure_id)
                     .push_bind(t.field_id.as_str())
-                    .push_bind(t.metric.name())
                     .push_bind(reference_epoch_id)
                     .push_bind(computed_at_epoch_id)
                     .push_bind(computed_at)
-                    .push_bind(t0)
-                    .push_bind(count(s.n as u64))
-                    .push_bind(status_name(s.status));
-                for v in [
-                    s.sen_slope_per_year,
-                    s.sen_intercept,
-                    s.sen_ci_per_year[0],
-                    s.sen_ci_per_year[1],
-                    s.mk_s,
-                    s.mk_var_s,
-                    s.mk_z,
-                    s.mk_p,
-                    s.kendall_tau,
-                    s.ols_slope_per_year,
-                    s.ols_intercept,
-                    s.ols_se_per_year,
-                ] {
-                    b.push_bind(num(v));
+                    .push_bind(t0);
+                for s in &t.stats {
+                    b.push_bind(count(s.n as u64))
+                        .push_bind(status_name(s.status));
+                    for v in [
+                        s.sen_slope_per_year,
+                        s.sen_intercept,
+                        s.sen_ci_per_year[0],
+                        s.sen_ci_per_year[1],
+                        s.mk_s,
+                        s.mk_var_s,
+                        s.mk_z,
+                        s.mk_p,
+                        s.kendall_tau,
+                        s.ols_slope_per_year,
+                        s.ols_intercept,
+                        s.ols_se_per_year,
+                    ] {
+                        b.push_bind(num(v));
+                    }
                 }
             });
             qb.build()

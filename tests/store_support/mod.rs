@@ -125,7 +125,7 @@ pub const TABLES: &[&str] = &[
     "epochs",
     "field_results",
     "comparisons",
-    "trends",
+    "field_trends",
     "alerts",
     "alert_events",
     "silences",

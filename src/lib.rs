@@ -5,7 +5,8 @@
 //! deformations; [`analyze`] runs the algorithm end to end on two files; [`render`] draws the
 //! change-N raster and trend plots; [`alert`] turns comparisons and trends into alert
 //! transitions and delivers the emails. [`config`] reads the configuration file; [`ingest`] runs
-//! the epoch pipeline into the SQLite [`store`], which `report`, `trend` and `export` read.
+//! the epoch pipeline into the SQLite [`store`], which `report`, `trend` and `export` read;
+//! [`ops`] holds the operators' commands (`alerts`, `status`, `test-email`).
 
 #![warn(missing_docs)]
 
@@ -18,6 +19,7 @@ pub mod daemon;
 pub mod demo;
 pub mod info;
 pub mod ingest;
+pub mod ops;
 pub mod render;
 pub mod simulate;
 pub mod store;

@@ -6,7 +6,13 @@ use clap::{Parser, Subcommand};
 
 /// damwatch: deformation monitoring of dams, embankments and retaining walls from laser scans.
 #[derive(Debug, Parser)]
-#[command(name = "damwatch", version, about, long_about = None)]
+#[command(
+    name = "damwatch",
+    version,
+    about,
+    long_about = None,
+    after_help = "Examples:\n  damwatch demo                                     a simulated year through the real daemon\n  damwatch analyze ref.las cur.las --field-size 2   two scans, no configuration needed\n  damwatch check-config                             reads $DAMWATCH_CONFIG, else /etc/damwatch/damwatch.toml\n  damwatch run                                      the daemon (what damwatch.service runs)\n  damwatch status                                   last epochs, overdue structures, emails waiting\n  damwatch alerts list                              pending and firing alerts with their ids\n  damwatch alerts ack 12 --by \"J. Nowak\"            stops the reminders of alert 12\n  damwatch report --structure klimkowka-downstream  the latest epoch, field by field\n\nEvery command has --help with its own examples."
+)]
 struct Cli {
     /// The configuration file [default: $DAMWATCH_CONFIG, else /etc/damwatch/damwatch.toml].
     #[arg(long, global = true)]
@@ -42,18 +48,48 @@ enum Command {
     )]
     Trend(damwatch::store::report::TrendArgs),
     /// Export every field result of a structure as CSV or GeoJSON.
+    #[command(
+        after_help = "Examples:\n  damwatch export --structure dam-downstream > results.csv\n  damwatch export --structure dam-downstream --format geojson > fields.geojson"
+    )]
     Export(damwatch::store::report::ExportArgs),
     /// Make another accepted epoch the reference (recorded with the reason).
+    #[command(
+        after_help = "Examples:\n  damwatch rebaseline dam-downstream 12 --reason \"joint 14 repaired\" --by \"A. Engineer\""
+    )]
     Rebaseline(damwatch::ingest::RebaselineArgs),
     /// Run the daemon: watch the drop folders, process epochs, raise alerts, send emails.
+    #[command(
+        after_help = "Examples:\n  damwatch run                                   under systemd: damwatch.service runs this\n  damwatch --config ./damwatch.toml run          in the foreground; Ctrl-C stops it\n  RUST_LOG=debug damwatch run"
+    )]
     Run,
     /// Validate the configuration and say what would be watched and alerted on.
+    #[command(
+        after_help = "Examples:\n  damwatch check-config\n  damwatch --config ./damwatch.toml check-config"
+    )]
     CheckConfig,
     /// Print the commented example configuration.
+    #[command(
+        after_help = "Examples:\n  damwatch print-config > damwatch.toml\n  damwatch print-config | less"
+    )]
     PrintConfig,
     /// Simulate a year of a wall and a slope into ./damwatch-demo/, run the daemon on it, show
     /// the alerts, emails and report.
+    #[command(after_help = "Examples:\n  damwatch demo\n  cd /tmp && damwatch demo")]
     Demo(damwatch::demo::DemoArgs),
+    /// List, acknowledge and silence alerts.
+    #[command(
+        after_help = "Examples:\n  damwatch alerts list\n  damwatch alerts ack 12 --by \"J. Nowak\" --note \"checked on site\"\n  damwatch alerts silence --structure klimkowka-downstream --for 2d --by \"J. Nowak\" --reason \"scaffolding\"\n  damwatch alerts unsilence 3 --by \"J. Nowak\""
+    )]
+    Alerts(damwatch::ops::AlertsArgs),
+    /// Per structure: the last epoch, whether one is overdue, the alerts, the emails waiting and
+    /// the last errors.
+    #[command(after_help = "Examples:\n  damwatch status\n  damwatch status --format json")]
+    Status(damwatch::ops::StatusArgs),
+    /// Send a test email with the configured [smtp] and print what the server said.
+    #[command(
+        after_help = "Examples:\n  damwatch test-email                            to every configured recipient\n  damwatch test-email --to engineer@dam.example.org"
+    )]
+    TestEmail(damwatch::ops::TestEmailArgs),
 }
 
 fn main() -> ExitCode {
@@ -105,6 +141,9 @@ fn main() -> ExitCode {
         Command::Run => damwatch::daemon::run_main(&config),
         Command::CheckConfig => damwatch::config::check_config(&config),
         Command::Demo(a) => damwatch::demo::run(a),
+        Command::Alerts(a) => damwatch::ops::run_alerts(&config, a),
+        Command::Status(a) => damwatch::ops::run_status(&config, a),
+        Command::TestEmail(a) => damwatch::ops::run_test_email(&config, a),
         Command::PrintConfig => {
             print!("{}", damwatch::config::EXAMPLE);
             Ok(())

@@ -105,6 +105,120 @@ async fn migrations_apply_on_top_of_every_earlier_state() {
     }
 }
 
+/// The daemon's upsert of an alert state (src/daemon/pipeline.rs), verbatim.
+const UPSERT_STATE: &str = "INSERT INTO alert_states (structure_id, field_id, alert, state_json, updated_at) \
+     VALUES (?, ?, ?, ?, ?) ON CONFLICT (structure_id, field_id, alert) \
+     DO UPDATE SET state_json = excluded.state_json, updated_at = excluded.updated_at";
+
+#[tokio::test]
+async fn alert_states_get_stable_ids_and_keep_the_daemons_upsert() {
+    let version_of = |what: &str| {
+        MIGRATOR
+            .iter()
+            .find(|m| m.description == what)
+            .unwrap_or_else(|| panic!("no migration {what:?}"))
+            .version
+    };
+    let created = version_of("create alert states");
+    let ids = version_of("add alert state ids");
+    let starts: Vec<i64> = MIGRATOR
+        .iter()
+        .map(|m| m.version)
+        .filter(|&v| v >= created && v < ids)
+        .collect();
+    assert!(!starts.is_empty());
+    for v in starts {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("old.db");
+        let old = Store::open_unmigrated(&path).await.unwrap();
+        MIGRATOR.run_to(v, old.pool()).await.unwrap();
+        sqlx::query(
+            "INSERT INTO structures (id, name, config_json, created_at, updated_at) \
+             VALUES (7, 'old-dam', '{}', '2026-01-01T00:00:00.000Z', '2026-01-01T00:00:00.000Z')",
+        )
+        .execute(old.pool())
+        .await
+        .unwrap();
+        // Two states written by the old schema, the later-updated one first.
+        for (field, alert, at) in [
+            ("001_002", "warning:change_n", "2026-02-01T00:00:00.000Z"),
+            ("", "system:overdue", "2026-01-15T00:00:00.000Z"),
+        ] {
+            sqlx::query(UPSERT_STATE)
+                .bind(7)
+                .bind(field)
+                .bind(alert)
+                .bind(format!("{{\"from\":\"{at}\"}}"))
+                .bind(at)
+                .execute(old.pool())
+                .await
+                .unwrap();
+        }
+        old.close().await;
+
+        let store = Store::open(&path).await.unwrap();
+        // Copied over, ids in the order of their last update.
+        let rows: Vec<(i64, String, String)> =
+            sqlx::query_as("SELECT id, field_id, alert FROM alert_states ORDER BY id")
+                .fetch_all(store.pool())
+                .await
+                .unwrap();
+        assert_eq!(
+            rows,
+            [
+                (1, String::new(), "system:overdue".to_string()),
+                (2, "001_002".to_string(), "warning:change_n".to_string())
+            ],
+            "from migration {v}"
+        );
+        // The daemon's upsert still updates in place (same id) and adds new keys.
+        for (field, alert, json) in [
+            ("001_002", "warning:change_n", "{\"new\":1}"),
+            ("001_003", "warning:change_n", "{\"new\":2}"),
+        ] {
+            sqlx::query(UPSERT_STATE)
+                .bind(7)
+                .bind(field)
+                .bind(alert)
+                .bind(json)
+                .bind("2026-03-01T00:00:00.000Z")
+                .execute(store.pool())
+                .await
+                .unwrap();
+        }
+        let rows: Vec<(i64, String, String)> =
+            sqlx::query_as("SELECT id, field_id, state_json FROM alert_states ORDER BY id")
+                .fetch_all(store.pool())
+                .await
+                .unwrap();
+        assert_eq!(rows.len(), 3);
+        assert_eq!(rows[1], (2, "001_002".into(), "{\"new\":1}".into()));
+        assert_eq!(rows[2], (3, "001_003".into(), "{\"new\":2}".into()));
+        // The key stays unique.
+        let dup = sqlx::query(
+            "INSERT INTO alert_states (structure_id, field_id, alert, state_json, updated_at) \
+             VALUES (7, '001_003', 'warning:change_n', '{}', 't')",
+        )
+        .execute(store.pool())
+        .await;
+        assert!(
+            dup.is_err(),
+            "a duplicate (structure, field, alert) was accepted"
+        );
+        // Silences can record an early end.
+        sqlx::query(
+            "INSERT INTO silences (structure_id, starts_at, ends_at, reason, created_by, \
+             created_at, ended_at, ended_by) VALUES (7, '2026-01-01T00:00:00.000Z', \
+             '2026-01-03T00:00:00.000Z', 'r', 'a', '2026-01-01T00:00:00.000Z', \
+             '2026-01-02T00:00:00.000Z', 'b')",
+        )
+        .execute(store.pool())
+        .await
+        .unwrap();
+        store.close().await;
+    }
+}
+
 #[test]
 fn migration_files_are_named_timestamp_verb_noun() {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("migrations");

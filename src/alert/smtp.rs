@@ -809,10 +809,21 @@ pub async fn send_test(config: &SmtpConfig, to: &str) -> anyhow::Result<ServerRe
         .parse()
         .map_err(|e| anyhow::anyhow!("test-email recipient {to:?}: {e}"))?;
     let mailer = Mailer::new(&smtp)?;
-    let now = chrono::Utc::now();
-    let message = Message::builder()
-        .from(smtp.from.clone())
-        .to(to)
+    let message = test_message(&smtp, &[to], chrono::Utc::now())?;
+    Ok(mailer.send(&message).await?)
+}
+
+/// The test message of `damwatch test-email`: from the configured sender to `to`, dated `now`.
+pub fn test_message(
+    smtp: &Smtp,
+    to: &[Mailbox],
+    now: chrono::DateTime<chrono::Utc>,
+) -> anyhow::Result<Message> {
+    let mut builder = Message::builder().from(smtp.from.clone());
+    for t in to {
+        builder = builder.to(t.clone());
+    }
+    builder
         .subject(format!(
             "[TEST] damwatch mail delivery ({})",
             now.format("%Y-%m-%d %H:%M UTC")
@@ -827,8 +838,7 @@ pub async fn send_test(config: &SmtpConfig, to: &str) -> anyhow::Result<ServerRe
             "This is a test message from damwatch {}.\nIf you read it, alarm emails reach you.\n",
             env!("CARGO_PKG_VERSION")
         ))
-        .map_err(|e| anyhow::anyhow!("test-email: cannot build the message: {e}"))?;
-    Ok(mailer.send(&message).await?)
+        .map_err(|e| anyhow::anyhow!("test-email: cannot build the message: {e}"))
 }
 
 #[cfg(test)]

@@ -211,7 +211,9 @@ impl Pipeline {
             .await?
             .context("the structure row vanished inside its own transaction")?;
         let previous = load_states(tx, srow.id).await?;
-        let ev: Evaluation = rules::evaluate(&st.structure_rules(), &previous, input, &[], now);
+        let silences = store::silences::active(tx.conn()?, &st.name, now).await?;
+        let ev: Evaluation =
+            rules::evaluate(&st.structure_rules(), &previous, input, &silences, now);
         let at = store::ts(now);
         for s in &ev.states {
             sqlx::query(

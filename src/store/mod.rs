@@ -5,7 +5,8 @@
 //! [`StoreTx`], one write transaction. The schema lives in `migrations/` (embedded in the binary
 //! by [`MIGRATOR`] and applied by [`Store::open`]). One file per aggregate: [`structures`],
 //! [`epochs`], [`results`] (field results and comparisons), [`trends`], [`alerts`] (alerts,
-//! events, silences, outbox); [`report`] reads them back for `report`, `trend` and `export`.
+//! events, outbox), [`alert_states`] (the daemon's alert states, acknowledged by operators),
+//! [`silences`]; [`report`] reads them back for `report`, `trend` and `export`.
 //!
 //! Every connection runs with WAL, `foreign_keys = ON`, `synchronous = FULL` (a commit is on disk
 //! when it returns: a power cut never loses an accepted epoch) and a busy timeout (the daemon and
@@ -27,10 +28,12 @@ use sqlx::sqlite::{
     SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
 };
 
+pub mod alert_states;
 pub mod alerts;
 pub mod epochs;
 pub mod report;
 pub mod results;
+pub mod silences;
 pub mod structures;
 pub mod trends;
 

@@ -1,0 +1,960 @@
+//! The operators' commands: `alerts list|ack|silence|unsilence`, `status` and `test-email`.
+//!
+//! In: the configuration file, the store it names (alert states, transitions, silences, epochs,
+//! outbox) and the command's options. Out: text or JSON on stdout, and for `ack`, `silence` and
+//! `unsilence` rows written in one transaction each. Nothing here evaluates rules: an
+//! acknowledgement goes through [`crate::alert::rules::acknowledge`], and the daemon picks up
+//! acknowledgements and silences from the database at its next evaluation.
+
+use std::collections::BTreeSet;
+use std::io::Write;
+use std::path::Path;
+
+use anyhow::Context as _;
+use chrono::{DateTime, TimeDelta, Utc};
+use lettre::message::Mailbox;
+use serde_json::{Value, json};
+
+use crate::alert::rules::{Ack, AlertState, Phase, RuleMetric, fmt_value};
+use crate::alert::smtp::{self, FailureClass, Mailer, SendError, SetupError, Smtp, Stage};
+use crate::config::Config;
+use crate::store::alert_states::{self, StoredState};
+use crate::store::report::{block_on, open_configured};
+use crate::store::silences::{self, NewSilence, SilenceRow, SilenceStatus};
+use crate::store::{self, FailAt, Store, StoreError, epochs, parse_ts, structures};
+
+/// Output format of the operator commands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum OpsFormat {
+    /// Aligned columns for people.
+    Table,
+    /// One JSON document for tools.
+    Json,
+}
+
+/// `damwatch alerts` options.
+#[derive(Debug, Clone, clap::Args)]
+pub struct AlertsArgs {
+    /// What to do.
+    #[command(subcommand)]
+    pub command: AlertsCommand,
+}
+
+/// `damwatch alerts` subcommands.
+#[derive(Debug, Clone, clap::Subcommand)]
+pub enum AlertsCommand {
+    /// Show the alerts (pending and firing unless --all) and the silences in force.
+    #[command(
+        after_help = "Examples:\n  damwatch alerts list\n  damwatch alerts list --structure klimkowka-downstream --all\n  damwatch alerts list --format json"
+    )]
+    List(ListArgs),
+    /// Acknowledge a firing or pending alert: its reminders stop until it resolves.
+    #[command(
+        after_help = "Examples:\n  damwatch alerts ack 12 --by \"J. Nowak\"\n  damwatch alerts ack 12 --by \"J. Nowak\" --note \"checked on site, crack at joint 14 reported\""
+    )]
+    Ack(AckArgs),
+    /// Mute the emails of a structure (or of one field or metric) for a while; alerts are still
+    /// evaluated and recorded.
+    #[command(
+        after_help = "Examples:\n  damwatch alerts silence --structure klimkowka-downstream --for 2d --by \"J. Nowak\" --reason \"scanner service\"\n  damwatch alerts silence --structure klimkowka-downstream --field 002_005 --metric change_n \\\n      --until 2026-12-20T16:00:00Z --by \"J. Nowak\" --reason \"scaffolding on blocks 14-15\""
+    )]
+    Silence(SilenceArgs),
+    /// End a silence before its time.
+    #[command(after_help = "Examples:\n  damwatch alerts unsilence 3 --by \"J. Nowak\"")]
+    Unsilence(UnsilenceArgs),
+}
+
+/// `damwatch alerts list` options.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ListArgs {
+    /// Only this structure.
+    #[arg(long)]
+    pub structure: Option<String>,
+    /// Every alert state (also inactive and resolved) and every silence (also ended ones).
+    #[arg(long)]
+    pub all: bool,
+    /// Output format.
+    #[arg(long, value_enum, default_value = "table")]
+    pub format: OpsFormat,
+}
+
+/// `damwatch alerts ack` options.
+#[derive(Debug, Clone, clap::Args)]
+pub struct AckArgs {
+    /// The alert's id, as `alerts list` shows it.
+    pub id: i64,
+    /// Who acknowledges (recorded).
+    #[arg(long)]
+    pub by: String,
+    /// What was checked or done (recorded).
+    #[arg(long, default_value = "")]
+    pub note: String,
+}
+
+/// `damwatch alerts silence` options.
+#[derive(Debug, Clone, clap::Args)]
+#[command(group(clap::ArgGroup::new("span").required(true).args(["for_", "until"])))]
+pub struct SilenceArgs {
+    /// The configured structure.
+    #[arg(long)]
+    pub structure: String,
+    /// Only this field (default: every field, and the structure's system alerts).
+    #[arg(long)]
+    pub field: Option<String>,
+    /// Only this rule metric as written in the rules: change_n, angle, offset, tilt_u, tilt_v,
+    /// step:<metric> or trend:<metric> (default: every metric, and system alerts).
+    #[arg(long)]
+    pub metric: Option<RuleMetric>,
+    /// How long, from now: e.g. 2d, 36h, 1w.
+    #[arg(long = "for", value_name = "DURATION")]
+    pub for_: Option<String>,
+    /// Until when, RFC 3339 (e.g. 2026-12-20T16:00:00Z).
+    #[arg(long, value_name = "TIME")]
+    pub until: Option<String>,
+    /// Who sets it (recorded).
+    #[arg(long)]
+    pub by: String,
+    /// Why (recorded, and named on every transition it mutes).
+    #[arg(long)]
+    pub reason: String,
+}
+
+/// `damwatch alerts unsilence` options.
+#[derive(Debug, Clone, clap::Args)]
+pub struct UnsilenceArgs {
+    /// The silence's id, as `alerts list` shows it.
+    pub id: i64,
+    /// Who ends it (recorded).
+    #[arg(long)]
+    pub by: String,
+}
+
+/// `damwatch status` options.
+#[derive(Debug, Clone, clap::Args)]
+pub struct StatusArgs {
+    /// Output format.
+    #[arg(long, value_enum, default_value = "table")]
+    pub format: OpsFormat,
+}
+
+/// `damwatch test-email` options.
+#[derive(Debug, Clone, clap::Args)]
+pub struct TestEmailArgs {
+    /// Recipient; repeat for several (default: every address in the structures' recipients).
+    #[arg(long, value_name = "ADDR")]
+    pub to: Vec<String>,
+}
+
+/// Runs `damwatch alerts ...`.
+pub fn run_alerts(config: &Path, args: &AlertsArgs) -> anyhow::Result<()> {
+    block_on(async {
+        let (cfg, store) =
+            open_configured(config, matches!(args.command, AlertsCommand::Silence(_))).await?;
+        let stdout = std::io::stdout();
+        let mut out = stdout.lock();
+        let now = Utc::now();
+        let r = match &args.command {
+            AlertsCommand::List(a) => list(&cfg, &store, a, now, &mut out).await,
+            AlertsCommand::Ack(a) => ack(&store, a, now, &mut out).await,
+            AlertsCommand::Silence(a) => silence(&cfg, &store, a, now, &mut out).await,
+            AlertsCommand::Unsilence(a) => unsilence(&store, a, now, &mut out).await,
+        };
+        store.close().await;
+        r
+    })?
+}
+
+/// Runs `damwatch status`.
+pub fn run_status(config: &Path, args: &StatusArgs) -> anyhow::Result<()> {
+    block_on(async {
+        let (cfg, store) = open_configured(config, false).await?;
+        let stdout = std::io::stdout();
+        let mut out = stdout.lock();
+        let r = status(&cfg, &store, args.format, Utc::now(), &mut out).await;
+        store.close().await;
+        r
+    })?
+}
+
+fn fmt_time(t: DateTime<Utc>) -> String {
+    t.format("%Y-%m-%d %H:%M UTC").to_string()
+}
+
+fn fmt_stored(s: &str) -> String {
+    parse_ts(s).map_or_else(|_| s.to_string(), fmt_time)
+}
+
+/// A duration for people: the two largest units (`3d 4h`, `5h 10m`, `2d`, `42s`).
+pub fn fmt_age(d: TimeDelta) -> String {
+    let s = d.num_seconds();
+    let (sign, s) = if s < 0 { ("-", -s) } else { ("", s) };
+    let (days, h, m) = (s / 86_400, s % 86_400 / 3600, s % 3600 / 60);
+    // The second unit only when it is not zero: "1d", not "1d 0h".
+    let two = |a: i64, ua: &str, b: i64, ub: &str| {
+        if b == 0 {
+            format!("{a}{ua}")
+        } else {
+            format!("{a}{ua} {b}{ub}")
+        }
+    };
+    let body = if days > 0 {
+        two(days, "d", h, "h")
+    } else if h > 0 {
+        two(h, "h", m, "m")
+    } else if m > 0 {
+        two(m, "m", s % 60, "s")
+    } else {
+        format!("{s}s")
+    };
+    format!("{sign}{body}")
+}
+
+/// Writes `rows` under `headers` in columns as wide as their widest cell.
+fn write_columns(
+    out: &mut dyn Write,
+    headers: &[&str],
+    rows: &[Vec<String>],
+) -> std::io::Result<()> {
+    let mut widths: Vec<usize> = headers.iter().map(|h| h.chars().count()).collect();
+    for r in rows {
+        for (w, c) in widths.iter_mut().zip(r) {
+            *w = (*w).max(c.chars().count());
+        }
+    }
+    let line = |cells: Vec<&str>| -> String {
+        let mut s = String::new();
+        for (i, (c, w)) in cells.iter().zip(&widths).enumerate() {
+            if i + 1 == cells.len() {
+                s.push_str(c);
+            } else {
+                s.push_str(c);
+                s.push_str(&" ".repeat(w - c.chars().count() + 2));
+            }
+        }
+        s.trim_end().to_string()
+    };
+    writeln!(out, "{}", line(headers.to_vec()))?;
+    for r in rows {
+        writeln!(out, "{}", line(r.iter().map(String::as_str).collect()))?;
+    }
+    Ok(())
+}
+
+fn unit_of(s: &AlertState) -> Option<String> {
+    s.metric.map(RuleMetric::unit)
+}
+
+fn state_json(st: &StoredState) -> Value {
+    let s = &st.state;
+    json!({
+        "id": st.id,
+        "structure": s.structure,
+        "field": s.field,
+        "alert": s.alert,
+        "metric": s.metric.map(|m| m.to_string()),
+        "level": s.level.name(),
+        "phase": s.phase.name(),
+        "since": s.since,
+        "last_value": s.last_value,
+        "unit": unit_of(s),
+        "last_epoch_id": s.last_epoch_id,
+        "over_count": s.over_count,
+        "acknowledged": s.acknowledged.as_ref().map(|a| json!({"by": a.who, "at": a.at, "note": a.note})),
+        "updated_at": st.updated_at,
+    })
+}
+
+fn silence_json(s: &SilenceRow, now: DateTime<Utc>) -> Result<Value, StoreError> {
+    Ok(json!({
+        "id": s.id,
+        "structure": s.structure,
+        "field": s.field_id,
+        "metric": s.rule_key,
+        "starts_at": s.starts_at,
+        "ends_at": s.ends_at,
+        "status": s.status(now)?.name(),
+        "reason": s.reason,
+        "created_by": s.created_by,
+        "created_at": s.created_at,
+        "ended_at": s.ended_at,
+        "ended_by": s.ended_by,
+    }))
+}
+
+/// Checks that `name` is configured or has data; the error lists the configured names.
+async fn known_structure(cfg: &Config, store: &Store, name: &str) -> anyhow::Result<()> {
+    if cfg.structures.iter().any(|s| s.name == name) {
+        return Ok(());
+    }
+    let mut c = store.conn().await?;
+    if structures::by_name(&mut c, name).await?.is_some() {
+        return Ok(());
+    }
+    Err(cfg.structure(name).err().map_or_else(
+        || anyhow::anyhow!("no structure is named {name:?}"),
+        anyhow::Error::from,
+    ))
+}
+
+/// `alerts list`: the alert states and silences, as a table or JSON.
+pub async fn list(
+    cfg: &Config,
+    store: &Store,
+    args: &ListArgs,
+    now: DateTime<Utc>,
+    out: &mut dyn Write,
+) -> anyhow::Result<()> {
+    if let Some(name) = &args.structure {
+        known_structure(cfg, store, name).await?;
+    }
+    let mut c = store.conn().await?;
+    let states: Vec<StoredState> = alert_states::list(&mut c, args.structure.as_deref())
+        .await?
+        .into_iter()
+        .filter(|s| args.all || matches!(s.state.phase, Phase::Pending | Phase::Firing))
+        .collect();
+    let mut sil = Vec::new();
+    for s in silences::list(&mut c, args.structure.as_deref()).await? {
+        let st = s.status(now)?;
+        if args.all || matches!(st, SilenceStatus::Active | SilenceStatus::Future) {
+            sil.push((s, st));
+        }
+    }
+    drop(c);
+    match args.format {
+        OpsFormat::Json => {
+            let v = json!({
+                "alerts": states.iter().map(state_json).collect::<Vec<_>>(),
+                "silences": sil.iter().map(|(s, _)| silence_json(s, now)).collect::<Result<Vec<_>, _>>()?,
+            });
+            serde_json::to_writer_pretty(&mut *out, &v)?;
+            writeln!(out)?;
+        }
+        OpsFormat::Table => {
+            if states.is_empty() {
+                writeln!(
+                    out,
+                    "{}",
+                    if args.all {
+                        "No alert states."
+                    } else {
+                        "No pending or firing alerts."
+                    }
+                )?;
+            } else {
+                let rows: Vec<Vec<String>> = states
+                    .iter()
+                    .map(|st| {
+                        let s = &st.state;
+                        vec![
+                            st.id.to_string(),
+                            s.structure.clone(),
+                            s.field.clone().unwrap_or_else(|| "-".into()),
+                            s.alert.clone(),
+                            s.level.name().into(),
+                            s.phase.name().into(),
+                            s.since.map_or_else(|| "-".into(), fmt_time),
+                            match (s.last_value, s.metric) {
+                                (Some(v), Some(m)) => fmt_value(v, m),
+                                _ => "-".into(),
+                            },
+                            s.acknowledged.as_ref().map_or_else(
+                                || "-".into(),
+                                |a| format!("{} at {}", a.who, fmt_time(a.at)),
+                            ),
+                        ]
+                    })
+                    .collect();
+                write_columns(
+                    out,
+                    &[
+                        "id",
+                        "structure",
+                        "field",
+                        "alert",
+                        "level",
+                        "phase",
+                        "since",
+                        "last value",
+                        "acknowledged",
+                    ],
+                    &rows,
+                )?;
+            }
+            writeln!(out)?;
+            if sil.is_empty() {
+                writeln!(
+                    out,
+                    "{}",
+                    if args.all {
+                        "No silences."
+                    } else {
+                        "No silences in force."
+                    }
+                )?;
+            } else {
+                writeln!(out, "Silences:")?;
+                let rows: Vec<Vec<String>> = sil
+                    .iter()
+                    .map(|(s, st)| {
+                        vec![
+                            s.id.to_string(),
+                            s.structure.clone(),
+                            s.field_id.clone().unwrap_or_else(|| "(all)".into()),
+                            s.rule_key.clone().unwrap_or_else(|| "(all)".into()),
+                            fmt_stored(&s.starts_at),
+                            match (&s.ended_at, &s.ended_by) {
+                                (Some(at), Some(by)) if *st == SilenceStatus::Ended => {
+                                    format!("{} (ended early by {by})", fmt_stored(at))
+                                }
+                                _ => fmt_stored(&s.ends_at),
+                            },
+                            st.name().into(),
+                            s.created_by.clone(),
+                            s.reason.clone(),
+                        ]
+                    })
+                    .collect();
+                write_columns(
+                    out,
+                    &[
+                        "id",
+                        "structure",
+                        "field",
+                        "metric",
+                        "from",
+                        "until",
+                        "status",
+                        "by",
+                        "reason",
+                    ],
+                    &rows,
+                )?;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// `alerts ack`.
+pub async fn ack(
+    store: &Store,
+    args: &AckArgs,
+    now: DateTime<Utc>,
+    out: &mut dyn Write,
+) -> anyhow::Result<()> {
+    if args.by.trim().is_empty() {
+        anyhow::bail!("--by must name who acknowledges");
+    }
+    let (st, _) = alert_states::acknowledge(
+        store,
+        args.id,
+        Ack {
+            who: args.by.clone(),
+            at: now,
+            note: args.note.clone(),
+        },
+    )
+    .await?;
+    let s = &st.state;
+    writeln!(
+        out,
+        "alert {} ({} {} on {}) acknowledged by {} at {}; it stays {}, without reminders until it resolves",
+        st.id,
+        s.structure,
+        s.alert,
+        s.field.as_deref().unwrap_or("the structure"),
+        args.by,
+        fmt_time(now),
+        s.phase.name()
+    )?;
+    Ok(())
+}
+
+/// The end of a silence from `--for` or `--until` (exactly one is given).
+fn silence_end(args: &SilenceArgs, now: DateTime<Utc>) -> anyhow::Result<DateTime<Utc>> {
+    let end = match (&args.for_, &args.until) {
+        (Some(d), None) => {
+            let d = crate::alert::parse_duration(d).map_err(|e| anyhow::anyhow!("--for: {e}"))?;
+            let d = TimeDelta::from_std(d).map_err(|e| anyhow::anyhow!("--for: {e}"))?;
+            now.checked_add_signed(d)
+                .ok_or_else(|| anyhow::anyhow!("--for: too long"))?
+        }
+        (None, Some(u)) => DateTime::parse_from_rfc3339(u)
+            .map_err(|e| {
+                anyhow::anyhow!(
+                    "--until {u:?}: not an RFC 3339 time like 2026-12-20T16:00:00Z: {e}"
+                )
+            })?
+            .to_utc(),
+        _ => anyhow::bail!("give exactly one of --for and --until"),
+    };
+    if end <= now {
+        anyhow::bail!(
+            "the silence would end at {}, which is not in the future",
+            fmt_time(end)
+        );
+    }
+    Ok(end)
+}
+
+/// `alerts silence`.
+pub async fn silence(
+    cfg: &Config,
+    store: &Store,
+    args: &SilenceArgs,
+    now: DateTime<Utc>,
+    out: &mut dyn Write,
+) -> anyhow::Result<()> {
+    let st = cfg.structure(&args.structure)?;
+    if args.by.trim().is_empty() || args.reason.trim().is_empty() {
+        anyhow::bail!("--by and --reason must not be empty: they are recorded with the silence");
+    }
+    let end = silence_end(args, now)?;
+    let mut tx = store.begin(FailAt::never()).await?;
+    // A structure not ingested yet gets its row as the daemon would create it, so a silence set
+    // before the first scan holds for it.
+    let srow = match tx.structure_by_name(&st.name).await? {
+        Some(r) => r,
+        None => {
+            tx.upsert_structure(&st.name, &serde_json::to_string(st)?, &store::ts(now))
+                .await?
+        }
+    };
+    if let (Some(field), Some((_, grid))) = (&args.field, srow.frame_grid()?)
+        && !grid.fields.iter().any(|f| &f.id == field)
+    {
+        anyhow::bail!(
+            "structure {} has no field {field:?} (ids look like 002_005; `damwatch report --structure {}` lists them)",
+            st.name,
+            st.name
+        );
+    }
+    let id = silences::insert(
+        tx.conn()?,
+        &NewSilence {
+            structure_id: srow.id,
+            field: args.field.clone(),
+            metric: args.metric,
+            starts_at: now,
+            ends_at: end,
+            reason: args.reason.clone(),
+            created_by: args.by.clone(),
+            created_at: now,
+        },
+    )
+    .await?;
+    tx.commit().await?;
+    writeln!(
+        out,
+        "silence {id}: {} {}{} muted from {} until {} ({}); alerts are still evaluated and recorded",
+        st.name,
+        args.field
+            .as_deref()
+            .map_or_else(|| "every field".to_string(), |f| format!("field {f}")),
+        args.metric
+            .map_or_else(|| ", every metric".to_string(), |m| format!(", metric {m}")),
+        fmt_time(now),
+        fmt_time(end),
+        fmt_age(end - now)
+    )?;
+    Ok(())
+}
+
+/// `alerts unsilence`.
+pub async fn unsilence(
+    store: &Store,
+    args: &UnsilenceArgs,
+    now: DateTime<Utc>,
+    out: &mut dyn Write,
+) -> anyhow::Result<()> {
+    if args.by.trim().is_empty() {
+        anyhow::bail!("--by must name who ends the silence");
+    }
+    let mut tx = store.begin(FailAt::never()).await?;
+    let Some(row) = silences::by_id(tx.conn()?, args.id).await? else {
+        anyhow::bail!(
+            "there is no silence {} (`damwatch alerts list --all` shows every id)",
+            args.id
+        );
+    };
+    if !silences::end(tx.conn()?, args.id, &args.by, now).await? {
+        let st = row.status(now)?;
+        anyhow::bail!(
+            "silence {} is already {} (since {}): nothing to end",
+            args.id,
+            st.name(),
+            fmt_time(row.effective_end()?)
+        );
+    }
+    tx.commit().await?;
+    writeln!(
+        out,
+        "silence {} ({}) ended by {} at {}; emails are sent again",
+        args.id,
+        row.structure,
+        args.by,
+        fmt_time(now)
+    )?;
+    Ok(())
+}
+
+/// One structure's line of `status`.
+#[derive(Debug, Clone, serde::Serialize)]
+struct StructureStatus {
+    structure: String,
+    last_epoch: Option<Value>,
+    last_accepted_epoch_id: Option<i64>,
+    expect_every_s: Option<u64>,
+    overdue: bool,
+    overdue_by_s: Option<i64>,
+    firing: usize,
+    firing_acknowledged: usize,
+    pending: usize,
+    outbox_pending: i64,
+    outbox_failed: i64,
+    oldest_pending_email_at: Option<String>,
+    oldest_pending_email_age_s: Option<i64>,
+    last_epoch_error: Option<Value>,
+    last_email_error: Option<String>,
+}
+
+async fn last_epoch(
+    conn: &mut sqlx::SqliteConnection,
+    structure_id: i64,
+    accepted_only: bool,
+) -> Result<Option<epochs::EpochRow>, StoreError> {
+    let sql = if accepted_only {
+        "SELECT * FROM epochs WHERE structure_id = ? AND status = 'accepted' \
+         ORDER BY processed_at DESC, id DESC LIMIT 1"
+    } else {
+        "SELECT * FROM epochs WHERE structure_id = ? ORDER BY processed_at DESC, id DESC LIMIT 1"
+    };
+    sqlx::query_as::<_, epochs::EpochRow>(sql)
+        .bind(structure_id)
+        .fetch_optional(conn)
+        .await
+        .map_err(|source| StoreError::Sql {
+            what: "reading the last epoch",
+            source,
+        })
+}
+
+async fn structure_status(
+    store: &Store,
+    st: &crate::config::StructureConfig,
+    now: DateTime<Utc>,
+) -> anyhow::Result<StructureStatus> {
+    let mut s = StructureStatus {
+        structure: st.name.clone(),
+        last_epoch: None,
+        last_accepted_epoch_id: None,
+        expect_every_s: st.expect_every.map(|d| d.as_secs()),
+        overdue: false,
+        overdue_by_s: None,
+        firing: 0,
+        firing_acknowledged: 0,
+        pending: 0,
+        outbox_pending: 0,
+        outbox_failed: 0,
+        oldest_pending_email_at: None,
+        oldest_pending_email_age_s: None,
+        last_epoch_error: None,
+        last_email_error: None,
+    };
+    let mut c = store.conn().await?;
+    let Some(srow) = structures::by_name(&mut c, &st.name).await? else {
+        return Ok(s);
+    };
+    if let Some(e) = last_epoch(&mut c, srow.id, false).await? {
+        let acquired = parse_ts(&e.acquired_at)?;
+        s.last_epoch = Some(json!({
+            "id": e.id,
+            "status": e.status,
+            "acquired_at": e.acquired_at,
+            "processed_at": e.processed_at,
+            "age_s": (now - acquired).num_seconds(),
+        }));
+    }
+    if let Some(a) = last_epoch(&mut c, srow.id, true).await? {
+        s.last_accepted_epoch_id = Some(a.id);
+        // The same clock as the daemon's overdue check: the processing time of the last
+        // accepted epoch (when it arrived), not its acquisition time.
+        if let Some(every) = st.expect_every.and_then(|d| TimeDelta::from_std(d).ok()) {
+            let late = now - parse_ts(&a.processed_at)? - every;
+            if late > TimeDelta::zero() {
+                s.overdue = true;
+                s.overdue_by_s = Some(late.num_seconds());
+            }
+        }
+    }
+    let failed: Option<(i64, String, Option<String>, String)> = sqlx::query_as(
+        "SELECT id, status, error, processed_at FROM epochs WHERE structure_id = ? \
+         AND status <> 'accepted' ORDER BY processed_at DESC, id DESC LIMIT 1",
+    )
+    .bind(srow.id)
+    .fetch_optional(&mut *c)
+    .await
+    .context("reading the last failed epoch")?;
+    s.last_epoch_error = failed.map(|(id, status, error, at)| {
+        json!({"epoch_id": id, "status": status, "error": error, "at": at})
+    });
+    for st in alert_states::list(&mut c, Some(&st.name)).await? {
+        match st.state.phase {
+            Phase::Firing => {
+                s.firing += 1;
+                if st.state.acknowledged.is_some() {
+                    s.firing_acknowledged += 1;
+                }
+            }
+            Phase::Pending => s.pending += 1,
+            Phase::Inactive | Phase::Resolved => {}
+        }
+    }
+    let (pending, failed, oldest): (i64, i64, Option<String>) = sqlx::query_as(
+        "SELECT COALESCE(SUM(CASE WHEN status = 'pending' THEN 1 ELSE 0 END), 0), \
+         COALESCE(SUM(CASE WHEN status = 'failed' THEN 1 ELSE 0 END), 0), \
+         MIN(CASE WHEN status = 'pending' THEN created_at END) \
+         FROM outbox WHERE structure_id = ?",
+    )
+    .bind(srow.id)
+    .fetch_one(&mut *c)
+    .await
+    .context("counting the outbox")?;
+    s.outbox_pending = pending;
+    s.outbox_failed = failed;
+    if let Some(o) = oldest {
+        s.oldest_pending_email_age_s = Some((now - parse_ts(&o)?).num_seconds());
+        s.oldest_pending_email_at = Some(o);
+    }
+    s.last_email_error = sqlx::query_scalar(
+        "SELECT last_error FROM outbox WHERE structure_id = ? AND status <> 'sent' \
+         AND last_error IS NOT NULL ORDER BY id DESC LIMIT 1",
+    )
+    .bind(srow.id)
+    .fetch_optional(&mut *c)
+    .await
+    .context("reading the last email error")?;
+    Ok(s)
+}
+
+/// `status`: per configured structure, the last epoch, whether it is overdue, the alerts, the
+/// outbox backlog and the last errors.
+pub async fn status(
+    cfg: &Config,
+    store: &Store,
+    format: OpsFormat,
+    now: DateTime<Utc>,
+    out: &mut dyn Write,
+) -> anyhow::Result<()> {
+    let mut all = Vec::new();
+    for st in &cfg.structures {
+        all.push(structure_status(store, st, now).await?);
+    }
+    // Emails not tied to a structure (none today, but the column allows it).
+    let (other_pending, other_failed): (i64, i64) = sqlx::query_as(
+        "SELECT COALESCE(SUM(CASE WHEN status = 'pending' THEN 1 ELSE 0 END), 0), \
+         COALESCE(SUM(CASE WHEN status = 'failed' THEN 1 ELSE 0 END), 0) \
+         FROM outbox WHERE structure_id IS NULL",
+    )
+    .fetch_one(store.pool())
+    .await
+    .context("counting the outbox")?;
+    match format {
+        OpsFormat::Json => {
+            let v = json!({
+                "now": store::ts(now),
+                "database": store.path().display().to_string(),
+                "structures": all,
+                "outbox_other": {"pending": other_pending, "failed": other_failed},
+            });
+            serde_json::to_writer_pretty(&mut *out, &v)?;
+            writeln!(out)?;
+        }
+        OpsFormat::Table => {
+            writeln!(
+                out,
+                "damwatch status at {} (database {})",
+                fmt_time(now),
+                store.path().display()
+            )?;
+            for s in &all {
+                writeln!(out)?;
+                writeln!(out, "{}", s.structure)?;
+                match &s.last_epoch {
+                    None => writeln!(out, "  last epoch    none yet")?,
+                    Some(e) => writeln!(
+                        out,
+                        "  last epoch    {} {}, acquired {} ({} ago), processed {}",
+                        e["id"],
+                        e["status"].as_str().unwrap_or("?"),
+                        fmt_stored(e["acquired_at"].as_str().unwrap_or("")),
+                        fmt_age(TimeDelta::seconds(e["age_s"].as_i64().unwrap_or(0))),
+                        fmt_stored(e["processed_at"].as_str().unwrap_or(""))
+                    )?,
+                }
+                let every = s
+                    .expect_every_s
+                    .map(|x| fmt_age(TimeDelta::seconds(i64::try_from(x).unwrap_or(i64::MAX))));
+                match (&every, s.overdue_by_s, s.last_accepted_epoch_id) {
+                    (None, _, _) => writeln!(out, "  expected      (no expect_every)")?,
+                    (Some(e), Some(late), _) => writeln!(
+                        out,
+                        "  expected      every {e}: OVERDUE by {}",
+                        fmt_age(TimeDelta::seconds(late))
+                    )?,
+                    (Some(e), None, None) => {
+                        writeln!(out, "  expected      every {e}: no accepted epoch yet")?
+                    }
+                    (Some(e), None, Some(_)) => {
+                        writeln!(out, "  expected      every {e}: on time")?
+                    }
+                }
+                writeln!(
+                    out,
+                    "  alerts        {} firing ({} acknowledged), {} pending",
+                    s.firing, s.firing_acknowledged, s.pending
+                )?;
+                writeln!(
+                    out,
+                    "  outbox        {} pending{}, {} failed",
+                    s.outbox_pending,
+                    s.oldest_pending_email_age_s
+                        .map_or_else(String::new, |a| format!(
+                            " (oldest {} ago)",
+                            fmt_age(TimeDelta::seconds(a))
+                        )),
+                    s.outbox_failed
+                )?;
+                if let Some(e) = &s.last_epoch_error {
+                    writeln!(
+                        out,
+                        "  last failure  epoch {} {} at {}: {}",
+                        e["epoch_id"],
+                        e["status"].as_str().unwrap_or("?"),
+                        fmt_stored(e["at"].as_str().unwrap_or("")),
+                        e["error"].as_str().unwrap_or("(no reason recorded)")
+                    )?;
+                }
+                if let Some(e) = &s.last_email_error {
+                    writeln!(out, "  email error   {e}")?;
+                }
+            }
+            if other_pending + other_failed > 0 {
+                writeln!(out)?;
+                writeln!(
+                    out,
+                    "other emails  {other_pending} pending, {other_failed} failed"
+                )?;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// What to do about a failed test email: one line naming the config keys to check.
+pub fn send_advice(e: &SendError, smtp: &Smtp) -> String {
+    let password = smtp.password_file.as_ref().map_or_else(
+        || {
+            format!(
+                "the systemd credential {} ($CREDENTIALS_DIRECTORY/{0})",
+                smtp::CREDENTIAL_NAME
+            )
+        },
+        |p| format!("smtp.password_file ({})", p.display()),
+    );
+    match (e.stage, e.code) {
+        (Stage::Auth, _) => format!(
+            "the server refused the login: check smtp.username ({:?}) and the password in {password}",
+            smtp.username.as_deref().unwrap_or("")
+        ),
+        (Stage::Message, Some(530)) => "the server requires a login: set smtp.username and smtp.password_file (or the systemd credential)".to_string(),
+        (Stage::Starttls, _) => "the encrypted connection failed: check smtp.tls (starttls on port 587, tls on 465) and smtp.ca_file if the server uses its own CA".to_string(),
+        (Stage::Connect, _) if e.class == FailureClass::Permanent => "the TLS handshake failed: check smtp.tls (tls on port 465, starttls on 587) and smtp.ca_file".to_string(),
+        (Stage::Connect, _) => format!(
+            "the server {}:{} could not be reached: check smtp.host and smtp.port, the network and firewall, and that the mail server runs",
+            smtp.host, smtp.port
+        ),
+        (Stage::Message, _) if e.class == FailureClass::Transient => "the server refused for now: try again later; if it persists, ask the mail server's administrator".to_string(),
+        (Stage::Message, _) => "the server refused the sender or a recipient: check smtp.from (an address this account may send as) and the recipient addresses".to_string(),
+        (Stage::File, _) => "check smtp.outbox_dir: it must exist or be creatable, and be writable by the damwatch user".to_string(),
+    }
+}
+
+fn setup_advice(e: &SetupError) -> String {
+    match e {
+        SetupError::Password { .. } => "check smtp.password_file: the file must exist, be readable by the damwatch user and hold only the password".to_string(),
+        SetupError::NoPassword => format!("set smtp.password_file, or provide the systemd credential {}", smtp::CREDENTIAL_NAME),
+        SetupError::CaFile { .. } => "check smtp.ca_file: it must be a readable PEM certificate".to_string(),
+        SetupError::Tls { .. } => "check smtp.host and smtp.tls".to_string(),
+    }
+}
+
+/// The default recipients of `test-email`: every address of every structure, once.
+fn every_recipient(cfg: &Config) -> Vec<Mailbox> {
+    let mut seen = BTreeSet::new();
+    let mut out = Vec::new();
+    for l in cfg
+        .structures
+        .iter()
+        .filter_map(|s| s.recipient_lists.as_ref())
+    {
+        for m in l.warning.iter().chain(&l.alarm) {
+            if seen.insert(m.email.to_string()) {
+                out.push(m.clone());
+            }
+        }
+    }
+    out
+}
+
+/// Sends the test email with the configured `[smtp]`; returns what to print on success, or an
+/// error whose last line says what to do.
+pub async fn test_email(cfg: &Config, args: &TestEmailArgs) -> anyhow::Result<String> {
+    let Some(smtp) = &cfg.smtp else {
+        anyhow::bail!(
+            "{} has no [smtp] section: nothing to test (`damwatch print-config` shows one)",
+            cfg.source.display()
+        );
+    };
+    let to: Vec<Mailbox> = if args.to.is_empty() {
+        every_recipient(cfg)
+    } else {
+        args.to
+            .iter()
+            .map(|t| {
+                t.parse::<Mailbox>()
+                    .map_err(|e| anyhow::anyhow!("--to {t:?}: not an email address: {e}"))
+            })
+            .collect::<anyhow::Result<_>>()?
+    };
+    if to.is_empty() {
+        anyhow::bail!("no structure has recipients configured: give --to ADDR");
+    }
+    let mailer = Mailer::new(smtp).map_err(|e| {
+        anyhow::anyhow!("test email not sent: {e}\nwhat to do: {}", setup_advice(&e))
+    })?;
+    let message = smtp::test_message(smtp, &to, Utc::now())?;
+    let names: Vec<String> = to.iter().map(|m| m.email.to_string()).collect();
+    match mailer.send(&message).await {
+        Ok(reply) => Ok(format!(
+            "test email to {} accepted\nthe server said: {} {}",
+            names.join(", "),
+            reply.code,
+            reply.text
+        )),
+        Err(e) => Err(anyhow::anyhow!(
+            "test email to {} not sent: {e}\nwhat to do: {}",
+            names.join(", "),
+            send_advice(&e, smtp)
+        )),
+    }
+}
+
+/// Runs `damwatch test-email`.
+pub fn run_test_email(config: &Path, args: &TestEmailArgs) -> anyhow::Result<()> {
+    let cfg = Config::load(config)?;
+    let text = block_on(test_email(&cfg, args))??;
+    println!("{text}");
+    Ok(())
+}

@@ -796,3 +796,74 @@ fn test_email_without_a_server_or_without_smtp_says_what_to_do() {
     let err = fails(damwatch(&cfg, &["test-email"]));
     assert!(err.contains("has no [smtp] section"), "{err}");
 }
+
+/// Splits a shell command line: whitespace separates, double quotes group, `#` starts a comment.
+fn shell_words(line: &str) -> Vec<String> {
+    let mut words = Vec::new();
+    let mut cur = String::new();
+    let (mut quoted, mut any) = (false, false);
+    for ch in line.chars() {
+        match ch {
+            '"' => {
+                quoted = !quoted;
+                any = true;
+            }
+            '#' if !quoted => break,
+            c if c.is_whitespace() && !quoted => {
+                if any {
+                    words.push(std::mem::take(&mut cur));
+                    any = false;
+                }
+            }
+            c => {
+                cur.push(c);
+                any = true;
+            }
+        }
+    }
+    if any {
+        words.push(cur);
+    }
+    words
+}
+
+#[test]
+fn every_command_in_the_operator_guide_parses() {
+    let guide =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/operator.md"))
+            .unwrap();
+    // Continuation lines joined, as the shell would.
+    let joined = guide.replace("\\\n", " ");
+    let dir = tempfile::tempdir().unwrap();
+    // No database and no [smtp]: every command stops after parsing, with a runtime error (exit
+    // status 1) or success; clap's usage errors exit with 2.
+    let cfg = dir.path().join("damwatch.toml");
+    std::fs::write(&cfg, "version = 1\n[store]\npath = \"none.db\"\n").unwrap();
+    let mut seen = Vec::new();
+    for line in joined.lines().map(str::trim) {
+        let Some(cmd) = line.strip_prefix("sudo -u damwatch damwatch ") else {
+            continue;
+        };
+        let args: Vec<String> = shell_words(cmd)
+            .into_iter()
+            .map(|w| if w == "ID" { "1".to_string() } else { w })
+            .collect();
+        let o = damwatch(&cfg, &args.iter().map(String::as_str).collect::<Vec<_>>());
+        assert_ne!(o.status.code(), Some(2), "{line}: {}", stderr(&o));
+        assert!(!stderr(&o).contains("Usage:"), "{line}: {}", stderr(&o));
+        seen.push(args[0].clone() + " " + args.get(1).map_or("", String::as_str));
+    }
+    for want in [
+        "alerts list",
+        "alerts ack",
+        "alerts silence",
+        "alerts unsilence",
+        "status ",
+        "test-email ",
+    ] {
+        assert!(
+            seen.iter().any(|s| s.starts_with(want)),
+            "{want:?} not in {seen:?}"
+        );
+    }
+}

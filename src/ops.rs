@@ -958,3 +958,25 @@ pub fn run_test_email(config: &Path, args: &TestEmailArgs) -> anyhow::Result<()>
     println!("{text}");
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ages_show_the_two_largest_units_and_drop_a_zero_second() {
+        let cases = [
+            (0, "0s"),
+            (42, "42s"),
+            (60, "1m"),
+            (61, "1m 1s"),
+            (3600 * 5 + 600, "5h 10m"),
+            (86_400, "1d"),
+            (86_400 * 3 + 3600 * 4 + 59, "3d 4h"),
+            (-90, "-1m 30s"),
+        ];
+        for (s, want) in cases {
+            assert_eq!(fmt_age(TimeDelta::seconds(s)), want, "{s} s");
+        }
+    }
+}

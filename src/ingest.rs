@@ -44,6 +44,7 @@ use crate::store::{
     structures,
 };
 use crate::trend;
+use rayon::prelude::*;
 
 /// The program version recorded with every epoch.
 pub const VERSION: &str = env!("CARGO_PKG_VERSION");
@@ -894,27 +895,32 @@ async fn update_trends(
         .enumerate()
         .map(|(i, f)| (f.as_str(), u32::try_from(i).unwrap_or(u32::MAX)))
         .collect();
-    let mut trends = Vec::with_capacity(grid.fields.len());
-    let mut ok = 0;
     let empty = Vec::new();
-    for def in &grid.fields {
-        let s = field_index
-            .get(def.id.as_str())
-            .and_then(|i| by_field.get(i))
-            .unwrap_or(&empty);
-        // The metrics in the order of Metric::ALL, as the series values are.
-        let stats = std::array::from_fn(|k| {
-            let samples: Vec<(f64, f64)> = s.iter().map(|(t, v)| (*t, v[k])).collect();
-            trend::trend(&samples, trend::MIN_EPOCHS)
-        });
-        if stats[0].status == trend::TrendStatus::Ok {
-            ok += 1;
-        }
-        trends.push(NewFieldTrend {
-            field_id: def.id.clone(),
-            stats,
-        });
-    }
+    // Theil–Sen and Mann–Kendall are O(n²) in the epochs of a field: over years of epochs this
+    // is the bulk of the work, and fields are independent.
+    let trends: Vec<NewFieldTrend> = grid
+        .fields
+        .par_iter()
+        .map(|def| {
+            let s = field_index
+                .get(def.id.as_str())
+                .and_then(|i| by_field.get(i))
+                .unwrap_or(&empty);
+            // The metrics in the order of Metric::ALL, as the series values are.
+            let stats = std::array::from_fn(|k| {
+                let samples: Vec<(f64, f64)> = s.iter().map(|(t, v)| (*t, v[k])).collect();
+                trend::trend(&samples, trend::MIN_EPOCHS)
+            });
+            NewFieldTrend {
+                field_id: def.id.clone(),
+                stats,
+            }
+        })
+        .collect();
+    let ok = trends
+        .iter()
+        .filter(|t| t.stats[0].status == trend::TrendStatus::Ok)
+        .count();
     let n = tx
         .insert_trends(
             structure_id,

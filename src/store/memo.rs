@@ -86,6 +86,9 @@ pub struct Pending {
     pub fits: Vec<(i64, Arc<Vec<FieldFit>>)>,
     /// Series read (with the transaction's own epoch included).
     pub series: Vec<((i64, i64), Arc<Series>)>,
+    /// Comparisons against a reference this transaction wrote, by (epoch, reference): the
+    /// series of this epoch without reading it back. (field id, usable, values as stored).
+    pub written: HashMap<(i64, i64), Vec<(String, bool, [f64; 5])>>,
 }
 
 /// A cloneable handle on the memo.

@@ -238,7 +238,7 @@ impl Store {
         let f = results::fit_of(&mut c, epoch_id).await?;
         self.memo.commit(memo::Pending {
             fits: vec![(epoch_id, Arc::new(f.clone()))],
-            series: Vec::new(),
+            ..Default::default()
         });
         Ok(f)
     }

@@ -470,6 +470,29 @@ impl StoreTx {
         fields: &[FieldComparison],
         batch_rows: usize,
     ) -> Result<usize, StoreError> {
+        if against == Against::Reference {
+            // What the series would read back (NaN round-trips as NULL).
+            let rows = fields
+                .iter()
+                .map(|f| {
+                    let back = |v: f64| super::unnum(num(v));
+                    (
+                        f.id.clone(),
+                        f.status.usable(),
+                        [
+                            back(f.change_n_m),
+                            back(f.angle_gon),
+                            back(f.offset_m),
+                            back(f.tilt_u_gon),
+                            back(f.tilt_v_gon),
+                        ],
+                    )
+                })
+                .collect();
+            self.pending
+                .written
+                .insert((epoch_id, other_epoch_id), rows);
+        }
         let per = rows_per_statement(batch_rows, COMPARISON_COLUMNS);
         for chunk in fields.chunks(per) {
             let hist: Vec<Option<String>> = chunk
@@ -578,13 +601,44 @@ impl StoreTx {
             .iter()
             .filter(|(id, _)| !series.covered.contains(id))
             .collect();
-        // Few missing epochs (the usual case: this transaction's own) are read one by one
-        // through the unique index; a cold memo reads the whole series at once.
-        let rows: Vec<SeriesRow> = if missing.len() > 4 || series.covered.is_empty() {
-            self::series(self.conn()?, structure_id, reference_epoch_id).await?
+        // Few missing epochs (the usual case: only this transaction's own, which it has in
+        // hand) are read one by one through the unique index; a cold memo reads the whole
+        // series at once.
+        let whole = missing.len() > 4 || series.covered.is_empty();
+        if whole {
+            series = Series::default();
+            index.clear();
+        }
+        let mut by_epoch: BTreeMap<(String, i64), SeriesEpoch> = BTreeMap::new();
+        let mut add = |series: &mut Series,
+                       epoch_id: i64,
+                       acquired_at: &str,
+                       field: &str,
+                       usable: bool,
+                       values: [f64; 5]| {
+            let field = series.field_index(field, &mut index);
+            let e = by_epoch
+                .entry((acquired_at.to_string(), epoch_id))
+                .or_insert_with(|| SeriesEpoch {
+                    epoch_id,
+                    acquired_at: acquired_at.to_string(),
+                    values: Vec::new(),
+                });
+            if usable {
+                e.values.push(SeriesValue { field, values });
+            }
+        };
+        let mut rows: Vec<SeriesRow> = Vec::new();
+        if whole {
+            rows = self::series(self.conn()?, structure_id, reference_epoch_id).await?;
         } else {
-            let mut rows = Vec::new();
-            for (id, _) in &missing {
+            for (id, acquired_at) in &missing {
+                if let Some(w) = self.pending.written.get(&(*id, reference_epoch_id)) {
+                    for (field, usable, values) in w {
+                        add(&mut series, *id, acquired_at, field, *usable, *values);
+                    }
+                    continue;
+                }
                 rows.extend(
                     sqlx::query_as::<_, SeriesRow>(
                         "SELECT c.epoch_id, e.acquired_at, c.field_id, c.status, c.change_n_m, \
@@ -600,36 +654,23 @@ impl StoreTx {
                     .ctx("reading the trend series")?,
                 );
             }
-            rows
-        };
-        if missing.len() > 4 || series.covered.is_empty() {
-            series = Series::default();
-            index.clear();
         }
-        let mut by_epoch: BTreeMap<(String, i64), SeriesEpoch> = BTreeMap::new();
         for r in &rows {
-            let usable = parse_status(&r.status)?.usable();
-            let field = series.field_index(&r.field_id, &mut index);
-            let e = by_epoch
-                .entry((r.acquired_at.clone(), r.epoch_id))
-                .or_insert_with(|| SeriesEpoch {
-                    epoch_id: r.epoch_id,
-                    acquired_at: r.acquired_at.clone(),
-                    values: Vec::new(),
-                });
-            if usable {
-                let u = super::unnum;
-                e.values.push(SeriesValue {
-                    field,
-                    values: [
-                        u(r.change_n_m),
-                        u(r.angle_gon),
-                        u(r.offset_m),
-                        u(r.tilt_u_gon),
-                        u(r.tilt_v_gon),
-                    ],
-                });
-            }
+            let u = super::unnum;
+            add(
+                &mut series,
+                r.epoch_id,
+                &r.acquired_at,
+                &r.field_id,
+                parse_status(&r.status)?.usable(),
+                [
+                    u(r.change_n_m),
+                    u(r.angle_gon),
+                    u(r.offset_m),
+                    u(r.tilt_u_gon),
+                    u(r.tilt_v_gon),
+                ],
+            );
         }
         for (k, e) in by_epoch {
             series.epochs.insert(k, Arc::new(e));

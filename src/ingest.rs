@@ -558,11 +558,70 @@ fn fit_reference(
     Ok((frame, grid, fit))
 }
 
-/// Step 1: reads what the epoch needs from the store and runs the numerical core (synchronously,
-/// without holding a write lock).
-pub async fn prepare(
+/// What [`prepare`] reads from the store before any numerical work (see [`prepare_reads`]).
+#[derive(Debug, Clone, Default)]
+pub struct PrepareReads {
+    /// The structure's row (`None`: its first epoch).
+    pub structure: Option<store::StructureRow>,
+    /// The epoch already stored with the same content hash, if any.
+    pub duplicate: Option<EpochRow>,
+    /// The reference epoch and its stored per-field fit, in grid order (`None`: no frozen frame
+    /// yet, so this epoch becomes the reference).
+    pub reference: Option<(EpochRow, Vec<FieldFit>)>,
+}
+
+impl PrepareReads {
+    /// The file the reference epoch was read from (for the C2C detail of changed fields).
+    pub fn reference_file(&self) -> Option<PathBuf> {
+        self.reference
+            .as_ref()
+            .map(|(e, _)| PathBuf::from(&e.file_path))
+    }
+}
+
+/// Step 1a (async, database only): reads the structure, an epoch with the same content hash and
+/// the reference's stored fit. No points are touched, so a caller can run this on the async
+/// executor and the numerical [`prepare_with`] on a blocking thread.
+pub async fn prepare_reads(
     store: &Store,
     cfg: &StructureConfig,
+    sha256: &str,
+) -> Result<PrepareReads, IngestError> {
+    let mut conn = store.conn().await?;
+    let mut reads = PrepareReads {
+        structure: structures::by_name(&mut conn, &cfg.name).await?,
+        ..PrepareReads::default()
+    };
+    let Some(s) = &reads.structure else {
+        return Ok(reads);
+    };
+    if let Some(e) = epochs::by_hash(&mut conn, s.id, sha256).await? {
+        reads.duplicate = Some(e);
+        return Ok(reads);
+    }
+    if s.frame_grid()?.is_none() {
+        return Ok(reads);
+    }
+    let Some(ref_id) = s.reference_epoch_id else {
+        return Err(StoreError::Corrupt(format!(
+            "structure {} has a frame but no reference epoch",
+            cfg.name
+        ))
+        .into());
+    };
+    let reference = epochs::by_id(&mut conn, ref_id)
+        .await?
+        .ok_or_else(|| StoreError::Corrupt(format!("reference epoch {ref_id} is missing")))?;
+    let ref_fields = results::fit_of(&mut conn, ref_id).await?;
+    reads.reference = Some((reference, ref_fields));
+    Ok(reads)
+}
+
+/// Step 1b (synchronous, CPU and the epoch's file only): with what [`prepare_reads`] read, runs
+/// the numerical core. Call it on a blocking thread or rayon, never on the async executor.
+pub fn prepare_with(
+    cfg: &StructureConfig,
+    reads: PrepareReads,
     points: &dyn Replay,
     meta: &EpochMeta,
     reference_points: Option<&dyn Replay>,
@@ -583,21 +642,17 @@ pub async fn prepare(
             error: String::new(),
         },
     };
-    let mut conn = store.conn().await?;
-    let srow = structures::by_name(&mut conn, &cfg.name).await?;
-    if let Some(s) = &srow
-        && let Some(e) = epochs::by_hash(&mut conn, s.id, &meta.sha256).await?
-    {
+    if let Some(e) = reads.duplicate {
         prepared.work = Work::Duplicate(e);
         return Ok(prepared);
     }
+    let srow = reads.structure;
     let frozen = match &srow {
         Some(s) => s.frame_grid()?,
         None => None,
     };
     prepared.expected_reference = srow.as_ref().and_then(|s| s.reference_epoch_id);
     let Some((frame, grid)) = frozen else {
-        drop(conn);
         prepared.work = match fit_reference(points, &opts) {
             Ok((frame, grid, fit)) => Work::Reference { frame, grid, fit },
             Err(e) => Work::Failed {
@@ -606,13 +661,14 @@ pub async fn prepare(
         };
         return Ok(prepared);
     };
-    let Some(ref_id) = prepared.expected_reference else {
+    let Some((reference, ref_fields)) = reads.reference else {
         return Err(StoreError::Corrupt(format!(
-            "structure {} has a frame but no reference epoch",
+            "structure {} has a frame but its reference was not read",
             cfg.name
         ))
         .into());
     };
+    let ref_id = reference.id;
     if grid.layout.field_size != opts.layout.field_size
         || grid.layout.max_offset != opts.layout.max_offset
     {
@@ -627,11 +683,6 @@ pub async fn prepare(
             ),
         });
     }
-    let reference = epochs::by_id(&mut conn, ref_id)
-        .await?
-        .ok_or_else(|| StoreError::Corrupt(format!("reference epoch {ref_id} is missing")))?;
-    let ref_fields = results::fit_of(&mut conn, ref_id).await?;
-    drop(conn);
     if ref_fields.len() != grid.fields.len() {
         return Err(StoreError::Corrupt(format!(
             "reference epoch {ref_id} has {} field results, the grid has {} fields",
@@ -674,6 +725,21 @@ pub async fn prepare(
         c2c_note,
     };
     Ok(prepared)
+}
+
+/// Step 1: reads what the epoch needs from the store ([`prepare_reads`]) and runs the numerical
+/// core ([`prepare_with`]) synchronously, without holding a write lock. For callers that run
+/// on a plain thread or a one-shot runtime (the CLI, tests); the daemon calls the two halves
+/// itself so that the fit never runs on the async executor.
+pub async fn prepare(
+    store: &Store,
+    cfg: &StructureConfig,
+    points: &dyn Replay,
+    meta: &EpochMeta,
+    reference_points: Option<&dyn Replay>,
+) -> Result<Prepared, IngestError> {
+    let reads = prepare_reads(store, cfg, &meta.sha256).await?;
+    prepare_with(cfg, reads, points, meta, reference_points)
 }
 
 fn years_between(t0: DateTime<Utc>, t: DateTime<Utc>) -> f64 {

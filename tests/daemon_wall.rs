@@ -194,7 +194,8 @@ field_size = 2.0
         nums.iter().any(|v| (v - 0.25).abs() < 0.01),
         "no angle near 0.25 gon in {row:?}"
     );
-    // The change-N raster travels inline and decodes as a PNG.
+    // Both pictures travel inline (the change-N raster and the trend plot of the worst
+    // fields) and decode as PNGs.
     fn pngs(p: &mailparse::ParsedMail<'_>, out: &mut Vec<Vec<u8>>) {
         if p.ctype.mimetype == "image/png" {
             out.push(p.get_body_raw().unwrap());
@@ -203,12 +204,28 @@ field_size = 2.0
             pngs(s, out);
         }
     }
-    let mut images = Vec::new();
-    pngs(&mailparse::parse_mail(&alarm.2).unwrap(), &mut images);
-    assert!(!images.is_empty(), "no PNG in the alarm email");
-    let decoder = png::Decoder::new(std::io::Cursor::new(&images[0]));
-    let info = decoder.read_info().unwrap().info().clone();
-    assert!(info.width > 0 && info.height > 0);
+    for (what, raw) in [("warning", &warning.2), ("alarm", &alarm.2)] {
+        let mut images = Vec::new();
+        pngs(&mailparse::parse_mail(raw).unwrap(), &mut images);
+        assert_eq!(images.len(), 2, "the {what} email has {} PNGs", images.len());
+        for img in &images {
+            let mut reader = png::Decoder::new(std::io::Cursor::new(img))
+                .read_info()
+                .unwrap();
+            let (w, h) = (reader.info().width, reader.info().height);
+            assert!(w > 0 && h > 0);
+            // Decoding every pixel (not only the header) proves the image data is whole.
+            let mut buf = vec![0; reader.output_buffer_size()];
+            reader.next_frame(&mut buf).unwrap();
+            // Not a blank canvas: a plot or raster has more than one colour.
+            assert!(buf.iter().any(|&b| b != buf[0]), "a blank {what} picture");
+        }
+        let html = body(raw);
+        assert!(
+            !html.contains("Not available"),
+            "the {what} email says a picture is missing: {html}"
+        );
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -1,13 +1,16 @@
-//! The alert email: one per structure and epoch, listing every notified transition.
+//! The alert email: one per structure and epoch, listing every notified transition; and the
+//! time-driven email (overdue, reminders between epochs), which belongs to no epoch.
 //!
-//! In: a [`MailInput`]: the structure, the epoch, the [`Transition`]s of that epoch (only those
+//! In: a [`MailInput`] (or a [`TimeMailInput`], without the epoch, the field table and the
+//! pictures): the structure, the epoch, the [`Transition`]s of that epoch (only those
 //! with `notify = true` are reported), the alerts still firing without a transition, a
 //! [`FieldSummary`] per field for the table, and the two pictures (change-N raster, trend plot)
 //! as PNG bytes or the reason they are missing. Out: a [`Composed`] mail: a lettre [`Message`]
 //! with a text part and an HTML part (the HTML shows the pictures inline by Content-ID), its
 //! subject, recipients and stable Message-ID.
 //!
-//! The Message-ID is derived from (structure, epoch id, sequence) and the sender's domain, and
+//! The Message-ID is derived from (structure, epoch id, sequence) and the sender's domain (for a
+//! time-driven mail from the structure and its own sequence: [`time_message_id`]), and
 //! the MIME boundaries from the Message-ID, so composing the same input twice gives the same
 //! bytes: a retry after an unclear failure is recognisable as the same message.
 //!
@@ -187,24 +190,89 @@ pub struct Composed {
     pub html: String,
 }
 
+/// A time-driven email: transitions from [`super::rules::tick`] (overdue, reminders), about no
+/// epoch.
+#[derive(Debug, Clone)]
+pub struct TimeMailInput<'a> {
+    /// Structure name.
+    pub structure: &'a str,
+    /// Number of earlier time-driven mails for this structure (0 for the first).
+    pub sequence: u32,
+    /// The transitions; only `notify = true` ones are reported.
+    pub transitions: &'a [Transition],
+    /// Alerts still firing that have no transition in this mail.
+    pub still_firing: &'a [AlertState],
+    /// When the structure's last accepted epoch was processed (`None`: never), shown in the
+    /// body.
+    pub last_accepted_at: Option<DateTime<Utc>>,
+    /// Sender (`smtp.from`).
+    pub from: &'a Mailbox,
+    /// The structure's recipients.
+    pub recipients: &'a RecipientLists,
+    /// The Date header (and the time shown in the subject).
+    pub date: DateTime<Utc>,
+}
+
+/// What a mail is about: one epoch, or the passing of time.
+#[derive(Debug, Clone, Copy)]
+enum About {
+    Epoch {
+        id: i64,
+        acquired_at: DateTime<Utc>,
+    },
+    Time {
+        last_accepted_at: Option<DateTime<Utc>>,
+        at: DateTime<Utc>,
+    },
+}
+
+impl About {
+    /// "epoch 42" / "time-driven", for error messages.
+    fn label(self) -> String {
+        match self {
+            About::Epoch { id, .. } => format!("epoch {id}"),
+            About::Time { .. } => "time-driven".to_string(),
+        }
+    }
+
+    /// The opening sentence after the structure name.
+    fn sentence(self) -> String {
+        match self {
+            About::Epoch { id, acquired_at } => format!(
+                "epoch {id} acquired {} UTC",
+                acquired_at.format("%Y-%m-%d %H:%M")
+            ),
+            About::Time {
+                last_accepted_at, ..
+            } => match last_accepted_at {
+                Some(t) => format!(
+                    "no new epoch; the last accepted one was processed {} UTC",
+                    t.format("%Y-%m-%d %H:%M")
+                ),
+                None => "no accepted epoch yet".to_string(),
+            },
+        }
+    }
+}
+
 /// Why a mail could not be composed.
 #[derive(Debug, thiserror::Error)]
 pub enum MailError {
     /// No transition to report.
-    #[error("mail for {structure} epoch {epoch_id}: no notified transition to report")]
+    #[error("mail for {structure} {about}: no notified transition to report")]
     NothingToReport {
         /// Structure.
         structure: String,
-        /// Epoch.
-        epoch_id: i64,
+        /// `epoch N` or `time-driven`.
+        about: String,
     },
     /// lettre refused the message.
-    #[error("mail for {structure} epoch {epoch_id}: cannot build the message: {source}")]
+    #[error("mail for {structure} {about}: cannot build the message: {source}")]
     Build {
         /// Structure.
         structure: String,
-        /// Epoch.
-        epoch_id: i64,
+        /// `epoch N` or `time-driven`.
+        about: String,
         /// lettre's reason.
         source: lettre::error::Error,
     },
@@ -243,6 +311,16 @@ fn token(s: &str) -> String {
 pub fn message_id(structure: &str, epoch_id: i64, sequence: u32, from: &Mailbox) -> String {
     format!(
         "<damwatch.{}.{epoch_id}.{sequence}@{}>",
+        token(structure),
+        from.email.domain()
+    )
+}
+
+/// The Message-ID of time-driven mail `sequence` of `structure` (`time` never clashes with an
+/// epoch id, which is a number).
+pub fn time_message_id(structure: &str, sequence: u32, from: &Mailbox) -> String {
+    format!(
+        "<damwatch.{}.time.{sequence}@{}>",
         token(structure),
         from.email.domain()
     )
@@ -331,11 +409,54 @@ const HEADERS: [&str; 8] = [
 /// Composes the mail. Fails only when there is nothing to report or lettre refuses the
 /// message; missing pictures become a note in both parts.
 pub fn compose(input: &MailInput<'_>) -> Result<Composed, MailError> {
+    compose_about(
+        input,
+        About::Epoch {
+            id: input.epoch_id,
+            acquired_at: input.acquired_at,
+        },
+        message_id(input.structure, input.epoch_id, input.sequence, input.from),
+    )
+}
+
+/// Composes a time-driven mail (overdue, reminders between epochs): the same layout without
+/// the per-field numbers and pictures. Fails as [`compose`] does.
+pub fn compose_time_driven(input: &TimeMailInput<'_>) -> Result<Composed, MailError> {
+    let why = "a time-driven email (no new epoch)".to_string();
+    let full = MailInput {
+        structure: input.structure,
+        epoch_id: 0,
+        acquired_at: input.date,
+        sequence: input.sequence,
+        transitions: input.transitions,
+        still_firing: input.still_firing,
+        fields: &[],
+        change_raster: Err(why.clone()),
+        trend_plot: Err(why),
+        from: input.from,
+        recipients: input.recipients,
+        date: input.date,
+    };
+    compose_about(
+        &full,
+        About::Time {
+            last_accepted_at: input.last_accepted_at,
+            at: input.date,
+        },
+        time_message_id(input.structure, input.sequence, input.from),
+    )
+}
+
+fn compose_about(
+    input: &MailInput<'_>,
+    about: About,
+    message_id: String,
+) -> Result<Composed, MailError> {
     let reported: Vec<&Transition> = input.transitions.iter().filter(|t| t.notify).collect();
     if reported.is_empty() {
         return Err(MailError::NothingToReport {
             structure: input.structure.to_string(),
-            epoch_id: input.epoch_id,
+            about: about.label(),
         });
     }
     let level = reported
@@ -344,8 +465,7 @@ pub fn compose(input: &MailInput<'_>) -> Result<Composed, MailError> {
         .map(|t| t.level)
         .max();
     let to = input.recipients.for_level(level).to_vec();
-    let message_id = message_id(input.structure, input.epoch_id, input.sequence, input.from);
-    let subject = subject(input.structure, input.acquired_at, level, &reported);
+    let subject = subject(input.structure, about, level, &reported);
 
     // Field rows: one per field with a reported transition or a still-firing alert.
     let mut rows: Vec<Row<'_>> = Vec::new();
@@ -398,9 +518,12 @@ pub fn compose(input: &MailInput<'_>) -> Result<Composed, MailError> {
     let raster_cid = format!("change-n.{cid_base}");
     let trend_cid = format!("trend.{cid_base}");
 
-    let text = text_part(input, &subject, &rows, &system, &reported, &raster, &trend);
+    let text = text_part(
+        input, about, &subject, &rows, &system, &reported, &raster, &trend,
+    );
     let html = html_part(
         input,
+        about,
         &subject,
         &rows,
         &system,
@@ -456,7 +579,7 @@ pub fn compose(input: &MailInput<'_>) -> Result<Composed, MailError> {
         .multipart(html_part)
         .map_err(|source| MailError::Build {
             structure: input.structure.to_string(),
-            epoch_id: input.epoch_id,
+            about: about.label(),
             source,
         })?;
     Ok(Composed {
@@ -477,7 +600,7 @@ fn png_type() -> ContentType {
 
 fn subject(
     structure: &str,
-    acquired_at: DateTime<Utc>,
+    about: About,
     level: Option<Level>,
     reported: &[&Transition],
 ) -> String {
@@ -547,16 +670,19 @@ fn subject(
     if !resolved.is_empty() {
         parts.push(format!("{} resolved", resolved.len()));
     }
-    format!(
-        "{prefix} {structure}: {} (epoch {})",
-        parts.join(", "),
-        acquired_at.format("%Y-%m-%d %H:%M")
-    )
+    let when = match about {
+        About::Epoch { acquired_at, .. } => {
+            format!("epoch {}", acquired_at.format("%Y-%m-%d %H:%M"))
+        }
+        About::Time { at, .. } => format!("at {} UTC", at.format("%Y-%m-%d %H:%M")),
+    };
+    format!("{prefix} {structure}: {} ({when})", parts.join(", "))
 }
 
 #[allow(clippy::too_many_arguments)]
 fn text_part(
     input: &MailInput<'_>,
+    about: About,
     subject: &str,
     rows: &[Row<'_>],
     system: &[&Transition],
@@ -566,13 +692,7 @@ fn text_part(
 ) -> String {
     let mut t = String::new();
     let _ = writeln!(t, "{subject}\n");
-    let _ = writeln!(
-        t,
-        "Structure {}, epoch {} acquired {} UTC.\n",
-        input.structure,
-        input.epoch_id,
-        input.acquired_at.format("%Y-%m-%d %H:%M")
-    );
+    let _ = writeln!(t, "Structure {}, {}.\n", input.structure, about.sentence());
     if !system.is_empty() {
         let _ = writeln!(t, "System:");
         for s in system {
@@ -648,6 +768,7 @@ fn text_part(
 #[allow(clippy::too_many_arguments)]
 fn html_part(
     input: &MailInput<'_>,
+    about: About,
     subject: &str,
     rows: &[Row<'_>],
     system: &[&Transition],
@@ -661,12 +782,11 @@ fn html_part(
     let mut h = String::new();
     let _ = write!(
         h,
-        "<!DOCTYPE html>\n<html><head><meta charset=\"utf-8\"><title>{}</title></head>\n<body style=\"font-family:sans-serif\">\n<h2>{}</h2>\n<p>Structure <b>{}</b>, epoch {} acquired {} UTC.</p>\n",
+        "<!DOCTYPE html>\n<html><head><meta charset=\"utf-8\"><title>{}</title></head>\n<body style=\"font-family:sans-serif\">\n<h2>{}</h2>\n<p>Structure <b>{}</b>, {}.</p>\n",
         e(subject),
         e(subject),
         e(input.structure),
-        input.epoch_id,
-        input.acquired_at.format("%Y-%m-%d %H:%M")
+        e(&about.sentence())
     );
     if !system.is_empty() {
         h.push_str("<h3>System</h3>\n<ul>\n");
@@ -890,6 +1010,49 @@ mod tests {
                 .starts_with("[RESOLVED] klimkowka-downstream: 1 resolved")
         );
         assert_eq!(c.to, l.warning);
+
+        // A time-driven mail (overdue): its own Message-ID series, no field table, the time
+        // in the subject instead of an epoch.
+        let overdue = [Transition {
+            epoch_id: None,
+            ..transition(
+                None,
+                crate::alert::rules::SYSTEM_OVERDUE,
+                Level::Warning,
+                TransitionKind::Firing,
+            )
+        }];
+        let t = compose_time_driven(&TimeMailInput {
+            structure: "klimkowka-downstream",
+            sequence: 3,
+            transitions: &overdue,
+            still_firing: &[],
+            last_accepted_at: Some(at - chrono::TimeDelta::days(20)),
+            from: &from,
+            recipients: &l,
+            date: at,
+        })
+        .unwrap();
+        assert_eq!(
+            t.subject,
+            "[WARNING] klimkowka-downstream: overdue (at 2026-12-12 08:00 UTC)"
+        );
+        assert_eq!(
+            t.message_id,
+            "<damwatch.klimkowka-downstream.time.3@dam.example.org>"
+        );
+        assert_eq!(t.to, l.warning);
+        assert!(
+            t.text
+                .contains("no new epoch; the last accepted one was processed 2026-11-22 08:00"),
+            "{}",
+            t.text
+        );
+        assert!(
+            !t.text.contains("change N [mm]"),
+            "no field table: {}",
+            t.text
+        );
 
         let none: [Transition; 0] = [];
         assert!(matches!(

@@ -943,6 +943,26 @@ fn fmt_time(t: DateTime<Utc>) -> String {
     t.format("%Y-%m-%d %H:%M").to_string()
 }
 
+/// A span in the largest whole unit that keeps it non-zero (days, hours, minutes, seconds):
+/// `expect_every` is days in service and seconds in tests, and "0 days" would say nothing.
+fn fmt_span(d: TimeDelta) -> String {
+    let s = d.num_seconds().max(0);
+    let (n, unit) = if s >= 86_400 {
+        (s / 86_400, "day")
+    } else if s >= 3600 {
+        (s / 3600, "hour")
+    } else if s >= 60 {
+        (s / 60, "minute")
+    } else {
+        (s, "second")
+    };
+    if n == 1 {
+        format!("1 {unit}")
+    } else {
+        format!("{n} {unit}s")
+    }
+}
+
 fn field_label(field: Option<&str>) -> String {
     field.map_or_else(String::new, |f| format!("on field {f}"))
 }
@@ -1365,10 +1385,10 @@ pub fn tick(
             Phase::Firing,
             None,
             format!(
-                "no accepted epoch since {} (expected every {} days; {} days overdue)",
+                "no accepted epoch since {} (expected every {}; {} overdue)",
                 fmt_time(last),
-                every.num_days(),
-                (now - last - every).num_days()
+                fmt_span(every),
+                fmt_span(now - last - every)
             ),
         );
     }

@@ -6,9 +6,20 @@
 //! at start and every `rescan_every`), [`pipeline`] turns one file into one transaction, and
 //! [`notifier`] delivers the outbox; [`service`] talks to systemd.
 //!
-//! Per structure, files are processed one at a time, oldest acquisition first. Shutdown is
-//! checked only between files: the epoch in hand is committed whole, or (if the process is
-//! killed) not at all.
+//! Per structure, files are processed one at a time, oldest acquisition first. Between files
+//! (and every `min(expect_every / 10, 1 h)`), [`pipeline::Pipeline::tick`] runs the time-driven
+//! alert checks: the overdue alert and reminders, each in its own transaction.
+//!
+//! Shutdown is checked only between files: the epoch in hand is committed whole, or (if the
+//! process is killed) not at all; files not yet started stay in the drop folder for the next
+//! start.
+//!
+//! SIGHUP does not reload the configuration: it is logged and otherwise ignored (rather than
+//! ending the process, its default action). A reload would have to swap drop folders, rules,
+//! recipients and the SMTP settings between two epochs, and a structure's analysis keys cannot
+//! change at all once its frame is frozen; a restart does all of that with the code paths that
+//! run every day (start-up scan, outbox kept in the database, nothing half-done, since every
+//! epoch is one transaction). So: `damwatch check-config`, then `systemctl restart damwatch`.
 
 pub mod notifier;
 pub mod pipeline;
@@ -24,6 +35,7 @@ use anyhow::Context as _;
 use notify::RecursiveMode;
 use notify::event::{EventKind, ModifyKind};
 use tokio::sync::{Notify, mpsc, watch};
+use tokio::time::MissedTickBehavior;
 use tracing::{error, info, warn};
 
 use crate::alert::smtp::Mailer;
@@ -53,6 +65,34 @@ fn order_key(p: &Path) -> (chrono::DateTime<chrono::Utc>, PathBuf) {
         })
         .unwrap_or_default();
     (t, p.to_path_buf())
+}
+
+/// How often the time-driven alert checks run: a tenth of the shortest `expect_every` or
+/// `repeat_every` (an overdue alert or a reminder is then at most 10 % late), at most hourly (a
+/// check is a few reads), at least every 100 ms (short test configurations).
+pub fn tick_interval(config: &Config) -> Duration {
+    let hour = Duration::from_secs(3600);
+    config
+        .structures
+        .iter()
+        .filter(|s| s.drop.is_some())
+        .flat_map(|s| {
+            s.expect_every.into_iter().chain(
+                s.alert_rules
+                    .iter()
+                    .filter_map(|r| r.repeat_every.and_then(|d| d.to_std().ok())),
+            )
+        })
+        .map(|d| d / 10)
+        .min()
+        .unwrap_or(hour)
+        .clamp(Duration::from_millis(100), hour)
+}
+
+/// True when `shutdown` has completed (polled once, without waiting). A completed future must
+/// not be polled again: the caller stops polling it once this said true.
+async fn stop_requested<F: Future<Output = ()>>(shutdown: &mut std::pin::Pin<&mut F>) -> bool {
+    std::future::poll_fn(|cx| std::task::Poll::Ready(shutdown.as_mut().poll(cx).is_ready())).await
 }
 
 /// Runs the daemon until `shutdown` completes.
@@ -144,9 +184,12 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
     rescan_tick.tick().await;
     let watchdog_every = service::watchdog_interval();
     let mut watchdog = tokio::time::interval(watchdog_every.unwrap_or(Duration::from_secs(3600)));
+    let mut alert_tick = tokio::time::interval(tick_interval(&config));
+    alert_tick.set_missed_tick_behavior(MissedTickBehavior::Delay);
     let mut processed: u64 = 0;
+    let mut stopping = false;
     tokio::pin!(shutdown);
-    loop {
+    while !stopping {
         tokio::select! {
             () = &mut shutdown => break,
             Some(ev) = ev_rx.recv() => {
@@ -160,11 +203,30 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
             }
             _ = rescan_tick.tick() => rescan(&mut folders),
             _ = watchdog.tick(), if watchdog_every.is_some() => service::watchdog(),
+            _ = alert_tick.tick() => {
+                let now = chrono::Utc::now();
+                for f in &folders {
+                    match f.pipeline.tick(now).await {
+                        Ok(0) => {}
+                        Ok(n) => {
+                            info!(structure = %f.pipeline.structure.name, emails = n, "time-driven alert");
+                            wake.notify_one();
+                        }
+                        Err(e) => error!(structure = %f.pipeline.structure.name, error = %format!("{e:#}"), "time-driven alert check failed"),
+                    }
+                }
+            }
             _ = check.tick() => {
-                for f in folders.iter_mut() {
+                'folders: for f in folders.iter_mut() {
                     let mut ready = f.settler.ready(Instant::now());
                     ready.sort_by_cached_key(|p| order_key(p));
                     for p in ready {
+                        // A stop between two files: the rest stay for the next start.
+                        if stop_requested(&mut shutdown).await {
+                            info!(path = %p.display(), "stopping before this file");
+                            stopping = true;
+                            break 'folders;
+                        }
                         match f.pipeline.process(&p).await {
                             Ok(o) => {
                                 processed += 1;
@@ -201,26 +263,39 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
     Ok(())
 }
 
-/// `damwatch run`: loads the configuration and runs until SIGTERM or SIGINT.
+/// `damwatch run`: loads the configuration and runs until SIGTERM or SIGINT. SIGHUP is logged
+/// and ignored (see the module documentation).
 pub fn run_main(config_path: &Path) -> anyhow::Result<()> {
     let config = Config::load(config_path)?;
     let rt = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     rt.block_on(async move {
-        let shutdown = async {
+        // Registered before anything else runs: from here on SIGTERM and SIGHUP are ours, not
+        // the default action (which ends the process at once).
+        #[cfg(unix)]
+        let (term, hup) = {
+            use tokio::signal::unix::{SignalKind, signal};
+            (
+                signal(SignalKind::terminate()).context("listening for SIGTERM")?,
+                signal(SignalKind::hangup()).context("listening for SIGHUP")?,
+            )
+        };
+        let shutdown = async move {
             #[cfg(unix)]
             {
-                let term =
-                    tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate());
-                match term {
-                    Ok(mut t) => {
-                        tokio::select! {
-                            _ = t.recv() => {}
-                            _ = tokio::signal::ctrl_c() => {}
-                        }
+                let (mut term, mut hup) = (term, hup);
+                let hangups = async {
+                    while hup.recv().await.is_some() {
+                        warn!(
+                            "SIGHUP: the configuration is not reloaded; check it with \
+                             `damwatch check-config` and restart the daemon to apply it"
+                        );
                     }
-                    Err(_) => {
-                        let _ = tokio::signal::ctrl_c().await;
-                    }
+                    std::future::pending::<()>().await;
+                };
+                tokio::select! {
+                    _ = term.recv() => info!("SIGTERM received"),
+                    _ = tokio::signal::ctrl_c() => info!("SIGINT received"),
+                    () = hangups => {}
                 }
             }
             #[cfg(not(unix))]

@@ -5,7 +5,7 @@
 //! outbox row of the email reporting them, all in **one** transaction; then the file is kept,
 //! archived or quarantined (with `NAME.error.txt`). The numerical work (reading and fitting)
 //! runs on a blocking thread (`spawn_blocking`), never on the async executor; the database
-//! reads it needs run there too, through the runtime handle, and the write is async.
+//! reads it needs run before it, on the executor, and the write is async.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -13,20 +13,24 @@ use std::sync::Arc;
 use anyhow::Context as _;
 use chrono::{DateTime, Utc};
 use lettre::message::Mailbox;
+use sqlx::SqliteConnection;
 use tracing::{info, warn};
 
-use crate::alert::mail::{FieldSummary, MailInput, compose};
+use crate::alert::mail::{
+    Composed, FieldSummary, MailInput, Picture, RecipientLists, TimeMailInput, compose,
+    compose_time_driven,
+};
 use crate::alert::rules::{
     self, AlertState, EpochInput, EpochOutcome, Evaluation, FieldInput, Phase,
 };
 use crate::alert::smtp::Smtp;
 use crate::cloud::ReadOptions;
-use crate::cloud::spill::replay_for;
+use crate::cloud::spill::{FileCloud, Replay, SpillCloud, replay_for};
 use crate::config::{OnDone, StructureConfig};
 use crate::ingest::{self, IngestOutcome, Prepared};
 use crate::store::alerts::NewOutbox;
 use crate::store::results::{self, Against};
-use crate::store::{self, EpochStatus, NewEpoch, Store, StoreTx, trends};
+use crate::store::{self, EpochStatus, NewEpoch, Store, StoreTx, report, trends};
 
 /// What one structure's worker needs.
 #[derive(Debug, Clone)]
@@ -153,41 +157,37 @@ impl Pipeline {
         Ok(outcome)
     }
 
+    /// Reads and fits the file: the file's metadata (hash, times) on a blocking thread, then
+    /// the store's reads on the async executor, then the fit on a blocking thread again. No
+    /// database access happens on a blocking thread and no numerical work on the executor.
     async fn prepare(&self, path: &Path) -> anyhow::Result<Prep> {
-        let store = self.store.clone();
+        let read = ReadOptions::default();
+        let p = path.to_path_buf();
+        let r = read.clone();
+        let (points, meta) = match tokio::task::spawn_blocking(move || {
+            let points = send_replay(&p, &r);
+            ingest::epoch_meta(&p, points.as_ref()).map(|m| (points, m))
+        })
+        .await
+        .context("the epoch's worker thread failed")?
+        {
+            Ok(v) => v,
+            Err(e) => return Ok(unreadable(path, e.to_string())),
+        };
+        let reads = match ingest::prepare_reads(&self.store, &self.structure, &meta.sha256).await {
+            Ok(r) => r,
+            Err(ingest::IngestError::Store(e)) => return Err(e.into()),
+            Err(e) => return Ok(unreadable(path, e.to_string())),
+        };
         let cfg = self.structure.clone();
         let path = path.to_path_buf();
-        let handle = tokio::runtime::Handle::current();
         tokio::task::spawn_blocking(move || -> anyhow::Result<Prep> {
-            let read = ReadOptions::default();
-            let points = replay_for(&path, &read);
-            let meta = match ingest::epoch_meta(&path, points.as_ref()) {
-                Ok(m) => m,
-                Err(e) => return Ok(unreadable(&path, e.to_string())),
-            };
             // The reference's file, kept for the C2C detail of changed fields.
-            let ref_file: Option<PathBuf> = handle.block_on(async {
-                let mut conn = store.conn().await?;
-                let Some(s) = store::structures::by_name(&mut conn, &cfg.name).await? else {
-                    return Ok::<_, anyhow::Error>(None);
-                };
-                let Some(r) = s.reference_epoch_id else {
-                    return Ok(None);
-                };
-                Ok(store::epochs::by_id(&mut conn, r)
-                    .await?
-                    .map(|e| PathBuf::from(e.file_path)))
-            })?;
-            let ref_cloud = ref_file
+            let ref_cloud = reads
+                .reference_file()
                 .filter(|p| p.is_file())
                 .map(|p| replay_for(&p, &read));
-            match handle.block_on(ingest::prepare(
-                &store,
-                &cfg,
-                points.as_ref(),
-                &meta,
-                ref_cloud.as_deref(),
-            )) {
+            match ingest::prepare_with(&cfg, reads, points.as_ref(), &meta, ref_cloud.as_deref()) {
                 Ok(p) => Ok(Prep::Ready(Box::new(p))),
                 Err(ingest::IngestError::Store(e)) => Err(e.into()),
                 Err(e) => Ok(unreadable(&path, e.to_string())),
@@ -212,55 +212,11 @@ impl Pipeline {
             .context("the structure row vanished inside its own transaction")?;
         let previous = load_states(tx, srow.id).await?;
         let ev: Evaluation = rules::evaluate(&st.structure_rules(), &previous, input, &[], now);
-        let at = store::ts(now);
-        for s in &ev.states {
-            sqlx::query(
-                "INSERT INTO alert_states (structure_id, field_id, alert, state_json, updated_at) \
-                 VALUES (?, ?, ?, ?, ?) ON CONFLICT (structure_id, field_id, alert) \
-                 DO UPDATE SET state_json = excluded.state_json, updated_at = excluded.updated_at",
-            )
-            .bind(srow.id)
-            .bind(s.field.clone().unwrap_or_default())
-            .bind(&s.alert)
-            .bind(serde_json::to_string(s)?)
-            .bind(&at)
-            .execute(tx.conn()?)
-            .await
-            .context("storing an alert state")?;
-        }
-        for t in &ev.transitions {
-            info!(structure = %st.name, field = ?t.field, alert = %t.alert, kind = t.kind.name(), notify = t.notify, "alert transition");
-            sqlx::query(
-                "INSERT INTO alert_transitions (structure_id, epoch_id, transition_json, notify, at) \
-                 VALUES (?, ?, ?, ?, ?)",
-            )
-            .bind(srow.id)
-            .bind(t.epoch_id)
-            .bind(serde_json::to_string(t)?)
-            .bind(t.notify)
-            .bind(&at)
-            .execute(tx.conn()?)
-            .await
-            .context("storing an alert transition")?;
-        }
-        if !ev.transitions.iter().any(|t| t.notify) {
-            return Ok(0);
-        }
-        let (Some(smtp), Some(lists)) = (&self.smtp, &st.recipient_lists) else {
-            warn!(structure = %st.name, "alerts to report but no [smtp] or no recipients: recorded only");
+        record(tx, srow.id, &ev, now).await?;
+        let Some((smtp, lists)) = self.mail_to(&ev) else {
             return Ok(0);
         };
-        let still_firing: Vec<AlertState> = ev
-            .states
-            .iter()
-            .filter(|s| s.phase == Phase::Firing)
-            .filter(|s| {
-                !ev.transitions
-                    .iter()
-                    .any(|t| t.field == s.field && t.alert == s.alert)
-            })
-            .cloned()
-            .collect();
+        let still_firing = still_firing(&ev);
         let fields: Vec<FieldSummary> = input
             .fields
             .iter()
@@ -277,27 +233,7 @@ impl Pipeline {
         .context("counting earlier emails")?
         .try_into()
         .unwrap_or(0);
-        // The change-N raster over the frozen grid (not for failed epochs: no comparison).
-        let change_raster = match srow.frame_grid() {
-            Ok(Some((_, grid))) if !input.fields.is_empty() => {
-                let comparison = crate::cluster::Comparison {
-                    params: st.analysis_options().compare,
-                    fields: input
-                        .fields
-                        .iter()
-                        .map(|f| f.vs_reference.clone())
-                        .collect(),
-                };
-                crate::render::change_n_raster(
-                    &grid,
-                    &comparison,
-                    &format!("{} epoch {}: change N", st.name, input.epoch_id),
-                )
-                .map_err(|e| format!("{e:#}"))
-            }
-            Ok(_) => Err("no comparison in this epoch".to_string()),
-            Err(e) => Err(e.to_string()),
-        };
+        let (change_raster, trend_plot) = pictures(tx, st, &srow, input, &ev).await?;
         let composed = compose(&MailInput {
             structure: &st.name,
             epoch_id: input.epoch_id,
@@ -307,31 +243,104 @@ impl Pipeline {
             still_firing: &still_firing,
             fields: &fields,
             change_raster,
-            trend_plot: Err("the daemon does not render the trend plot yet".into()),
+            trend_plot,
             from: &from,
             recipients: lists,
             date: now,
         })?;
-        let id = tx
-            .insert_outbox(&NewOutbox {
-                structure_id: Some(srow.id),
-                epoch_id: Some(input.epoch_id),
-                message_id: composed.message_id.clone(),
-                recipients: composed.to.iter().map(|m| m.to_string()).collect(),
-                subject: composed.subject.clone(),
-                body_text: composed.text.clone(),
-                body_html: Some(composed.html.clone()),
-                at,
-            })
-            .await?;
-        // The exact bytes, so every attempt sends the same email (pictures included).
-        sqlx::query("UPDATE outbox SET raw_message = ? WHERE id = ?")
-            .bind(composed.message.formatted())
-            .bind(id)
-            .execute(tx.conn()?)
-            .await
-            .context("storing the formatted email")?;
+        queue(tx, srow.id, Some(input.epoch_id), &composed, now).await?;
         Ok(1)
+    }
+
+    /// The sender and recipients when `ev` has something to email; `None` (after saying why,
+    /// if there was something) otherwise.
+    fn mail_to(&self, ev: &Evaluation) -> Option<(&Smtp, &RecipientLists)> {
+        if !ev.transitions.iter().any(|t| t.notify) {
+            return None;
+        }
+        let (Some(smtp), Some(lists)) = (&self.smtp, &self.structure.recipient_lists) else {
+            warn!(structure = %self.structure.name, "alerts to report but no [smtp] or no recipients: recorded only");
+            return None;
+        };
+        Some((smtp, lists))
+    }
+
+    /// The time-driven checks of [`rules::tick`] (the overdue alert, reminders between
+    /// epochs): states, transitions and at most one email in one transaction. Returns the
+    /// number of emails queued. Only database problems are errors.
+    pub async fn tick(&self, now: DateTime<Utc>) -> anyhow::Result<usize> {
+        // Most ticks change nothing: decide on a read connection, and take the write lock only
+        // when there is something to store (then evaluate again inside the transaction, so a
+        // concurrent writer cannot make it store stale states).
+        {
+            let mut conn = self.store.conn().await?;
+            if self.tick_evaluation(&mut conn, now).await?.is_none() {
+                return Ok(0);
+            }
+        }
+        let mut tx = self.store.begin(store::FailAt::never()).await?;
+        let Some((structure_id, last, ev)) = self.tick_evaluation(tx.conn()?, now).await? else {
+            tx.rollback().await?;
+            return Ok(0);
+        };
+        record(&mut tx, structure_id, &ev, now).await?;
+        let mut emails = 0;
+        if let Some((smtp, lists)) = self.mail_to(&ev) {
+            let sequence: u32 = sqlx::query_scalar::<_, i64>(
+                "SELECT COUNT(*) FROM outbox WHERE structure_id = ? AND epoch_id IS NULL",
+            )
+            .bind(structure_id)
+            .fetch_one(tx.conn()?)
+            .await
+            .context("counting earlier time-driven emails")?
+            .try_into()
+            .unwrap_or(0);
+            let composed = compose_time_driven(&TimeMailInput {
+                structure: &self.structure.name,
+                sequence,
+                transitions: &ev.transitions,
+                still_firing: &still_firing(&ev),
+                last_accepted_at: last,
+                from: &smtp.from,
+                recipients: lists,
+                date: now,
+            })?;
+            queue(&mut tx, structure_id, None, &composed, now).await?;
+            emails = 1;
+        }
+        tx.commit().await?;
+        Ok(emails)
+    }
+
+    /// The structure's row id, the processing time of its last accepted epoch and what
+    /// [`rules::tick`] makes of its states now; `None` when there is no row yet or nothing
+    /// happens.
+    async fn tick_evaluation(
+        &self,
+        conn: &mut SqliteConnection,
+        now: DateTime<Utc>,
+    ) -> anyhow::Result<Option<(i64, Option<DateTime<Utc>>, Evaluation)>> {
+        let st = &self.structure;
+        let Some(srow) = store::structures::by_name(conn, &st.name).await? else {
+            return Ok(None);
+        };
+        // Processing time, not acquisition time: a backlog of old scans dropped today means
+        // the survey is alive; `expect_every` is about scans arriving.
+        let last: Option<String> = sqlx::query_scalar(
+            "SELECT MAX(processed_at) FROM epochs WHERE structure_id = ? AND status = 'accepted'",
+        )
+        .bind(srow.id)
+        .fetch_one(&mut *conn)
+        .await
+        .context("reading the last accepted epoch")?;
+        let last = last.map(|t| store::parse_ts(&t)).transpose()?;
+        let previous = load_states_in(conn, srow.id).await?;
+        // silences: wired by the lead at merge
+        let ev = rules::tick(&st.structure_rules(), &previous, last, &[], now);
+        if ev.transitions.is_empty() {
+            return Ok(None);
+        }
+        Ok(Some((srow.id, last, ev)))
     }
 
     fn file_away(&self, path: &Path, outcome: &FileOutcome) {
@@ -369,6 +378,15 @@ impl Pipeline {
     }
 }
 
+/// [`replay_for`], but `Send`: the points are opened on one blocking thread (for the metadata)
+/// and fitted on another, and a spilled LAZ/E57/text epoch must not be decoded twice.
+fn send_replay(path: &Path, read: &ReadOptions) -> Box<dyn Replay + Send> {
+    match crate::cloud::detect(path) {
+        Ok(crate::cloud::Format::Las) | Err(_) => Box::new(FileCloud::new(path, read.clone())),
+        Ok(_) => Box::new(SpillCloud::new(path, read.clone(), None)),
+    }
+}
+
 fn unreadable(path: &Path, reason: String) -> Prep {
     let (sha256, size) = ingest::hash_file(path).unwrap_or_else(|e| {
         // Unreadable even for hashing: key the failure by path and time so it is recorded once
@@ -403,11 +421,199 @@ fn failed_input(epoch_id: i64, now: DateTime<Utc>, reason: &str) -> EpochInput {
     }
 }
 
+/// Fields in the email's trend plot: enough to compare a few, few enough to tell the colours
+/// apart (render's palette and legend are sized for about this many).
+const TREND_PLOT_FIELDS: usize = 6;
+
+/// The email's two pictures: the change-N raster over the frozen grid and the change-N trend of
+/// the worst fields (those with a reported transition first, then by this epoch's change N),
+/// from the stored series including this epoch. The series is read inside the epoch's
+/// transaction; the drawing runs on a blocking thread. A picture that cannot be made becomes
+/// the reason it is missing; only database errors are errors.
+async fn pictures(
+    tx: &mut StoreTx,
+    st: &StructureConfig,
+    srow: &store::StructureRow,
+    input: &EpochInput,
+    ev: &Evaluation,
+) -> anyhow::Result<(Picture, Picture)> {
+    if input.fields.is_empty() {
+        let why = "no comparison in this epoch".to_string();
+        return Ok((Err(why.clone()), Err(why)));
+    }
+    let grid = match srow.frame_grid() {
+        Ok(Some((_, grid))) => Ok(grid),
+        Ok(None) => Err("the structure has no frozen grid".to_string()),
+        Err(e) => Err(e.to_string()),
+    };
+    let trends = match report::field_trends_of(tx.conn()?, srow, store::Metric::ChangeN, None).await
+    {
+        Ok((_, t)) => Ok(t),
+        Err(report::ReportError::Store(e)) => return Err(e.into()),
+        Err(e) => Err(e.to_string()),
+    };
+    // Worst first: a field named by a reported transition, then the largest change N.
+    let mut order: Vec<(bool, f64, &str)> = input
+        .fields
+        .iter()
+        .map(|f| {
+            let reported = ev
+                .transitions
+                .iter()
+                .any(|t| t.notify && t.field.as_deref() == Some(f.field.as_str()));
+            let c = f.vs_reference.change_n_m;
+            (
+                reported,
+                if c.is_finite() { c } else { -1.0 },
+                f.field.as_str(),
+            )
+        })
+        .collect();
+    order.sort_by(|a, b| b.0.cmp(&a.0).then(b.1.total_cmp(&a.1)));
+    let worst: Vec<String> = order
+        .iter()
+        .take(TREND_PLOT_FIELDS)
+        .map(|o| o.2.to_string())
+        .collect();
+    let comparison = crate::cluster::Comparison {
+        params: st.analysis_options().compare,
+        fields: input
+            .fields
+            .iter()
+            .map(|f| f.vs_reference.clone())
+            .collect(),
+    };
+    let name = st.name.clone();
+    let epoch_id = input.epoch_id;
+    let drawn = tokio::task::spawn_blocking(move || {
+        let raster = grid.and_then(|g| {
+            crate::render::change_n_raster(
+                &g,
+                &comparison,
+                &format!("{name} epoch {epoch_id}: change N"),
+            )
+            .map_err(|e| format!("{e:#}"))
+        });
+        let plot = trends.and_then(|t| {
+            let chosen: Vec<report::FieldTrend> = worst
+                .iter()
+                .filter_map(|w| t.iter().find(|f| &f.id == w).cloned())
+                .collect();
+            let series = report::plot_series(&chosen, TREND_PLOT_FIELDS);
+            if series.is_empty() {
+                return Err("no usable change-N values to plot".to_string());
+            }
+            crate::render::trend_plot(
+                &series,
+                &format!("{name}: change N of the worst fields"),
+                "change N [m]",
+            )
+            .map_err(|e| format!("{e:#}"))
+        });
+        (raster, plot)
+    })
+    .await
+    .context("the picture worker thread failed")?;
+    Ok(drawn)
+}
+
+/// Firing alerts without a transition in `ev` (listed as "still firing" in the email).
+fn still_firing(ev: &Evaluation) -> Vec<AlertState> {
+    ev.states
+        .iter()
+        .filter(|s| s.phase == Phase::Firing)
+        .filter(|s| {
+            !ev.transitions
+                .iter()
+                .any(|t| t.field == s.field && t.alert == s.alert)
+        })
+        .cloned()
+        .collect()
+}
+
+/// Stores the evaluation's states (upserted) and transitions.
+async fn record(
+    tx: &mut StoreTx,
+    structure_id: i64,
+    ev: &Evaluation,
+    now: DateTime<Utc>,
+) -> anyhow::Result<()> {
+    let at = store::ts(now);
+    for s in &ev.states {
+        sqlx::query(
+            "INSERT INTO alert_states (structure_id, field_id, alert, state_json, updated_at) \
+             VALUES (?, ?, ?, ?, ?) ON CONFLICT (structure_id, field_id, alert) \
+             DO UPDATE SET state_json = excluded.state_json, updated_at = excluded.updated_at",
+        )
+        .bind(structure_id)
+        .bind(s.field.clone().unwrap_or_default())
+        .bind(&s.alert)
+        .bind(serde_json::to_string(s)?)
+        .bind(&at)
+        .execute(tx.conn()?)
+        .await
+        .context("storing an alert state")?;
+    }
+    for t in &ev.transitions {
+        info!(structure = %t.structure, field = ?t.field, alert = %t.alert, kind = t.kind.name(), notify = t.notify, "alert transition");
+        sqlx::query(
+            "INSERT INTO alert_transitions (structure_id, epoch_id, transition_json, notify, at) \
+             VALUES (?, ?, ?, ?, ?)",
+        )
+        .bind(structure_id)
+        .bind(t.epoch_id)
+        .bind(serde_json::to_string(t)?)
+        .bind(t.notify)
+        .bind(&at)
+        .execute(tx.conn()?)
+        .await
+        .context("storing an alert transition")?;
+    }
+    Ok(())
+}
+
+/// Queues a composed email: the outbox row and the exact bytes, so every attempt sends the
+/// same email (pictures included).
+async fn queue(
+    tx: &mut StoreTx,
+    structure_id: i64,
+    epoch_id: Option<i64>,
+    composed: &Composed,
+    now: DateTime<Utc>,
+) -> anyhow::Result<()> {
+    let id = tx
+        .insert_outbox(&NewOutbox {
+            structure_id: Some(structure_id),
+            epoch_id,
+            message_id: composed.message_id.clone(),
+            recipients: composed.to.iter().map(|m| m.to_string()).collect(),
+            subject: composed.subject.clone(),
+            body_text: composed.text.clone(),
+            body_html: Some(composed.html.clone()),
+            at: store::ts(now),
+        })
+        .await?;
+    sqlx::query("UPDATE outbox SET raw_message = ? WHERE id = ?")
+        .bind(composed.message.formatted())
+        .bind(id)
+        .execute(tx.conn()?)
+        .await
+        .context("storing the formatted email")?;
+    Ok(())
+}
+
 async fn load_states(tx: &mut StoreTx, structure_id: i64) -> anyhow::Result<Vec<AlertState>> {
+    load_states_in(tx.conn()?, structure_id).await
+}
+
+async fn load_states_in(
+    conn: &mut SqliteConnection,
+    structure_id: i64,
+) -> anyhow::Result<Vec<AlertState>> {
     let rows: Vec<String> =
         sqlx::query_scalar("SELECT state_json FROM alert_states WHERE structure_id = ?")
             .bind(structure_id)
-            .fetch_all(tx.conn()?)
+            .fetch_all(conn)
             .await
             .context("reading alert states")?;
     rows.iter()

@@ -527,7 +527,21 @@ pub async fn field_trends(
     field: Option<&str>,
 ) -> Result<(StructureRow, i64, Vec<FieldTrend>), ReportError> {
     let s = structure(store, name).await?;
-    let (_, grid) = frame_grid(&s)?;
+    let mut c = store.conn().await?;
+    let (ref_id, out) = field_trends_of(&mut c, &s, metric, field).await?;
+    Ok((s, ref_id, out))
+}
+
+/// [`field_trends`] of a structure row already read, on a given connection (the daemon reads
+/// inside the transaction that is writing the epoch, so the series includes it).
+pub async fn field_trends_of(
+    c: &mut sqlx::SqliteConnection,
+    s: &StructureRow,
+    metric: Metric,
+    field: Option<&str>,
+) -> Result<(i64, Vec<FieldTrend>), ReportError> {
+    let name = &s.name;
+    let (_, grid) = frame_grid(s)?;
     let ref_id = s
         .reference_epoch_id
         .ok_or_else(|| ReportError::NotFound(format!("structure {name} has no reference")))?;
@@ -542,9 +556,8 @@ pub async fn field_trends(
                 .unwrap_or("000_000")
         )));
     }
-    let mut c = store.conn().await?;
-    let rows = series(&mut c, s.id, ref_id).await?;
-    let stats = trends::current(&mut c, s.id, ref_id, metric).await?;
+    let rows = series(c, s.id, ref_id).await?;
+    let stats = trends::current(c, s.id, ref_id, metric).await?;
     let stats: HashMap<&str, &trends::TrendRow> =
         stats.iter().map(|t| (t.field_id.as_str(), t)).collect();
     let mut by_field: HashMap<&str, Vec<(i64, String, f64)>> = HashMap::new();
@@ -582,7 +595,7 @@ pub async fn field_trends(
             t0,
         });
     }
-    Ok((s, ref_id, out))
+    Ok((ref_id, out))
 }
 
 fn fnum(v: f64, prec: usize) -> String {

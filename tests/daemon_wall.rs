@@ -207,7 +207,12 @@ field_size = 2.0
     for (what, raw) in [("warning", &warning.2), ("alarm", &alarm.2)] {
         let mut images = Vec::new();
         pngs(&mailparse::parse_mail(raw).unwrap(), &mut images);
-        assert_eq!(images.len(), 2, "the {what} email has {} PNGs", images.len());
+        assert_eq!(
+            images.len(),
+            2,
+            "the {what} email has {} PNGs",
+            images.len()
+        );
         for img in &images {
             let mut reader = png::Decoder::new(std::io::Cursor::new(img))
                 .read_info()

@@ -1,0 +1,176 @@
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+//! The real `damwatch run` binary, stopped with SIGTERM while it works through a batch of
+//! epochs, then restarted: no epoch, alert or email is lost or repeated. Also: SIGHUP neither
+//! stops it nor reloads anything.
+//!
+//! Eight epochs of a wall; field 001_002 is moved 20 mm outward in the odd epochs and is back in
+//! the even ones. With an `offset above 0.01 m` rule (persistence 1) each compared epoch k = 1..7
+//! is one notified transition (odd: firing, even: resolved), so one email per compared epoch:
+//! 7 emails, 7 outbox rows, 7 notified transitions, 8 epochs.
+
+mod daemon_support;
+
+use std::collections::BTreeSet;
+use std::time::Duration;
+
+use daemon_support::{Daemon, Db, SmtpServer, drop_epoch, header, las_works, wait_until, wall};
+
+/// Epochs in the batch (the first is the reference).
+const EPOCHS: u32 = 8;
+/// Offset of the moving field in the odd epochs, metres. The rule's limit is 10 mm; a 2 m field
+/// with ~1600 points at 1 mm noise has an offset σ of about 0.001 / √1600 = 0.025 mm, so both
+/// 20 mm (fires) and 0 mm (resolves) are hundreds of σ from the limit.
+const MOVE_M: f64 = 0.020;
+
+#[test]
+fn sigterm_mid_batch_then_restart_loses_and_repeats_nothing() {
+    let test = "sigterm_mid_batch_then_restart_loses_and_repeats_nothing";
+    let Some(server) = SmtpServer::start(test, "plain", None) else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let drop = dir.path().join("drop");
+    std::fs::create_dir_all(&drop).unwrap();
+    let mut files = Vec::new();
+    for k in 0..EPOCHS {
+        let d = if k % 2 == 1 { MOVE_M } else { 0.0 };
+        files.push(drop_epoch(&drop, &wall(k, &[("001_002", d)])));
+    }
+    if !las_works(test, &files[0]) {
+        return;
+    }
+    let cfg = dir.path().join("damwatch.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            r#"
+version = 1
+[store]
+path = "damwatch.db"
+[daemon]
+settle = "100ms"
+rescan_every = "1s"
+[smtp]
+host = "127.0.0.1"
+port = {}
+tls = "none"
+from = "damwatch <damwatch@dam.example.org>"
+timeout = "5s"
+  [smtp.retry]
+  initial = "100ms"
+  max = "500ms"
+[[structure]]
+name = "wall"
+drop = "drop"
+surface = "concrete"
+field_size = 2.0
+  [structure.recipients]
+  warning = ["eng@dam.example.org"]
+  [[structure.rule]]
+  name = "moved"
+  metric = "offset"
+  level = "warning"
+  above = 0.01
+"#,
+            server.port
+        ),
+    )
+    .unwrap();
+    let db = Db::new(&dir.path().join("damwatch.db"));
+    let log = dir.path().join("daemon.log");
+    let accepted = || db.count("SELECT COUNT(*) FROM epochs WHERE status = 'accepted'");
+
+    // First run: SIGTERM as soon as the first epoch is committed, with the rest of the batch
+    // still waiting (all eight were ready at once, so they are one batch).
+    let mut d = Daemon::start(&cfg, &log);
+    assert!(
+        wait_until(Duration::from_secs(120), || accepted() >= 1),
+        "no epoch within 120 s; log:\n{}",
+        d.log_text()
+    );
+    let st = d.stop(Duration::from_secs(10));
+    assert!(st.success(), "exit {st}; log:\n{}", d.log_text());
+    let first_run = accepted();
+    println!("first run: {first_run} of {EPOCHS} epochs committed before the stop");
+    assert!(
+        first_run < i64::from(EPOCHS),
+        "the whole batch ({first_run} epochs) was processed before SIGTERM took effect: the \
+         test did not stop it mid-batch; log:\n{}",
+        d.log_text()
+    );
+    // Nothing half-written: every stored epoch has its complete set of field results (5 × 3).
+    let per_epoch = db.rows(
+        "SELECT e.id, COUNT(f.id) FROM epochs e LEFT JOIN field_results f ON f.epoch_id = e.id \
+         GROUP BY e.id",
+    );
+    assert!(per_epoch.iter().all(|r| r[1] == "15"), "{per_epoch:?}");
+
+    // Second run: SIGHUP first (logged, ignored), then it finishes the batch.
+    let mut d = Daemon::start(&cfg, &log);
+    // The signal handlers are installed before start-up; wait for it anyway, so SIGHUP lands
+    // in the running loop (the second "damwatch running" of the appended log).
+    assert!(wait_until(Duration::from_secs(20), || d
+        .log_text()
+        .matches("damwatch running")
+        .count()
+        == 2));
+    d.signal("HUP");
+    assert!(
+        wait_until(Duration::from_secs(10), || d.log_text().contains("SIGHUP")),
+        "no SIGHUP line; log:\n{}",
+        d.log_text()
+    );
+    assert!(d.running(), "SIGHUP stopped the daemon");
+    let done = wait_until(Duration::from_secs(180), || {
+        accepted() == i64::from(EPOCHS)
+            && db.count("SELECT COUNT(*) FROM outbox WHERE status = 'sent'") >= 7
+    });
+    assert!(done, "batch not finished; log:\n{}", d.log_text());
+    // A few retry periods (500 ms) and rescans (1 s) more: nothing further may happen.
+    std::thread::sleep(Duration::from_secs(2));
+    let st = d.stop(Duration::from_secs(10));
+    assert!(st.success(), "exit {st}");
+
+    // Epochs: one per file and per content hash, all accepted.
+    let epochs = db.rows("SELECT sha256, file_path, status FROM epochs ORDER BY id");
+    assert_eq!(epochs.len(), EPOCHS as usize, "{epochs:?}");
+    let hashes: BTreeSet<&str> = epochs.iter().map(|r| r[0].as_str()).collect();
+    let paths: BTreeSet<&str> = epochs.iter().map(|r| r[1].as_str()).collect();
+    assert_eq!(hashes.len(), EPOCHS as usize);
+    assert_eq!(paths.len(), EPOCHS as usize);
+    for f in &files {
+        assert!(paths.contains(f.display().to_string().as_str()), "{f:?}");
+    }
+    assert!(epochs.iter().all(|r| r[2] == "accepted"), "{epochs:?}");
+    // Alerts: one notified transition per compared epoch, alternating firing / resolved.
+    let notified = db.rows(
+        "SELECT e.file_path, t.transition_json FROM alert_transitions t \
+         JOIN epochs e ON e.id = t.epoch_id WHERE t.notify ORDER BY e.acquired_at",
+    );
+    assert_eq!(notified.len(), 7, "{notified:?}");
+    for (k, r) in notified.iter().enumerate() {
+        let want = if k % 2 == 0 {
+            "\"firing\""
+        } else {
+            "\"resolved\""
+        };
+        assert!(r[1].contains(want), "transition {k}: {}", r[1]);
+    }
+    // Outbox: one row per compared epoch, unique Message-IDs, all sent.
+    let outbox = db.rows("SELECT message_id, status, epoch_id FROM outbox ORDER BY id");
+    assert_eq!(outbox.len(), 7, "{outbox:?}");
+    let ids: BTreeSet<&str> = outbox.iter().map(|r| r[0].as_str()).collect();
+    assert_eq!(ids.len(), 7, "{outbox:?}");
+    let epoch_ids: BTreeSet<&str> = outbox.iter().map(|r| r[2].as_str()).collect();
+    assert_eq!(epoch_ids.len(), 7, "one email per epoch: {outbox:?}");
+    assert!(outbox.iter().all(|r| r[1] == "sent"), "{outbox:?}");
+    // The SMTP server got each of them exactly once.
+    let got: Vec<String> = server
+        .messages()
+        .iter()
+        .map(|(raw, _)| header(raw, "Message-ID"))
+        .collect();
+    assert_eq!(got.len(), 7, "{got:?}");
+    let got_set: BTreeSet<&str> = got.iter().map(String::as_str).collect();
+    assert_eq!(got_set, ids, "received Message-IDs differ from the outbox");
+}

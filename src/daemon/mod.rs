@@ -306,3 +306,39 @@ pub fn run_main(config_path: &Path) -> anyhow::Result<()> {
         run(config, shutdown).await
     })
 }
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, clippy::expect_used)]
+    use super::*;
+
+    fn config(expect: Option<&str>, drop: bool) -> Config {
+        let mut text = String::from(
+            "version = 1\n[[structure]]\nname = \"w\"\nsurface = \"concrete\"\nfield_size = 1\n",
+        );
+        if drop {
+            text.push_str("drop = \"d\"\n");
+        }
+        if let Some(e) = expect {
+            text.push_str(&format!("expect_every = \"{e}\"\n"));
+        }
+        Config::from_toml(&text, Path::new("/etc/damwatch/damwatch.toml")).unwrap()
+    }
+
+    #[test]
+    fn the_alert_tick_is_a_tenth_of_expect_every_within_100_ms_and_1_h() {
+        let hour = Duration::from_secs(3600);
+        assert_eq!(
+            tick_interval(&config(Some("3s"), true)),
+            Duration::from_millis(300)
+        );
+        assert_eq!(tick_interval(&config(Some("14d"), true)), hour);
+        assert_eq!(
+            tick_interval(&config(Some("500ms"), true)),
+            Duration::from_millis(100)
+        );
+        assert_eq!(tick_interval(&config(None, true)), hour);
+        // A structure the daemon does not watch (no drop folder) does not set the pace.
+        assert_eq!(tick_interval(&config(Some("3s"), false)), hour);
+    }
+}

@@ -11,7 +11,9 @@
 //! 1. [`prepare`] reads what it needs (structure, frozen frame, the reference's stored fit), then
 //!    runs the pure core ([`crate::cluster`]) synchronously: the first epoch of a structure builds
 //!    and freezes the frame and becomes the reference; later ones are fitted in the frozen frame
-//!    and compared with the reference's stored fit.
+//!    and compared with the reference's stored fit. Its two halves are public for callers with
+//!    an async executor (the daemon): [`prepare_reads`] (async, database only) and
+//!    [`prepare_with`] (synchronous, CPU and files only, for a blocking thread).
 //! 2. [`write()`] writes everything inside a caller's [`StoreTx`], re-checking what step 1 assumed
 //!    (the hash is still new, the reference unchanged). The daemon adds its alert transitions and
 //!    outbox rows to the same transaction before committing.

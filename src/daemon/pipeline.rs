@@ -212,7 +212,8 @@ impl Pipeline {
             .context("the structure row vanished inside its own transaction")?;
         let previous = load_states(tx, srow.id).await?;
         let ev: Evaluation = rules::evaluate(&st.structure_rules(), &previous, input, &[], now);
-        record(tx, srow.id, &ev, now).await?;
+        let at = store::ts(now);
+        record(tx, srow.id, &ev, &at).await?;
         let Some((smtp, lists)) = self.mail_to(&ev) else {
             return Ok(0);
         };
@@ -283,7 +284,7 @@ impl Pipeline {
             tx.rollback().await?;
             return Ok(0);
         };
-        record(&mut tx, structure_id, &ev, now).await?;
+        record(&mut tx, structure_id, &ev, &store::ts(now)).await?;
         let mut emails = 0;
         if let Some((smtp, lists)) = self.mail_to(&ev) {
             let sequence: u32 = sqlx::query_scalar::<_, i64>(
@@ -531,14 +532,13 @@ fn still_firing(ev: &Evaluation) -> Vec<AlertState> {
         .collect()
 }
 
-/// Stores the evaluation's states (upserted) and transitions.
+/// Stores the evaluation's states (upserted) and transitions; `at` is the stored time.
 async fn record(
     tx: &mut StoreTx,
     structure_id: i64,
     ev: &Evaluation,
-    now: DateTime<Utc>,
+    at: &str,
 ) -> anyhow::Result<()> {
-    let at = store::ts(now);
     for s in &ev.states {
         sqlx::query(
             "INSERT INTO alert_states (structure_id, field_id, alert, state_json, updated_at) \
@@ -549,7 +549,7 @@ async fn record(
         .bind(s.field.clone().unwrap_or_default())
         .bind(&s.alert)
         .bind(serde_json::to_string(s)?)
-        .bind(&at)
+        .bind(at)
         .execute(tx.conn()?)
         .await
         .context("storing an alert state")?;
@@ -564,7 +564,7 @@ async fn record(
         .bind(t.epoch_id)
         .bind(serde_json::to_string(t)?)
         .bind(t.notify)
-        .bind(&at)
+        .bind(at)
         .execute(tx.conn()?)
         .await
         .context("storing an alert transition")?;

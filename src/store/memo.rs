@@ -79,6 +79,10 @@ pub struct Memo {
     series: HashMap<(i64, i64), Arc<Series>>,
 }
 
+/// One comparison against the reference as written: field id, usable, and the five values as
+/// a read would give them back.
+pub type Written = (String, bool, [f64; 5]);
+
 /// What one transaction would add to the memo once it commits.
 #[derive(Debug, Default)]
 pub struct Pending {
@@ -88,7 +92,7 @@ pub struct Pending {
     pub series: Vec<((i64, i64), Arc<Series>)>,
     /// Comparisons against a reference this transaction wrote, by (epoch, reference): the
     /// series of this epoch without reading it back. (field id, usable, values as stored).
-    pub written: HashMap<(i64, i64), Vec<(String, bool, [f64; 5])>>,
+    pub written: HashMap<(i64, i64), Vec<Written>>,
 }
 
 /// A cloneable handle on the memo.

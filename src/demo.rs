@@ -498,6 +498,17 @@ async fn summary(root: &Path, db: &Path, out: &mut dyn Write) -> anyhow::Result<
             writeln!(out, "   - {file}: {subject}")?;
         }
     }
+    writeln!(out, "\n== damwatch status\n")?;
+    let config = Config::load(&root.join("damwatch.toml"))?;
+    crate::ops::status(
+        &config,
+        &store,
+        crate::ops::OpsFormat::Table,
+        chrono::Utc::now(),
+        out,
+    )
+    .await
+    .context("printing the status")?;
     writeln!(out, "\n== Latest report of {WALL}\n")?;
     let args = ReportArgs {
         structure: Some(WALL.to_string()),
@@ -516,6 +527,8 @@ async fn summary(root: &Path, db: &Path, out: &mut dyn Write) -> anyhow::Result<
          \x20  {DIR_NAME}/drop/<name>/     the scans the daemon took; quarantine/ holds the bad one\n\
          \x20  {DIR_NAME}/simulated/<name>/ what each simulated epoch truly holds (*.truth.json)\n\
          \x20  {DIR_NAME}/outbox/*.eml     the alert emails\n\
+         \x20  damwatch --config {cfg} status\n\
+         \x20  damwatch --config {cfg} alerts list      (then: alerts ack ID --by NAME)\n\
          \x20  damwatch --config {cfg} report --structure {WALL}\n\
          \x20  damwatch --config {cfg} trend --structure {WALL} --metric angle --field {WALL_TILT_FIELD}\n\
          \x20  damwatch --config {cfg} trend --structure {SLOPE} --metric offset --plot slope.png\n\

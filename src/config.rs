@@ -28,16 +28,51 @@ pub const DEFAULT_PATH: &str = "/etc/damwatch/damwatch.toml";
 /// Where the database lives unless `[store] path` says otherwise.
 pub const DEFAULT_STORE_PATH: &str = "/var/lib/damwatch/damwatch.db";
 
+/// What to do about a configuration file that cannot be read.
+fn read_advice(path: &Path, e: &std::io::Error) -> String {
+    match e.kind() {
+        std::io::ErrorKind::PermissionDenied => format!(
+            " (the service reads it as the user damwatch: `sudo chown root:damwatch {0}` and \
+             `sudo chmod 640 {0}`, or run the command with sudo)",
+            path.display()
+        ),
+        std::io::ErrorKind::IsADirectory => {
+            " (that is a folder: give the .toml file inside it)".to_string()
+        }
+        _ => String::new(),
+    }
+}
+
+/// Why a structure's drop folder cannot be watched, with what to do; `None` when it can.
+pub fn drop_folder_problem(st: &StructureConfig, config: &Path) -> Option<String> {
+    let drop = st.drop.as_deref()?;
+    let what = match std::fs::metadata(drop) {
+        Ok(m) if m.is_dir() => return None,
+        Ok(_) => "is not a folder",
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => "does not exist",
+        Err(_) => "cannot be read",
+    };
+    Some(format!(
+        "structure {}: the drop folder {} {what}: create it where the scanner software writes \
+         (`sudo install -d -o damwatch -g damwatch {}`) or correct structure[{}].drop in {}",
+        st.name,
+        drop.display(),
+        drop.display(),
+        st.name,
+        config.display()
+    ))
+}
+
 /// Why a configuration file is unusable.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     /// The file cannot be read.
-    #[error("cannot read the configuration {}: {source}", path.display())]
+    #[error("cannot read the configuration {}: {error}{}", path.display(), read_advice(path, error))]
     Read {
         /// The file.
         path: PathBuf,
-        /// The underlying error.
-        source: std::io::Error,
+        /// The underlying error (in the message, so not a `source`: it would print twice).
+        error: std::io::Error,
     },
     /// The file is not valid TOML, or has an unknown key or a value of the wrong type.
     #[error("{}: {message}", path.display())]
@@ -405,9 +440,9 @@ impl Checker<'_> {
 impl Config {
     /// Reads and validates a configuration file.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+        let text = std::fs::read_to_string(path).map_err(|error| ConfigError::Read {
             path: path.to_path_buf(),
-            source,
+            error,
         })?;
         Self::from_toml(&text, path)
     }
@@ -753,6 +788,18 @@ impl Config {
 /// `damwatch check-config`: validates the file and prints [`Config::summary`].
 pub fn check_config(path: &Path) -> anyhow::Result<()> {
     let c = Config::load(path)?;
+    // The daemon refuses to start without its drop folders: so does the check.
+    let problems: Vec<String> = c
+        .structures
+        .iter()
+        .filter_map(|st| drop_folder_problem(st, path))
+        .collect();
+    if !problems.is_empty() {
+        anyhow::bail!(
+            "{}\n(the file itself is valid; the daemon would not start)",
+            problems.join("\n")
+        );
+    }
     print!("{}", c.summary());
     Ok(())
 }

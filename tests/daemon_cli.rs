@@ -16,6 +16,31 @@ fn print_config_prints_the_example_and_check_config_accepts_it() {
     assert!(out.status.success());
     let path = dir.path().join("damwatch.toml");
     std::fs::write(&path, &out.stdout).unwrap();
+    // As printed, its drop folder (/srv/damwatch/drop/...) does not exist here: the check says
+    // which one, and what to do, and fails, as the daemon would.
+    let example_drop = "/srv/damwatch/drop/klimkowka-downstream";
+    if !std::path::Path::new(example_drop).exists() {
+        Command::cargo_bin("damwatch")
+            .unwrap()
+            .args(["check-config", "--config"])
+            .arg(&path)
+            .assert()
+            .failure()
+            .stderr(predicate::str::contains(format!(
+                "the drop folder {example_drop} does not exist"
+            )))
+            .stderr(predicate::str::contains("sudo install -d -o damwatch"))
+            .stderr(predicate::str::contains(
+                "structure[klimkowka-downstream].drop",
+            ));
+    }
+    // With the folder in place (here: a temporary one) the example is accepted.
+    let drop = dir.path().join("drop");
+    std::fs::create_dir_all(&drop).unwrap();
+    let text = String::from_utf8(out.stdout.clone())
+        .unwrap()
+        .replace(example_drop, &drop.display().to_string());
+    std::fs::write(&path, text).unwrap();
     Command::cargo_bin("damwatch")
         .unwrap()
         .args(["check-config", "--config"])
@@ -35,6 +60,71 @@ fn print_config_prints_the_example_and_check_config_accepts_it() {
         .env("DAMWATCH_CONFIG", &path)
         .assert()
         .success();
+}
+
+#[test]
+fn a_missing_drop_folder_stops_run_saying_what_to_do() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("c.toml");
+    std::fs::write(
+        &path,
+        "version = 1\n[store]\npath = \"x.db\"\n[[structure]]\nname = \"w\"\n\
+         drop = \"nodrop\"\nsurface = \"concrete\"\nfield_size = 2.0\n",
+    )
+    .unwrap();
+    let out = Command::cargo_bin("damwatch")
+        .unwrap()
+        .args(["run", "--config"])
+        .arg(&path)
+        .timeout(std::time::Duration::from_secs(20))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    let folder = dir.path().join("nodrop").display().to_string();
+    assert!(
+        err.contains(&format!("the drop folder {folder} does not exist")),
+        "{err}"
+    );
+    assert!(err.contains("structure[w].drop"), "{err}");
+    assert!(
+        err.contains(&format!("sudo install -d -o damwatch -g damwatch {folder}")),
+        "{err}"
+    );
+}
+
+#[test]
+fn an_unreadable_config_says_what_to_do() {
+    let dir = tempfile::tempdir().unwrap();
+    // A folder given as the configuration.
+    let out = Command::cargo_bin("damwatch")
+        .unwrap()
+        .args(["check-config", "--config"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("that is a folder: give the .toml file inside it"),
+        "{err}"
+    );
+    // A file the user may not read (not testable as root, who reads everything).
+    let path = dir.path().join("secret.toml");
+    std::fs::write(&path, "version = 1\n").unwrap();
+    std::fs::set_permissions(&path, std::os::unix::fs::PermissionsExt::from_mode(0o000)).unwrap();
+    if std::fs::read(&path).is_ok() {
+        println!("skipped the permission case: this user (root?) reads a mode-000 file");
+        return;
+    }
+    let out = Command::cargo_bin("damwatch")
+        .unwrap()
+        .args(["check-config", "--config"])
+        .arg(&path)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("sudo chown root:damwatch"), "{err}");
 }
 
 #[test]

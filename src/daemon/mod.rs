@@ -142,12 +142,8 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
     let mut folders = Vec::new();
     for st in &config.structures {
         let Some(drop) = &st.drop else { continue };
-        if !drop.is_dir() {
-            anyhow::bail!(
-                "structure {}: the drop folder {} does not exist or is not a folder",
-                st.name,
-                drop.display()
-            );
+        if let Some(problem) = crate::config::drop_folder_problem(st, &config.source) {
+            anyhow::bail!("{problem}");
         }
         fs_watcher
             .watch(drop, RecursiveMode::NonRecursive)

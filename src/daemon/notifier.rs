@@ -105,15 +105,24 @@ pub async fn deliver_due(store: &Store, mailer: &Mailer) -> anyhow::Result<usize
                     "UPDATE outbox SET attempts = attempts + 1, last_error = ?, \
                      next_attempt_at = ? WHERE id = ?",
                 )
-                .bind(e.to_string())
+                .bind(format!(
+                    "{e}; what to do: {}",
+                    crate::ops::send_advice(&e, mailer.config())
+                ))
                 .bind(store::ts(next))
                 .bind(row.id)
                 .execute(store.pool())
                 .await
                 .context("recording a failed delivery")?;
-                warn!(outbox = row.id, error = %e, retry_in = ?wait, "email not delivered, will retry");
+                warn!(outbox = row.id, error = %e, what_to_do = %crate::ops::send_advice(&e, mailer.config()), retry_in = ?wait, "email not delivered, will retry");
             }
-            Err(e) => mark_failed(store, row.id, &e.to_string()).await?,
+            Err(e) => {
+                let why = format!(
+                    "{e}; what to do: {}",
+                    crate::ops::send_advice(&e, mailer.config())
+                );
+                mark_failed(store, row.id, &why).await?
+            }
         }
     }
     Ok(sent)

@@ -350,7 +350,11 @@ impl fmt::Display for Secret {
 #[derive(Debug, thiserror::Error)]
 pub enum SetupError {
     /// The password file is missing, unreadable, empty or too large.
-    #[error("smtp password {path}: {reason}")]
+    #[error(
+        "smtp password {path}: {reason}: write the mail account's password into it (one line; \
+         root:damwatch, mode 640), or remove smtp.username if the server needs no login",
+        path = path.display()
+    )]
     Password {
         /// The file.
         path: PathBuf,

@@ -238,9 +238,12 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                                 service::status(&format!("{processed} files processed; last {}", p.display()));
                             }
                             Err(e) => {
-                                // A database problem: the file stays, and is tried again when
-                                // it changes or after a restart.
-                                error!(path = %p.display(), error = %format!("{e:#}"), "epoch not processed");
+                                // A database problem (or a reference that changed under the
+                                // epoch): nothing was committed and the file stays. Forgotten
+                                // here, the next rescan offers it again (after `settle`), so
+                                // it is retried every `rescan_every` until it goes through.
+                                error!(path = %p.display(), error = %format!("{e:#}"), "epoch not processed; retried at the next rescan");
+                                f.settler.forget(&p);
                             }
                         }
                     }

@@ -789,11 +789,23 @@ impl Config {
 pub fn check_config(path: &Path) -> anyhow::Result<()> {
     let c = Config::load(path)?;
     // The daemon refuses to start without its drop folders: so does the check.
-    let problems: Vec<String> = c
+    let mut problems: Vec<String> = c
         .structures
         .iter()
         .filter_map(|st| drop_folder_problem(st, path))
         .collect();
+    for st in &c.structures {
+        if let Some(r) = st.reference.as_deref().filter(|r| !r.is_file()) {
+            problems.push(format!(
+                "structure {}: the configured reference {} is not a readable file: correct or \
+                 remove structure[{}].reference in {}",
+                st.name,
+                r.display(),
+                st.name,
+                path.display()
+            ));
+        }
+    }
     if !problems.is_empty() {
         anyhow::bail!(
             "{}\n(the file itself is valid; the daemon would not start)",

@@ -170,6 +170,35 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
             }
         }
     };
+    // A configured reference goes first, before any dropped scan can become the reference.
+    for f in &folders {
+        let st = &f.pipeline.structure;
+        let Some(r) = &st.reference else { continue };
+        if !r.is_file() {
+            anyhow::bail!(
+                "structure {}: the configured reference {} is not a readable file: correct or remove structure[{}].reference in {}",
+                st.name,
+                r.display(),
+                st.name,
+                config.source.display()
+            );
+        }
+        match f.pipeline.reference_first().await? {
+            Some(o) => {
+                info!(structure = %st.name, reference = %r.display(), outcome = ?o, "configured reference processed")
+            }
+            None => continue,
+        }
+        if !f.pipeline.has_reference().await? {
+            anyhow::bail!(
+                "structure {}: the configured reference {} did not become the reference (see the failed epoch: `damwatch status`); correct or remove structure[{}].reference in {}",
+                st.name,
+                r.display(),
+                st.name,
+                config.source.display()
+            );
+        }
+    }
     rescan(&mut folders);
     service::ready();
     info!(folders = folders.len(), "damwatch running");

@@ -82,6 +82,31 @@ impl Pipeline {
     /// Processes one complete file; only database problems are errors (the file stays where
     /// it is and is tried again later).
     pub async fn process(&self, path: &Path) -> anyhow::Result<FileOutcome> {
+        self.process_at(path, true).await
+    }
+
+    /// The configured `reference` file of a structure that has no reference yet: processed
+    /// like a dropped epoch (so it becomes the reference) but left where it is. `Ok(None)`: no
+    /// reference configured, or the structure has one already.
+    pub async fn reference_first(&self) -> anyhow::Result<Option<FileOutcome>> {
+        let Some(path) = self.structure.reference.clone() else {
+            return Ok(None);
+        };
+        if self.has_reference().await? {
+            return Ok(None);
+        }
+        Ok(Some(self.process_at(&path, false).await?))
+    }
+
+    /// True when the structure's stored row has a reference epoch.
+    pub async fn has_reference(&self) -> anyhow::Result<bool> {
+        let mut conn = self.store.conn().await?;
+        Ok(store::structures::by_name(&mut conn, &self.structure.name)
+            .await?
+            .is_some_and(|s| s.reference_epoch_id.is_some()))
+    }
+
+    async fn process_at(&self, path: &Path, file_away: bool) -> anyhow::Result<FileOutcome> {
         let prep = self.prepare(path).await?;
         let mut tx = self.store.begin(store::FailAt::never()).await?;
         let now = Utc::now();
@@ -153,7 +178,9 @@ impl Pipeline {
         };
         // After the commit: a crash before the move leaves the file in place, and the hash check
         // makes processing it again a no-op.
-        self.file_away(path, &outcome);
+        if file_away {
+            self.file_away(path, &outcome);
+        }
         Ok(outcome)
     }
 

@@ -612,9 +612,9 @@ fn moved_control_fields_hold_back_the_epoch_with_one_data_quality_alert() {
     assert_eq!(kinds(&ev), [(Some("f"), W, TransitionKind::Firing)]);
     let before = ev.states.clone();
 
-    // Epoch 2: misregistered: the control field's change is significant, and every field
-    // seems to move. One alert instead of ten; deformation states untouched.
-    let mut moved = control.clone();
+    // Epoch 2: misregistered: the control field's change is over a rule's limit, and every
+    // field seems to move. One alert instead of ten; deformation states untouched.
+    let mut moved = field("000_000", 0.04);
     moved.vs_reference.significant = true;
     let mut fields = vec![moved.clone()];
     fields.extend((0..9).map(|i| field(&format!("g{i}"), 0.06)));
@@ -627,8 +627,9 @@ fn moved_control_fields_hold_back_the_epoch_with_one_data_quality_alert() {
     let t = &ev.transitions[0];
     assert!(t.notify);
     assert!(t.message.contains("000_000"), "{}", t.message);
-    // Held back: 9 × (warning + alarm) firings + f's resolution = 19.
-    assert!(t.message.contains("19 transition(s)"), "{}", t.message);
+    // Held back: 9 × (warning + alarm) firings + f's resolution + the control field's own
+    // warning (it is over the 0.030 limit too) = 20.
+    assert!(t.message.contains("20 transition(s)"), "{}", t.message);
     let deform = |s: &[AlertState]| -> Vec<AlertState> {
         s.iter()
             .filter(|x| !x.alert.starts_with("system:"))
@@ -793,4 +794,22 @@ fn states_and_transitions_round_trip_through_json() {
     assert!(json.contains("\"metric\":\"step:tilt_u\""), "{json}");
     let back: Evaluation = serde_json::from_str(&json).unwrap();
     assert_eq!(back, ev);
+}
+
+#[test]
+fn a_control_field_that_is_only_significant_does_not_hold_back_deformation_alerts() {
+    // With no registration error configured, a stable field is "significant" at sub-mm noise in
+    // most real epochs: holding every such epoch back would hide real deformation.
+    let mut r = rules(&[rule("change_n", Level::Warning, 0.030)]);
+    r.control_fields = vec!["000_000".into()];
+    let mut control = field("000_000", 0.002);
+    control.vs_reference.significant = true;
+    let ev = evaluate(
+        &r,
+        &[],
+        &epoch(1, day(0), vec![control, field("f", 0.04)]),
+        &[],
+        day(0),
+    );
+    assert_eq!(kinds(&ev), [(Some("f"), W, TransitionKind::Firing)]);
 }

@@ -43,8 +43,8 @@
 //!   data or failed a plausibility check; resolved when it is usable again.
 //! - [`SYSTEM_OVERDUE`]: no accepted epoch within `expect_every` (raised by [`tick`]). Staleness
 //!   never resolves anything, and only a new accepted epoch resolves the overdue alert itself.
-//! - [`SYSTEM_CONTROL_MOVED`]: a configured stable control field moved (significant, or over the
-//!   limit of a reference rule): the epoch is probably misregistered, so its deformation
+//! - [`SYSTEM_CONTROL_MOVED`]: a configured stable control field moved (over the limit of a
+//!   reference rule; significance alone is not enough): the epoch is probably misregistered, so its deformation
 //!   transitions are held back (not emitted, states not advanced) and this one data-quality
 //!   alert says so instead.
 
@@ -1196,14 +1196,9 @@ fn control_moved(rules: &StructureRules, f: &FieldInput) -> Option<String> {
     if !c.status.usable() {
         return None;
     }
-    if c.significant {
-        return Some(format!(
-            "{}: significant change (chi2 {:.1} > {:.2})",
-            f.field,
-            c.chi2,
-            crate::cluster::compare::CHI2_3_95
-        ));
-    }
+    // Over the limit of a reference rule, not merely significant: with the default (zero)
+    // registration error a stable field is "significant" at sub-millimetre noise in most real
+    // epochs, and every held-back epoch would be a missed deformation alert.
     rules.rules.iter().find_map(|r| match r.metric {
         RuleMetric::Reference(m) => {
             let v = m.of(c);

@@ -3,67 +3,13 @@
 //! an alert email queued while the server is down survives a daemon restart and is delivered
 //! exactly once when the server comes back.
 
-use std::io::{BufRead, BufReader};
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+mod smtp_support;
+
+use std::path::Path;
 use std::time::{Duration, Instant};
 
 use damwatch::config::Config;
-
-fn smtp_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/smtp")
-}
-
-fn python() -> Result<PathBuf, String> {
-    let out = Command::new("sh")
-        .arg(smtp_dir().join("make_venv.sh"))
-        .output()
-        .map_err(|e| format!("cannot run make_venv.sh: {e}"))?;
-    if !out.status.success() {
-        return Err(format!(
-            "make_venv.sh failed: {}",
-            String::from_utf8_lossy(&out.stderr).trim()
-        ));
-    }
-    Ok(smtp_dir().join(".venv/bin/python"))
-}
-
-struct Server(Child);
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn start_server(py: &Path, port: u16, out: &Path) -> Server {
-    let mut child = Command::new(py)
-        .arg(smtp_dir().join("server.py"))
-        .args(["--mode", "plain", "--port", &port.to_string(), "--out"])
-        .arg(out)
-        .stdin(Stdio::piped())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    assert_eq!(line.trim(), format!("READY {port}"));
-    Server(child)
-}
-
-fn emails(dir: &Path) -> usize {
-    std::fs::read_dir(dir)
-        .map(|r| {
-            r.filter_map(Result::ok)
-                .filter(|e| e.file_name().to_string_lossy().ends_with(".eml"))
-                .count()
-        })
-        .unwrap_or(0)
-}
+use smtp_support::SmtpServer;
 
 async fn outbox(db: &Path) -> Vec<(String, i64, String)> {
     // Read-only and without migrations: the daemon owns the schema, and a second migrator
@@ -117,13 +63,12 @@ where
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_email_queued_while_smtp_is_down_is_sent_once_after_it_returns() {
-    let py = match python() {
-        Ok(p) => p,
-        Err(why) => {
-            println!("skipped: no SMTP test server: {why}");
-            return;
-        }
-    };
+    let test = "an_email_queued_while_smtp_is_down_is_sent_once_after_it_returns";
+    // The server is needed only later, but without a venv there is no point in the first half.
+    if let Err(why) = smtp_support::python() {
+        smtp_support::say_skipped(test, &why);
+        return;
+    }
     // A port nobody listens on (yet): bound and released, so connections are refused.
     let port = std::net::TcpListener::bind("127.0.0.1:0")
         .unwrap()
@@ -180,26 +125,19 @@ field_size = 1.0
     assert_eq!(rows[0].0, "pending");
 
     // The server comes back while the daemon is stopped; the restarted daemon delivers.
-    let out = tempfile::tempdir().unwrap();
-    let _server = start_server(&py, port, out.path());
-    let outp = out.path().to_path_buf();
+    let server = SmtpServer::start_on(test, "plain", None, Some(port)).unwrap();
     let held = run_until(&config, Duration::from_secs(20), || {
-        let outp = outp.clone();
-        async move { emails(&outp) >= 1 }
+        let n = server.count();
+        async move { n >= 1 }
     })
     .await;
     assert!(held, "not delivered after the server returned");
     // Once more, for longer than several retry periods (300 ms): still exactly one.
     run_until(&config, Duration::from_millis(1500), || async { false }).await;
-    assert_eq!(emails(out.path()), 1);
+    assert_eq!(server.count(), 1);
     let rows = outbox(&db).await;
     assert_eq!(rows[0].0, "sent");
-    let raw = std::fs::read_dir(out.path())
-        .unwrap()
-        .filter_map(Result::ok)
-        .find(|e| e.file_name().to_string_lossy().ends_with(".eml"))
-        .map(|e| std::fs::read(e.path()).unwrap())
-        .unwrap();
+    let raw = server.message(1).0;
     let text = String::from_utf8_lossy(&raw);
     assert!(text.contains(&rows[0].2), "the stored Message-ID was sent");
 }

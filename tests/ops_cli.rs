@@ -8,9 +8,10 @@
 //! daemon's loop) so the test decides when each epoch is evaluated; its `now` is the real clock,
 //! so reminders (`repeat_every = "1s"`) are made due by sleeping just over a second.
 
-use std::io::{BufRead, BufReader};
+mod smtp_support;
+
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Command, Output};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -18,6 +19,7 @@ use damwatch::config::Config;
 use damwatch::daemon::pipeline::{FileOutcome, Pipeline};
 use damwatch::store::Store;
 use serde_json::Value;
+use smtp_support::SmtpServer;
 
 fn damwatch(config: &Path, args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_damwatch"))
@@ -591,79 +593,6 @@ fn every_command_has_examples_in_its_help() {
 
 // ---- test-email against the loopback SMTP server of tests/smtp/ ----
 
-fn smtp_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/smtp")
-}
-
-/// The venv's python (tests/smtp/make_venv.sh makes it on first use); `Err` says why not.
-fn python() -> Result<PathBuf, String> {
-    let out = Command::new("sh")
-        .arg(smtp_dir().join("make_venv.sh"))
-        .output()
-        .map_err(|e| format!("cannot run make_venv.sh: {e}"))?;
-    if !out.status.success() {
-        return Err(format!(
-            "make_venv.sh failed: {}",
-            String::from_utf8_lossy(&out.stderr).trim()
-        ));
-    }
-    Ok(smtp_dir().join(".venv/bin/python"))
-}
-
-/// A running server.py; killed and reaped on drop.
-struct Server {
-    child: Child,
-    port: u16,
-    out: tempfile::TempDir,
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-impl Server {
-    fn start(test: &str, mode: &str, auth: Option<&str>) -> Option<Server> {
-        let py = match python() {
-            Ok(p) => p,
-            Err(why) => {
-                println!("{test}: skipped: no SMTP test server: {why}");
-                return None;
-            }
-        };
-        let out = tempfile::tempdir().unwrap();
-        let mut cmd = Command::new(py);
-        cmd.arg(smtp_dir().join("server.py"))
-            .args(["--mode", mode, "--out"])
-            .arg(out.path())
-            .stdin(Stdio::piped())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::null());
-        if let Some(a) = auth {
-            cmd.args(["--auth", a]);
-        }
-        let mut child = cmd.spawn().unwrap();
-        let mut line = String::new();
-        BufReader::new(child.stdout.take().unwrap())
-            .read_line(&mut line)
-            .unwrap();
-        let port = line
-            .strip_prefix("READY ")
-            .and_then(|p| p.trim().parse().ok())
-            .unwrap_or_else(|| panic!("server.py said {line:?}"));
-        Some(Server { child, port, out })
-    }
-
-    fn meta(&self, n: u32) -> Value {
-        serde_json::from_slice(
-            &std::fs::read(self.out.path().join(format!("{n:04}.json"))).unwrap(),
-        )
-        .unwrap()
-    }
-}
-
 fn smtp_config(dir: &Path, smtp: &str) -> PathBuf {
     let path = dir.join("damwatch.toml");
     std::fs::write(
@@ -679,7 +608,7 @@ fn smtp_config(dir: &Path, smtp: &str) -> PathBuf {
 
 #[test]
 fn test_email_prints_the_servers_reply_and_sends_to_every_recipient() {
-    let Some(server) = Server::start("test_email", "plain", None) else {
+    let Some(server) = SmtpServer::start("test_email", "plain", None) else {
         return;
     };
     let dir = tempfile::tempdir().unwrap();
@@ -700,14 +629,14 @@ fn test_email_prints_the_servers_reply_and_sends_to_every_recipient() {
         "{said}"
     );
     assert_eq!(
-        server.meta(1)["rcpt_tos"],
+        server.message(1).1["rcpt_tos"],
         serde_json::json!(["ops@dam.example.org"])
     );
     // Without --to: every configured address, once.
     let said = ok(damwatch(&cfg, &["test-email"]));
     assert!(said.contains("queued as DW0002"), "{said}");
     assert_eq!(
-        server.meta(2)["rcpt_tos"],
+        server.message(2).1["rcpt_tos"],
         serde_json::json!(["eng@dam.example.org", "safety@dam.example.org"])
     );
     let err = fails(damwatch(&cfg, &["test-email", "--to", "not an address"]));
@@ -716,14 +645,14 @@ fn test_email_prints_the_servers_reply_and_sends_to_every_recipient() {
 
 #[test]
 fn test_email_with_a_wrong_password_says_to_check_the_user_and_password() {
-    let Some(server) = Server::start("test_email_auth", "starttls", Some("damwatch:right-one"))
+    let Some(server) = SmtpServer::start("test_email_auth", "starttls", Some("damwatch:right-one"))
     else {
         return;
     };
     let dir = tempfile::tempdir().unwrap();
     let pw = dir.path().join("smtp-password");
     std::fs::write(&pw, "wrong-one\n").unwrap();
-    let ca = server.out.path().join("ca.pem");
+    let ca = server.path("ca.pem");
     let cfg = smtp_config(
         dir.path(),
         &format!(

@@ -9,10 +9,10 @@
 //! no python3), the server tests print that they skipped and why, and pass; the tests that need
 //! no server (refused connection, silent server, file transport) always run.
 
-use std::io::{BufRead, BufReader, Cursor};
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
-use std::sync::OnceLock;
+mod smtp_support;
+
+use std::io::Cursor;
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use chrono::{DateTime, Utc};
@@ -27,124 +27,7 @@ use damwatch::alert::smtp::{
 use damwatch::cluster::{FieldComparison, FieldStatus};
 use lettre::message::Mailbox;
 use mailparse::{MailHeaderMap, ParsedMail};
-
-fn smtp_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/smtp")
-}
-
-/// The venv's python, made once per test run; `Err` says why it could not be made.
-fn python() -> Result<PathBuf, String> {
-    static PY: OnceLock<Result<PathBuf, String>> = OnceLock::new();
-    PY.get_or_init(|| {
-        let out = Command::new("sh")
-            .arg(smtp_dir().join("make_venv.sh"))
-            .output()
-            .map_err(|e| format!("cannot run make_venv.sh: {e}"))?;
-        if !out.status.success() {
-            return Err(format!(
-                "make_venv.sh failed ({}): {}",
-                out.status,
-                String::from_utf8_lossy(&out.stderr).trim()
-            ));
-        }
-        Ok(smtp_dir().join(".venv/bin/python"))
-    })
-    .clone()
-}
-
-/// A running test server; killed (and reaped) on drop.
-struct Server {
-    child: Child,
-    port: u16,
-    out: tempfile::TempDir,
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-impl Server {
-    /// Starts `server.py --mode MODE [--auth AUTH]`; `None` (after saying so) without a venv.
-    fn start(test: &str, mode: &str, auth: Option<&str>) -> Option<Server> {
-        let py = match python() {
-            Ok(p) => p,
-            Err(why) => {
-                println!("{test}: skipped: no SMTP test server: {why}");
-                eprintln!("{test}: skipped: no SMTP test server: {why}");
-                return None;
-            }
-        };
-        let out = tempfile::tempdir().unwrap();
-        let mut cmd = Command::new(py);
-        cmd.arg(smtp_dir().join("server.py"))
-            .args(["--mode", mode, "--out"])
-            .arg(out.path())
-            .stdin(Stdio::piped())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped());
-        if let Some(a) = auth {
-            cmd.args(["--auth", a]);
-        }
-        let mut child = cmd.spawn().unwrap();
-        let stdout = child.stdout.take().unwrap();
-        let (tx, rx) = std::sync::mpsc::channel();
-        std::thread::spawn(move || {
-            let mut line = String::new();
-            let _ = BufReader::new(stdout).read_line(&mut line);
-            let _ = tx.send(line);
-        });
-        // Python start-up, imports and a trustme CA take well under a second here; 20 s only
-        // guards against a wedged interpreter on a loaded CI machine.
-        let line = rx.recv_timeout(Duration::from_secs(20)).unwrap_or_default();
-        let port = line
-            .strip_prefix("READY ")
-            .and_then(|p| p.trim().parse().ok());
-        let mut server = Server {
-            child,
-            port: 0,
-            out,
-        };
-        match port {
-            Some(p) => server.port = p,
-            None => {
-                let _ = server.child.kill();
-                let mut err = String::new();
-                if let Some(e) = server.child.stderr.as_mut() {
-                    let _ = std::io::Read::read_to_string(e, &mut err);
-                }
-                panic!("test SMTP server did not start (said {line:?}): {err}");
-            }
-        }
-        Some(server)
-    }
-
-    fn path(&self, name: &str) -> PathBuf {
-        self.out.path().join(name)
-    }
-
-    /// Message `n` (1-based): raw bytes and the server's envelope record.
-    fn message(&self, n: u32) -> (Vec<u8>, serde_json::Value) {
-        let eml = std::fs::read(self.path(&format!("{n:04}.eml"))).unwrap();
-        let meta = std::fs::read(self.path(&format!("{n:04}.json"))).unwrap();
-        (eml, serde_json::from_slice(&meta).unwrap())
-    }
-
-    fn count(&self) -> usize {
-        std::fs::read_dir(self.out.path())
-            .unwrap()
-            .filter(|e| {
-                e.as_ref()
-                    .unwrap()
-                    .file_name()
-                    .to_string_lossy()
-                    .ends_with(".eml")
-            })
-            .count()
-    }
-}
+use smtp_support::SmtpServer;
 
 fn config(port: u16, tls: TlsMode) -> SmtpConfig {
     SmtpConfig {
@@ -368,7 +251,7 @@ fn check_received(raw: &[u8], composed: &Composed) -> Vec<(String, Vec<u8>)> {
 
 #[tokio::test]
 async fn plain_smtp_on_localhost_delivers_the_alert_mail_intact() {
-    let Some(server) = Server::start("plain_smtp_on_localhost", "plain", None) else {
+    let Some(server) = SmtpServer::start("plain_smtp_on_localhost", "plain", None) else {
         return;
     };
     let m = mailer(&config(server.port, TlsMode::None));
@@ -464,7 +347,7 @@ async fn plain_smtp_on_localhost_delivers_the_alert_mail_intact() {
 
 #[tokio::test]
 async fn starttls_with_a_generated_certificate() {
-    let Some(server) = Server::start("starttls", "starttls", None) else {
+    let Some(server) = SmtpServer::start("starttls", "starttls", None) else {
         return;
     };
     let mail = alert_mail(Ok(png_image(8, 8, 1)), Ok(png_image(8, 8, 2)));
@@ -502,7 +385,8 @@ async fn starttls_with_a_generated_certificate() {
 #[tokio::test]
 async fn auth_is_required_and_a_wrong_password_is_a_permanent_failure() {
     const PW: &str = "correct horse battery staple";
-    let Some(server) = Server::start("auth", "starttls", Some(&format!("damwatch:{PW}"))) else {
+    let Some(server) = SmtpServer::start("auth", "starttls", Some(&format!("damwatch:{PW}")))
+    else {
         return;
     };
     let mail = alert_mail(Ok(png_image(4, 4, 9)), Err("no trend yet".into()));
@@ -589,7 +473,7 @@ async fn auth_is_required_and_a_wrong_password_is_a_permanent_failure() {
 
 #[tokio::test]
 async fn implicit_tls_with_auth() {
-    let Some(server) = Server::start("implicit_tls", "tls", Some("damwatch:pw-tls")) else {
+    let Some(server) = SmtpServer::start("implicit_tls", "tls", Some("damwatch:pw-tls")) else {
         return;
     };
     let secrets = tempfile::tempdir().unwrap();

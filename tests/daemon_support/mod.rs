@@ -5,14 +5,18 @@
 #![allow(dead_code, clippy::unwrap_used, clippy::expect_used)]
 
 use std::collections::BTreeMap;
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
-use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
 use chrono::{TimeZone, Utc};
 use damwatch::simulate::{FieldDeformation, SimFormat, SimSpec, write_epoch};
+
+#[path = "../smtp_support/mod.rs"]
+mod smtp_support;
+// Not every daemon test talks SMTP; those that do take the server from here.
+#[allow(unused_imports)]
+pub use smtp_support::{SmtpServer, python, say_skipped};
 
 /// The binary under test.
 pub fn bin() -> &'static str {
@@ -105,116 +109,6 @@ impl Drop for Daemon {
             let _ = self.child.kill();
             let _ = self.child.wait();
         }
-    }
-}
-
-fn smtp_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/smtp")
-}
-
-/// The venv's python (tests/smtp/make_venv.sh, once per test binary); `Err` says why not.
-pub fn python() -> Result<PathBuf, String> {
-    static PY: OnceLock<Result<PathBuf, String>> = OnceLock::new();
-    PY.get_or_init(|| {
-        let out = Command::new("sh")
-            .arg(smtp_dir().join("make_venv.sh"))
-            .output()
-            .map_err(|e| format!("cannot run make_venv.sh: {e}"))?;
-        if !out.status.success() {
-            return Err(format!(
-                "make_venv.sh failed ({}): {}",
-                out.status,
-                String::from_utf8_lossy(&out.stderr).trim()
-            ));
-        }
-        Ok(smtp_dir().join(".venv/bin/python"))
-    })
-    .clone()
-}
-
-/// The loopback SMTP server (tests/smtp/server.py); killed on drop.
-pub struct SmtpServer {
-    child: Child,
-    /// Its port on 127.0.0.1.
-    pub port: u16,
-    /// Where it writes NNNN.eml and NNNN.json (and ca.pem in the TLS modes).
-    pub out: tempfile::TempDir,
-}
-
-impl Drop for SmtpServer {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-impl SmtpServer {
-    /// Starts `server.py --mode MODE [--auth USER:PASSWORD]`; `None`, after printing that the
-    /// test skipped and why, when the venv cannot be made.
-    pub fn start(test: &str, mode: &str, auth: Option<&str>) -> Option<SmtpServer> {
-        let py = match python() {
-            Ok(p) => p,
-            Err(why) => {
-                println!("{test}: skipped: no SMTP test server: {why}");
-                eprintln!("{test}: skipped: no SMTP test server: {why}");
-                return None;
-            }
-        };
-        let out = tempfile::tempdir().unwrap();
-        let mut cmd = Command::new(py);
-        cmd.arg(smtp_dir().join("server.py"))
-            .args(["--mode", mode, "--out"])
-            .arg(out.path())
-            .stdin(Stdio::piped())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::null());
-        if let Some(a) = auth {
-            cmd.args(["--auth", a]);
-        }
-        let mut child = cmd.spawn().unwrap();
-        let stdout = child.stdout.take().unwrap();
-        let (tx, rx) = std::sync::mpsc::channel();
-        std::thread::spawn(move || {
-            let mut line = String::new();
-            let _ = BufReader::new(stdout).read_line(&mut line);
-            let _ = tx.send(line);
-        });
-        // Start-up takes well under a second here; 20 s only guards against a wedged
-        // interpreter on a loaded machine.
-        let line = rx.recv_timeout(Duration::from_secs(20)).unwrap_or_default();
-        let Some(port) = line
-            .strip_prefix("READY ")
-            .and_then(|p| p.trim().parse().ok())
-        else {
-            let _ = child.kill();
-            panic!("the test SMTP server did not start (said {line:?})");
-        };
-        Some(SmtpServer { child, port, out })
-    }
-
-    /// Accepted messages, in arrival order: raw bytes and the server's envelope record.
-    pub fn messages(&self) -> Vec<(Vec<u8>, serde_json::Value)> {
-        let mut names: Vec<String> = std::fs::read_dir(self.out.path())
-            .unwrap()
-            .filter_map(Result::ok)
-            .map(|e| e.file_name().to_string_lossy().into_owned())
-            .filter(|n| n.ends_with(".eml") && !n.starts_with('.'))
-            .collect();
-        names.sort();
-        names
-            .iter()
-            .map(|n| {
-                let eml = std::fs::read(self.out.path().join(n)).unwrap();
-                let meta = std::fs::read(self.out.path().join(n.replace(".eml", ".json")))
-                    .unwrap_or_else(|_| b"{}".to_vec());
-                (eml, serde_json::from_slice(&meta).unwrap())
-            })
-            .collect()
-    }
-
-    /// The number of accepted messages.
-    pub fn count(&self) -> usize {
-        self.messages().len()
     }
 }
 

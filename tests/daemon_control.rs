@@ -19,9 +19,7 @@ mod daemon_support;
 
 use std::time::Duration;
 
-use daemon_support::{
-    Daemon, Db, drop_epoch, eml_files, header, las_works, plain, wait_until, wall,
-};
+use daemon_support::{Site, SiteConfig, drop_epoch, eml_files, header, moved_rule, plain, wall};
 
 /// Movement of the moved fields, metres (twice the rule's 10 mm limit).
 const MOVE_M: f64 = 0.020;
@@ -29,65 +27,27 @@ const MOVE_M: f64 = 0.020;
 #[test]
 fn a_moved_control_field_holds_back_deformation_alerts_with_one_data_quality_email() {
     let test = "a_moved_control_field_holds_back_deformation_alerts_with_one_data_quality_email";
-    let dir = tempfile::tempdir().unwrap();
-    let drop = dir.path().join("drop");
-    std::fs::create_dir_all(&drop).unwrap();
-    let first = drop_epoch(&drop, &wall(0, &[]));
-    if !las_works(test, &first) {
+    let Some(site) = Site::new(test, &wall(0, &[])) else {
         return;
-    }
-    let cfg = dir.path().join("damwatch.toml");
-    std::fs::write(
-        &cfg,
-        r#"
-version = 1
-[store]
-path = "damwatch.db"
-[daemon]
-settle = "100ms"
-rescan_every = "1s"
-[smtp]
-transport = "file"
-outbox_dir = "outbox"
-from = "damwatch <damwatch@dam.example.org>"
-[[structure]]
-name = "wall"
-drop = "drop"
-surface = "concrete"
-field_size = 2.0
-registration_m = 0.002
-registration_gon = 0.05
-control_fields = ["000_000"]
-  [structure.recipients]
-  warning = ["eng@dam.example.org"]
-  [[structure.rule]]
-  name = "moved"
-  metric = "offset"
-  level = "warning"
-  above = 0.01
-"#,
-    )
-    .unwrap();
-    let outbox = dir.path().join("outbox");
-    let db = Db::new(&dir.path().join("damwatch.db"));
-    let accepted = || db.count("SELECT COUNT(*) FROM epochs WHERE status = 'accepted'");
-    let mut d = Daemon::start(&cfg, &dir.path().join("daemon.log"));
-    assert!(
-        wait_until(Duration::from_secs(60), || accepted() == 1),
-        "reference not accepted; log:\n{}",
-        d.log_text()
-    );
+    };
+    let cfg = site.write_config(&SiteConfig {
+        structure: "registration_m = 0.002\nregistration_gon = 0.05\ncontrol_fields = [\"000_000\"]\n",
+        rules: moved_rule(None),
+        ..SiteConfig::default()
+    });
+    let (drop, outbox, db) = (&site.drop, &site.outbox, &site.db);
+    let mut d = site.start(&cfg);
+    d.wait_for(Duration::from_secs(60), "reference not accepted", || {
+        site.accepted() == 1
+    });
 
     // Epoch 1: the control field moved with the deforming one.
-    drop_epoch(&drop, &wall(1, &[("000_000", MOVE_M), ("001_002", MOVE_M)]));
-    assert!(
-        wait_until(Duration::from_secs(60), || accepted() == 2
-            && eml_files(&outbox).len() == 1),
-        "epoch 1 not reported; log:\n{}",
-        d.log_text()
-    );
+    drop_epoch(drop, &wall(1, &[("000_000", MOVE_M), ("001_002", MOVE_M)]));
+    d.wait_for(Duration::from_secs(60), "epoch 1 not reported", || {
+        site.accepted() == 2 && eml_files(outbox).len() == 1
+    });
     let e1: String = db.rows("SELECT MAX(id) FROM epochs")[0][0].clone();
-    let m1 = &eml_files(&outbox)[0];
+    let m1 = &eml_files(outbox)[0];
     let s1 = header(m1, "Subject");
     assert!(s1.contains("control fields moved"), "{s1}");
     assert!(
@@ -116,16 +76,12 @@ control_fields = ["000_000"]
     assert_eq!(alerts1, ["system:control_moved"], "epoch {e1}");
 
     // Epoch 2: control back in place, 001_002 still out: the deformation fires now.
-    drop_epoch(&drop, &wall(2, &[("001_002", MOVE_M)]));
-    assert!(
-        wait_until(Duration::from_secs(60), || accepted() == 3
-            && eml_files(&outbox).len() == 2),
-        "epoch 2 not reported; log:\n{}",
-        d.log_text()
-    );
-    let st = d.stop(Duration::from_secs(10));
-    assert!(st.success(), "exit {st}");
-    let mails = eml_files(&outbox);
+    drop_epoch(drop, &wall(2, &[("001_002", MOVE_M)]));
+    d.wait_for(Duration::from_secs(60), "epoch 2 not reported", || {
+        site.accepted() == 3 && eml_files(outbox).len() == 2
+    });
+    d.stop_ok();
+    let mails = eml_files(outbox);
     assert_eq!(mails.len(), 2);
     let m2 = mails
         .iter()

@@ -8,9 +8,7 @@ mod daemon_support;
 
 use std::time::Duration;
 
-use daemon_support::{
-    Daemon, Db, drop_epoch, eml_files, header, las_works, plain, wait_until, wall,
-};
+use daemon_support::{Site, SiteConfig, drop_epoch, eml_files, header, moved_rule, plain, wall};
 
 /// `expect_every` of the test structure, seconds. The daemon checks every tenth of it (300 ms),
 /// so the 2 s of silence after the overdue email below span about 6 more checks.
@@ -19,63 +17,29 @@ const EXPECT_S: i64 = 3;
 #[test]
 fn one_overdue_email_after_expect_every_then_resolved_by_the_next_epoch() {
     let test = "one_overdue_email_after_expect_every_then_resolved_by_the_next_epoch";
-    let dir = tempfile::tempdir().unwrap();
-    let drop = dir.path().join("drop");
-    std::fs::create_dir_all(&drop).unwrap();
-    let first = drop_epoch(&drop, &wall(0, &[]));
-    if !las_works(test, &first) {
+    let Some(site) = Site::new(test, &wall(0, &[])) else {
         return;
-    }
-    let cfg = dir.path().join("damwatch.toml");
-    std::fs::write(
-        &cfg,
-        format!(
-            r#"
-version = 1
-[store]
-path = "damwatch.db"
-[daemon]
-settle = "100ms"
-rescan_every = "1s"
-[smtp]
-transport = "file"
-outbox_dir = "outbox"
-from = "damwatch <damwatch@dam.example.org>"
-[[structure]]
-name = "wall"
-drop = "drop"
-surface = "concrete"
-field_size = 2.0
-expect_every = "{EXPECT_S}s"
-  [structure.recipients]
-  warning = ["eng@dam.example.org"]
-"#
-        ),
-    )
-    .unwrap();
-    let outbox = dir.path().join("outbox");
-    let db = Db::new(&dir.path().join("damwatch.db"));
-    let mut d = Daemon::start(&cfg, &dir.path().join("daemon.log"));
-
-    assert!(
-        wait_until(Duration::from_secs(60), || db
-            .count("SELECT COUNT(*) FROM epochs WHERE status = 'accepted'")
-            == 1),
-        "the first epoch was not accepted; log:\n{}",
-        d.log_text()
+    };
+    let expect_every = format!("{EXPECT_S}s");
+    let cfg = site.write_config(&SiteConfig {
+        expect_every: Some(&expect_every),
+        ..SiteConfig::default()
+    });
+    let (drop, outbox, db) = (&site.drop, &site.outbox, &site.db);
+    let mut d = site.start(&cfg);
+    d.wait_for(
+        Duration::from_secs(60),
+        "the first epoch was not accepted",
+        || site.accepted() == 1,
     );
     // The reference raises nothing: no email until the structure is overdue.
-    assert!(
-        wait_until(Duration::from_secs(EXPECT_S as u64 + 15), || eml_files(
-            &outbox
-        )
-        .len()
-            == 1),
-        "no overdue email; log:\n{}",
-        d.log_text()
+    d.wait_for(
+        Duration::from_secs(EXPECT_S as u64 + 15),
+        "no overdue email",
+        || eml_files(outbox).len() == 1,
     );
     std::thread::sleep(Duration::from_secs(2));
-    let mails = eml_files(&outbox);
+    let mails = eml_files(outbox);
     assert_eq!(mails.len(), 1, "one overdue email, not one per check");
     let subject = header(&mails[0], "Subject");
     assert!(subject.starts_with("[WARNING] wall: overdue"), "{subject}");
@@ -102,15 +66,12 @@ expect_every = "{EXPECT_S}s"
     );
 
     // A new accepted epoch resolves it: one more email, [RESOLVED].
-    drop_epoch(&drop, &wall(1, &[]));
-    assert!(
-        wait_until(Duration::from_secs(60), || eml_files(&outbox).len() == 2),
-        "no resolution email; log:\n{}",
-        d.log_text()
-    );
-    let st = d.stop(Duration::from_secs(10));
-    assert!(st.success(), "exit {st}");
-    let mails = eml_files(&outbox);
+    drop_epoch(drop, &wall(1, &[]));
+    d.wait_for(Duration::from_secs(60), "no resolution email", || {
+        eml_files(outbox).len() == 2
+    });
+    d.stop_ok();
+    let mails = eml_files(outbox);
     assert_eq!(mails.len(), 2);
     let resolved = mails
         .iter()
@@ -134,57 +95,26 @@ const REPEAT_S: i64 = 2;
 #[test]
 fn a_firing_alert_is_reminded_between_epochs_by_a_time_driven_email() {
     let test = "a_firing_alert_is_reminded_between_epochs_by_a_time_driven_email";
-    let dir = tempfile::tempdir().unwrap();
-    let drop = dir.path().join("drop");
-    std::fs::create_dir_all(&drop).unwrap();
-    let first = drop_epoch(&drop, &wall(0, &[]));
-    if !las_works(test, &first) {
+    let Some(site) = Site::new(test, &wall(0, &[])) else {
         return;
-    }
+    };
     // 20 mm against a 10 mm limit: fires (margin derived in daemon_signals).
-    drop_epoch(&drop, &wall(1, &[("001_002", 0.020)]));
-    let cfg = dir.path().join("damwatch.toml");
-    std::fs::write(
-        &cfg,
-        format!(
-            r#"
-version = 1
-[store]
-path = "damwatch.db"
-[daemon]
-settle = "100ms"
-[smtp]
-transport = "file"
-outbox_dir = "outbox"
-from = "damwatch <damwatch@dam.example.org>"
-[[structure]]
-name = "wall"
-drop = "drop"
-surface = "concrete"
-field_size = 2.0
-  [structure.recipients]
-  warning = ["eng@dam.example.org"]
-  [[structure.rule]]
-  name = "moved"
-  metric = "offset"
-  level = "warning"
-  above = 0.01
-  repeat_every = "{REPEAT_S}s"
-"#
-        ),
-    )
-    .unwrap();
-    let outbox = dir.path().join("outbox");
-    let db = Db::new(&dir.path().join("damwatch.db"));
-    let mut d = Daemon::start(&cfg, &dir.path().join("daemon.log"));
-    assert!(
-        wait_until(Duration::from_secs(60), || eml_files(&outbox).len() == 2),
-        "no firing and reminder emails; log:\n{}",
-        d.log_text()
+    drop_epoch(&site.drop, &wall(1, &[("001_002", 0.020)]));
+    let repeat_every = format!("{REPEAT_S}s");
+    let cfg = site.write_config(&SiteConfig {
+        rescan_every: None,
+        rules: moved_rule(Some(&repeat_every)),
+        ..SiteConfig::default()
+    });
+    let (outbox, db) = (&site.outbox, &site.db);
+    let mut d = site.start(&cfg);
+    d.wait_for(
+        Duration::from_secs(60),
+        "no firing and reminder emails",
+        || eml_files(outbox).len() == 2,
     );
-    let st = d.stop(Duration::from_secs(10));
-    assert!(st.success(), "exit {st}");
-    let mails = eml_files(&outbox);
+    d.stop_ok();
+    let mails = eml_files(outbox);
     let ids: Vec<String> = mails.iter().map(|m| header(m, "Message-ID")).collect();
     let firing = mails
         .iter()

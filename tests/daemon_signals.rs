@@ -13,7 +13,9 @@ mod daemon_support;
 use std::collections::BTreeSet;
 use std::time::Duration;
 
-use daemon_support::{Daemon, Db, SmtpServer, drop_epoch, header, las_works, wait_until, wall};
+use daemon_support::{
+    Site, SiteConfig, SmtpServer, drop_epoch, header, moved_rule, plain_smtp, wall,
+};
 
 /// Epochs in the batch (the first is the reference).
 const EPOCHS: u32 = 8;
@@ -28,68 +30,30 @@ fn sigterm_mid_batch_then_restart_loses_and_repeats_nothing() {
     let Some(server) = SmtpServer::start(test, "plain", None) else {
         return;
     };
-    let dir = tempfile::tempdir().unwrap();
-    let drop = dir.path().join("drop");
-    std::fs::create_dir_all(&drop).unwrap();
-    let mut files = Vec::new();
-    for k in 0..EPOCHS {
+    let epoch = |k: u32| {
         let d = if k % 2 == 1 { MOVE_M } else { 0.0 };
-        files.push(drop_epoch(&drop, &wall(k, &[("001_002", d)])));
-    }
-    if !las_works(test, &files[0]) {
+        wall(k, &[("001_002", d)])
+    };
+    let Some(site) = Site::new(test, &epoch(0)) else {
         return;
+    };
+    let mut files = vec![site.first.clone()];
+    for k in 1..EPOCHS {
+        files.push(drop_epoch(&site.drop, &epoch(k)));
     }
-    let cfg = dir.path().join("damwatch.toml");
-    std::fs::write(
-        &cfg,
-        format!(
-            r#"
-version = 1
-[store]
-path = "damwatch.db"
-[daemon]
-settle = "100ms"
-rescan_every = "1s"
-[smtp]
-host = "127.0.0.1"
-port = {}
-tls = "none"
-from = "damwatch <damwatch@dam.example.org>"
-timeout = "5s"
-  [smtp.retry]
-  initial = "100ms"
-  max = "500ms"
-[[structure]]
-name = "wall"
-drop = "drop"
-surface = "concrete"
-field_size = 2.0
-  [structure.recipients]
-  warning = ["eng@dam.example.org"]
-  [[structure.rule]]
-  name = "moved"
-  metric = "offset"
-  level = "warning"
-  above = 0.01
-"#,
-            server.port
-        ),
-    )
-    .unwrap();
-    let db = Db::new(&dir.path().join("damwatch.db"));
-    let log = dir.path().join("daemon.log");
-    let accepted = || db.count("SELECT COUNT(*) FROM epochs WHERE status = 'accepted'");
+    let cfg = site.write_config(&SiteConfig {
+        smtp: Some(plain_smtp(server.port, "5s", "100ms", "500ms")),
+        rules: moved_rule(None),
+        ..SiteConfig::default()
+    });
+    let db = &site.db;
+    let accepted = || site.accepted();
 
     // First run: SIGTERM as soon as the first epoch is committed, with the rest of the batch
     // still waiting (all eight were ready at once, so they are one batch).
-    let mut d = Daemon::start(&cfg, &log);
-    assert!(
-        wait_until(Duration::from_secs(120), || accepted() >= 1),
-        "no epoch within 120 s; log:\n{}",
-        d.log_text()
-    );
-    let st = d.stop(Duration::from_secs(10));
-    assert!(st.success(), "exit {st}; log:\n{}", d.log_text());
+    let mut d = site.start(&cfg);
+    d.wait_for(Duration::from_secs(120), "no epoch", || accepted() >= 1);
+    d.stop_ok();
     let first_run = accepted();
     println!("first run: {first_run} of {EPOCHS} epochs committed before the stop");
     assert!(
@@ -106,30 +70,24 @@ field_size = 2.0
     assert!(per_epoch.iter().all(|r| r[1] == "15"), "{per_epoch:?}");
 
     // Second run: SIGHUP first (logged, ignored), then it finishes the batch.
-    let mut d = Daemon::start(&cfg, &log);
+    let mut d = site.start(&cfg);
     // The signal handlers are installed before start-up; wait for it anyway, so SIGHUP lands
     // in the running loop (the second "damwatch running" of the appended log).
-    assert!(wait_until(Duration::from_secs(20), || d
-        .log_text()
-        .matches("damwatch running")
-        .count()
-        == 2));
+    d.wait_for(Duration::from_secs(20), "no second start-up", || {
+        d.log_text().matches("damwatch running").count() == 2
+    });
     d.signal("HUP");
-    assert!(
-        wait_until(Duration::from_secs(10), || d.log_text().contains("SIGHUP")),
-        "no SIGHUP line; log:\n{}",
-        d.log_text()
-    );
+    d.wait_for(Duration::from_secs(10), "no SIGHUP line", || {
+        d.log_text().contains("SIGHUP")
+    });
     assert!(d.running(), "SIGHUP stopped the daemon");
-    let done = wait_until(Duration::from_secs(180), || {
+    d.wait_for(Duration::from_secs(180), "batch not finished", || {
         accepted() == i64::from(EPOCHS)
             && db.count("SELECT COUNT(*) FROM outbox WHERE status = 'sent'") >= 7
     });
-    assert!(done, "batch not finished; log:\n{}", d.log_text());
     // A few retry periods (500 ms) and rescans (1 s) more: nothing further may happen.
     std::thread::sleep(Duration::from_secs(2));
-    let st = d.stop(Duration::from_secs(10));
-    assert!(st.success(), "exit {st}");
+    d.stop_ok();
 
     // Epochs: one per file and per content hash, all accepted.
     let epochs = db.rows("SELECT sha256, file_path, status FROM epochs ORDER BY id");

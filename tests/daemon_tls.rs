@@ -8,18 +8,11 @@ mod daemon_support;
 
 use std::time::Duration;
 
-use daemon_support::{Daemon, Db, SmtpServer, drop_epoch, header, las_works, wait_until, wall};
+use daemon_support::{
+    Site, SiteConfig, SmtpServer, drop_epoch, header, moved_rule, png_parts, wait_until, wall,
+};
 
 const PASSWORD: &str = "correct horse battery staple";
-
-fn pngs(p: &mailparse::ParsedMail<'_>, out: &mut Vec<Vec<u8>>) {
-    if p.ctype.mimetype == "image/png" {
-        out.push(p.get_body_raw().unwrap());
-    }
-    for s in &p.subparts {
-        pngs(s, out);
-    }
-}
 
 #[test]
 fn the_daemon_sends_over_starttls_with_auth() {
@@ -28,60 +21,29 @@ fn the_daemon_sends_over_starttls_with_auth() {
     else {
         return;
     };
-    let dir = tempfile::tempdir().unwrap();
-    let drop = dir.path().join("drop");
-    std::fs::create_dir_all(&drop).unwrap();
-    let first = drop_epoch(&drop, &wall(0, &[]));
-    if !las_works(test, &first) {
+    let Some(site) = Site::new(test, &wall(0, &[])) else {
         return;
-    }
+    };
     // 20 mm against a 10 mm limit: fires (see daemon_signals for the margin).
-    drop_epoch(&drop, &wall(1, &[("001_002", 0.020)]));
-    let pw = dir.path().join("smtp-password");
+    drop_epoch(&site.drop, &wall(1, &[("001_002", 0.020)]));
+    let pw = site.dir.path().join("smtp-password");
     std::fs::write(&pw, format!("{PASSWORD}\n")).unwrap();
-    let cfg = dir.path().join("damwatch.toml");
-    std::fs::write(
-        &cfg,
-        format!(
-            r#"
-version = 1
-[store]
-path = "damwatch.db"
-[daemon]
-settle = "100ms"
-[smtp]
-host = "127.0.0.1"
-port = {port}
-tls = "starttls"
-ca_file = "{ca}"
-username = "damwatch"
-password_file = "{pw}"
-from = "damwatch <damwatch@dam.example.org>"
-timeout = "5s"
-  [smtp.retry]
-  initial = "200ms"
-  max = "1s"
-[[structure]]
-name = "wall"
-drop = "drop"
-surface = "concrete"
-field_size = 2.0
-  [structure.recipients]
-  warning = ["eng@dam.example.org"]
-  [[structure.rule]]
-  name = "moved"
-  metric = "offset"
-  level = "warning"
-  above = 0.01
-"#,
-            port = server.port,
-            ca = server.out.path().join("ca.pem").display(),
-            pw = pw.display(),
-        ),
-    )
-    .unwrap();
-    let db = Db::new(&dir.path().join("damwatch.db"));
-    let mut d = Daemon::start(&cfg, &dir.path().join("daemon.log"));
+    let smtp = format!(
+        "host = \"127.0.0.1\"\nport = {port}\ntls = \"starttls\"\nca_file = {ca:?}\n\
+         username = \"damwatch\"\npassword_file = {pw:?}\ntimeout = \"5s\"\n\
+         [smtp.retry]\ninitial = \"200ms\"\nmax = \"1s\"\n",
+        port = server.port,
+        ca = server.path("ca.pem").display().to_string(),
+        pw = pw.display().to_string(),
+    );
+    let cfg = site.write_config(&SiteConfig {
+        rescan_every: None,
+        smtp: Some(smtp),
+        rules: moved_rule(None),
+        ..SiteConfig::default()
+    });
+    let db = &site.db;
+    let mut d = site.start(&cfg);
     assert!(
         wait_until(Duration::from_secs(60), || db
             .count("SELECT COUNT(*) FROM outbox WHERE status = 'sent'")
@@ -90,8 +52,7 @@ field_size = 2.0
         db.rows("SELECT status, attempts, last_error FROM outbox"),
         d.log_text()
     );
-    let st = d.stop(Duration::from_secs(10));
-    assert!(st.success(), "exit {st}");
+    d.stop_ok();
     let msgs = server.messages();
     assert_eq!(msgs.len(), 1);
     let (raw, meta) = &msgs[0];
@@ -104,8 +65,7 @@ field_size = 2.0
         header(raw, "Message-ID"),
         db.rows("SELECT message_id FROM outbox")[0][0]
     );
-    let mut images = Vec::new();
-    pngs(&mailparse::parse_mail(raw).unwrap(), &mut images);
+    let images = png_parts(raw);
     assert_eq!(images.len(), 2, "raster and trend plot");
     for img in &images {
         let mut r = png::Decoder::new(std::io::Cursor::new(img))

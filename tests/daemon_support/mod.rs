@@ -1,7 +1,9 @@
-//! Shared by the tests that run the real `damwatch run` binary (daemon_signals, daemon_overdue,
-//! daemon_control, daemon_tls): the daemon as a child process with its log in a file, the
-//! loopback SMTP server of tests/smtp/ (aiosmtpd in its own venv), simulated wall epochs and
-//! read-only looks into the daemon's database.
+//! Shared by the daemon tests. For those that run the real `damwatch run` binary
+//! (daemon_signals, daemon_overdue, daemon_control, daemon_tls): the daemon as a child process
+//! with its log in a file, a site folder with its reference epoch, and read-only looks into the
+//! daemon's database. For all of them (daemon_wall, daemon_files and daemon_smtp run the daemon
+//! in-process): the configuration text ([`SiteConfig`]), simulated wall epochs, the loopback
+//! SMTP server of tests/smtp_support, and readers of the emails.
 #![allow(dead_code, clippy::unwrap_used, clippy::expect_used)]
 
 use std::collections::BTreeMap;
@@ -101,6 +103,23 @@ impl Daemon {
     pub fn log_text(&self) -> String {
         std::fs::read_to_string(&self.log).unwrap_or_default()
     }
+
+    /// Polls `cond` (see [`wait_until`]) for up to `limit`; panics, naming `what` did not
+    /// happen and showing the log, when it never held.
+    pub fn wait_for(&self, limit: Duration, what: &str, cond: impl FnMut() -> bool) {
+        assert!(
+            wait_until(limit, cond),
+            "{what} within {limit:?}; log:\n{}",
+            self.log_text()
+        );
+    }
+
+    /// SIGTERM; the daemon must exit successfully within 10 s (a clean shutdown finishes the
+    /// epoch in hand, which takes well under a second for these walls).
+    pub fn stop_ok(&mut self) {
+        let st = self.stop(Duration::from_secs(10));
+        assert!(st.success(), "exit {st}; log:\n{}", self.log_text());
+    }
 }
 
 impl Drop for Daemon {
@@ -169,16 +188,21 @@ pub fn plain(raw: &[u8]) -> String {
 /// points, ~1600 a field), 1 mm noise; epoch `k` is acquired `k` weeks after the first and the
 /// listed fields are moved along their normal by the given offsets (metres).
 pub fn wall(k: u32, offsets: &[(&str, f64)]) -> SimSpec {
-    let mut deformations = BTreeMap::new();
-    for (f, d) in offsets {
-        deformations.insert(
-            (*f).to_string(),
-            FieldDeformation {
+    let deformations = offsets
+        .iter()
+        .map(|(f, d)| {
+            let moved = FieldDeformation {
                 offset_m: *d,
                 ..FieldDeformation::default()
-            },
-        );
-    }
+            };
+            ((*f).to_string(), moved)
+        })
+        .collect();
+    wall_with(k, 100 + u64::from(k), deformations)
+}
+
+/// The wall of [`wall`], epoch `k` with its noise drawn from `seed` and any deformations.
+pub fn wall_with(k: u32, seed: u64, deformations: BTreeMap<String, FieldDeformation>) -> SimSpec {
     SimSpec {
         size_m: [10.0, 6.0],
         spacing_m: 0.05,
@@ -187,7 +211,7 @@ pub fn wall(k: u32, offsets: &[(&str, f64)]) -> SimSpec {
         deformations,
         acquired_at: Utc.with_ymd_and_hms(2026, 1, 1, 8, 0, 0).unwrap()
             + chrono::TimeDelta::days(7 * i64::from(k)),
-        seed: 100 + u64::from(k),
+        seed,
         ..SimSpec::default()
     }
 }
@@ -300,4 +324,175 @@ pub fn las_works(test: &str, path: &Path) -> bool {
             false
         }
     }
+}
+
+/// A test's site: a temporary folder with `drop/` holding the reference epoch, where the
+/// daemon keeps `damwatch.db` and the file transport writes `outbox/`.
+pub struct Site {
+    /// The folder (removed on drop).
+    pub dir: tempfile::TempDir,
+    /// The drop folder of structure `wall`.
+    pub drop: PathBuf,
+    /// The file transport's folder.
+    pub outbox: PathBuf,
+    /// The daemon's database.
+    pub db: Db,
+    /// The reference epoch's file.
+    pub first: PathBuf,
+}
+
+impl Site {
+    /// Makes the folders and drops `reference`; `None`, after [`las_works`] said that `test`
+    /// skipped and why, when the LAS reader cannot read it.
+    pub fn new(test: &str, reference: &SimSpec) -> Option<Site> {
+        let dir = tempfile::tempdir().unwrap();
+        let drop = dir.path().join("drop");
+        std::fs::create_dir_all(&drop).unwrap();
+        let first = drop_epoch(&drop, reference);
+        if !las_works(test, &first) {
+            return None;
+        }
+        Some(Site {
+            outbox: dir.path().join("outbox"),
+            db: Db::new(&dir.path().join("damwatch.db")),
+            drop,
+            first,
+            dir,
+        })
+    }
+
+    /// Writes `config` as the site's damwatch.toml; returns its path.
+    pub fn write_config(&self, config: &SiteConfig<'_>) -> PathBuf {
+        config.write(self.dir.path())
+    }
+
+    /// Starts `damwatch run` on `config`, its log in the site's daemon.log (appended, so a
+    /// restart keeps the history).
+    pub fn start(&self, config: &Path) -> Daemon {
+        Daemon::start(config, &self.dir.path().join("daemon.log"))
+    }
+
+    /// Accepted epochs so far.
+    pub fn accepted(&self) -> i64 {
+        self.db
+            .count("SELECT COUNT(*) FROM epochs WHERE status = 'accepted'")
+    }
+}
+
+/// The `[smtp]` lines (besides `from`) of the file transport: each email an .eml file in
+/// `outbox/`.
+pub const FILE_SMTP: &str = "transport = \"file\"\noutbox_dir = \"outbox\"\n";
+
+/// The `[smtp]` lines (besides `from`) for plain SMTP to 127.0.0.1:`port`: the stage
+/// `timeout` and the retry backoff from `retry_initial` up to `retry_max`.
+pub fn plain_smtp(port: u16, timeout: &str, retry_initial: &str, retry_max: &str) -> String {
+    format!(
+        "host = \"127.0.0.1\"\nport = {port}\ntls = \"none\"\ntimeout = \"{timeout}\"\n\
+         [smtp.retry]\ninitial = \"{retry_initial}\"\nmax = \"{retry_max}\"\n"
+    )
+}
+
+/// The rule most daemon tests fire: a warning named `moved` when a field's offset exceeds
+/// 10 mm, reminded every `repeat_every` when given.
+pub fn moved_rule(repeat_every: Option<&str>) -> String {
+    let mut rule = "[[structure.rule]]\nname = \"moved\"\nmetric = \"offset\"\n\
+                    level = \"warning\"\nabove = 0.01\n"
+        .to_string();
+    if let Some(r) = repeat_every {
+        rule.push_str(&format!("repeat_every = \"{r}\"\n"));
+    }
+    rule
+}
+
+/// The daemon configuration of the tests: one structure `wall` (concrete, drop folder `drop/`,
+/// warnings to eng@dam.example.org) in `damwatch.db`; the fields say what differs.
+pub struct SiteConfig<'a> {
+    /// `daemon.settle`.
+    pub settle: &'a str,
+    /// `daemon.rescan_every`; `None` keeps the daemon's default (10 min: no rescan in a test).
+    pub rescan_every: Option<&'a str>,
+    /// The `[smtp]` lines besides `from` ([`FILE_SMTP`], [`plain_smtp`], ...); `None`: no
+    /// `[smtp]` section.
+    pub smtp: Option<String>,
+    /// `field_size`, metres.
+    pub field_size_m: f64,
+    /// `expect_every` of the structure.
+    pub expect_every: Option<&'a str>,
+    /// More keys of the `[[structure]]` table (`control_fields = ...`), one a line.
+    pub structure: &'a str,
+    /// Alarms also to safety@dam.example.org (otherwise the list has no alarm recipients).
+    pub alarm_recipients: bool,
+    /// `[[structure.rule]]` tables ([`moved_rule`]), after the recipients.
+    pub rules: String,
+}
+
+impl Default for SiteConfig<'_> {
+    /// Settle 100 ms, rescan every second, the file transport, 2 m fields, no rules.
+    fn default() -> Self {
+        SiteConfig {
+            settle: "100ms",
+            rescan_every: Some("1s"),
+            smtp: Some(FILE_SMTP.to_string()),
+            field_size_m: 2.0,
+            expect_every: None,
+            structure: "",
+            alarm_recipients: false,
+            rules: String::new(),
+        }
+    }
+}
+
+impl SiteConfig<'_> {
+    /// The TOML text.
+    pub fn toml(&self) -> String {
+        let mut t = format!(
+            "version = 1\n[store]\npath = \"damwatch.db\"\n[daemon]\nsettle = \"{}\"\n",
+            self.settle
+        );
+        if let Some(r) = self.rescan_every {
+            t.push_str(&format!("rescan_every = \"{r}\"\n"));
+        }
+        if let Some(smtp) = &self.smtp {
+            // `from` first: the caller's lines may end in the [smtp.retry] table.
+            t.push_str("[smtp]\nfrom = \"damwatch <damwatch@dam.example.org>\"\n");
+            t.push_str(smtp);
+        }
+        t.push_str(&format!(
+            "[[structure]]\nname = \"wall\"\ndrop = \"drop\"\nsurface = \"concrete\"\n\
+             field_size = {:?}\n",
+            self.field_size_m
+        ));
+        if let Some(e) = self.expect_every {
+            t.push_str(&format!("expect_every = \"{e}\"\n"));
+        }
+        t.push_str(self.structure);
+        t.push_str("[structure.recipients]\nwarning = [\"eng@dam.example.org\"]\n");
+        if self.alarm_recipients {
+            t.push_str("alarm = [\"eng@dam.example.org\", \"safety@dam.example.org\"]\n");
+        }
+        t.push_str(&self.rules);
+        t
+    }
+
+    /// Writes the TOML as `dir/damwatch.toml`; returns its path.
+    pub fn write(&self, dir: &Path) -> PathBuf {
+        let path = dir.join("damwatch.toml");
+        std::fs::write(&path, self.toml()).unwrap();
+        path
+    }
+}
+
+/// The PNG parts of a raw email, in order.
+pub fn png_parts(raw: &[u8]) -> Vec<Vec<u8>> {
+    fn walk(p: &mailparse::ParsedMail<'_>, out: &mut Vec<Vec<u8>>) {
+        if p.ctype.mimetype == "image/png" {
+            out.push(p.get_body_raw().unwrap());
+        }
+        for s in &p.subparts {
+            walk(s, out);
+        }
+    }
+    let mut out = Vec::new();
+    walk(&mailparse::parse_mail(raw).unwrap(), &mut out);
+    out
 }

@@ -3,70 +3,28 @@
 //! an alert email queued while the server is down survives a daemon restart and is delivered
 //! exactly once when the server comes back.
 
-mod smtp_support;
+mod daemon_support;
 
 use std::path::Path;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
+use daemon_support::{SiteConfig, SmtpServer, plain_smtp, query_rows, run_until};
 use damwatch::config::Config;
-use smtp_support::SmtpServer;
 
 async fn outbox(db: &Path) -> Vec<(String, i64, String)> {
-    // Read-only and without migrations: the daemon owns the schema, and a second migrator
-    // racing it at start-up would be the test's fault, not the daemon's. Before the daemon
-    // created the tables the answer is "nothing yet".
-    if !db.exists() {
-        return Vec::new();
-    }
-    let url = format!("sqlite://{}?mode=ro", db.display());
-    let Ok(pool) = sqlx::SqlitePool::connect(&url).await else {
-        return Vec::new();
-    };
-    let rows: Vec<(String, i64, String)> =
-        sqlx::query_as("SELECT status, attempts, message_id FROM outbox ORDER BY id")
-            .fetch_all(&pool)
-            .await
-            .unwrap_or_default();
-    pool.close().await;
-    rows
-}
-
-/// Runs the daemon until `until` holds or `limit` passes.
-async fn run_until<F, Fut>(config: &Config, limit: Duration, until: F) -> bool
-where
-    F: Fn() -> Fut,
-    Fut: std::future::Future<Output = bool>,
-{
-    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-    let cfg = config.clone();
-    let daemon = tokio::spawn(async move {
-        damwatch::daemon::run(cfg, async {
-            let _ = rx.await;
-        })
-        .await
-    });
-    let start = Instant::now();
-    let mut ok = false;
-    while start.elapsed() < limit {
-        if until().await {
-            ok = true;
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    let _ = tx.send(());
-    if let Err(e) = daemon.await.unwrap() {
-        panic!("the daemon stopped with an error: {e:#}");
-    }
-    ok
+    query_rows(
+        db,
+        "SELECT status, attempts, message_id FROM outbox ORDER BY id",
+    )
+    .await
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_email_queued_while_smtp_is_down_is_sent_once_after_it_returns() {
     let test = "an_email_queued_while_smtp_is_down_is_sent_once_after_it_returns";
     // The server is needed only later, but without a venv there is no point in the first half.
-    if let Err(why) = smtp_support::python() {
-        smtp_support::say_skipped(test, &why);
+    if let Err(why) = daemon_support::python() {
+        daemon_support::say_skipped(test, &why);
         return;
     }
     // A port nobody listens on (yet): bound and released, so connections are refused.
@@ -78,37 +36,13 @@ async fn an_email_queued_while_smtp_is_down_is_sent_once_after_it_returns() {
     let dir = tempfile::tempdir().unwrap();
     let drop = dir.path().join("drop");
     std::fs::create_dir_all(&drop).unwrap();
-    let cfg_path = dir.path().join("damwatch.toml");
-    std::fs::write(
-        &cfg_path,
-        format!(
-            r#"
-version = 1
-[store]
-path = "damwatch.db"
-[daemon]
-settle = "200ms"
-rescan_every = "1s"
-[smtp]
-host = "127.0.0.1"
-port = {port}
-tls = "none"
-from = "damwatch <damwatch@dam.example.org>"
-timeout = "2s"
-  [smtp.retry]
-  initial = "100ms"
-  max = "300ms"
-[[structure]]
-name = "wall"
-drop = "drop"
-surface = "concrete"
-field_size = 1.0
-  [structure.recipients]
-  warning = ["eng@dam.example.org"]
-"#
-        ),
-    )
-    .unwrap();
+    let cfg_path = SiteConfig {
+        settle: "200ms",
+        smtp: Some(plain_smtp(port, "2s", "100ms", "300ms")),
+        field_size_m: 1.0,
+        ..SiteConfig::default()
+    }
+    .write(dir.path());
     let config = Config::load(&cfg_path).unwrap();
     let db = dir.path().join("damwatch.db");
     // A corrupt epoch: its failure is a system alert, reported by one email.

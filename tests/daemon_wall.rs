@@ -3,12 +3,11 @@
 //! warning fires at its configured persistence, then escalates to an alarm, one email each.
 //! Needs the LAS reader; until it lands the test prints that it skipped and why.
 
-use std::collections::BTreeMap;
-use std::path::Path;
+mod daemon_support;
+
 use std::time::{Duration, Instant};
 
-use chrono::{TimeZone, Utc};
-use damwatch::cloud::{PointChunk, ReadOptions};
+use daemon_support::{InProcess, SiteConfig, las_works, png_parts, wall_with};
 use damwatch::config::Config;
 use damwatch::simulate::{FieldDeformation, SimFormat, SimSpec, write_epoch};
 use mailparse::MailHeaderMap;
@@ -21,38 +20,15 @@ use mailparse::MailHeaderMap;
 const STEP_GON: f64 = 0.05;
 
 fn spec(k: u32) -> SimSpec {
-    let mut deformations = BTreeMap::new();
-    deformations.insert(
-        "001_002".to_string(),
-        FieldDeformation {
-            tilt_u_gon: STEP_GON * f64::from(k),
-            ..FieldDeformation::default()
-        },
-    );
-    SimSpec {
-        size_m: [10.0, 6.0],
-        spacing_m: 0.05,
-        noise_m: 0.001,
-        field_size_m: [2.0, 2.0],
-        deformations,
-        acquired_at: Utc.with_ymd_and_hms(2026, 1, 1, 8, 0, 0).unwrap()
-            + chrono::TimeDelta::days(7 * i64::from(k)),
-        seed: 10 + u64::from(k),
-        ..SimSpec::default()
-    }
-}
-
-fn las_reader_works(path: &Path) -> Result<(), String> {
-    let mut src =
-        damwatch::cloud::open(path, &ReadOptions::default()).map_err(|e| e.to_string())?;
-    let mut chunk = PointChunk::default();
-    let more = src
-        .next_chunk(&mut chunk, 1 << 16)
-        .map_err(|e| e.to_string())?;
-    if !more && chunk.xyz.is_empty() {
-        return Err("the LAS reader returned no points".into());
-    }
-    Ok(())
+    let tilted = FieldDeformation {
+        tilt_u_gon: STEP_GON * f64::from(k),
+        ..FieldDeformation::default()
+    };
+    wall_with(
+        k,
+        10 + u64::from(k),
+        [("001_002".to_string(), tilted)].into(),
+    )
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -65,54 +41,28 @@ async fn a_tilting_field_fires_at_its_persistence_then_escalates() {
         let name = format!("{}.las", spec(k).acquired_at.format("%Y-%m-%dT%H-%M"));
         write_epoch(&spec(k), &drop.join(name), SimFormat::Las).unwrap();
     }
-    if let Err(why) = las_reader_works(&drop.join("2026-01-01T08-00.las")) {
-        println!("skipped: the LAS reader is missing ({why})");
-        eprintln!("skipped: the LAS reader is missing ({why})");
+    let test = "a_tilting_field_fires_at_its_persistence_then_escalates";
+    if !las_works(test, &drop.join("2026-01-01T08-00.las")) {
         return;
     }
-    let cfg_path = dir.path().join("damwatch.toml");
-    std::fs::write(
-        &cfg_path,
-        r#"
-version = 1
-[store]
-path = "damwatch.db"
-[daemon]
-settle = "200ms"
-rescan_every = "1s"
-[smtp]
-transport = "file"
-outbox_dir = "outbox"
-from = "damwatch <damwatch@dam.example.org>"
-[[structure]]
-name = "wall"
-drop = "drop"
-surface = "concrete"
-field_size = 2.0
-  [structure.recipients]
-  warning = ["eng@dam.example.org"]
-  alarm = ["eng@dam.example.org", "safety@dam.example.org"]
-  [[structure.rule]]
-  name = "tilt-warning"
-  metric = "angle"
-  level = "warning"
-  above = 0.12
-  persistence = 2
-  [[structure.rule]]
-  name = "tilt-alarm"
-  metric = "angle"
-  level = "alarm"
-  above = 0.22
-"#,
-    )
-    .unwrap();
+    let rule = |name: &str, level: &str, above: f64, extra: &str| {
+        format!(
+            "[[structure.rule]]\nname = \"{name}\"\nmetric = \"angle\"\nlevel = \"{level}\"\n\
+             above = {above:?}\n{extra}"
+        )
+    };
+    let cfg_path = SiteConfig {
+        settle: "200ms",
+        alarm_recipients: true,
+        rules: rule("tilt-warning", "warning", 0.12, "persistence = 2\n")
+            + &rule("tilt-alarm", "alarm", 0.22, ""),
+        ..SiteConfig::default()
+    }
+    .write(dir.path());
     let config = Config::load(&cfg_path).unwrap();
     let outbox = dir.path().join("outbox");
     let db = dir.path().join("damwatch.db");
-    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-    let daemon = tokio::spawn(damwatch::daemon::run(config, async {
-        let _ = rx.await;
-    }));
+    let daemon = InProcess::start(&config);
     let start = Instant::now();
     let accepted = || async {
         let Ok(pool) =
@@ -132,8 +82,7 @@ field_size = 2.0
     }
     // The notifier runs on its own; give it a moment after the last commit.
     tokio::time::sleep(Duration::from_secs(1)).await;
-    let _ = tx.send(());
-    daemon.await.unwrap().unwrap();
+    daemon.stop().await;
     assert_eq!(accepted().await, 6);
 
     let mut mails: Vec<(String, String, Vec<u8>)> = std::fs::read_dir(&outbox)
@@ -196,17 +145,8 @@ field_size = 2.0
     );
     // Both pictures travel inline (the change-N raster and the trend plot of the worst
     // fields) and decode as PNGs.
-    fn pngs(p: &mailparse::ParsedMail<'_>, out: &mut Vec<Vec<u8>>) {
-        if p.ctype.mimetype == "image/png" {
-            out.push(p.get_body_raw().unwrap());
-        }
-        for s in &p.subparts {
-            pngs(s, out);
-        }
-    }
     for (what, raw) in [("warning", &warning.2), ("alarm", &alarm.2)] {
-        let mut images = Vec::new();
-        pngs(&mailparse::parse_mail(raw).unwrap(), &mut images);
+        let images = png_parts(raw);
         assert_eq!(
             images.len(),
             2,
@@ -240,26 +180,26 @@ async fn after_a_corrupt_file_the_next_good_epoch_is_processed_normally() {
     std::fs::create_dir_all(&drop).unwrap();
     let good = drop.join("2026-01-08T08-00.las");
     write_epoch(&spec(0), &good, SimFormat::Las).unwrap();
-    if let Err(why) = las_reader_works(&good) {
-        println!("skipped: the LAS reader is missing ({why})");
+    if !las_works(
+        "after_a_corrupt_file_the_next_good_epoch_is_processed_normally",
+        &good,
+    ) {
         return;
     }
     // Older by name, so it is taken first: a truncated copy of a real file.
     let bytes = std::fs::read(&good).unwrap();
     std::fs::write(drop.join("2026-01-01T08-00.las"), &bytes[..bytes.len() / 3]).unwrap();
-    let cfg_path = dir.path().join("damwatch.toml");
-    std::fs::write(
-        &cfg_path,
-        "version = 1\n[store]\npath = \"damwatch.db\"\n[daemon]\nsettle = \"200ms\"\n\
-         [[structure]]\nname = \"wall\"\ndrop = \"drop\"\nsurface = \"concrete\"\nfield_size = 2.0\n",
-    )
-    .unwrap();
+    // No [smtp]: the failure is recorded, not emailed.
+    let cfg_path = SiteConfig {
+        settle: "200ms",
+        rescan_every: None,
+        smtp: None,
+        ..SiteConfig::default()
+    }
+    .write(dir.path());
     let config = Config::load(&cfg_path).unwrap();
     let db = dir.path().join("damwatch.db");
-    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-    let daemon = tokio::spawn(damwatch::daemon::run(config, async {
-        let _ = rx.await;
-    }));
+    let daemon = InProcess::start(&config);
     let statuses = || async {
         let Ok(pool) =
             sqlx::SqlitePool::connect(&format!("sqlite://{}?mode=ro", db.display())).await
@@ -278,8 +218,7 @@ async fn after_a_corrupt_file_the_next_good_epoch_is_processed_normally() {
     while start.elapsed() < Duration::from_secs(60) && statuses().await.len() < 2 {
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
-    let _ = tx.send(());
-    daemon.await.unwrap().unwrap();
+    daemon.stop().await;
     let s = statuses().await;
     assert_eq!(s.len(), 2, "{s:?}");
     assert!(

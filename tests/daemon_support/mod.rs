@@ -496,3 +496,77 @@ pub fn png_parts(raw: &[u8]) -> Vec<Vec<u8>> {
     walk(&mailparse::parse_mail(raw).unwrap(), &mut out);
     out
 }
+
+/// `damwatch::daemon::run` in-process on the test's tokio runtime (the daemon_wall,
+/// daemon_files and daemon_smtp tests), stopped through its shutdown future as SIGTERM would.
+pub struct InProcess {
+    stop: tokio::sync::oneshot::Sender<()>,
+    task: tokio::task::JoinHandle<anyhow::Result<()>>,
+}
+
+impl InProcess {
+    /// Starts the daemon on `config`.
+    pub fn start(config: &damwatch::config::Config) -> InProcess {
+        let (stop, rx) = tokio::sync::oneshot::channel::<()>();
+        let cfg = config.clone();
+        let task = tokio::spawn(async move {
+            damwatch::daemon::run(cfg, async {
+                let _ = rx.await;
+            })
+            .await
+        });
+        InProcess { stop, task }
+    }
+
+    /// Asks it to stop and waits; panics when it had stopped with an error (or panicked).
+    pub async fn stop(self) {
+        let _ = self.stop.send(());
+        if let Err(e) = self.task.await.unwrap() {
+            panic!("the daemon stopped with an error: {e:#}");
+        }
+    }
+}
+
+/// Runs the daemon in-process until `until` holds (polled every 50 ms) or `limit` passes;
+/// returns whether it held.
+pub async fn run_until<F, Fut>(config: &damwatch::config::Config, limit: Duration, until: F) -> bool
+where
+    F: Fn() -> Fut,
+    Fut: std::future::Future<Output = bool>,
+{
+    let daemon = InProcess::start(config);
+    let start = Instant::now();
+    let mut ok = false;
+    while start.elapsed() < limit {
+        if until().await {
+            ok = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    daemon.stop().await;
+    ok
+}
+
+/// Rows of `sql` from the database at `db`, from inside a tokio runtime (where [`Db`] cannot
+/// block). Read-only and without migrations: the daemon owns the schema, and a second migrator
+/// racing it at start-up would be the test's fault, not the daemon's. Before the daemon created
+/// the tables the answer is "nothing yet".
+pub async fn query_rows<T>(db: &Path, sql: &'static str) -> Vec<T>
+where
+    T: for<'r> sqlx::FromRow<'r, sqlx::sqlite::SqliteRow> + Send + Unpin,
+{
+    if !db.exists() {
+        return Vec::new();
+    }
+    let url = format!("sqlite://{}?mode=ro", db.display());
+    let Ok(pool) = sqlx::SqlitePool::connect(&url).await else {
+        return Vec::new();
+    };
+    let rows = sqlx::query_as(sql)
+        .fetch_all(&pool)
+        .await
+        .unwrap_or_default();
+    pool.close().await;
+    rows
+}

@@ -4,6 +4,13 @@
 use assert_cmd::Command;
 use predicates::prelude::*;
 
+/// `damwatch check-config --config CONFIG`, ready to run.
+fn check_config(config: &std::path::Path) -> Command {
+    let mut cmd = Command::cargo_bin("damwatch").unwrap();
+    cmd.args(["check-config", "--config"]).arg(config);
+    cmd
+}
+
 #[test]
 fn print_config_prints_the_example_and_check_config_accepts_it() {
     let dir = tempfile::tempdir().unwrap();
@@ -20,10 +27,7 @@ fn print_config_prints_the_example_and_check_config_accepts_it() {
     // which one, and what to do, and fails, as the daemon would.
     let example_drop = "/srv/damwatch/drop/klimkowka-downstream";
     if !std::path::Path::new(example_drop).exists() {
-        Command::cargo_bin("damwatch")
-            .unwrap()
-            .args(["check-config", "--config"])
-            .arg(&path)
+        check_config(&path)
             .assert()
             .failure()
             .stderr(predicate::str::contains(format!(
@@ -41,10 +45,7 @@ fn print_config_prints_the_example_and_check_config_accepts_it() {
         .unwrap()
         .replace(example_drop, &drop.display().to_string());
     std::fs::write(&path, text).unwrap();
-    Command::cargo_bin("damwatch")
-        .unwrap()
-        .args(["check-config", "--config"])
-        .arg(&path)
+    check_config(&path)
         .assert()
         .success()
         .stdout(predicate::str::contains(
@@ -97,12 +98,7 @@ fn a_missing_drop_folder_stops_run_saying_what_to_do() {
 fn an_unreadable_config_says_what_to_do() {
     let dir = tempfile::tempdir().unwrap();
     // A folder given as the configuration.
-    let out = Command::cargo_bin("damwatch")
-        .unwrap()
-        .args(["check-config", "--config"])
-        .arg(dir.path())
-        .output()
-        .unwrap();
+    let out = check_config(dir.path()).output().unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
@@ -117,12 +113,7 @@ fn an_unreadable_config_says_what_to_do() {
         println!("skipped the permission case: this user (root?) reads a mode-000 file");
         return;
     }
-    let out = Command::cargo_bin("damwatch")
-        .unwrap()
-        .args(["check-config", "--config"])
-        .arg(&path)
-        .output()
-        .unwrap();
+    let out = check_config(&path).output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("sudo chown root:damwatch"), "{err}");
 }
@@ -155,10 +146,7 @@ fn check_config_names_the_key_of_a_bad_rule() {
         "version = 1\n[[structure]]\nname = \"w\"\nsurface = \"concrete\"\nfield_size = 1\n[[structure.rule]]\nmetric = \"change_n\"\nlevel = \"warning\"\nabove = 0.01\nmin_duration = \"3x\"\n",
     )
     .unwrap();
-    Command::cargo_bin("damwatch")
-        .unwrap()
-        .args(["check-config", "--config"])
-        .arg(&path)
+    check_config(&path)
         .assert()
         .failure()
         .stderr(predicate::str::contains(

@@ -1,6 +1,6 @@
 #!/bin/sh
 # Creates tests/smtp/.venv with the loopback SMTP server's packages (aiosmtpd, trustme).
-# Idempotent: an existing venv that imports both is kept. tests/smtp.rs runs this itself.
+# Idempotent: an existing venv that imports both is kept. tests/smtp_support/mod.rs runs this itself.
 set -eu
 cd "$(dirname "$0")"
 if [ -x .venv/bin/python ] && .venv/bin/python -c 'import aiosmtpd, trustme' 2>/dev/null; then

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""A loopback SMTP server for damwatch's delivery tests (tests/smtp.rs).
+"""A loopback SMTP server for damwatch's delivery tests (started by tests/smtp_support/mod.rs).
 
 It listens on 127.0.0.1 on a free port and prints `READY <port>` on stdout once it accepts
 connections. Every accepted message is written to OUT/NNNN.eml (the raw bytes as received)

@@ -676,16 +676,21 @@ async fn structure_status(
             "age_s": (now - acquired).num_seconds(),
         }));
     }
-    if let Some(a) = last_epoch(&mut c, srow.id, true).await? {
-        s.last_accepted_epoch_id = Some(a.id);
-        // The same clock as the daemon's overdue check: the processing time of the last
-        // accepted epoch (when it arrived), not its acquisition time.
-        if let Some(every) = st.expect_every.and_then(|d| TimeDelta::from_std(d).ok()) {
-            let late = now - parse_ts(&a.processed_at)? - every;
-            if late > TimeDelta::zero() {
-                s.overdue = true;
-                s.overdue_by_s = Some(late.num_seconds());
-            }
+    // The same clock as the daemon's overdue check: the processing time of the last accepted
+    // epoch (when it arrived), not its acquisition time; with none yet, when the structure was
+    // first watched.
+    let since = match last_epoch(&mut c, srow.id, true).await? {
+        Some(a) => {
+            s.last_accepted_epoch_id = Some(a.id);
+            a.processed_at
+        }
+        None => srow.created_at.clone(),
+    };
+    if let Some(every) = st.expect_every.and_then(|d| TimeDelta::from_std(d).ok()) {
+        let late = now - parse_ts(&since)? - every;
+        if late > TimeDelta::zero() {
+            s.overdue = true;
+            s.overdue_by_s = Some(late.num_seconds());
         }
     }
     let failed: Option<(i64, String, Option<String>, String)> = sqlx::query_as(

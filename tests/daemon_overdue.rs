@@ -145,3 +145,45 @@ fn a_firing_alert_is_reminded_between_epochs_by_a_time_driven_email() {
     let after_s: f64 = rows[1][2].parse().unwrap();
     assert!(after_s >= REPEAT_S as f64, "reminded after {after_s} s");
 }
+
+/// A structure whose scanner never delivers is overdue too: the daemon counts from when it
+/// first watched the structure (its row is created at start), not from an epoch that never
+/// came.
+#[test]
+fn a_structure_that_never_got_an_epoch_is_overdue_after_expect_every() {
+    let test = "a_structure_that_never_got_an_epoch_is_overdue_after_expect_every";
+    let Some(site) = Site::new(test, &wall(0, &[])) else {
+        return;
+    };
+    // Nothing in the drop folder at all.
+    std::fs::remove_file(&site.first).unwrap();
+    let expect_every = format!("{EXPECT_S}s");
+    let cfg = site.write_config(&SiteConfig {
+        expect_every: Some(&expect_every),
+        ..SiteConfig::default()
+    });
+    let (outbox, db) = (&site.outbox, &site.db);
+    let mut d = site.start(&cfg);
+    d.wait_for(
+        Duration::from_secs(EXPECT_S as u64 + 15),
+        "no overdue email for a structure without epochs",
+        || eml_files(outbox).len() == 1,
+    );
+    d.stop_ok();
+    let mails = eml_files(outbox);
+    assert_eq!(mails.len(), 1);
+    assert!(
+        header(&mails[0], "Subject").starts_with("[WARNING] wall: overdue"),
+        "{}",
+        header(&mails[0], "Subject")
+    );
+    // No earlier than expect_every after the structure's row was made at start.
+    let times = db.rows(
+        "SELECT (julianday(t.at) - julianday(s.created_at)) * 86400.0 \
+         FROM alert_transitions t, structures s WHERE t.transition_json LIKE '%system:overdue%'",
+    );
+    assert_eq!(times.len(), 1, "{times:?}");
+    let late_s: f64 = times[0][0].parse().unwrap();
+    assert!(late_s >= EXPECT_S as f64, "fired after {late_s} s");
+    assert!(db.rows("SELECT id FROM epochs").is_empty());
+}

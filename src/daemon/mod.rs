@@ -170,6 +170,19 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
             }
         }
     };
+    // Every watched structure has its row from the first start on: the overdue check counts
+    // from it while no epoch was ever accepted.
+    for f in &folders {
+        let st = &f.pipeline.structure;
+        let mut tx = store.begin(crate::store::FailAt::never()).await?;
+        tx.upsert_structure(
+            &st.name,
+            &serde_json::to_string(&**st).context("serialising a structure's configuration")?,
+            &crate::store::now(),
+        )
+        .await?;
+        tx.commit().await?;
+    }
     // A configured reference goes first, before any dropped scan can become the reference.
     for f in &folders {
         let st = &f.pipeline.structure;

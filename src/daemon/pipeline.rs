@@ -363,7 +363,12 @@ impl Pipeline {
         .fetch_one(&mut *conn)
         .await
         .context("reading the last accepted epoch")?;
-        let last = last.map(|t| store::parse_ts(&t)).transpose()?;
+        // Never an accepted epoch: count from when the daemon first watched the structure (its
+        // row is created at start), so a scanner that never delivers is reported too.
+        let last = match last {
+            Some(t) => Some(store::parse_ts(&t)?),
+            None => Some(store::parse_ts(&srow.created_at)?),
+        };
         let previous = load_states_in(conn, srow.id).await?;
         let silences = store::silences::active(conn, &st.name, now).await?;
         let ev = rules::tick(&st.structure_rules(), &previous, last, &silences, now);

@@ -132,3 +132,55 @@ fn sigterm_mid_batch_then_restart_loses_and_repeats_nothing() {
     let got_set: BTreeSet<&str> = got.iter().map(String::as_str).collect();
     assert_eq!(got_set, ids, "received Message-IDs differ from the outbox");
 }
+
+/// SIGTERM while one large epoch is being processed: the daemon does not wait for it. It exits
+/// (successfully) within 10 s of the signal, the epoch is either committed whole or not at
+/// all, and after a restart it is stored exactly once.
+#[test]
+fn sigterm_during_a_large_epoch_stops_at_once_and_loses_nothing() {
+    let test = "sigterm_during_a_large_epoch_stops_at_once_and_loses_nothing";
+    // 40 m × 30 m at 3 cm: 1.3 M points, 300 fields. Reading and fitting them takes far longer
+    // than the milliseconds between the "processing" log line and the signal.
+    let big = damwatch::simulate::SimSpec {
+        size_m: [40.0, 30.0],
+        spacing_m: 0.03,
+        ..wall(0, &[])
+    };
+    let Some(site) = Site::new(test, &big) else {
+        return;
+    };
+    let cfg = site.write_config(&SiteConfig::default());
+    let mut d = site.start(&cfg);
+    let log = d.log.clone();
+    d.wait_for(Duration::from_secs(120), "processing never started", || {
+        std::fs::read_to_string(&log)
+            .unwrap_or_default()
+            .contains("processing")
+    });
+    let t = std::time::Instant::now();
+    let st = d.stop(Duration::from_secs(10));
+    let stop_s = t.elapsed().as_secs_f64();
+    assert!(st.success(), "{st:?}");
+    let first_run = site.accepted();
+    println!("stopped {stop_s:.2} s after SIGTERM; committed before the stop: {first_run}");
+    // Abandoned, not finished: the signal came milliseconds after processing began, and the
+    // processing of this epoch takes hundreds of milliseconds even on a fast machine (printed
+    // below). A daemon that waited for the epoch would have committed it.
+    assert_eq!(
+        first_run, 0,
+        "the epoch in hand was finished instead of abandoned"
+    );
+    assert!(site.first.is_file(), "the file stays in the drop folder");
+    // Restart: processed (or recognised) once, never twice.
+    let started = std::time::Instant::now();
+    let mut d = site.start(&cfg);
+    d.wait_for(
+        Duration::from_secs(120),
+        "the epoch was not stored after the restart",
+        || site.accepted() == 1,
+    );
+    let full_s = started.elapsed().as_secs_f64();
+    d.stop_ok();
+    assert_eq!(site.accepted(), 1);
+    println!("a whole run with this epoch took {full_s:.2} s");
+}

@@ -10,9 +10,11 @@
 //! (and every `min(expect_every / 10, 1 h)`), [`pipeline::Pipeline::tick`] runs the time-driven
 //! alert checks: the overdue alert and reminders, each in its own transaction.
 //!
-//! Shutdown is checked only between files: the epoch in hand is committed whole, or (if the
-//! process is killed) not at all; files not yet started stay in the drop folder for the next
-//! start.
+//! Shutdown does not wait for the epoch in hand: its processing is dropped, so its transaction
+//! is either already committed or rolled back, and the file stays in the drop folder (a
+//! committed one is recognised by its hash at the next start). Files not yet started stay too.
+//! The process exits within a few seconds (an email being sent gets 3 s, work left on blocking
+//! threads 1 s).
 //!
 //! SIGHUP does not reload the configuration: it is logged and otherwise ignored (rather than
 //! ending the process, its default action). A reload would have to swap drop folders, rules,
@@ -94,6 +96,13 @@ pub fn tick_interval(config: &Config) -> Duration {
 async fn stop_requested<F: Future<Output = ()>>(shutdown: &mut std::pin::Pin<&mut F>) -> bool {
     std::future::poll_fn(|cx| std::task::Poll::Ready(shutdown.as_mut().poll(cx).is_ready())).await
 }
+
+/// How long a stop waits for the notifier's email in progress.
+const NOTIFIER_STOP: Duration = Duration::from_secs(3);
+
+/// How long `run_main` waits, after the loop ended, for work left on blocking threads (an
+/// abandoned fit) before the process exits anyway.
+const BLOCKING_STOP: Duration = Duration::from_secs(1);
 
 /// Runs the daemon until `shutdown` completes.
 pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::Result<()> {
@@ -265,7 +274,19 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                             stopping = true;
                             break 'folders;
                         }
-                        match f.pipeline.process(&p).await {
+                        // A stop during a file does not wait for it: the processing is
+                        // dropped, its transaction (not committed) rolls back and the file
+                        // stays for the next start. A numerical step still running on a
+                        // blocking thread is left behind (`run_main` does not wait for it).
+                        let result = tokio::select! {
+                            r = f.pipeline.process(&p) => r,
+                            () = &mut shutdown => {
+                                info!(path = %p.display(), "stopping during this file: it is left for the next start");
+                                stopping = true;
+                                break 'folders;
+                            }
+                        };
+                        match result {
                             Ok(o) => {
                                 processed += 1;
                                 match &o {
@@ -298,7 +319,15 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
     drop(fs_watcher);
     let _ = stop_tx.send(true);
     if let Some(n) = notifier {
-        let _ = n.await;
+        // An SMTP conversation in progress may take up to its timeout; the row it was sending
+        // stays pending and is sent again (same Message-ID) after the next start.
+        let abort = n.abort_handle();
+        if tokio::time::timeout(NOTIFIER_STOP, n).await.is_err() {
+            warn!(
+                "the email in progress did not finish within {NOTIFIER_STOP:?}: sent again at the next start"
+            );
+            abort.abort();
+        }
     }
     store.close().await;
     Ok(())
@@ -309,7 +338,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
 pub fn run_main(config_path: &Path) -> anyhow::Result<()> {
     let config = Config::load(config_path)?;
     let rt = tokio::runtime::Runtime::new().context("starting the async runtime")?;
-    rt.block_on(async move {
+    let result = rt.block_on(async move {
         // Registered before anything else runs: from here on SIGTERM and SIGHUP are ours, not
         // the default action (which ends the process at once).
         #[cfg(unix)]
@@ -345,7 +374,10 @@ pub fn run_main(config_path: &Path) -> anyhow::Result<()> {
             }
         };
         run(config, shutdown).await
-    })
+    });
+    // Not the runtime's drop, which would wait for an abandoned fit to finish.
+    rt.shutdown_timeout(BLOCKING_STOP);
+    result
 }
 
 #[cfg(test)]

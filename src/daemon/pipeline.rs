@@ -107,6 +107,7 @@ impl Pipeline {
     }
 
     async fn process_at(&self, path: &Path, file_away: bool) -> anyhow::Result<FileOutcome> {
+        info!(structure = %self.structure.name, path = %path.display(), "processing");
         let prep = self.prepare(path).await?;
         let mut tx = self.store.begin(store::FailAt::never()).await?;
         let now = Utc::now();

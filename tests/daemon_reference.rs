@@ -72,36 +72,24 @@ fn the_configured_reference_goes_first_and_stays_where_it_is() {
     std::fs::create_dir_all(dir.join("drop")).unwrap();
     std::fs::create_dir_all(dir.join("ref")).unwrap();
     std::fs::create_dir_all(dir.join("staging")).unwrap();
-    damwatch(
-        dir,
-        &[
-            "simulate",
-            "--size",
-            "6x4",
-            "--spacing",
-            "0.05",
-            "--seed",
-            "1",
-            "--out",
-            "ref/ref.las",
-        ],
-    );
-    // The scan dropped first, before the daemon starts: without the configured reference it
-    // would become the reference.
-    damwatch(
-        dir,
-        &[
-            "simulate",
-            "--size",
-            "6x4",
-            "--spacing",
-            "0.05",
-            "--seed",
-            "2",
-            "--out",
-            "staging/2026-02-01T08-00.las",
-        ],
-    );
+    // The reference (outside the drop folder), and the scan dropped first, before the daemon
+    // starts: without the configured reference that scan would become the reference.
+    for (seed, out) in [("1", "ref/ref.las"), ("2", "staging/2026-02-01T08-00.las")] {
+        damwatch(
+            dir,
+            &[
+                "simulate",
+                "--size",
+                "6x4",
+                "--spacing",
+                "0.05",
+                "--seed",
+                seed,
+                "--out",
+                out,
+            ],
+        );
+    }
     std::fs::rename(
         dir.join("staging/2026-02-01T08-00.las"),
         dir.join("drop/2026-02-01T08-00.las"),

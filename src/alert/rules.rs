@@ -104,77 +104,7 @@ impl fmt::Display for Level {
     }
 }
 
-/// A per-field comparison quantity (see [`FieldComparison`]).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
-pub enum Metric {
-    /// Change N, metres (a magnitude).
-    ChangeN,
-    /// Angle between the normals, gon (a magnitude).
-    Angle,
-    /// Offset along the reference normal, metres (signed: compared as |offset|).
-    Offset,
-    /// Tilt about u, gon (signed: compared as |tilt|).
-    TiltU,
-    /// Tilt about v, gon (signed: compared as |tilt|).
-    TiltV,
-}
-
-impl Metric {
-    /// Every metric, in display order.
-    pub const ALL: [Metric; 5] = [
-        Metric::ChangeN,
-        Metric::Angle,
-        Metric::Offset,
-        Metric::TiltU,
-        Metric::TiltV,
-    ];
-
-    /// The config name: `change_n`, `angle`, `offset`, `tilt_u`, `tilt_v`.
-    pub fn name(self) -> &'static str {
-        match self {
-            Metric::ChangeN => "change_n",
-            Metric::Angle => "angle",
-            Metric::Offset => "offset",
-            Metric::TiltU => "tilt_u",
-            Metric::TiltV => "tilt_v",
-        }
-    }
-
-    /// Parses a config name.
-    pub fn parse(s: &str) -> Option<Metric> {
-        Metric::ALL.into_iter().find(|m| m.name() == s)
-    }
-
-    /// True for metrics with a sign (offset and tilts): rules compare their magnitude.
-    pub fn signed(self) -> bool {
-        matches!(self, Metric::Offset | Metric::TiltU | Metric::TiltV)
-    }
-
-    /// Unit of the value: `m` or `gon`.
-    pub fn unit(self) -> &'static str {
-        match self {
-            Metric::ChangeN | Metric::Offset => "m",
-            Metric::Angle | Metric::TiltU | Metric::TiltV => "gon",
-        }
-    }
-
-    /// The metric's (signed) value in a comparison; NaN where it was not computed.
-    pub fn of(self, c: &FieldComparison) -> f64 {
-        match self {
-            Metric::ChangeN => c.change_n_m,
-            Metric::Angle => c.angle_gon,
-            Metric::Offset => c.offset_m,
-            Metric::TiltU => c.tilt_u_gon,
-            Metric::TiltV => c.tilt_v_gon,
-        }
-    }
-}
-
-impl fmt::Display for Metric {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.name())
-    }
-}
+pub use crate::cluster::compare::Metric;
 
 /// What a rule looks at: a metric versus the reference, versus the previous epoch, or its trend.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]

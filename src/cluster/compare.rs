@@ -22,6 +22,91 @@ use super::GON_PER_RAD;
 use super::c2c::C2c;
 use super::fit::{EpochFit, FieldFit, FieldStatus};
 
+/// A per-field comparison quantity that rules and trends follow (one list for both).
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, serde::Serialize, serde::Deserialize,
+)]
+#[serde(rename_all = "snake_case")]
+pub enum Metric {
+    /// Change N, metres (a magnitude).
+    ChangeN,
+    /// Angle between the normals, gon (a magnitude).
+    Angle,
+    /// Offset along the reference normal, metres (signed: rules compare |offset|).
+    Offset,
+    /// Tilt about u, gon (signed: rules compare |tilt|).
+    TiltU,
+    /// Tilt about v, gon (signed: rules compare |tilt|).
+    TiltV,
+}
+
+impl Metric {
+    /// Every metric, in display and stored order.
+    pub const ALL: [Metric; 5] = [
+        Metric::ChangeN,
+        Metric::Angle,
+        Metric::Offset,
+        Metric::TiltU,
+        Metric::TiltV,
+    ];
+
+    /// The name in the config, the database and JSON: `change_n`, `angle`, `offset`,
+    /// `tilt_u`, `tilt_v`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Metric::ChangeN => "change_n",
+            Metric::Angle => "angle",
+            Metric::Offset => "offset",
+            Metric::TiltU => "tilt_u",
+            Metric::TiltV => "tilt_v",
+        }
+    }
+
+    /// Parses a name.
+    pub fn parse(s: &str) -> Option<Metric> {
+        Metric::ALL.into_iter().find(|m| m.name() == s)
+    }
+
+    /// True for metrics with a sign (offset and tilts): rules compare their magnitude.
+    pub fn signed(self) -> bool {
+        matches!(self, Metric::Offset | Metric::TiltU | Metric::TiltV)
+    }
+
+    /// Unit of the value (trend slopes are this per year): `m` or `gon`.
+    pub fn unit(self) -> &'static str {
+        match self {
+            Metric::ChangeN | Metric::Offset => "m",
+            Metric::Angle | Metric::TiltU | Metric::TiltV => "gon",
+        }
+    }
+
+    /// The metric's (signed) value in a comparison; NaN where it was not computed.
+    pub fn of(self, c: &FieldComparison) -> f64 {
+        match self {
+            Metric::ChangeN => c.change_n_m,
+            Metric::Angle => c.angle_gon,
+            Metric::Offset => c.offset_m,
+            Metric::TiltU => c.tilt_u_gon,
+            Metric::TiltV => c.tilt_v_gon,
+        }
+    }
+}
+
+impl std::str::FromStr for Metric {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Metric::parse(s).ok_or_else(|| {
+            format!("unknown metric {s:?}: use change_n, angle, offset, tilt_u or tilt_v")
+        })
+    }
+}
+
+impl std::fmt::Display for Metric {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 /// Surface type: selects the change-N formula.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]

@@ -7,85 +7,11 @@
 
 use sqlx::{QueryBuilder, Sqlite, SqliteConnection};
 
-use crate::cluster::FieldComparison;
 use crate::trend::{TrendStats, TrendStatus};
 
 use super::{SqlContext, StoreError, StoreTx, count, num, rows_per_statement};
 
-/// A per-epoch metric of a comparison that trends and rules follow.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Metric {
-    /// Change N, metres.
-    ChangeN,
-    /// Angle between the normals, gon.
-    Angle,
-    /// Offset along the reference normal, metres.
-    Offset,
-    /// Tilt about u, gon.
-    TiltU,
-    /// Tilt about v, gon.
-    TiltV,
-}
-
-impl Metric {
-    /// Every metric, in the stored order.
-    pub const ALL: [Metric; 5] = [
-        Metric::ChangeN,
-        Metric::Angle,
-        Metric::Offset,
-        Metric::TiltU,
-        Metric::TiltV,
-    ];
-
-    /// The name used in the config, the database and JSON.
-    pub fn name(self) -> &'static str {
-        match self {
-            Metric::ChangeN => "change_n",
-            Metric::Angle => "angle",
-            Metric::Offset => "offset",
-            Metric::TiltU => "tilt_u",
-            Metric::TiltV => "tilt_v",
-        }
-    }
-
-    /// The unit of the metric's values (trend slopes are this per year).
-    pub fn unit(self) -> &'static str {
-        match self {
-            Metric::ChangeN | Metric::Offset => "m",
-            Metric::Angle | Metric::TiltU | Metric::TiltV => "gon",
-        }
-    }
-
-    /// The metric's value in a comparison.
-    pub fn of(self, c: &FieldComparison) -> f64 {
-        match self {
-            Metric::ChangeN => c.change_n_m,
-            Metric::Angle => c.angle_gon,
-            Metric::Offset => c.offset_m,
-            Metric::TiltU => c.tilt_u_gon,
-            Metric::TiltV => c.tilt_v_gon,
-        }
-    }
-}
-
-impl std::str::FromStr for Metric {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        Metric::ALL
-            .into_iter()
-            .find(|m| m.name() == s)
-            .ok_or_else(|| {
-                format!("unknown metric {s:?}: use change_n, angle, offset, tilt_u or tilt_v")
-            })
-    }
-}
-
-impl std::fmt::Display for Metric {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
-}
+pub use crate::cluster::compare::Metric;
 
 /// The trends of one field to insert: every metric, in the order of [`Metric::ALL`].
 #[derive(Debug, Clone, PartialEq)]

@@ -194,6 +194,31 @@ pub struct FieldComparison {
     pub c2c: Option<C2c>,
 }
 
+impl FieldComparison {
+    /// A comparison with nothing computed yet: every number NaN, not significant, no C2C.
+    pub fn empty(id: String, status: FieldStatus, reason: String, diagonal_m: f64) -> Self {
+        Self {
+            id,
+            status,
+            reason,
+            angle_gon: f64::NAN,
+            tilt_u_gon: f64::NAN,
+            tilt_v_gon: f64::NAN,
+            centroid_distance_m: f64::NAN,
+            offset_m: f64::NAN,
+            change_n_m: f64::NAN,
+            diagonal_m,
+            sigma_tilt_u_gon: f64::NAN,
+            sigma_tilt_v_gon: f64::NAN,
+            sigma_offset_m: f64::NAN,
+            lod95_change_n_m: f64::NAN,
+            chi2: f64::NAN,
+            significant: false,
+            c2c: None,
+        }
+    }
+}
+
 /// A current epoch versus the reference, field by field.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Comparison {
@@ -235,25 +260,7 @@ pub fn compare_field(
     diagonal_m: f64,
     params: &CompareParams,
 ) -> FieldComparison {
-    let mut out = FieldComparison {
-        id: r.id.clone(),
-        status: FieldStatus::Ok,
-        reason: String::new(),
-        angle_gon: f64::NAN,
-        tilt_u_gon: f64::NAN,
-        tilt_v_gon: f64::NAN,
-        centroid_distance_m: f64::NAN,
-        offset_m: f64::NAN,
-        change_n_m: f64::NAN,
-        diagonal_m,
-        sigma_tilt_u_gon: f64::NAN,
-        sigma_tilt_v_gon: f64::NAN,
-        sigma_offset_m: f64::NAN,
-        lod95_change_n_m: f64::NAN,
-        chi2: f64::NAN,
-        significant: false,
-        c2c: None,
-    };
+    let mut out = FieldComparison::empty(r.id.clone(), FieldStatus::Ok, String::new(), diagonal_m);
     if !r.status.usable() || !c.status.usable() {
         // The worse of the two explains it; the reference's problem first.
         let (side, f) = if !r.status.usable() {

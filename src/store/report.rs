@@ -135,29 +135,12 @@ fn frame_grid(s: &StructureRow) -> Result<(Frame, Grid), ReportError> {
 
 /// A placeholder comparison for an epoch that was not compared (the first reference itself).
 fn not_compared(fit: &FieldFit, diagonal_m: f64, why: &str) -> FieldComparison {
-    FieldComparison {
-        id: fit.id.clone(),
-        status: if fit.status.usable() {
-            fit.status
-        } else {
-            FieldStatus::Rejected
-        },
-        reason: why.to_string(),
-        angle_gon: f64::NAN,
-        tilt_u_gon: f64::NAN,
-        tilt_v_gon: f64::NAN,
-        centroid_distance_m: f64::NAN,
-        offset_m: f64::NAN,
-        change_n_m: f64::NAN,
-        diagonal_m,
-        sigma_tilt_u_gon: f64::NAN,
-        sigma_tilt_v_gon: f64::NAN,
-        sigma_offset_m: f64::NAN,
-        lod95_change_n_m: f64::NAN,
-        chi2: f64::NAN,
-        significant: false,
-        c2c: None,
-    }
+    let status = if fit.status.usable() {
+        fit.status
+    } else {
+        FieldStatus::Rejected
+    };
+    FieldComparison::empty(fit.id.clone(), status, why.to_string(), diagonal_m)
 }
 
 /// The comparison keys of [`field_json`], for the `previous` object.

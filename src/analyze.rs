@@ -315,8 +315,9 @@ pub struct Analysis {
 
 /// The current epoch's points for C2C: already in memory, or to be read again.
 pub enum CurrentPoints<'a> {
-    /// Kept from the fit.
-    Kept(&'a FieldPoints),
+    /// Kept from the fit. The changed fields' points are copied out and the rest freed before
+    /// the reference is read again, so the two epochs are never both in memory.
+    Kept(FieldPoints),
     /// Read again from the epoch.
     Read(&'a dyn Replay),
 }
@@ -341,25 +342,27 @@ pub fn detail_changed_fields(
     if wanted.is_empty() {
         return Ok(());
     }
-    let rp = collect_fields(reference, frame, grid, &wanted)?;
+    let t = std::time::Instant::now();
     let cp = match current {
-        CurrentPoints::Kept(_) => Vec::new(),
+        CurrentPoints::Kept(p) => wanted.iter().map(|&i| p.field(i).to_vec()).collect(),
         CurrentPoints::Read(r) => collect_fields(r, frame, grid, &wanted)?,
     };
+    let rp = collect_fields(reference, frame, grid, &wanted)?;
+    let t_collect = t.elapsed();
     let results: Vec<_> = wanted
         .par_iter()
-        .enumerate()
-        .map(|(k, &i)| {
-            let cur = match current {
-                CurrentPoints::Kept(p) => p.field(i),
-                CurrentPoints::Read(_) => &cp[k],
-            };
-            c2c::c2c(&rp[k], cur, comparison.fields[i].change_n_m)
-        })
+        .zip(rp.par_iter().zip(&cp))
+        .map(|(&i, (r, c))| c2c::c2c(r, c, comparison.fields[i].change_n_m))
         .collect();
     for (&i, r) in wanted.iter().zip(results) {
         comparison.fields[i].c2c = r;
     }
+    tracing::debug!(
+        fields = wanted.len(),
+        collect_s = t_collect.as_secs_f64(),
+        c2c_s = (t.elapsed() - t_collect).as_secs_f64(),
+        "C2C timing"
+    );
     Ok(())
 }
 
@@ -369,6 +372,7 @@ pub fn analyze(
     current: &dyn Replay,
     opts: &AnalysisOptions,
 ) -> Result<Analysis, ClusterError> {
+    let t0 = std::time::Instant::now();
     let frame = build_frame(reference, &opts.frame)?;
     let grid = Grid::new(&frame, &opts.layout)?;
     let t = std::time::Instant::now();
@@ -388,7 +392,7 @@ pub fn analyze(
     if opts.c2c {
         detail_changed_fields(
             reference,
-            CurrentPoints::Kept(&cur_points),
+            CurrentPoints::Kept(cur_points),
             &frame,
             &grid,
             &mut comparison,
@@ -396,6 +400,7 @@ pub fn analyze(
         )?;
     }
     tracing::debug!(
+        frame_s = (t - t0).as_secs_f64(),
         reference_fit_s = t_ref.as_secs_f64(),
         current_fit_s = (t_cur - t_ref).as_secs_f64(),
         compare_c2c_s = (t.elapsed() - t_cur).as_secs_f64(),
@@ -613,8 +618,9 @@ pub fn run(args: &AnalyzeArgs) -> anyhow::Result<()> {
     let reference = replay_file(&args.reference, &ro)?;
     let current = replay_file(&args.current, &ro)?;
     let a = analyze(reference.as_ref(), current.as_ref(), &opts)?;
+    // Buffered: stdout alone flushes at every line, a system call per line of JSON.
     let stdout = std::io::stdout();
-    let mut out = stdout.lock();
+    let mut out = std::io::BufWriter::with_capacity(1 << 16, stdout.lock());
     match args.format {
         OutputFormat::Table => write_table(&mut out, &a)?,
         OutputFormat::Csv => write_csv(&mut out, &a)?,
@@ -623,6 +629,7 @@ pub fn run(args: &AnalyzeArgs) -> anyhow::Result<()> {
             writeln!(out)?;
         }
     }
+    out.flush()?;
     if let Some(path) = &args.raster {
         let title = format!(
             "change N: {} vs {}",

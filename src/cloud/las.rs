@@ -37,10 +37,10 @@ const HEADER_SIZE_1_4: usize = 375;
 /// description [u8; 32].
 const VLR_HEADER_SIZE: u64 = 54;
 
-/// Bytes per block read from an uncompressed file: 512 KiB (17 476 format-6 records) stays in a
-/// 1 MiB L2 cache between the read and the decode. Records of up to 65 535 bytes still make a
+/// Bytes per block read from an uncompressed file: 128 KiB (4 369 format-6 records) stays in L2
+/// cache between the read and the decode. Records of up to 65 535 bytes still make a
 /// block of at least one record.
-const LAS_BLOCK_BYTES: usize = 512 << 10;
+const LAS_BLOCK_BYTES: usize = 128 << 10;
 
 /// Records per block of an uncompressed file, at most; also the smallest LAZ block.
 const LAS_BLOCK_POINTS: usize = 65_536;
@@ -686,6 +686,8 @@ pub struct LasSource {
     pos: usize,
     end: usize,
     backend: Backend,
+    /// Byte offset of the first point record.
+    data_start: u64,
 }
 
 impl std::fmt::Debug for LasSource {
@@ -709,6 +711,11 @@ impl LasSource {
     /// Opens like [`LasSource::open`], with the given LAZ decoder (uncompressed files are read
     /// the same either way).
     pub fn open_with(path: &Path, decoding: LazDecoding) -> Result<Self, CloudError> {
+        Self::open_inner(path, decoding, true)
+    }
+
+    /// `read_time`: read the first block now to look at the first point's GPS time.
+    fn open_inner(path: &Path, decoding: LazDecoding, read_time: bool) -> Result<Self, CloudError> {
         let io = |e| CloudError::io(path, e);
         let mut file = File::open(path).map_err(io)?;
         let file_size = file.metadata().map_err(io)?.len();
@@ -818,16 +825,52 @@ impl LasSource {
             pos: 0,
             end: 0,
             backend,
+            data_start: header.offset_to_point_data,
         };
         let gps_possible =
             header.global_encoding & 1 == 1 && gps_time_offset(header.point_format).is_some();
-        if gps_possible && header.points > 0 {
+        if read_time && gps_possible && header.points > 0 {
             // The first block is read now (and kept) to look at the first point's GPS time.
             source.refill()?;
             source.info.acquired_at =
                 acquisition_time(&header, &source.buf[..record_len.min(source.end)]);
         }
         Ok(source)
+    }
+
+    /// Opens only the records `first .. first + count` of an uncompressed file (clamped to the
+    /// declared points), so that several readers can share the file's points between them.
+    /// Compressed files cannot be entered in the middle: `None`.
+    pub fn open_range(path: &Path, first: u64, count: u64) -> Result<Option<Self>, CloudError> {
+        // Only the range starting at the first point reads the acquisition time (its block is
+        // then the range's own first block).
+        let mut s = Self::open_inner(path, LazDecoding::Sequential, first == 0)?;
+        let total = s.info.declared_points.unwrap_or(0);
+        let first = first.min(total);
+        let count = count.min(total - first);
+        let record_len = s.record_len as u64;
+        let data_start = s.data_start;
+        let path = s.info.path.clone();
+        match &mut s.backend {
+            Backend::Las(file) => {
+                if first == 0 {
+                    // A block may already be in `buf`: keep what lies inside the range.
+                    let held = ((s.end - s.pos) as u64 / record_len).min(count);
+                    s.end = s.pos + (held * record_len) as usize;
+                    s.unread = count - held;
+                } else {
+                    file.seek(SeekFrom::Start(data_start + first * record_len))
+                        .map_err(|e| CloudError::io(&path, e))?;
+                    s.unread = count;
+                    s.delivered = first;
+                    s.pos = 0;
+                    s.end = 0;
+                }
+                Ok(Some(s))
+            }
+            Backend::Done if s.info.format == Format::Las => Ok(Some(s)),
+            _ => Ok(None),
+        }
     }
 
     /// Reads the next block of records into `buf`.

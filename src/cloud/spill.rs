@@ -13,6 +13,36 @@ use super::{CloudError, Format, PointChunk, PointSource, ReadOptions, ScanInfo, 
 pub trait Replay: Sync {
     /// Opens a new reader positioned at the first point.
     fn open(&self) -> Result<Box<dyn PointSource>, CloudError>;
+
+    /// Opens the points as at most `max_parts` consecutive ranges that can be read at the same
+    /// time, each by its own reader. Read one after the other, in order, they yield exactly the
+    /// points of [`Replay::open`], in the same order. The split depends only on the data and
+    /// `max_parts` (never on the machine), so two passes get the same parts. The default is one
+    /// part: a source that cannot be entered in the middle.
+    fn open_parts(&self, max_parts: usize) -> Result<Vec<Box<dyn PointSource>>, CloudError> {
+        let _ = max_parts;
+        Ok(vec![self.open()?])
+    }
+}
+
+/// Points below which a part is not worth its own reader (a quarter of a million points: about
+/// 5 ms of work, where starting a reader costs microseconds).
+pub const PART_POINTS: u64 = 1 << 18;
+
+/// How many parts of about equal size `total` points make: at least one, at most `max_parts`,
+/// none smaller than [`PART_POINTS`] unless there is only one.
+pub fn part_count(total: u64, max_parts: usize) -> usize {
+    let by_size = total.div_ceil(PART_POINTS).max(1);
+    by_size.min(max_parts.max(1) as u64) as usize
+}
+
+/// The range `(first, count)` of part `k` of `parts` over `total` points.
+pub fn part_range(total: u64, parts: usize, k: usize) -> (u64, u64) {
+    let p = parts.max(1) as u64;
+    let k = k as u64;
+    let first = total * k / p;
+    let next = total * (k + 1) / p;
+    (first, next - first)
 }
 
 /// One scan's points and its optional scanner origin.
@@ -65,7 +95,30 @@ impl Replay for MemoryCloud {
             cloud: self.clone(),
             scan: 0,
             pos: 0,
+            left: usize::MAX,
         }))
+    }
+
+    fn open_parts(&self, max_parts: usize) -> Result<Vec<Box<dyn PointSource>>, CloudError> {
+        let total: usize = self.scans.iter().map(Vec::len).sum();
+        let parts = part_count(total as u64, max_parts);
+        Ok((0..parts)
+            .map(|k| {
+                let (first, count) = part_range(total as u64, parts, k);
+                // The scan and position of global point `first`.
+                let (mut scan, mut pos) = (0, first as usize);
+                while scan < self.scans.len() && pos >= self.scans[scan].len() {
+                    pos -= self.scans[scan].len();
+                    scan += 1;
+                }
+                Box::new(MemorySource {
+                    cloud: self.clone(),
+                    scan,
+                    pos,
+                    left: count as usize,
+                }) as Box<dyn PointSource>
+            })
+            .collect())
     }
 }
 
@@ -73,6 +126,8 @@ struct MemorySource {
     cloud: MemoryCloud,
     scan: usize,
     pos: usize,
+    /// Points this reader may still hand out (its part's end).
+    left: usize,
 }
 
 impl PointSource for MemorySource {
@@ -86,12 +141,14 @@ impl PointSource for MemorySource {
         max_points: usize,
     ) -> Result<bool, CloudError> {
         chunk.xyz.clear();
-        while self.scan < self.cloud.scans.len() {
+        while self.scan < self.cloud.scans.len() && self.left > 0 {
             let pts = &self.cloud.scans[self.scan];
             if self.pos < pts.len() {
-                let end = (self.pos + max_points.max(1)).min(pts.len());
+                let n = max_points.max(1).min(self.left);
+                let end = (self.pos + n).min(pts.len());
                 chunk.xyz.extend_from_slice(&pts[self.pos..end]);
                 chunk.scan = self.scan;
+                self.left -= end - self.pos;
                 self.pos = end;
                 return Ok(true);
             }
@@ -123,6 +180,39 @@ impl Replay for FileCloud {
     fn open(&self) -> Result<Box<dyn PointSource>, CloudError> {
         super::open(&self.path, &self.options)
     }
+
+    /// Uncompressed LAS splits into record ranges; any other file is one part.
+    fn open_parts(&self, max_parts: usize) -> Result<Vec<Box<dyn PointSource>>, CloudError> {
+        if !matches!(super::detect(&self.path), Ok(Format::Las)) {
+            return Ok(vec![self.open()?]);
+        }
+        let Some(first) = super::las::LasSource::open_range(&self.path, 0, u64::MAX)? else {
+            return Ok(vec![self.open()?]); // LAZ behind a .las name
+        };
+        let total = first.info().declared_points.unwrap_or(0);
+        let parts = part_count(total, max_parts);
+        let mut out: Vec<Box<dyn PointSource>> = Vec::with_capacity(parts);
+        for k in 0..parts {
+            let (at, count) = part_range(total, parts, k);
+            let part =
+                super::las::LasSource::open_range(&self.path, at, count)?.ok_or_else(|| {
+                    CloudError::invalid(
+                        &self.path,
+                        Format::Las,
+                        "the file changed from uncompressed to compressed while it was read",
+                    )
+                })?;
+            if part.info().declared_points != Some(total) {
+                return Err(CloudError::invalid(
+                    &self.path,
+                    Format::Las,
+                    "the file changed while it was opened (a different point count)",
+                ));
+            }
+            out.push(Box::new(part));
+        }
+        Ok(out)
+    }
 }
 
 /// A file whose format is expensive to decode (LAZ, E57, text): the first pass decodes it and
@@ -141,6 +231,8 @@ pub struct SpillCloud {
 struct Spilled {
     file: std::sync::Arc<tempfile::NamedTempFile>,
     info: SourceInfo,
+    /// Byte offset and point count of every chunk in the spill, in order.
+    index: std::sync::Arc<Vec<(u64, u32)>>,
 }
 
 impl SpillCloud {
@@ -179,15 +271,7 @@ impl Replay for SpillCloud {
             CloudError::io(&self.path, std::io::Error::other("spill state poisoned"))
         })?;
         if let Some(s) = guard.as_ref() {
-            let f =
-                std::fs::File::open(s.file.path()).map_err(|e| CloudError::io(&self.path, e))?;
-            return Ok(Box::new(SpillReader {
-                reader: std::io::BufReader::with_capacity(1 << 20, f),
-                info: s.info.clone(),
-                path: self.path.clone(),
-                buf: Vec::new(),
-                _keep: s.file.clone(),
-            }));
+            return self.read_spill(s, 0, usize::MAX);
         }
         drop(guard);
         let inner = super::open(&self.path, &self.options)?;
@@ -208,6 +292,82 @@ impl Replay for SpillCloud {
             state: self.state.clone(),
             path: self.path.clone(),
             bytes: Vec::new(),
+            index: Vec::new(),
+            written: 0,
+        }))
+    }
+
+    /// Once the spill is written: parts of whole spilled chunks, of about equal point counts.
+    fn open_parts(&self, max_parts: usize) -> Result<Vec<Box<dyn PointSource>>, CloudError> {
+        let guard = self.state.lock().map_err(|_| {
+            CloudError::io(&self.path, std::io::Error::other("spill state poisoned"))
+        })?;
+        let Some(s) = guard.as_ref() else {
+            // Decode and spill the whole file first, so that this pass and every later one
+            // split the same spill the same way.
+            drop(guard);
+            let mut writer = self.open()?;
+            let mut chunk = PointChunk::with_capacity(super::DEFAULT_CHUNK_POINTS);
+            while writer.next_chunk(&mut chunk, super::DEFAULT_CHUNK_POINTS)? {}
+            drop(writer);
+            let spilled = self.state.lock().map_err(|_| {
+                CloudError::io(&self.path, std::io::Error::other("spill state poisoned"))
+            })?;
+            if spilled.is_none() {
+                return Err(CloudError::io(
+                    &self.path,
+                    std::io::Error::other("the spill file was not published"),
+                ));
+            }
+            drop(spilled);
+            return self.open_parts(max_parts);
+        };
+        let total: u64 = s.index.iter().map(|&(_, n)| u64::from(n)).sum();
+        let parts = part_count(total, max_parts);
+        let mut out = Vec::with_capacity(parts);
+        let (mut chunk, mut seen) = (0usize, 0u64);
+        for k in 0..parts {
+            let (first, count) = part_range(total, parts, k);
+            let end = first + count;
+            // Whole chunks: a part takes every chunk that starts before its end.
+            let start = chunk;
+            while chunk < s.index.len() && seen < end {
+                seen += u64::from(s.index[chunk].1);
+                chunk += 1;
+            }
+            if chunk > start {
+                out.push(self.read_spill(s, start, chunk - start)?);
+            }
+        }
+        if out.is_empty() {
+            out.push(self.read_spill(s, 0, 0)?);
+        }
+        Ok(out)
+    }
+}
+
+impl SpillCloud {
+    /// A reader of `chunks` spilled chunks from chunk `from`.
+    fn read_spill(
+        &self,
+        s: &Spilled,
+        from: usize,
+        chunks: usize,
+    ) -> Result<Box<dyn PointSource>, CloudError> {
+        use std::io::Seek;
+        let mut f =
+            std::fs::File::open(s.file.path()).map_err(|e| CloudError::io(&self.path, e))?;
+        if let Some(&(at, _)) = s.index.get(from) {
+            f.seek(std::io::SeekFrom::Start(at))
+                .map_err(|e| CloudError::io(&self.path, e))?;
+        }
+        Ok(Box::new(SpillReader {
+            reader: std::io::BufReader::with_capacity(1 << 20, f),
+            info: s.info.clone(),
+            path: self.path.clone(),
+            buf: Vec::new(),
+            chunks_left: chunks,
+            _keep: s.file.clone(),
         }))
     }
 }
@@ -220,6 +380,9 @@ struct SpillWriter {
     state: std::sync::Arc<std::sync::Mutex<Option<Spilled>>>,
     path: PathBuf,
     bytes: Vec<u8>,
+    /// Offset and size of every chunk written so far.
+    index: Vec<(u64, u32)>,
+    written: u64,
 }
 
 impl PointSource for SpillWriter {
@@ -249,6 +412,8 @@ impl PointSource for SpillWriter {
                 }
                 w.write_all(&self.bytes)
                     .map_err(|e| CloudError::io(path, e))?;
+                self.index.push((self.written, chunk.xyz.len() as u32));
+                self.written += self.bytes.len() as u64;
             }
         } else if let (Some(mut w), Some(tmp)) = (self.writer.take(), self.tmp.take()) {
             use std::io::Write;
@@ -260,6 +425,7 @@ impl PointSource for SpillWriter {
             *guard = Some(Spilled {
                 file: std::sync::Arc::new(tmp),
                 info: self.inner.info().clone(),
+                index: std::sync::Arc::new(std::mem::take(&mut self.index)),
             });
         }
         Ok(more)
@@ -271,6 +437,8 @@ struct SpillReader {
     info: SourceInfo,
     path: PathBuf,
     buf: Vec<u8>,
+    /// Spilled chunks this reader may still read (its part's end).
+    chunks_left: usize,
     _keep: std::sync::Arc<tempfile::NamedTempFile>,
 }
 
@@ -286,6 +454,10 @@ impl PointSource for SpillReader {
     ) -> Result<bool, CloudError> {
         use std::io::Read;
         chunk.xyz.clear();
+        if self.chunks_left == 0 {
+            return Ok(false);
+        }
+        self.chunks_left -= 1;
         let mut head = [0u8; 8];
         match self.reader.read_exact(&mut head) {
             Ok(()) => {}

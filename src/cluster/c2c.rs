@@ -2,10 +2,8 @@
 //!
 //! In: one field's reference and current points (f32 offsets from the field centre) and its
 //! change N. Out: a [`C2c`]: the histogram of nearest-neighbour distances from each current point
-//! to the reference points (k-d tree) and the share of points closer than change N (the last
+//! to the reference points (an exact search on a grid over the field, see [`PlaneIndex`]) and the share of points closer than change N (the last
 //! column of the paper's Table 6).
-
-use kiddo::{ImmutableKdTree, SquaredEuclidean};
 
 /// Cloud-to-cloud result of one field.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -30,22 +28,8 @@ pub fn c2c(reference: &[[f32; 3]], current: &[[f32; 3]], change_n_m: f64) -> Opt
     if reference.is_empty() || current.is_empty() {
         return None;
     }
-    let rp: Vec<[f64; 3]> = reference
-        .iter()
-        .map(|p| [f64::from(p[0]), f64::from(p[1]), f64::from(p[2])])
-        .collect();
-    let tree = ImmutableKdTree::<f64, 3>::new_from_slice(&rp).ok()?;
-    let mut d: Vec<f64> = current
-        .iter()
-        .map(|p| {
-            let q = [f64::from(p[0]), f64::from(p[1]), f64::from(p[2])];
-            tree.query(&q)
-                .nearest_one::<SquaredEuclidean<f64>>()
-                .execute()
-                .distance
-                .sqrt()
-        })
-        .collect();
+    let index = PlaneIndex::new(reference);
+    let mut d: Vec<f64> = current.iter().map(|q| index.nearest(q).sqrt()).collect();
     d.sort_by(f64::total_cmp);
     let n = d.len();
     let within = d.partition_point(|&x| x < change_n_m);
@@ -70,4 +54,190 @@ pub fn c2c(reference: &[[f32; 3]], current: &[[f32; 3]], change_n_m: f64) -> Opt
         edges_m,
         counts,
     })
+}
+
+/// Exact nearest-neighbour search among the points of one field.
+///
+/// A field's points lie near a plane parallel to (u, v), so they are bucketed in a 2-D grid
+/// over (u, v) with about one point per cell. A query looks at its own cell, then at rings of
+/// cells around it, and stops as soon as the next ring cannot hold anything closer: every point
+/// in ring r (Chebyshev distance r from the query's cell, clamped to the grid) lies at least
+/// (r − 1) cell sizes away in (u, v), so at least that far in 3-D. The answer is the exact
+/// nearest distance, whatever the points' spread along w.
+pub struct PlaneIndex {
+    /// Points sorted by cell, as f64.
+    pts: Vec<[f64; 3]>,
+    /// `start[c]..start[c + 1]`: the points of cell c (row-major, `nu` cells a row).
+    start: Vec<u32>,
+    origin: [f64; 2],
+    inv_h: f64,
+    h: f64,
+    nu: usize,
+    nv: usize,
+}
+
+impl PlaneIndex {
+    /// Indexes `points` (not empty).
+    pub fn new(points: &[[f32; 3]]) -> Self {
+        let n = points.len().max(1);
+        let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
+        for p in points {
+            for k in 0..2 {
+                lo[k] = lo[k].min(f64::from(p[k]));
+                hi[k] = hi[k].max(f64::from(p[k]));
+            }
+        }
+        let span = [(hi[0] - lo[0]).max(0.0), (hi[1] - lo[1]).max(0.0)];
+        // About one point per cell over the points' bounding box; never more cells than points.
+        let mut h = (span[0] * span[1] / n as f64).sqrt();
+        if h.is_nan() || h <= 0.0 {
+            h = (span[0].max(span[1]) / n as f64).max(1e-6);
+        }
+        let cells = |h: f64| {
+            (
+                ((span[0] / h) as usize + 1).max(1),
+                ((span[1] / h) as usize + 1).max(1),
+            )
+        };
+        let (mut nu, mut nv) = cells(h);
+        while nu * nv > 2 * n {
+            h *= 1.5;
+            (nu, nv) = cells(h);
+        }
+        let inv_h = 1.0 / h;
+        let cell_of = |p: &[f32; 3]| {
+            let cu = (((f64::from(p[0]) - lo[0]) * inv_h) as usize).min(nu - 1);
+            let cv = (((f64::from(p[1]) - lo[1]) * inv_h) as usize).min(nv - 1);
+            cv * nu + cu
+        };
+        let mut start = vec![0u32; nu * nv + 1];
+        for p in points {
+            start[cell_of(p) + 1] += 1;
+        }
+        for c in 0..nu * nv {
+            start[c + 1] += start[c];
+        }
+        let mut fill: Vec<u32> = start[..nu * nv].to_vec();
+        let mut pts = vec![[0.0; 3]; points.len()];
+        for p in points {
+            let c = cell_of(p);
+            pts[fill[c] as usize] = [f64::from(p[0]), f64::from(p[1]), f64::from(p[2])];
+            fill[c] += 1;
+        }
+        Self {
+            pts,
+            start,
+            origin: lo,
+            inv_h,
+            h,
+            nu,
+            nv,
+        }
+    }
+
+    /// Squared distance from `q` to the nearest indexed point (infinite when there is none).
+    pub fn nearest(&self, q: &[f32; 3]) -> f64 {
+        let q = [f64::from(q[0]), f64::from(q[1]), f64::from(q[2])];
+        let clamp = |x: f64, n: usize| -> isize {
+            let i = ((x * self.inv_h).floor()).clamp(0.0, (n - 1) as f64);
+            i as isize
+        };
+        let cu = clamp(q[0] - self.origin[0], self.nu);
+        let cv = clamp(q[1] - self.origin[1], self.nv);
+        let mut best = f64::INFINITY;
+        let (nu, nv) = (self.nu as isize, self.nv as isize);
+        let visit = |u: isize, v: isize, best: &mut f64| {
+            if u < 0 || v < 0 || u >= nu || v >= nv {
+                return;
+            }
+            let c = (v * nu + u) as usize;
+            for p in &self.pts[self.start[c] as usize..self.start[c + 1] as usize] {
+                let d = [p[0] - q[0], p[1] - q[1], p[2] - q[2]];
+                let d2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
+                if d2 < *best {
+                    *best = d2;
+                }
+            }
+        };
+        let rings = nu.max(nv);
+        for r in 0..=rings {
+            if r >= 1 {
+                let bound = (r - 1) as f64 * self.h;
+                if bound * bound >= best {
+                    break;
+                }
+            }
+            if r == 0 {
+                visit(cu, cv, &mut best);
+                continue;
+            }
+            for u in cu - r..=cu + r {
+                visit(u, cv - r, &mut best);
+                visit(u, cv + r, &mut best);
+            }
+            for v in cv - r + 1..=cv + r - 1 {
+                visit(cu - r, v, &mut best);
+                visit(cu + r, v, &mut best);
+            }
+        }
+        best
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The grid search gives exactly the brute-force nearest distance, on a noisy patch with
+    /// outliers far off the plane, a hole, a duplicate and queries outside the patch.
+    #[test]
+    fn plane_index_matches_brute_force() {
+        let mut state = 12345u64;
+        let mut rnd = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((state >> 11) as f64 / (1u64 << 53) as f64) as f32
+        };
+        let mut refp: Vec<[f32; 3]> = Vec::new();
+        while refp.len() < 3000 {
+            let p = [2.0 * rnd() - 1.0, 2.0 * rnd() - 1.0, 0.003 * (rnd() - 0.5)];
+            if p[0].hypot(p[1]) > 0.3 {
+                refp.push(p); // a hole in the middle
+            }
+        }
+        for k in 0..30 {
+            refp.push([rnd() - 0.5, rnd() - 0.5, 0.2 + k as f32 * 0.05]);
+        }
+        refp.push(refp[7]);
+        let index = PlaneIndex::new(&refp);
+        let mut queries: Vec<[f32; 3]> = (0..2000)
+            .map(|_| [2.4 * rnd() - 1.2, 2.4 * rnd() - 1.2, 0.01 * (rnd() - 0.5)])
+            .collect();
+        queries.extend([[0.0, 0.0, 0.0], [5.0, -5.0, 1.0], [0.0, 0.0, 3.0]]);
+        for q in &queries {
+            let brute = refp
+                .iter()
+                .map(|p| {
+                    let d: Vec<f64> = (0..3).map(|k| f64::from(p[k]) - f64::from(q[k])).collect();
+                    d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+                })
+                .fold(f64::INFINITY, f64::min);
+            assert_eq!(index.nearest(q), brute, "query {q:?}");
+        }
+    }
+
+    /// Degenerate patches: one point, and points on a line (zero area).
+    #[test]
+    fn plane_index_degenerate_patches() {
+        let one = PlaneIndex::new(&[[0.5, 0.5, 0.0]]);
+        assert_eq!(one.nearest(&[0.5, 1.5, 0.0]), 1.0);
+        let line: Vec<[f32; 3]> = (0..100).map(|i| [i as f32 * 0.01, 0.0, 0.0]).collect();
+        let index = PlaneIndex::new(&line);
+        let d = index.nearest(&[0.505, 0.02, 0.0]);
+        assert!(
+            (d - (0.005f64.powi(2) + 0.02f64.powi(2))).abs() < 1e-9,
+            "{d}"
+        );
+    }
 }

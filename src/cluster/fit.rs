@@ -11,12 +11,13 @@
 
 use rayon::prelude::*;
 
-use crate::cloud::{DEFAULT_CHUNK_POINTS, PointChunk, spill::Replay};
+use crate::cloud::spill::Replay;
 
 use super::ClusterError;
 use super::frame::Frame;
 use super::grid::Grid;
 use super::moments::Moments;
+use super::pass::{over_parts, over_same_parts};
 use super::sor;
 
 /// Parameters of steps 2–4.
@@ -174,24 +175,13 @@ struct Census {
     counts: Vec<u64>,
     cover: Vec<u16>,
     read: u64,
+    /// Counts per part of the file (see [`super::pass`]) and field: where each part's points of
+    /// a field go in the placing pass.
+    per_part: Vec<Vec<u64>>,
 }
 
 /// No field: the point is cropped, excluded or outside the grid.
 const NONE: u32 = u32::MAX;
-
-/// Per-point results of the assignment of one chunk, in input order.
-#[derive(Default)]
-struct Assigned {
-    /// Grid cell index, or [`NONE`].
-    cell: Vec<u32>,
-    /// Offsets from the cell centre (u, v) and w, metres, as stored.
-    local: Vec<[f32; 3]>,
-    /// 4 × 4 sub-cell index (0..16) within the cell.
-    sub: Vec<u8>,
-    /// Named rectangles: (point index, field index, local offsets, sub-cell), only when the
-    /// layout has named rectangles.
-    named: Vec<(u32, u32, [f32; 3], u8)>,
-}
 
 /// Assignment of frame points to fields, with the divisions precomputed.
 struct Assigner<'a> {
@@ -259,40 +249,23 @@ impl<'a> Assigner<'a> {
         (r * self.cols + c) as u32
     }
 
-    /// Assigns a chunk, in parallel, keeping input order.
-    fn chunk(&self, xyz: &[[f64; 3]], out: &mut Assigned) {
-        const PAR: usize = 8192;
-        let n = xyz.len();
-        out.cell.resize(n, NONE);
-        out.local.resize(n, [0.0; 3]);
-        out.sub.resize(n, 0);
-        out.named.clear();
-        xyz.par_chunks(PAR)
-            .zip(out.cell.par_chunks_mut(PAR))
-            .zip(out.local.par_chunks_mut(PAR))
-            .zip(out.sub.par_chunks_mut(PAR))
-            .for_each(|(((p, cell), local), sub)| {
-                for i in 0..p.len() {
-                    let q = self.frame.to_frame(p[i]);
-                    let f = self.cell(q);
-                    cell[i] = f;
-                    if f != NONE {
-                        (local[i], sub[i]) = self.local(f as usize, q);
-                    }
-                }
-            });
-        if !self.grid.layout.named.is_empty() {
-            for (i, p) in xyz.iter().enumerate() {
-                let q = self.frame.to_frame(*p);
-                if self.grid.excluded(q) {
-                    continue;
-                }
-                for (k, nr) in self.grid.layout.named.iter().enumerate() {
-                    if nr.rect.contains(q[0], q[1]) {
-                        let f = self.grid.n_cells + k;
-                        let (l, s) = self.local(f, q);
-                        out.named.push((i as u32, f as u32, l, s));
-                    }
+    /// Calls `to(field, local offsets, sub-cell)` for every field that holds world point `p`:
+    /// its grid cell, then every named rectangle that contains it.
+    #[inline]
+    fn each(&self, p: [f64; 3], mut to: impl FnMut(usize, [f32; 3], u8)) {
+        let q = self.frame.to_frame(p);
+        let c = self.cell(q);
+        if c != NONE {
+            let (l, s) = self.local(c as usize, q);
+            to(c as usize, l, s);
+        }
+        let named = &self.grid.layout.named;
+        if !named.is_empty() && !self.grid.excluded(q) {
+            for (k, nr) in named.iter().enumerate() {
+                if nr.rect.contains(q[0], q[1]) {
+                    let f = self.grid.n_cells + k;
+                    let (l, s) = self.local(f, q);
+                    to(f, l, s);
                 }
             }
         }
@@ -301,35 +274,49 @@ impl<'a> Assigner<'a> {
 
 fn census(epoch: &dyn Replay, frame: &Frame, grid: &Grid) -> Result<Census, ClusterError> {
     let nf = grid.fields.len();
+    let asg = Assigner::new(frame, grid);
+    let parts = over_parts(
+        epoch,
+        |_, _| Ok((vec![0u64; nf], vec![0u16; nf], 0u64)),
+        |(counts, cover, read), chunk| {
+            *read += chunk.xyz.len() as u64;
+            for &p in &chunk.xyz {
+                asg.each(p, |f, _, s| {
+                    counts[f] += 1;
+                    cover[f] |= 1 << s;
+                });
+            }
+            Ok(())
+        },
+    )?;
     let mut counts = vec![0u64; nf];
     let mut cover = vec![0u16; nf];
-    let mut src = epoch.open()?;
-    let mut chunk = PointChunk::with_capacity(DEFAULT_CHUNK_POINTS);
-    let mut read = 0u64;
-    let asg = Assigner::new(frame, grid);
-    let mut a = Assigned::default();
-    while src.next_chunk(&mut chunk, DEFAULT_CHUNK_POINTS)? {
-        read += chunk.xyz.len() as u64;
-        asg.chunk(&chunk.xyz, &mut a);
-        for (&f, &s) in a.cell.iter().zip(&a.sub) {
-            if f != NONE {
-                counts[f as usize] += 1;
-                cover[f as usize] |= 1 << s;
-            }
+    let mut read = 0;
+    let mut per_part = Vec::with_capacity(parts.len());
+    for (c, cv, r) in parts {
+        for f in 0..nf {
+            counts[f] += c[f];
+            cover[f] |= cv[f];
         }
-        for &(_, f, _, s) in &a.named {
-            counts[f as usize] += 1;
-            cover[f as usize] |= 1 << s;
-        }
+        read += r;
+        per_part.push(c);
     }
     Ok(Census {
         counts,
         cover,
         read,
+        per_part,
     })
 }
 
+/// One part's share of the placing buffer: a slice per field, and how much of each is filled.
+type PartSlots<'a> = (Vec<&'a mut [[f32; 3]]>, Vec<usize>);
+
 /// Places every point into its field's slice of one buffer, as f32 offsets from the field centre.
+///
+/// The buffer is split (safely, without copies) into one slice per field and part of the file,
+/// sized by the census, so the parts are placed in parallel and each field's points still end
+/// up in file order.
 fn place(
     epoch: &dyn Replay,
     frame: &Frame,
@@ -345,49 +332,59 @@ fn place(
         start.push(acc);
     }
     let mut buf = vec![[0f32; 3]; acc];
-    let mut fill: Vec<usize> = start[..nf].to_vec();
-    let mut src = epoch.open()?;
-    let path = src.info().path.clone();
-    let changed = |f: usize| {
+    let np = census.per_part.len();
+    let mut slices: Vec<PartSlots<'_>> = (0..np)
+        .map(|_| (Vec::with_capacity(nf), vec![0usize; nf]))
+        .collect();
+    let mut rest: &mut [[f32; 3]] = &mut buf;
+    for f in 0..nf {
+        for (k, part) in slices.iter_mut().enumerate() {
+            let (here, later) =
+                std::mem::take(&mut rest).split_at_mut(census.per_part[k][f] as usize);
+            part.0.push(here);
+            rest = later;
+        }
+    }
+    let asg = Assigner::new(frame, grid);
+    let changed = |f: usize, more: bool| {
         ClusterError::Params(format!(
-            "{}: the file changed while it was being read (field {} got more points on the second pass)",
-            path.display(),
-            grid.fields[f].id
+            "{}: the file changed while it was being read (field {} got {} points on the second pass)",
+            epoch_path(epoch).display(),
+            grid.fields[f].id,
+            if more { "more" } else { "fewer" }
         ))
     };
-    let mut chunk = PointChunk::with_capacity(DEFAULT_CHUNK_POINTS);
-    let asg = Assigner::new(frame, grid);
-    let mut a = Assigned::default();
-    while src.next_chunk(&mut chunk, DEFAULT_CHUNK_POINTS)? {
-        asg.chunk(&chunk.xyz, &mut a);
-        for (&f, l) in a.cell.iter().zip(&a.local) {
-            if f != NONE {
-                let f = f as usize;
-                let at = fill[f];
-                if at >= start[f + 1] {
-                    return Err(changed(f));
+    let placed = over_same_parts(epoch, slices, |(out, fill), chunk| {
+        let mut overflow = None;
+        for &p in &chunk.xyz {
+            asg.each(p, |f, l, _| match out[f].get_mut(fill[f]) {
+                Some(slot) => {
+                    *slot = l;
+                    fill[f] += 1;
                 }
-                buf[at] = *l;
-                fill[f] = at + 1;
+                None => overflow = Some(f),
+            });
+            if let Some(f) = overflow {
+                return Err(changed(f, true));
             }
         }
-        for &(_, f, l, _) in &a.named {
-            let f = f as usize;
-            let at = fill[f];
-            if at >= start[f + 1] {
-                return Err(changed(f));
-            }
-            buf[at] = l;
-            fill[f] = at + 1;
+        Ok(())
+    })?;
+    for (out, fill) in &placed {
+        if let Some(f) = (0..nf).find(|&f| fill[f] != out[f].len()) {
+            return Err(changed(f, false));
         }
     }
-    if fill.iter().zip(&start[1..]).any(|(a, b)| a != b) {
-        return Err(ClusterError::Params(format!(
-            "{}: the file changed while it was being read (fewer points on the second pass)",
-            path.display()
-        )));
-    }
+    drop(placed);
     Ok((buf, start))
+}
+
+/// The file name of an epoch, for messages.
+fn epoch_path(epoch: &dyn Replay) -> std::path::PathBuf {
+    epoch
+        .open()
+        .map(|s| s.info().path.clone())
+        .unwrap_or_default()
 }
 
 /// Median density of the fields that lie wholly inside the data: interior grid cells with all
@@ -513,25 +510,31 @@ pub fn collect_fields(
     for (k, &f) in wanted.iter().enumerate() {
         slot[f] = k;
     }
-    let mut out = vec![Vec::new(); wanted.len()];
     if wanted.is_empty() {
-        return Ok(out);
+        return Ok(Vec::new());
     }
-    let mut src = epoch.open()?;
-    let mut chunk = PointChunk::with_capacity(DEFAULT_CHUNK_POINTS);
     let asg = Assigner::new(frame, grid);
-    let mut a = Assigned::default();
-    while src.next_chunk(&mut chunk, DEFAULT_CHUNK_POINTS)? {
-        asg.chunk(&chunk.xyz, &mut a);
-        for (&f, l) in a.cell.iter().zip(&a.local) {
-            if f != NONE && slot[f as usize] != usize::MAX {
-                out[slot[f as usize]].push(*l);
+    let parts = over_parts(
+        epoch,
+        |_, _| Ok(vec![Vec::new(); wanted.len()]),
+        |out: &mut Vec<Vec<[f32; 3]>>, chunk| {
+            for &p in &chunk.xyz {
+                asg.each(p, |f, l, _| {
+                    if slot[f] != usize::MAX {
+                        out[slot[f]].push(l);
+                    }
+                });
             }
-        }
-        for &(_, f, l, _) in &a.named {
-            if slot[f as usize] != usize::MAX {
-                out[slot[f as usize]].push(l);
-            }
+            Ok(())
+        },
+    )?;
+    // Concatenated in part order: file order within every field.
+    let mut out: Vec<Vec<[f32; 3]>> = (0..wanted.len())
+        .map(|k| Vec::with_capacity(parts.iter().map(|p| p[k].len()).sum()))
+        .collect();
+    for part in parts {
+        for (k, pts) in part.into_iter().enumerate() {
+            out[k].extend_from_slice(&pts);
         }
     }
     Ok(out)

@@ -6,12 +6,11 @@
 //! the reference data in (u, v). The grid of fields lies in that frame, so it follows a vertical
 //! wall or an inclined slope instead of world XY.
 
-use rayon::prelude::*;
-
-use crate::cloud::{DEFAULT_CHUNK_POINTS, PointChunk, spill::Replay};
+use crate::cloud::{PointChunk, spill::Replay};
 
 use super::ClusterError;
 use super::moments::Moments;
+use super::pass::{MAX_PARTS, over_parts};
 
 /// Which rule fixed the sign of the frame normal `w` (ALGORITHM.md step 0, first that applies).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -116,26 +115,35 @@ fn normalize(a: [f64; 3]) -> Option<[f64; 3]> {
 
 /// Builds the frame from the reference epoch: one pass for the plane, one for the extent.
 pub fn build_frame(reference: &dyn Replay, opts: &FrameOptions) -> Result<Frame, ClusterError> {
-    // Pass 1: moments in coordinates relative to the first point (local origin).
-    let mut src = reference.open()?;
-    let scan_origins: Vec<[f64; 3]> = src.info().scans.iter().filter_map(|s| s.origin).collect();
-    let mut chunk = PointChunk::with_capacity(DEFAULT_CHUNK_POINTS);
-    let mut local: Option<[f64; 3]> = None;
-    let mut m = Moments::default();
-    while src.next_chunk(&mut chunk, DEFAULT_CHUNK_POINTS)? {
-        let Some(first) = chunk.xyz.first() else {
-            continue;
-        };
-        let o = *local.get_or_insert(*first);
-        // Per sub-chunk two-pass moments, merged in a fixed order (deterministic).
-        let parts: Vec<Moments> = chunk
-            .xyz
-            .par_chunks(8192)
-            .map(|p| Moments::of_f64_relative(p, o))
-            .collect();
-        for part in &parts {
-            m.merge(part);
+    // Pass 1: moments in coordinates relative to the first point (local origin), per part of
+    // the file and merged in file order (deterministic).
+    let mut first = reference
+        .open_parts(MAX_PARTS)?
+        .into_iter()
+        .next()
+        .ok_or_else(|| ClusterError::Frame("the reference epoch has no points".into()))?;
+    let scan_origins: Vec<[f64; 3]> = first.info().scans.iter().filter_map(|s| s.origin).collect();
+    let mut chunk = PointChunk::with_capacity(1);
+    let local: Option<[f64; 3]> = loop {
+        if !first.next_chunk(&mut chunk, 1)? {
+            break None;
         }
+        if let Some(p) = chunk.xyz.first() {
+            break Some(*p);
+        }
+    };
+    drop(first);
+    let o = local.unwrap_or_default();
+    let mut m = Moments::default();
+    for part in over_parts(
+        reference,
+        |_, _| Ok(Moments::default()),
+        |m, chunk| {
+            m.merge(&Moments::of_f64_relative(&chunk.xyz, o));
+            Ok(())
+        },
+    )? {
+        m.merge(&part);
     }
     let local =
         local.ok_or_else(|| ClusterError::Frame("the reference epoch has no points".into()))?;
@@ -210,33 +218,29 @@ pub fn build_frame(reference: &dyn Replay, opts: &FrameOptions) -> Result<Frame,
     };
 
     // Pass 2: extent in (u, v) of the points kept by the crop.
-    let mut src = reference.open()?;
+    let frame_ref = &frame;
     let (mut umin, mut vmin, mut umax, mut vmax) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
-    while src.next_chunk(&mut chunk, DEFAULT_CHUNK_POINTS)? {
-        let parts: Vec<[f64; 4]> = chunk
-            .xyz
-            .par_chunks(8192)
-            .map(|pts| {
-                let mut b = [f64::MAX, f64::MAX, f64::MIN, f64::MIN];
-                for p in pts {
-                    let q = frame.to_frame(*p);
-                    if opts.max_offset.is_some_and(|mo| q[2].abs() > mo) {
-                        continue;
-                    }
-                    b[0] = b[0].min(q[0]);
-                    b[1] = b[1].min(q[1]);
-                    b[2] = b[2].max(q[0]);
-                    b[3] = b[3].max(q[1]);
+    for b in over_parts(
+        reference,
+        |_, _| Ok([f64::MAX, f64::MAX, f64::MIN, f64::MIN]),
+        |b, chunk| {
+            for p in &chunk.xyz {
+                let q = frame_ref.to_frame(*p);
+                if opts.max_offset.is_some_and(|mo| q[2].abs() > mo) {
+                    continue;
                 }
-                b
-            })
-            .collect();
-        for b in parts {
-            umin = umin.min(b[0]);
-            vmin = vmin.min(b[1]);
-            umax = umax.max(b[2]);
-            vmax = vmax.max(b[3]);
-        }
+                b[0] = b[0].min(q[0]);
+                b[1] = b[1].min(q[1]);
+                b[2] = b[2].max(q[0]);
+                b[3] = b[3].max(q[1]);
+            }
+            Ok(())
+        },
+    )? {
+        umin = umin.min(b[0]);
+        vmin = vmin.min(b[1]);
+        umax = umax.max(b[2]);
+        vmax = vmax.max(b[3]);
     }
     if umin > umax || vmin > vmax {
         return Err(ClusterError::Frame(

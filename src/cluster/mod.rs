@@ -15,6 +15,7 @@ pub mod fit;
 pub mod frame;
 pub mod grid;
 pub mod moments;
+pub mod pass;
 pub mod sor;
 
 pub use compare::{CompareParams, Comparison, FieldComparison, Surface, compare};

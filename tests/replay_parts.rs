@@ -1,0 +1,168 @@
+//! Reading an epoch in parts: the parts of every kind of replayable source, read one after the
+//! other, are exactly the points of one sequential reader, in the same order, and the algorithm
+//! gives identical results whether it reads an epoch in parts or in one piece.
+
+use std::path::Path;
+
+use damwatch::cloud::spill::{
+    MemoryCloud, PART_POINTS, Replay, part_count, part_range, replay_file,
+};
+use damwatch::cloud::{PointChunk, PointSource, ReadOptions};
+use damwatch::cluster::frame::FrameOptions;
+use damwatch::cluster::{FitParams, Grid, Layout, build_frame, fit_epoch};
+use damwatch::simulate::{SimFormat, SimSpec, SurfaceKind, write_epoch};
+
+/// Every point of `src` with its scan index, in order.
+fn drain(mut src: Box<dyn PointSource>) -> Vec<([f64; 3], usize)> {
+    let mut out = Vec::new();
+    let mut chunk = PointChunk::with_capacity(1000);
+    // An odd chunk size, so chunk and part boundaries do not line up.
+    while src.next_chunk(&mut chunk, 777).unwrap() {
+        out.extend(chunk.xyz.iter().map(|p| (*p, chunk.scan)));
+    }
+    out
+}
+
+fn concatenated(parts: Vec<Box<dyn PointSource>>) -> Vec<([f64; 3], usize)> {
+    parts.into_iter().flat_map(drain).collect()
+}
+
+/// A wall of about 650 000 points: three parts of at least [`PART_POINTS`] each.
+fn wall(dir: &Path, ext: &str) -> std::path::PathBuf {
+    let path = dir.join(format!("wall.{ext}"));
+    let spec = SimSpec {
+        kind: SurfaceKind::Wall,
+        size_m: [16.0, 8.0],
+        spacing_m: 0.014,
+        field_size_m: [2.0, 2.0],
+        ..SimSpec::default()
+    };
+    write_epoch(&spec, &path, SimFormat::from_path(&path).unwrap()).unwrap();
+    path
+}
+
+#[test]
+fn part_ranges_cover_every_point_once() {
+    for total in [
+        0u64,
+        1,
+        5,
+        PART_POINTS - 1,
+        PART_POINTS,
+        3 * PART_POINTS + 17,
+        1 << 40,
+    ] {
+        for max in [1usize, 2, 3, 32] {
+            let parts = part_count(total, max);
+            assert!(parts >= 1 && parts <= max, "{total} {max}: {parts}");
+            let mut next = 0;
+            for k in 0..parts {
+                let (first, count) = part_range(total, parts, k);
+                assert_eq!(first, next);
+                if parts > 1 {
+                    assert!(
+                        count >= PART_POINTS / 2,
+                        "{total} {max}: part {k} has {count}"
+                    );
+                }
+                next = first + count;
+            }
+            assert_eq!(next, total);
+        }
+    }
+}
+
+#[test]
+fn las_parts_are_the_file_in_order() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = wall(dir.path(), "las");
+    let replay = replay_file(&path, &ReadOptions::default()).unwrap();
+    let whole = drain(replay.open().unwrap());
+    assert!(
+        whole.len() as u64 > 2 * PART_POINTS,
+        "{} points",
+        whole.len()
+    );
+    let parts = replay.open_parts(32).unwrap();
+    assert_eq!(
+        parts.len() as u64,
+        (whole.len() as u64).div_ceil(PART_POINTS)
+    );
+    // The acquisition time is read by the first part as by a whole reader.
+    assert_eq!(
+        parts[0].info().acquired_at,
+        replay.open().unwrap().info().acquired_at
+    );
+    assert_eq!(concatenated(parts), whole);
+    assert_eq!(concatenated(replay.open_parts(2).unwrap()), whole);
+    assert_eq!(replay.open_parts(1).unwrap().len(), 1);
+}
+
+#[test]
+fn spilled_parts_are_the_file_in_order_and_split_the_same_every_time() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = wall(dir.path(), "laz");
+    let replay = replay_file(&path, &ReadOptions::default()).unwrap();
+    // The first call decodes and spills, so it already splits like every later call.
+    let first = replay.open_parts(32).unwrap();
+    let n_first = first.len();
+    let from_parts = concatenated(first);
+    let second = replay.open_parts(32).unwrap();
+    assert_eq!(second.len(), n_first);
+    assert!(
+        n_first > 1,
+        "a spill of {} points in one part",
+        from_parts.len()
+    );
+    assert_eq!(concatenated(second), from_parts);
+    assert_eq!(drain(replay.open().unwrap()), from_parts);
+}
+
+#[test]
+fn memory_parts_keep_scans_apart() {
+    let scan = |n: usize, k: f64| -> Vec<[f64; 3]> {
+        (0..n).map(|i| [i as f64, k, 0.5 * i as f64]).collect()
+    };
+    let cloud = MemoryCloud::with_scans(vec![
+        (scan(300_000, 0.0), Some([0.0, -10.0, 1.0])),
+        (scan(5, 1.0), None),
+        (scan(400_000, 2.0), None),
+    ]);
+    let whole = drain(cloud.open().unwrap());
+    let parts = cloud.open_parts(32).unwrap();
+    assert_eq!(parts.len(), 3);
+    assert_eq!(concatenated(parts), whole);
+}
+
+/// A source that cannot be split: the trait's default, one part.
+struct Unsplit<'a>(&'a dyn Replay);
+
+impl Replay for Unsplit<'_> {
+    fn open(&self) -> Result<Box<dyn PointSource>, damwatch::cloud::CloudError> {
+        self.0.open()
+    }
+}
+
+#[test]
+fn fits_are_identical_in_parts_and_in_one_piece() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = wall(dir.path(), "las");
+    let replay = replay_file(&path, &ReadOptions::default()).unwrap();
+    let unsplit = Unsplit(replay.as_ref());
+    assert_eq!(unsplit.open_parts(32).unwrap().len(), 1);
+    let frame = build_frame(replay.as_ref(), &FrameOptions::default()).unwrap();
+    let frame_unsplit = build_frame(&unsplit, &FrameOptions::default()).unwrap();
+    // The frame's moments are merged per part: the same sums in another order, so equal to
+    // rounding (a few ulps of the unit vectors and of coordinates of ~10 m).
+    for k in 0..3 {
+        assert!((frame.w[k] - frame_unsplit.w[k]).abs() < 1e-14);
+        assert!((frame.origin[k] - frame_unsplit.origin[k]).abs() < 1e-9);
+    }
+    let grid = Grid::new(&frame, &Layout::square(2.0)).unwrap();
+    let params = FitParams::default();
+    // In the same frame, each field's points arrive in file order either way: bit-identical.
+    let a = fit_epoch(replay.as_ref(), &frame, &grid, &params, None).unwrap();
+    let b = fit_epoch(&unsplit, &frame, &grid, &params, None).unwrap();
+    assert!(a.fields.iter().filter(|f| f.status.usable()).count() >= 20);
+    assert_eq!(a, b);
+}

@@ -2,6 +2,7 @@
 //! other, are exactly the points of one sequential reader, in the same order, and the algorithm
 //! gives identical results whether it reads an epoch in parts or in one piece.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 use std::path::Path;
 
 use damwatch::cloud::spill::{

@@ -217,18 +217,22 @@ impl<'a> Assigner<'a> {
         }
     }
 
+    /// Offsets of frame point `q` from the centre of field `f` (u, v) and w, as stored.
     #[inline]
-    fn local(&self, f: usize, q: [f64; 3]) -> ([f32; 3], u8) {
+    fn offsets(&self, f: usize, q: [f64; 3]) -> [f32; 3] {
         let c = self.centre[f];
+        [(q[0] - c[0]) as f32, (q[1] - c[1]) as f32, q[2] as f32]
+    }
+
+    /// The 4 × 4 sub-cell (0..16) of field `f` that holds frame point `q`.
+    #[inline]
+    fn sub(&self, f: usize, q: [f64; 3]) -> u8 {
         let o = self.origin_uv[f];
         let k = self.sub_scale[f];
-        // Truncation toward zero is floor here: both operands are ≥ 0 after the clamp.
-        let su = (((q[0] - o[0]) * k[0]).max(0.0) as usize).min(3);
-        let sv = (((q[1] - o[1]) * k[1]).max(0.0) as usize).min(3);
-        (
-            [(q[0] - c[0]) as f32, (q[1] - c[1]) as f32, q[2] as f32],
-            (sv * 4 + su) as u8,
-        )
+        // `as usize` saturates: a negative product (round-off at the edge) gives sub-cell 0.
+        let su = (((q[0] - o[0]) * k[0]) as usize).min(3);
+        let sv = (((q[1] - o[1]) * k[1]) as usize).min(3);
+        (sv * 4 + su) as u8
     }
 
     /// The grid cell of a frame point (see [`Grid::cell`]: same rule, no divisions).
@@ -249,23 +253,20 @@ impl<'a> Assigner<'a> {
         (r * self.cols + c) as u32
     }
 
-    /// Calls `to(field, local offsets, sub-cell)` for every field that holds world point `p`:
-    /// its grid cell, then every named rectangle that contains it.
+    /// Calls `to(field, q)` for every field that holds world point `p` (`q`: the point in the
+    /// frame): its grid cell, then every named rectangle that contains it.
     #[inline]
-    fn each(&self, p: [f64; 3], mut to: impl FnMut(usize, [f32; 3], u8)) {
+    fn each(&self, p: [f64; 3], mut to: impl FnMut(usize, [f64; 3])) {
         let q = self.frame.to_frame(p);
         let c = self.cell(q);
         if c != NONE {
-            let (l, s) = self.local(c as usize, q);
-            to(c as usize, l, s);
+            to(c as usize, q);
         }
         let named = &self.grid.layout.named;
         if !named.is_empty() && !self.grid.excluded(q) {
             for (k, nr) in named.iter().enumerate() {
                 if nr.rect.contains(q[0], q[1]) {
-                    let f = self.grid.n_cells + k;
-                    let (l, s) = self.local(f, q);
-                    to(f, l, s);
+                    to(self.grid.n_cells + k, q);
                 }
             }
         }
@@ -281,9 +282,9 @@ fn census(epoch: &dyn Replay, frame: &Frame, grid: &Grid) -> Result<Census, Clus
         |(counts, cover, read), chunk| {
             *read += chunk.xyz.len() as u64;
             for &p in &chunk.xyz {
-                asg.each(p, |f, _, s| {
+                asg.each(p, |f, q| {
                     counts[f] += 1;
-                    cover[f] |= 1 << s;
+                    cover[f] |= 1 << asg.sub(f, q);
                 });
             }
             Ok(())
@@ -357,9 +358,9 @@ fn place(
     let placed = over_same_parts(epoch, slices, |(out, fill), chunk| {
         let mut overflow = None;
         for &p in &chunk.xyz {
-            asg.each(p, |f, l, _| match out[f].get_mut(fill[f]) {
+            asg.each(p, |f, q| match out[f].get_mut(fill[f]) {
                 Some(slot) => {
-                    *slot = l;
+                    *slot = asg.offsets(f, q);
                     fill[f] += 1;
                 }
                 None => overflow = Some(f),
@@ -519,9 +520,9 @@ pub fn collect_fields(
         |_, _| Ok(vec![Vec::new(); wanted.len()]),
         |out: &mut Vec<Vec<[f32; 3]>>, chunk| {
             for &p in &chunk.xyz {
-                asg.each(p, |f, l, _| {
+                asg.each(p, |f, q| {
                     if slot[f] != usize::MAX {
-                        out[slot[f]].push(l);
+                        out[slot[f]].push(asg.offsets(f, q));
                     }
                 });
             }

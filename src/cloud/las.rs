@@ -590,15 +590,16 @@ fn check_chunks(
 
 /// Which LAZ decoder [`LasSource::open_with`] uses.
 ///
-/// Sequential is the default: on the shared two-core development machine the parallel decoder
-/// was not faster (5 M format-6 points, 17.8 MB: 2.0–2.2 s parallel against 1.75–1.9 s
-/// sequential, with 15 % more CPU), and the daemon reads files while other work runs.
+/// Parallel is the default. On two idle cores it decodes a pair of 5 M point format-6 files
+/// (14 MB each) for `analyze` in 1.65 s against 2.45 s sequentially, for the same CPU time; on a
+/// machine busy with other work it gains nothing (measured earlier: 2.0–2.2 s parallel against
+/// 1.75–1.9 s for one file), so a site server shared with heavy jobs may prefer sequential.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum LazDecoding {
     /// Decompress on the calling thread only.
-    #[default]
     Sequential,
     /// Decompress several chunks at once on the rayon pool: worth it only when cores are idle.
+    #[default]
     Parallel,
 }
 

@@ -362,7 +362,8 @@ impl SpillCloud {
                 .map_err(|e| CloudError::io(&self.path, e))?;
         }
         Ok(Box::new(SpillReader {
-            reader: std::io::BufReader::with_capacity(1 << 20, f),
+            // Small: every part of a pass holds one from the start, and chunk reads bypass it.
+            reader: std::io::BufReader::with_capacity(64 << 10, f),
             info: s.info.clone(),
             path: self.path.clone(),
             buf: Vec::new(),

@@ -1,8 +1,9 @@
 //! Steps 2–5: per-field quality, plane fit, outlier removal, residual clipping and uncertainty.
 //!
 //! In: one epoch (a [`Replay`]: it is read twice, once to count the points of every field and
-//! once to place them), the frozen [`Frame`], the [`Grid`] and the [`FitParams`]. Out: an
-//! [`EpochFit`] with one [`FieldFit`] per field.
+//! once to place them, each time in parallel parts of the file, see [`super::pass`]), the frozen
+//! [`Frame`], the [`Grid`] and the [`FitParams`]. Out: an [`EpochFit`] with one [`FieldFit`] per
+//! field.
 //!
 //! Memory: the points are held once, as f32 offsets from their field's centre in the frame
 //! (12 bytes a point; exact to about a micrometre over a few metres), in one allocation sized by

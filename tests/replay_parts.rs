@@ -167,3 +167,69 @@ fn fits_are_identical_in_parts_and_in_one_piece() {
     assert!(a.fields.iter().filter(|f| f.status.usable()).count() >= 20);
     assert_eq!(a, b);
 }
+
+/// A source whose data changes between passes: pass k reads `clouds[k]` (the last one after
+/// that), as a file rewritten while damwatch reads it.
+struct Changing {
+    clouds: Vec<MemoryCloud>,
+    passes: std::sync::atomic::AtomicUsize,
+}
+
+impl Replay for Changing {
+    fn open(&self) -> Result<Box<dyn PointSource>, damwatch::cloud::CloudError> {
+        let k = self.passes.load(std::sync::atomic::Ordering::SeqCst);
+        self.clouds[k.min(self.clouds.len() - 1)].open()
+    }
+
+    fn open_parts(
+        &self,
+        max_parts: usize,
+    ) -> Result<Vec<Box<dyn PointSource>>, damwatch::cloud::CloudError> {
+        let k = self.passes.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        self.clouds[k.min(self.clouds.len() - 1)].open_parts(max_parts)
+    }
+}
+
+#[test]
+fn an_epoch_that_changes_between_passes_is_an_error_not_a_wrong_fit() {
+    // A flat 4 m × 2 m patch in world XY with 1 cm spacing (80 000 points), and variants.
+    let patch = |du: f64, n_u: usize| -> Vec<[f64; 3]> {
+        let mut p = Vec::new();
+        for i in 0..n_u {
+            for j in 0..200 {
+                p.push([i as f64 * 0.01 + du, j as f64 * 0.01, 0.0]);
+            }
+        }
+        p
+    };
+    let reference = MemoryCloud::new(patch(0.0, 400), None);
+    let frame = build_frame(&reference, &FrameOptions::default()).unwrap();
+    let grid = Grid::new(&frame, &Layout::square(2.0)).unwrap();
+    let params = FitParams::default();
+    let fit = |second: Vec<[f64; 3]>| {
+        let epoch = Changing {
+            clouds: vec![reference.clone(), MemoryCloud::new(second, None)],
+            passes: Default::default(),
+        };
+        fit_epoch(&epoch, &frame, &grid, &params, None)
+            .map(|_| ())
+            .unwrap_err()
+            .to_string()
+    };
+    // Ten more points in the first field.
+    let mut more = patch(0.0, 400);
+    more.extend((0..10).map(|k| [0.5 + 0.001 * k as f64, 0.5, 0.0]));
+    let e = fit(more);
+    assert!(e.contains("<memory>") && e.contains("changed while it was being read"), "{e}");
+    assert!(e.contains("more points"), "{e}");
+    // Points dropped at the end: a field gets fewer.
+    let e = fit(patch(0.0, 300));
+    assert!(e.contains("fewer points"), "{e}");
+    // Four times the points: it splits into more parts than the count was made for.
+    let mut big = patch(0.0, 400);
+    for k in 1..4 {
+        big.extend(patch(0.0, 400).iter().map(|p| [p[0], p[1], p[2] + 1e-4 * k as f64]));
+    }
+    let e = fit(big);
+    assert!(e.contains("parts instead of"), "{e}");
+}

@@ -185,7 +185,9 @@ impl Replay for Changing {
         &self,
         max_parts: usize,
     ) -> Result<Vec<Box<dyn PointSource>>, damwatch::cloud::CloudError> {
-        let k = self.passes.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        let k = self
+            .passes
+            .fetch_add(1, std::sync::atomic::Ordering::SeqCst);
         self.clouds[k.min(self.clouds.len() - 1)].open_parts(max_parts)
     }
 }
@@ -220,7 +222,10 @@ fn an_epoch_that_changes_between_passes_is_an_error_not_a_wrong_fit() {
     let mut more = patch(0.0, 400);
     more.extend((0..10).map(|k| [0.5 + 0.001 * k as f64, 0.5, 0.0]));
     let e = fit(more);
-    assert!(e.contains("<memory>") && e.contains("changed while it was being read"), "{e}");
+    assert!(
+        e.contains("<memory>") && e.contains("changed while it was being read"),
+        "{e}"
+    );
     assert!(e.contains("more points"), "{e}");
     // Points dropped at the end: a field gets fewer.
     let e = fit(patch(0.0, 300));
@@ -228,7 +233,11 @@ fn an_epoch_that_changes_between_passes_is_an_error_not_a_wrong_fit() {
     // Four times the points: it splits into more parts than the count was made for.
     let mut big = patch(0.0, 400);
     for k in 1..4 {
-        big.extend(patch(0.0, 400).iter().map(|p| [p[0], p[1], p[2] + 1e-4 * k as f64]));
+        big.extend(
+            patch(0.0, 400)
+                .iter()
+                .map(|p| [p[0], p[1], p[2] + 1e-4 * k as f64]),
+        );
     }
     let e = fit(big);
     assert!(e.contains("parts instead of"), "{e}");

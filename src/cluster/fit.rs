@@ -189,8 +189,15 @@ struct Assigner<'a> {
     frame: &'a Frame,
     grid: &'a Grid,
     inv: [f64; 2],
+    /// Last column and row index.
+    last: [i64; 2],
     cols: usize,
-    rows: usize,
+    /// The grid's extent with its round-off tolerance (see [`Grid::cell`]): (u, v) low and high.
+    /// Empty (low > high) for a grid without cells.
+    lo: [f64; 2],
+    hi: [f64; 2],
+    /// The layout crops or excludes anything at all.
+    excludes: bool,
     /// (u, v) of each field's centre, and 4 / (width, height) for the sub-cells.
     centre: Vec<[f64; 2]>,
     sub_scale: Vec<[f64; 2]>,
@@ -206,12 +213,25 @@ impl<'a> Assigner<'a> {
             .map(|f| [4.0 / (f.rect.u1 - f.rect.u0), 4.0 / (f.rect.v1 - f.rect.v0)])
             .collect();
         let origin_uv = grid.fields.iter().map(|f| [f.rect.u0, f.rect.v0]).collect();
+        let (cols, rows) = (grid.cols(), grid.rows());
+        let (lo, hi) = if cols == 0 || rows == 0 {
+            ([1.0; 2], [0.0; 2])
+        } else {
+            let umax = grid.u_edges[cols];
+            let vmax = grid.v_edges[rows];
+            let tol_u = 1e-9 * (1.0 + umax);
+            let tol_v = 1e-9 * (1.0 + vmax);
+            ([-tol_u, -tol_v], [umax + tol_u, vmax + tol_v])
+        };
         Self {
             frame,
             grid,
             inv: [1.0 / grid.field_size[0], 1.0 / grid.field_size[1]],
-            cols: grid.cols(),
-            rows: grid.rows(),
+            last: [cols.saturating_sub(1) as i64, rows.saturating_sub(1) as i64],
+            cols,
+            lo,
+            hi,
+            excludes: grid.layout.max_offset.is_some() || !grid.layout.exclusions.is_empty(),
             centre,
             sub_scale,
             origin_uv,
@@ -230,27 +250,25 @@ impl<'a> Assigner<'a> {
     fn sub(&self, f: usize, q: [f64; 3]) -> u8 {
         let o = self.origin_uv[f];
         let k = self.sub_scale[f];
-        // `as usize` saturates: a negative product (round-off at the edge) gives sub-cell 0.
-        let su = (((q[0] - o[0]) * k[0]) as usize).min(3);
-        let sv = (((q[1] - o[1]) * k[1]) as usize).min(3);
+        // `as i64` saturates (cheaper than to usize); a negative product (round-off at the
+        // edge) gives sub-cell 0.
+        let su = (((q[0] - o[0]) * k[0]) as i64).clamp(0, 3);
+        let sv = (((q[1] - o[1]) * k[1]) as i64).clamp(0, 3);
         (sv * 4 + su) as u8
     }
 
     /// The grid cell of a frame point (see [`Grid::cell`]: same rule, no divisions).
     #[inline]
     fn cell(&self, q: [f64; 3]) -> u32 {
-        if self.cols == 0 || self.grid.excluded(q) {
+        if !(q[0] >= self.lo[0] && q[0] <= self.hi[0] && q[1] >= self.lo[1] && q[1] <= self.hi[1]) {
             return NONE;
         }
-        let umax = self.grid.u_edges[self.cols];
-        let vmax = self.grid.v_edges[self.rows];
-        let tol_u = 1e-9 * (1.0 + umax);
-        let tol_v = 1e-9 * (1.0 + vmax);
-        if !(q[0] >= -tol_u && q[0] <= umax + tol_u && q[1] >= -tol_v && q[1] <= vmax + tol_v) {
+        if self.excludes && self.grid.excluded(q) {
             return NONE;
         }
-        let c = ((q[0] * self.inv[0]).max(0.0) as usize).min(self.cols - 1);
-        let r = ((q[1] * self.inv[1]).max(0.0) as usize).min(self.rows - 1);
+        // `as i64` saturates: a point within the tolerance below 0 is in cell 0.
+        let c = ((q[0] * self.inv[0]) as i64).clamp(0, self.last[0]) as usize;
+        let r = ((q[1] * self.inv[1]) as i64).clamp(0, self.last[1]) as usize;
         (r * self.cols + c) as u32
     }
 
@@ -635,16 +653,24 @@ pub fn fit_field(
         let lim = params.clip_sigma * plane.rms;
         let before = kept.len();
         let (c, n) = (plane.centroid, plane.normal);
+        // The kept points are summed on the way (the first half of their moments).
+        let mut sum = [0.0f64; 3];
         kept.retain(|p| {
             let r = (f64::from(p[0]) - c[0]) * n[0]
                 + (f64::from(p[1]) - c[1]) * n[1]
                 + (f64::from(p[2]) - c[2]) * n[2];
-            r.abs() <= lim
+            let keep = r.abs() <= lim;
+            if keep {
+                sum[0] += f64::from(p[0]);
+                sum[1] += f64::from(p[1]);
+                sum[2] += f64::from(p[2]);
+            }
+            keep
         });
         if kept.len() == before {
             break;
         }
-        match Moments::of_f32(&kept).plane() {
+        match Moments::of_f32_with_sum(&kept, sum).plane() {
             Some(p) => plane = p,
             None => break,
         }
@@ -705,13 +731,23 @@ pub fn ols_sandwich(pts: &[[f32; 3]]) -> OlsPlane {
             ..OlsPlane::default()
         };
     }
-    let mut xtx = Matrix3::<f64>::zeros();
-    let mut xtw = Vector3::<f64>::zeros();
+    // The design rows are x = (u, v, 1). Both sums are symmetric: six distinct entries each,
+    // accumulated as the same products a full 3 × 3 outer product would form.
+    let (mut suu, mut suv, mut su, mut svv, mut sv) = (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0f64);
+    let (mut suw, mut svw, mut sw) = (0.0f64, 0.0f64, 0.0f64);
     for p in pts {
-        let x = Vector3::new(f64::from(p[0]), f64::from(p[1]), 1.0);
-        xtx += x * x.transpose();
-        xtw += x * f64::from(p[2]);
+        let (u, v, w) = (f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+        suu += u * u;
+        suv += u * v;
+        su += u;
+        svv += v * v;
+        sv += v;
+        suw += u * w;
+        svw += v * w;
+        sw += w;
     }
+    let xtx = Matrix3::new(suu, suv, su, suv, svv, sv, su, sv, n as f64);
+    let xtw = Vector3::new(suw, svw, sw);
     let Some(inv) = xtx.try_inverse() else {
         return OlsPlane {
             cov: [[f64::INFINITY; 3]; 3],
@@ -719,12 +755,21 @@ pub fn ols_sandwich(pts: &[[f32; 3]]) -> OlsPlane {
         };
     };
     let beta = inv * xtw;
-    let mut meat = Matrix3::<f64>::zeros();
+    let (ba, bb, bc) = (beta[0], beta[1], beta[2]);
+    let (mut muu, mut muv, mut mu, mut mvv, mut mv, mut m1) =
+        (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0f64);
     for p in pts {
-        let x = Vector3::new(f64::from(p[0]), f64::from(p[1]), 1.0);
-        let r = f64::from(p[2]) - beta.dot(&x);
-        meat += x * x.transpose() * (r * r);
+        let (u, v, w) = (f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+        let r = w - (ba * u + bb * v + bc);
+        let r2 = r * r;
+        muu += u * u * r2;
+        muv += u * v * r2;
+        mu += u * r2;
+        mvv += v * v * r2;
+        mv += v * r2;
+        m1 += r2;
     }
+    let meat = Matrix3::new(muu, muv, mu, muv, mvv, mv, mu, mv, m1);
     let cov = inv * meat * inv * (n as f64 / (n as f64 - 3.0));
     let mut c = [[0.0; 3]; 3];
     for (i, row) in c.iter_mut().enumerate() {

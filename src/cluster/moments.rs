@@ -77,15 +77,21 @@ impl Moments {
     pub fn of_f32(points: &[[f32; 3]]) -> Self {
         // Two-pass: exact mean first, then co-moments about it. Cheaper and more accurate than
         // Welford when the points are in memory.
-        let n = points.len();
-        if n == 0 {
-            return Self::default();
-        }
         let mut s = [0.0f64; 3];
         for p in points {
             s[0] += f64::from(p[0]);
             s[1] += f64::from(p[1]);
             s[2] += f64::from(p[2]);
+        }
+        Self::of_f32_with_sum(points, s)
+    }
+
+    /// [`Moments::of_f32`] for a caller that already summed the points (as f64, in slice order:
+    /// then the result is the same to the last bit).
+    pub fn of_f32_with_sum(points: &[[f32; 3]], s: [f64; 3]) -> Self {
+        let n = points.len();
+        if n == 0 {
+            return Self::default();
         }
         let nf = n as f64;
         let mean = [s[0] / nf, s[1] / nf, s[2] / nf];

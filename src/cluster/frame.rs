@@ -10,7 +10,7 @@ use crate::cloud::{PointChunk, spill::Replay};
 
 use super::ClusterError;
 use super::moments::Moments;
-use super::pass::{MAX_PARTS, over_parts};
+use super::pass::over_parts;
 
 /// Which rule fixed the sign of the frame normal `w` (ALGORITHM.md step 0, first that applies).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -118,8 +118,9 @@ fn normalize(a: [f64; 3]) -> Option<[f64; 3]> {
 pub fn build_frame(reference: &dyn Replay, opts: &FrameOptions) -> Result<Frame, ClusterError> {
     // Pass 1: moments in coordinates relative to the first point (local origin), per part of
     // the file and merged in file order (deterministic).
+    // (Through `open_parts`: a spilled source spills now, so every pass splits the same.)
     let mut first = reference
-        .open_parts(MAX_PARTS)?
+        .open_parts(1)?
         .into_iter()
         .next()
         .ok_or_else(|| ClusterError::Frame("the reference epoch has no points".into()))?;

@@ -2,8 +2,11 @@
 //!
 //! In: one field's reference and current points (f32 offsets from the field centre) and its
 //! change N. Out: a [`C2c`]: the histogram of nearest-neighbour distances from each current point
-//! to the reference points (an exact search on a grid over the field, see [`PlaneIndex`]) and the share of points closer than change N (the last
-//! column of the paper's Table 6).
+//! to the reference points (exact: a grid search over the field, see [`PlaneIndex`], with a k-d
+//! tree for queries far from the surface) and the share of points closer than change N (the
+//! last column of the paper's Table 6).
+
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
 
 /// Cloud-to-cloud result of one field.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -28,8 +31,7 @@ pub fn c2c(reference: &[[f32; 3]], current: &[[f32; 3]], change_n_m: f64) -> Opt
     if reference.is_empty() || current.is_empty() {
         return None;
     }
-    let index = PlaneIndex::new(reference);
-    let mut d: Vec<f64> = current.iter().map(|q| index.nearest(q).sqrt()).collect();
+    let mut d = nearest_distances(reference, current);
     d.sort_by(f64::total_cmp);
     let n = d.len();
     let within = d.partition_point(|&x| x < change_n_m);
@@ -54,6 +56,57 @@ pub fn c2c(reference: &[[f32; 3]], current: &[[f32; 3]], change_n_m: f64) -> Opt
         edges_m,
         counts,
     })
+}
+
+/// Rings of cells the grid search looks at before it leaves a query to the k-d tree.
+const MAX_RINGS: isize = 3;
+
+/// The distance from every current point to its nearest reference point, exactly.
+///
+/// The grid search of [`PlaneIndex`] answers a query near the reference surface from a few
+/// cells. A query far from it (a field that moved by decimetres, a bird) would need many rings,
+/// so past [`MAX_RINGS`] the query goes to a k-d tree, built only when the first one needs it;
+/// when more than one query in ten does, the rest of the field goes straight to the tree. Both
+/// compute the same squared distance in f64 from the same f32 points.
+fn nearest_distances(reference: &[[f32; 3]], current: &[[f32; 3]]) -> Vec<f64> {
+    let index = PlaneIndex::new(reference);
+    let mut tree: Option<Option<ImmutableKdTree<f64, 3>>> = None;
+    let build = || {
+        let rp: Vec<[f64; 3]> = reference
+            .iter()
+            .map(|p| [f64::from(p[0]), f64::from(p[1]), f64::from(p[2])])
+            .collect();
+        ImmutableKdTree::<f64, 3>::new_from_slice(&rp).ok()
+    };
+    let mut by_tree = 0usize;
+    let mut out = Vec::with_capacity(current.len());
+    for (k, q) in current.iter().enumerate() {
+        let tree_only = by_tree > 16 && by_tree * 10 > k;
+        let grid = if tree_only {
+            None
+        } else {
+            index.nearest_within(q, MAX_RINGS)
+        };
+        let d2 = match grid {
+            Some(d2) => d2,
+            None => {
+                by_tree += 1;
+                match tree.get_or_insert_with(build) {
+                    Some(t) => {
+                        let qd = [f64::from(q[0]), f64::from(q[1]), f64::from(q[2])];
+                        t.query(&qd)
+                            .nearest_one::<SquaredEuclidean<f64>>()
+                            .execute()
+                            .distance
+                    }
+                    // The tree refused the points: the grid search is exact too, only slower.
+                    None => index.nearest(q),
+                }
+            }
+        };
+        out.push(d2.sqrt());
+    }
+    out
 }
 
 /// Exact nearest-neighbour search among the points of one field.
@@ -137,6 +190,12 @@ impl PlaneIndex {
 
     /// Squared distance from `q` to the nearest indexed point (infinite when there is none).
     pub fn nearest(&self, q: &[f32; 3]) -> f64 {
+        self.nearest_within(q, isize::MAX).unwrap_or(f64::INFINITY)
+    }
+
+    /// [`PlaneIndex::nearest`], or `None` when the answer is not certain within `max_rings`
+    /// rings of cells around the query's cell.
+    pub fn nearest_within(&self, q: &[f32; 3], max_rings: isize) -> Option<f64> {
         let q = [f64::from(q[0]), f64::from(q[1]), f64::from(q[2])];
         let clamp = |x: f64, n: usize| -> isize {
             let i = ((x * self.inv_h).floor()).clamp(0.0, (n - 1) as f64);
@@ -166,6 +225,9 @@ impl PlaneIndex {
                 if bound * bound >= best {
                     break;
                 }
+                if r > max_rings {
+                    return None;
+                }
             }
             if r == 0 {
                 visit(cu, cv, &mut best);
@@ -180,7 +242,7 @@ impl PlaneIndex {
                 visit(cu + r, v, &mut best);
             }
         }
-        best
+        Some(best)
     }
 }
 
@@ -224,6 +286,57 @@ mod tests {
                 })
                 .fold(f64::INFINITY, f64::min);
             assert_eq!(index.nearest(q), brute, "query {q:?}");
+        }
+    }
+
+    /// Queries far off the surface (a field moved by 0.5 m, and one by 2 cm) take the k-d tree
+    /// for some or all points: the distances are still exactly the brute-force ones.
+    #[test]
+    fn far_queries_fall_back_to_the_tree_exactly() {
+        let mut state = 777u64;
+        let mut rnd = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((state >> 11) as f64 / (1u64 << 53) as f64) as f32
+        };
+        let refp: Vec<[f32; 3]> = (0..4000)
+            .map(|_| [2.0 * rnd() - 1.0, 2.0 * rnd() - 1.0, 0.003 * (rnd() - 0.5)])
+            .collect();
+        for shift in [0.5f32, 0.02] {
+            let cur: Vec<[f32; 3]> = (0..1500)
+                .map(|_| {
+                    [
+                        2.0 * rnd() - 1.0,
+                        2.0 * rnd() - 1.0,
+                        shift + 0.003 * (rnd() - 0.5),
+                    ]
+                })
+                .collect();
+            let index = PlaneIndex::new(&refp);
+            let within = cur
+                .iter()
+                .filter(|q| index.nearest_within(q, MAX_RINGS).is_some())
+                .count();
+            if shift > 0.1 {
+                assert!(
+                    within < cur.len() / 10,
+                    "{within} of {} by the grid",
+                    cur.len()
+                );
+            }
+            let got = nearest_distances(&refp, &cur);
+            for (q, d) in cur.iter().zip(&got) {
+                let brute = refp
+                    .iter()
+                    .map(|p| {
+                        let e: Vec<f64> =
+                            (0..3).map(|k| f64::from(p[k]) - f64::from(q[k])).collect();
+                        e[0] * e[0] + e[1] * e[1] + e[2] * e[2]
+                    })
+                    .fold(f64::INFINITY, f64::min);
+                assert_eq!(*d, brute.sqrt(), "shift {shift}, query {q:?}");
+            }
         }
     }
 

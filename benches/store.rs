@@ -235,12 +235,20 @@ async fn main() {
         series.len(),
         series_s
     );
+    let page_size: i64 = sqlx::query_scalar("PRAGMA page_size")
+        .fetch_one(&mut *c)
+        .await
+        .unwrap();
     drop(c);
-    let size = std::fs::metadata(dir.path().join("bench.db"))
-        .map(|m| m.len())
-        .unwrap_or(0)
-        + std::fs::metadata(dir.path().join("bench.db-wal"))
+    let len = |name: &str| {
+        std::fs::metadata(dir.path().join(name))
             .map(|m| m.len())
-            .unwrap_or(0);
-    println!("database + WAL: {:.1} MB", size as f64 / 1e6);
+            .unwrap_or(0) as f64
+            / 1e6
+    };
+    println!(
+        "database {:.1} MB + WAL {:.1} MB, {page_size}-byte pages",
+        len("bench.db"),
+        len("bench.db-wal")
+    );
 }

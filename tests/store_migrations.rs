@@ -49,6 +49,12 @@ async fn an_empty_database_gets_the_whole_schema_and_the_pragmas() {
         .await
         .unwrap();
     assert!(busy >= 1000, "busy timeout {busy} ms");
+    // A new database gets 16 KiB pages (the store module doc says why).
+    let page: i64 = sqlx::query_scalar("PRAGMA page_size")
+        .fetch_one(store.pool())
+        .await
+        .unwrap();
+    assert_eq!(page, 16384);
 
     // Foreign keys are enforced: an epoch of a structure that does not exist is refused.
     let r = sqlx::query(
@@ -65,6 +71,39 @@ async fn an_empty_database_gets_the_whole_schema_and_the_pragmas() {
     store.close().await;
     let again = Store::open(&path).await.unwrap();
     assert_eq!(tables(&again).await, have);
+}
+
+/// A database made with SQLite's default 4 KiB pages (every database before 16 KiB became the
+/// default) opens and migrates as before, and keeps its page size.
+#[tokio::test]
+async fn a_database_with_4_kib_pages_keeps_working() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("old.db");
+    {
+        use sqlx::ConnectOptions;
+        let mut c = sqlx::sqlite::SqliteConnectOptions::new()
+            .filename(&path)
+            .create_if_missing(true)
+            .page_size(4096)
+            .journal_mode(sqlx::sqlite::SqliteJournalMode::Wal)
+            .connect()
+            .await
+            .unwrap();
+        sqlx::query("CREATE TABLE made_before (x INTEGER)")
+            .execute(&mut c)
+            .await
+            .unwrap();
+    }
+    let store = Store::open(&path).await.unwrap();
+    let page: i64 = sqlx::query_scalar("PRAGMA page_size")
+        .fetch_one(store.pool())
+        .await
+        .unwrap();
+    assert_eq!(page, 4096);
+    let have = tables(&store).await;
+    for t in TABLES {
+        assert!(have.iter().any(|h| h == t), "table {t} missing: {have:?}");
+    }
 }
 
 #[tokio::test]

@@ -13,6 +13,12 @@
 //! a CLI command may write at the same time). Queries are runtime-checked `sqlx::query`, with
 //! portable SQL so the same statements can run on PostgreSQL (see the first migration's notes).
 //!
+//! A new database gets 16 KiB pages instead of SQLite's 4 KiB: an epoch of a large structure
+//! appends tens of thousands of wide rows, and with bigger pages that transaction took 0.21–0.23 s
+//! instead of 0.32 s (`cargo bench --bench store`, 10 000 fields; 64 KiB pages were no faster).
+//! An existing database keeps the page size it was made with (SQLite cannot change it in WAL
+//! mode); that is harmless, only slower.
+//!
 //! Every statement of a [`StoreTx`] goes through [`StoreTx::conn`], which first asks the
 //! transaction's [`FailAt`]: tests make the k-th statement fail and check that nothing of the
 //! transaction remains.
@@ -178,6 +184,8 @@ impl Store {
         let options = SqliteConnectOptions::new()
             .filename(path)
             .create_if_missing(true)
+            // Only takes effect when the file is new (see the module doc).
+            .page_size(16384)
             .journal_mode(SqliteJournalMode::Wal)
             .foreign_keys(true)
             .synchronous(SqliteSynchronous::Full)

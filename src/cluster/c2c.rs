@@ -146,14 +146,15 @@ impl PlaneIndex {
         if h.is_nan() || h <= 0.0 {
             h = (span[0].max(span[1]) / n as f64).max(1e-6);
         }
+        // Saturating: the spans are bounded by the field, but nothing here may overflow.
         let cells = |h: f64| {
             (
-                ((span[0] / h) as usize + 1).max(1),
-                ((span[1] / h) as usize + 1).max(1),
+                ((span[0] / h) as usize).saturating_add(1),
+                ((span[1] / h) as usize).saturating_add(1),
             )
         };
         let (mut nu, mut nv) = cells(h);
-        while nu * nv > 2 * n {
+        while nu.saturating_mul(nv) > 2 * n {
             h *= 1.5;
             (nu, nv) = cells(h);
         }

@@ -135,6 +135,11 @@ fn meta(k: usize) -> EpochMeta {
 
 #[tokio::main(flavor = "current_thread")]
 async fn main() {
+    // `RUST_LOG=damwatch=debug` prints the time of every stage of the transaction.
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
+        .with_writer(std::io::stderr)
+        .init();
     let epochs: usize = std::env::var("DAMWATCH_BENCH_EPOCHS")
         .ok()
         .and_then(|s| s.parse().ok())
@@ -170,7 +175,9 @@ async fn main() {
         let out = ingest::write(&mut tx, &p, damwatch::store::DEFAULT_BATCH_ROWS)
             .await
             .unwrap();
+        let tc = Instant::now();
         tx.commit().await.unwrap();
+        tracing::debug!(commit_s = tc.elapsed().as_secs_f64(), "bench commit timing");
         let store_s = t.elapsed().as_secs_f64();
         let cpu = cpu_s() - c0;
         let IngestOutcome::Accepted(s) = out else {

@@ -866,11 +866,13 @@ pub async fn write(
             new.point_count = Some(fit.points_read);
             new.points_in_fields = Some(fit.points_in_fields);
             new.density_per_m2 = Some(fit.density_per_m2);
+            let t = std::time::Instant::now();
             let e = tx.insert_epoch(&new).await?;
             rows += 1;
             rows += tx
                 .insert_field_results(e.id, &fit.fields, batch_rows)
                 .await?;
+            let t_results = t.elapsed();
             rows += tx
                 .insert_comparisons(
                     e.id,
@@ -881,6 +883,7 @@ pub async fn write(
                     batch_rows,
                 )
                 .await?;
+            let t_reference = t.elapsed();
             let opts_fit = AnalysisOptions {
                 frame: Default::default(),
                 layout: grid.layout.clone(),
@@ -924,7 +927,15 @@ pub async fn write(
                     .await?;
                 sum.next_epoch_id = Some(next.id);
             }
+            let t_previous = t.elapsed();
             let (n, ok) = update_trends(tx, s.id, ref_id, e.id, grid, &now, batch_rows).await?;
+            tracing::debug!(
+                field_results_s = t_results.as_secs_f64(),
+                vs_reference_s = (t_reference - t_results).as_secs_f64(),
+                vs_previous_s = (t_previous - t_reference).as_secs_f64(),
+                trends_s = (t.elapsed() - t_previous).as_secs_f64(),
+                "ingest write timing"
+            );
             rows += n;
             sum.trends_ok = ok;
             sum.rows_written = rows;
@@ -949,7 +960,9 @@ async fn update_trends(
         .await?
         .ok_or_else(|| StoreError::Corrupt(format!("reference epoch {reference_id} is missing")))?;
     let t0 = store::parse_ts(&reference.acquired_at)?;
+    let t = std::time::Instant::now();
     let series = tx.series(structure_id, reference_id).await?;
+    let t_series = t.elapsed();
     let mut by_field: HashMap<u32, Vec<(f64, [f64; 5])>> = HashMap::new();
     // In time order (the series is kept by acquisition time, then id).
     for e in series.epochs.values() {
@@ -990,6 +1003,7 @@ async fn update_trends(
         .iter()
         .filter(|t| t.stats[0].status == trend::TrendStatus::Ok)
         .count();
+    let t_stats = t.elapsed();
     let n = tx
         .insert_trends(
             structure_id,
@@ -1001,6 +1015,12 @@ async fn update_trends(
             batch_rows,
         )
         .await?;
+    tracing::debug!(
+        series_s = t_series.as_secs_f64(),
+        statistics_s = (t_stats - t_series).as_secs_f64(),
+        insert_s = (t.elapsed() - t_stats).as_secs_f64(),
+        "trend update timing"
+    );
     Ok((n, ok))
 }
 
@@ -1026,7 +1046,9 @@ pub async fn ingest(
     if matches!(out, IngestOutcome::Duplicate { .. }) {
         tx.rollback().await?;
     } else {
+        let t = std::time::Instant::now();
         tx.commit().await?;
+        tracing::debug!(commit_s = t.elapsed().as_secs_f64(), "ingest commit timing");
     }
     Ok(out)
 }

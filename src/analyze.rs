@@ -193,6 +193,11 @@ pub struct AnalyzeArgs {
     /// Turn off residual clipping: the paper's exact procedure.
     #[arg(long)]
     pub no_robust: bool,
+    /// Most points held in memory at once (12 bytes each): a larger epoch is fitted in groups
+    /// of fields, reading the file once more per group. Results do not change.
+    #[arg(long, default_value_t = crate::cluster::fit::DEFAULT_MAX_POINTS_IN_MEMORY,
+          value_parser = clap::value_parser!(u64).range(1..))]
+    pub max_points_in_memory: u64,
     /// Registration error between the epochs, angular, gon (1σ).
     #[arg(long, default_value_t = 0.0)]
     pub registration_gon: f64,
@@ -275,6 +280,7 @@ impl AnalyzeArgs {
                 } else {
                     FitParams::default().clip_rounds
                 },
+                max_points_in_memory: self.max_points_in_memory,
                 ..FitParams::default()
             },
             compare: CompareParams {
@@ -378,8 +384,8 @@ pub fn analyze(
     let t = std::time::Instant::now();
     let ref_fit = fit_epoch(reference, &frame, &grid, &opts.fit, None)?;
     let t_ref = t.elapsed();
-    // The current epoch's points stay in memory (12 bytes a point) for C2C; the reference's
-    // are freed first, so at most one epoch is held.
+    // The current epoch's points stay in memory (12 bytes a point) for C2C, unless it was fitted
+    // in groups of fields; the reference's are freed first, so at most one epoch is held.
     let (cur_fit, cur_points) = fit_epoch_with_points(
         current,
         &frame,
@@ -392,7 +398,10 @@ pub fn analyze(
     if opts.c2c {
         detail_changed_fields(
             reference,
-            CurrentPoints::Kept(cur_points),
+            match cur_points {
+                Some(kept) => CurrentPoints::Kept(kept),
+                None => CurrentPoints::Read(current),
+            },
             &frame,
             &grid,
             &mut comparison,

@@ -138,6 +138,7 @@ struct RawStructure {
     rms_max: Option<f64>,
     sor_k: Option<i64>,
     sor_std: Option<f64>,
+    max_points_in_memory: Option<i64>,
     max_offset: Option<f64>,
     robust: Option<bool>,
     registration_gon: Option<f64>,
@@ -238,6 +239,8 @@ pub struct StructureConfig {
     pub sor_k: usize,
     /// SOR threshold, standard deviations.
     pub sor_std: f64,
+    /// Most points held in memory at once for a fit (see `FitParams::max_points_in_memory`).
+    pub max_points_in_memory: u64,
     /// Crop: points farther than this from the reference plane are dropped, metres.
     pub max_offset_m: Option<f64>,
     /// Residual clipping (ALGORITHM.md step 4).
@@ -278,6 +281,7 @@ impl StructureConfig {
             rms_max_m: default_rms_max(surface),
             sor_k: 20,
             sor_std: 2.0,
+            max_points_in_memory: crate::cluster::fit::DEFAULT_MAX_POINTS_IN_MEMORY,
             max_offset_m: None,
             robust: true,
             registration_gon: 0.0,
@@ -321,6 +325,7 @@ impl StructureConfig {
                 rms_max: self.rms_max_m,
                 sor_k: self.sor_k,
                 sor_std: self.sor_std,
+                max_points_in_memory: self.max_points_in_memory,
                 clip_rounds: if self.robust {
                     FitParams::default().clip_rounds
                 } else {
@@ -636,6 +641,15 @@ fn validate_structure(
     if let Some(v) = s.sor_std {
         st.sor_std = ck.positive(&key("sor_std"), v)?;
     }
+    if let Some(n) = s.max_points_in_memory {
+        if n < 1 {
+            return Err(ck.err(
+                key("max_points_in_memory"),
+                format!("must be at least 1, got {n}"),
+            ));
+        }
+        st.max_points_in_memory = n as u64;
+    }
     if let Some(v) = s.max_offset {
         st.max_offset_m = Some(ck.positive(&key("max_offset"), v)?);
     }
@@ -894,6 +908,16 @@ control_fields = ["000_000"]
         assert!(
             e.contains("test.toml") && e.contains("structure[a].min_fill"),
             "{e}"
+        );
+        let e = load("version = 1\n[[structure]]\nname = \"a\"\nsurface = \"concrete\"\nfield_size = 2\nmax_points_in_memory = 0\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("structure[a].max_points_in_memory"), "{e}");
+        let ok = load("version = 1\n[[structure]]\nname = \"a\"\nsurface = \"concrete\"\nfield_size = 2\nmax_points_in_memory = 5000000\n")
+            .unwrap();
+        assert_eq!(
+            ok.structures[0].analysis_options().fit.max_points_in_memory,
+            5_000_000
         );
         let e = load("version = 1\n[[structure]]\nname = \"Dam A\"\n")
             .unwrap_err()

@@ -711,7 +711,10 @@ pub fn prepare_with(
         None => Some("the reference points are not available".to_string()),
         Some(rp) if opts.c2c => detail_changed_fields(
             rp,
-            CurrentPoints::Kept(kept),
+            match kept {
+                Some(kept) => CurrentPoints::Kept(kept),
+                None => CurrentPoints::Read(points),
+            },
             &frame,
             &grid,
             &mut vs_reference,

@@ -242,3 +242,85 @@ fn an_epoch_that_changes_between_passes_is_an_error_not_a_wrong_fit() {
     let e = fit(big);
     assert!(e.contains("parts instead of"), "{e}");
 }
+
+#[test]
+fn fits_in_groups_of_fields_are_identical_to_one_buffer() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = wall(dir.path(), "las");
+    let replay = replay_file(&path, &ReadOptions::default()).unwrap();
+    let frame = build_frame(replay.as_ref(), &FrameOptions::default()).unwrap();
+    let grid = Grid::new(&frame, &Layout::square(2.0)).unwrap();
+    let whole = FitParams::default();
+    let (a, kept) =
+        damwatch::cluster::fit::fit_epoch_with_points(replay.as_ref(), &frame, &grid, &whole, None)
+            .unwrap();
+    assert!(kept.is_some(), "an epoch under the limit keeps its points");
+    // About 20 000 points a field: a limit of 50 000 makes groups of two fields, and a limit
+    // of 1 groups of one (a field larger than the limit is held whole).
+    for limit in [50_000, 1] {
+        let grouped = FitParams {
+            max_points_in_memory: limit,
+            ..FitParams::default()
+        };
+        let (mut b, kept) = damwatch::cluster::fit::fit_epoch_with_points(
+            replay.as_ref(),
+            &frame,
+            &grid,
+            &grouped,
+            None,
+        )
+        .unwrap();
+        assert!(
+            kept.is_none(),
+            "an epoch fitted in groups has no points to keep"
+        );
+        assert_eq!(b.params.max_points_in_memory, limit);
+        b.params = whole.clone();
+        assert_eq!(a, b, "limit {limit}");
+    }
+}
+
+#[test]
+fn analyze_in_groups_reads_the_current_epoch_again_for_c2c_and_agrees() {
+    use damwatch::analyze::{AnalysisOptions, analyze};
+    use damwatch::simulate::FieldDeformation;
+    let dir = tempfile::tempdir().unwrap();
+    let reference = wall(dir.path(), "las");
+    let cur = dir.path().join("cur.las");
+    let mut spec = SimSpec {
+        kind: SurfaceKind::Wall,
+        size_m: [16.0, 8.0],
+        spacing_m: 0.014,
+        field_size_m: [2.0, 2.0],
+        seed: 2,
+        ..SimSpec::default()
+    };
+    spec.deformations.insert(
+        "001_002".into(),
+        FieldDeformation {
+            offset_m: 0.01,
+            ..FieldDeformation::default()
+        },
+    );
+    write_epoch(&spec, &cur, SimFormat::Las).unwrap();
+    let r = replay_file(&reference, &ReadOptions::default()).unwrap();
+    let c = replay_file(&cur, &ReadOptions::default()).unwrap();
+    let mut opts = AnalysisOptions {
+        frame: FrameOptions::default(),
+        layout: Layout::square(2.0),
+        fit: FitParams::default(),
+        compare: Default::default(),
+        c2c: true,
+    };
+    let whole = analyze(r.as_ref(), c.as_ref(), &opts).unwrap();
+    opts.fit.max_points_in_memory = 50_000;
+    let grouped = analyze(r.as_ref(), c.as_ref(), &opts).unwrap();
+    let with_c2c = whole
+        .comparison
+        .fields
+        .iter()
+        .filter(|f| f.c2c.is_some())
+        .count();
+    assert!(with_c2c >= 1, "the moved field gets its C2C detail");
+    assert_eq!(whole.comparison, grouped.comparison);
+}

@@ -44,6 +44,18 @@ pub struct FitParams {
     pub clip_sigma: f64,
     /// Scan density, points per m², from a scan log; `None` = from the reference epoch.
     pub density_per_m2: Option<f64>,
+    /// Most points held in memory at once for the fit (12 bytes each). An epoch with more
+    /// points in its fields is fitted in groups of whole fields, one more pass over the file per
+    /// group; no result changes. A single field larger than this is still held whole.
+    #[serde(default = "default_max_points_in_memory")]
+    pub max_points_in_memory: u64,
+}
+
+/// Default of [`FitParams::max_points_in_memory`]: 2²⁵ points, 384 MiB of placed points.
+pub const DEFAULT_MAX_POINTS_IN_MEMORY: u64 = 1 << 25;
+
+fn default_max_points_in_memory() -> u64 {
+    DEFAULT_MAX_POINTS_IN_MEMORY
 }
 
 impl Default for FitParams {
@@ -59,6 +71,7 @@ impl Default for FitParams {
             clip_rounds: 2,
             clip_sigma: 4.0,
             density_per_m2: None,
+            max_points_in_memory: DEFAULT_MAX_POINTS_IN_MEMORY,
         }
     }
 }
@@ -332,7 +345,9 @@ fn census(epoch: &dyn Replay, frame: &Frame, grid: &Grid) -> Result<Census, Clus
 /// One part's share of the placing buffer: a slice per field, and how much of each is filled.
 type PartSlots<'a> = (Vec<&'a mut [[f32; 3]]>, Vec<usize>);
 
-/// Places every point into its field's slice of one buffer, as f32 offsets from the field centre.
+/// Places the points of the fields `group` (a range of field indices; the others are skipped)
+/// into their fields' slices of one buffer, as f32 offsets from the field centre. Returns the
+/// buffer and, for each field of the group and one past the last, where its slice starts.
 ///
 /// The buffer is split (safely, without copies) into one slice per field and part of the file,
 /// sized by the census, so the parts are placed in parallel and each field's points still end
@@ -342,22 +357,23 @@ fn place(
     frame: &Frame,
     grid: &Grid,
     census: &Census,
+    group: std::ops::Range<usize>,
 ) -> Result<(Vec<[f32; 3]>, Vec<usize>), ClusterError> {
-    let nf = grid.fields.len();
-    let mut start = Vec::with_capacity(nf + 1);
+    let ng = group.len();
+    let mut start = Vec::with_capacity(ng + 1);
     let mut acc = 0usize;
     start.push(0);
-    for &c in &census.counts {
+    for &c in &census.counts[group.clone()] {
         acc += c as usize;
         start.push(acc);
     }
     let mut buf = vec![[0f32; 3]; acc];
     let np = census.per_part.len();
     let mut slices: Vec<PartSlots<'_>> = (0..np)
-        .map(|_| (Vec::with_capacity(nf), vec![0usize; nf]))
+        .map(|_| (Vec::with_capacity(ng), vec![0usize; ng]))
         .collect();
     let mut rest: &mut [[f32; 3]] = &mut buf;
-    for f in 0..nf {
+    for f in group.clone() {
         for (k, part) in slices.iter_mut().enumerate() {
             let (here, later) =
                 std::mem::take(&mut rest).split_at_mut(census.per_part[k][f] as usize);
@@ -377,12 +393,18 @@ fn place(
     let placed = over_same_parts(epoch, slices, |(out, fill), chunk| {
         let mut overflow = None;
         for &p in &chunk.xyz {
-            asg.each(p, |f, q| match out[f].get_mut(fill[f]) {
-                Some(slot) => {
-                    *slot = asg.offsets(f, q);
-                    fill[f] += 1;
+            asg.each(p, |f, q| {
+                if !group.contains(&f) {
+                    return;
                 }
-                None => overflow = Some(f),
+                let g = f - group.start;
+                match out[g].get_mut(fill[g]) {
+                    Some(slot) => {
+                        *slot = asg.offsets(f, q);
+                        fill[g] += 1;
+                    }
+                    None => overflow = Some(f),
+                }
             });
             if let Some(f) = overflow {
                 return Err(changed(f, true));
@@ -391,12 +413,28 @@ fn place(
         Ok(())
     })?;
     for (out, fill) in &placed {
-        if let Some(f) = (0..nf).find(|&f| fill[f] != out[f].len()) {
-            return Err(changed(f, false));
+        if let Some(g) = (0..ng).find(|&g| fill[g] != out[g].len()) {
+            return Err(changed(group.start + g, false));
         }
     }
     drop(placed);
     Ok((buf, start))
+}
+
+/// Consecutive ranges of fields holding at most `max_points` points each (a single larger field
+/// is a range of its own); one range when everything fits.
+fn field_groups(counts: &[u64], max_points: u64) -> Vec<std::ops::Range<usize>> {
+    let mut groups = Vec::new();
+    let (mut from, mut held) = (0usize, 0u64);
+    for (f, &c) in counts.iter().enumerate() {
+        if f > from && held + c > max_points {
+            groups.push(from..f);
+            (from, held) = (f, 0);
+        }
+        held += c;
+    }
+    groups.push(from..counts.len());
+    groups
 }
 
 /// The file name of an epoch, for messages.
@@ -476,14 +514,16 @@ impl FieldPoints {
     }
 }
 
-/// [`fit_epoch`], also returning the placed points (12 bytes a point).
+/// [`fit_epoch`], also returning the placed points (12 bytes a point) when they were all held
+/// at once: `None` when the epoch was fitted in groups (see
+/// [`FitParams::max_points_in_memory`]).
 pub fn fit_epoch_with_points(
     epoch: &dyn Replay,
     frame: &Frame,
     grid: &Grid,
     params: &FitParams,
     density_per_m2: Option<f64>,
-) -> Result<(EpochFit, FieldPoints), ClusterError> {
+) -> Result<(EpochFit, Option<FieldPoints>), ClusterError> {
     let t = std::time::Instant::now();
     let census = census(epoch, frame, grid)?;
     let t_census = t.elapsed();
@@ -491,20 +531,27 @@ pub fn fit_epoch_with_points(
         .density_per_m2
         .or(density_per_m2)
         .unwrap_or_else(|| reference_density(grid, &census));
-    let (buf, start) = place(epoch, frame, grid, &census)?;
-    let t_place = t.elapsed();
-    let fields: Vec<FieldFit> = (0..grid.fields.len())
-        .into_par_iter()
-        .map(|i| {
-            let pts = &buf[start[i]..start[i + 1]];
+    let groups = field_groups(&census.counts, params.max_points_in_memory.max(1));
+    let mut fields: Vec<FieldFit> = Vec::with_capacity(grid.fields.len());
+    let mut kept = None;
+    let mut in_fields = 0u64;
+    for group in &groups {
+        let (buf, start) = place(epoch, frame, grid, &census, group.clone())?;
+        in_fields += buf.len() as u64;
+        fields.par_extend(group.clone().into_par_iter().map(|i| {
+            let g = i - group.start;
+            let pts = &buf[start[g]..start[g + 1]];
             fit_field(frame, grid, i, pts, census.cover[i], density, params)
-        })
-        .collect();
+        }));
+        if groups.len() == 1 {
+            kept = Some(FieldPoints { buf, start });
+        }
+    }
     tracing::debug!(
         census_s = t_census.as_secs_f64(),
-        place_s = (t_place - t_census).as_secs_f64(),
-        fields_s = (t.elapsed() - t_place).as_secs_f64(),
-        points = buf.len(),
+        place_and_fit_s = (t.elapsed() - t_census).as_secs_f64(),
+        groups = groups.len(),
+        points = in_fields,
         "epoch fit timing"
     );
     let fit = EpochFit {
@@ -513,10 +560,10 @@ pub fn fit_epoch_with_points(
         params: params.clone(),
         density_per_m2: density,
         points_read: census.read,
-        points_in_fields: buf.len() as u64,
+        points_in_fields: in_fields,
         fields,
     };
-    Ok((fit, FieldPoints { buf, start }))
+    Ok((fit, kept))
 }
 
 /// Collects the points of the given fields only (for C2C), as f32 offsets from each field centre.

@@ -251,17 +251,33 @@ impl PlaneIndex {
 mod tests {
     use super::*;
 
-    /// The grid search gives exactly the brute-force nearest distance, on a noisy patch with
-    /// outliers far off the plane, a hole, a duplicate and queries outside the patch.
-    #[test]
-    fn plane_index_matches_brute_force() {
-        let mut state = 12345u64;
-        let mut rnd = || {
+    /// A reproducible stream of uniform numbers in [0, 1) (a 64-bit LCG).
+    fn uniform(seed: u64) -> impl FnMut() -> f32 {
+        let mut state = seed;
+        move || {
             state = state
                 .wrapping_mul(6364136223846793005)
                 .wrapping_add(1442695040888963407);
             ((state >> 11) as f64 / (1u64 << 53) as f64) as f32
-        };
+        }
+    }
+
+    /// The squared distance from `q` to its nearest point of `points`, by trying them all.
+    fn brute_force(points: &[[f32; 3]], q: &[f32; 3]) -> f64 {
+        points
+            .iter()
+            .map(|p| {
+                let d: Vec<f64> = (0..3).map(|k| f64::from(p[k]) - f64::from(q[k])).collect();
+                d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+            })
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    /// The grid search gives exactly the brute-force nearest distance, on a noisy patch with
+    /// outliers far off the plane, a hole, a duplicate and queries outside the patch.
+    #[test]
+    fn plane_index_matches_brute_force() {
+        let mut rnd = uniform(12345);
         let mut refp: Vec<[f32; 3]> = Vec::new();
         while refp.len() < 3000 {
             let p = [2.0 * rnd() - 1.0, 2.0 * rnd() - 1.0, 0.003 * (rnd() - 0.5)];
@@ -279,14 +295,7 @@ mod tests {
             .collect();
         queries.extend([[0.0, 0.0, 0.0], [5.0, -5.0, 1.0], [0.0, 0.0, 3.0]]);
         for q in &queries {
-            let brute = refp
-                .iter()
-                .map(|p| {
-                    let d: Vec<f64> = (0..3).map(|k| f64::from(p[k]) - f64::from(q[k])).collect();
-                    d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
-                })
-                .fold(f64::INFINITY, f64::min);
-            assert_eq!(index.nearest(q), brute, "query {q:?}");
+            assert_eq!(index.nearest(q), brute_force(&refp, q), "query {q:?}");
         }
     }
 
@@ -294,13 +303,7 @@ mod tests {
     /// for some or all points: the distances are still exactly the brute-force ones.
     #[test]
     fn far_queries_fall_back_to_the_tree_exactly() {
-        let mut state = 777u64;
-        let mut rnd = || {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((state >> 11) as f64 / (1u64 << 53) as f64) as f32
-        };
+        let mut rnd = uniform(777);
         let refp: Vec<[f32; 3]> = (0..4000)
             .map(|_| [2.0 * rnd() - 1.0, 2.0 * rnd() - 1.0, 0.003 * (rnd() - 0.5)])
             .collect();
@@ -328,15 +331,8 @@ mod tests {
             }
             let got = nearest_distances(&refp, &cur);
             for (q, d) in cur.iter().zip(&got) {
-                let brute = refp
-                    .iter()
-                    .map(|p| {
-                        let e: Vec<f64> =
-                            (0..3).map(|k| f64::from(p[k]) - f64::from(q[k])).collect();
-                        e[0] * e[0] + e[1] * e[1] + e[2] * e[2]
-                    })
-                    .fold(f64::INFINITY, f64::min);
-                assert_eq!(*d, brute.sqrt(), "shift {shift}, query {q:?}");
+                let brute = brute_force(&refp, q).sqrt();
+                assert_eq!(*d, brute, "shift {shift}, query {q:?}");
             }
         }
     }

@@ -8,6 +8,7 @@
 //! daemon's loop) so the test decides when each epoch is evaluated; its `now` is the real clock,
 //! so reminders (`repeat_every = "1s"`) are made due by sleeping just over a second.
 
+mod cli_support;
 mod smtp_support;
 
 use std::path::{Path, PathBuf};
@@ -15,39 +16,12 @@ use std::process::{Command, Output};
 use std::sync::Arc;
 use std::time::Duration;
 
+use cli_support::{damwatch, ok, stderr, stdout};
 use damwatch::config::Config;
 use damwatch::daemon::pipeline::{FileOutcome, Pipeline};
 use damwatch::store::Store;
 use serde_json::Value;
 use smtp_support::SmtpServer;
-
-fn damwatch(config: &Path, args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_damwatch"))
-        .arg("--config")
-        .arg(config)
-        .args(args)
-        .env_remove("RUST_LOG")
-        .output()
-        .unwrap()
-}
-
-fn stdout(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-fn ok(o: Output) -> String {
-    assert!(
-        o.status.success(),
-        "stdout: {}\nstderr: {}",
-        stdout(&o),
-        stderr(&o)
-    );
-    stdout(&o)
-}
 
 fn fails(o: Output) -> String {
     assert!(!o.status.success(), "unexpected success: {}", stdout(&o));

@@ -5,11 +5,12 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod cli_support;
 mod store_support;
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
+use cli_support::{damwatch, stderr, stdout};
 use damwatch::ingest::{self, IngestOptions, IngestOutcome};
 use serde_json::Value;
 use store_support::{Wall, epoch, meta, still, structure};
@@ -27,23 +28,6 @@ fn config_text(db: &Path) -> String {
         "version = 1\n[store]\npath = {:?}\n\n[[structure]]\nname = \"cli-wall\"\nsurface = \"concrete\"\nfield_size = 2.0\noutward = [0.0, 1.0, 0.0]\n\n[[structure]]\nname = \"cli-files\"\nsurface = \"concrete\"\nfield_size = 2.0\noutward = [0.0, 1.0, 0.0]\n",
         db.display().to_string()
     )
-}
-
-fn damwatch(config: &Path, args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_damwatch"))
-        .arg("--config")
-        .arg(config)
-        .args(args)
-        .output()
-        .unwrap()
-}
-
-fn stdout(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
 /// A reference and four epochs of `cli-wall` (ids 1–5), stored through the library.

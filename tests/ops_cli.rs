@@ -16,7 +16,7 @@ use std::process::{Command, Output};
 use std::sync::Arc;
 use std::time::Duration;
 
-use cli_support::{damwatch, ok, stderr, stdout};
+use cli_support::{commands_in_help, damwatch, ok, stderr, stdout};
 use damwatch::config::Config;
 use damwatch::daemon::pipeline::{FileOutcome, Pipeline};
 use damwatch::store::Store;
@@ -525,17 +525,7 @@ fn every_command_has_examples_in_its_help() {
     let top = help(&[]);
     assert!(top.contains("Examples:"), "{top}");
     // Every command the top-level help lists, so a new command without examples fails here.
-    let commands: Vec<String> = top
-        .split("Commands:\n")
-        .nth(1)
-        .unwrap()
-        .split("\n\n")
-        .next()
-        .unwrap()
-        .lines()
-        .filter_map(|l| l.split_whitespace().next().map(str::to_string))
-        .filter(|c| c != "help")
-        .collect();
+    let commands = commands_in_help(&top);
     for want in [
         "alerts",
         "status",

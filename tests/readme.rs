@@ -14,6 +14,8 @@
 //! - "Commands": the table names every subcommand `damwatch --help` lists.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod cli_support;
+
 #[test]
 fn readme_analyse_commands_run() {
     let readme =
@@ -234,17 +236,7 @@ fn readme_command_table_names_every_subcommand() {
         .output()
         .unwrap();
     let help = String::from_utf8_lossy(&help.stdout).into_owned();
-    let commands: Vec<&str> = help
-        .split("Commands:")
-        .nth(1)
-        .unwrap()
-        .split("\n\n")
-        .next()
-        .unwrap()
-        .lines()
-        .filter_map(|l| l.split_whitespace().next())
-        .filter(|c| *c != "help")
-        .collect();
+    let commands = cli_support::commands_in_help(&help);
     assert!(commands.len() >= 15, "{commands:?}");
     let readme = readme();
     let table = readme.split("## Commands").nth(1).unwrap();

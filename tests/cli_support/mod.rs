@@ -35,3 +35,17 @@ pub fn ok(o: Output) -> String {
     );
     stdout(&o)
 }
+
+/// The subcommands `damwatch --help` lists (without `help`), so a test can cover every one.
+pub fn commands_in_help(help: &str) -> Vec<String> {
+    help.split("Commands:")
+        .nth(1)
+        .unwrap()
+        .split("\n\n")
+        .next()
+        .unwrap()
+        .lines()
+        .filter_map(|l| l.split_whitespace().next().map(str::to_string))
+        .filter(|c| c != "help")
+        .collect()
+}

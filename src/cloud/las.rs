@@ -855,10 +855,7 @@ impl LasSource {
         match &mut s.backend {
             Backend::Las(file) => {
                 if first == 0 {
-                    // A block may already be in `buf`: keep what lies inside the range.
-                    let held = ((s.end - s.pos) as u64 / record_len).min(count);
-                    s.end = s.pos + (held * record_len) as usize;
-                    s.unread = count - held;
+                    s.keep_first(count);
                 } else {
                     file.seek(SeekFrom::Start(data_start + first * record_len))
                         .map_err(|e| CloudError::io(&path, e))?;
@@ -872,6 +869,18 @@ impl LasSource {
             Backend::Done if s.info.format == Format::Las => Ok(Some(s)),
             _ => Ok(None),
         }
+    }
+
+    /// Limits a reader that has not handed out any point yet to the first `count` points.
+    pub fn keep_first(&mut self, count: u64) {
+        if self.delivered > 0 || !matches!(self.backend, Backend::Las(_)) {
+            return;
+        }
+        // A block may already be in `buf`: keep what lies inside the range.
+        let record_len = self.record_len as u64;
+        let held = ((self.end - self.pos) as u64 / record_len).min(count);
+        self.end = self.pos + (held * record_len) as usize;
+        self.unread = (count - held).min(self.unread);
     }
 
     /// Reads the next block of records into `buf`.

@@ -186,13 +186,16 @@ impl Replay for FileCloud {
         if !matches!(super::detect(&self.path), Ok(Format::Las)) {
             return Ok(vec![self.open()?]);
         }
-        let Some(first) = super::las::LasSource::open_range(&self.path, 0, u64::MAX)? else {
+        let Some(mut first) = super::las::LasSource::open_range(&self.path, 0, u64::MAX)? else {
             return Ok(vec![self.open()?]); // LAZ behind a .las name
         };
         let total = first.info().declared_points.unwrap_or(0);
         let parts = part_count(total, max_parts);
+        // The reader that told the count becomes the first part.
+        first.keep_first(part_range(total, parts, 0).1);
         let mut out: Vec<Box<dyn PointSource>> = Vec::with_capacity(parts);
-        for k in 0..parts {
+        out.push(Box::new(first));
+        for k in 1..parts {
             let (at, count) = part_range(total, parts, k);
             let part =
                 super::las::LasSource::open_range(&self.path, at, count)?.ok_or_else(|| {

@@ -40,9 +40,12 @@
 //! Sen interval when its variance term is negative (and the OLS values if distinct times are so
 //! close that `Sxx` underflows to 0).
 //!
-//! Cost: `O(n²)` time for the `n(n−1)/2` pairs (order statistics by selection, not sorting) and
-//! `O(n²)` memory for the pairwise slopes; a [`TrendWorkspace`] reuses its three vectors across
-//! calls.
+//! Cost: up to [`DIRECT_PAIRS_MAX_N`] samples, one loop over the `n(n−1)/2` pairs (order
+//! statistics by selection, not sorting), `O(n²)` time and memory. Longer series (years of daily
+//! or hourly epochs) count S by a merge sort and select the Sen slope and its interval ends by
+//! randomized slope selection, `O(n log n)` expected time and `O(n)` memory, with the same
+//! results to the bit; see the `pairs` module (it falls back to the loop in the rare case it
+//! cannot vouch for a selection). A [`TrendWorkspace`] reuses its vectors across calls.
 //!
 //! # The seasonal (HST) model ([`seasonal_trend`])
 //! The hydrostatic–season–time model of dam surveillance (Willm & Beaujoint, 1967) separates a
@@ -67,6 +70,8 @@
 //! it does when the design is (nearly) singular.
 
 use chrono::{DateTime, Utc};
+
+mod pairs;
 
 /// Days in the year used for times: the Julian year, 365.25 days of 86 400 s (no calendar, no
 /// leap seconds), so a year is the same length whatever the dates.
@@ -170,7 +175,17 @@ pub struct TrendWorkspace {
     values: Vec<f64>,
     /// Pairwise slopes of the pairs with distinct times.
     slopes: Vec<f64>,
+    /// Buffers of the `O(n log n)` pair statistics.
+    pair_scratch: pairs::PairScratch,
+    /// Longest series that takes the direct loop over the pairs; longer ones use [`pairs`].
+    /// (`None`: [`DIRECT_PAIRS_MAX_N`].)
+    direct_max_n: Option<usize>,
 }
+
+/// Longest series for which the direct loop over the `n(n−1)/2` pairs is used; longer series
+/// use the `O(n log n)` algorithms of [`pairs`] (same results, bit for bit). The crossover
+/// measured by `cargo bench --bench trend` is about here.
+pub const DIRECT_PAIRS_MAX_N: usize = 400;
 
 /// Tie sums over groups of equal values of size `k`.
 #[derive(Debug, Clone, Copy, Default)]
@@ -233,6 +248,16 @@ impl TrendWorkspace {
         Self::default()
     }
 
+    /// Empty buffers, with series longer than `n` samples (instead of [`DIRECT_PAIRS_MAX_N`])
+    /// taking the `O(n log n)` path: for benchmarks and checks of the two paths (the results
+    /// are the same).
+    pub fn with_direct_pairs_max(n: usize) -> Self {
+        Self {
+            direct_max_n: Some(n),
+            ..Self::default()
+        }
+    }
+
     /// As [`trend`], reusing this workspace's buffers.
     pub fn trend(&mut self, samples: &[(f64, f64)], min_epochs: usize) -> TrendStats {
         // `+ 0.0` turns −0 into +0, so that sorting by `total_cmp` never separates equal values.
@@ -262,21 +287,7 @@ impl TrendWorkspace {
         let time_ties = TieSums::of_sorted(pts.iter().map(|p| p.0));
         let value_ties = TieSums::of_sorted(self.values.iter().copied());
 
-        // One pass over the pairs: the Mann–Kendall score and the pairwise slopes. The samples
-        // are in time order, so t_j ≥ t_i for j > i and equal times are skipped.
-        self.slopes.clear();
-        self.slopes.reserve(n * (n - 1) / 2);
-        let mut s: i64 = 0;
-        for (i, &(ti, yi)) in pts.iter().enumerate() {
-            for &(tj, yj) in &pts[i + 1..] {
-                if tj > ti {
-                    s += i64::from(yj > yi) - i64::from(yj < yi);
-                    self.slopes.push((yj - yi) / (tj - ti));
-                }
-            }
-        }
-
-        // Mann–Kendall.
+        // Mann–Kendall's variance and Sen's σ², which need only the ties.
         let nn = n as i128;
         // n(n−1)(2n+5) less the tie terms of both variables: 18·Var(S) without the cross terms,
         // and 18·σ² of Sen's interval.
@@ -286,6 +297,43 @@ impl TrendWorkspace {
             + (time_ties.triples as f64 * value_ties.triples as f64)
                 / (9.0 * (nn * (nn - 1) * (nn - 2)) as f64)
             + (time_ties.pairs as f64 * value_ties.pairs as f64) / (2.0 * (nn * (nn - 1)) as f64);
+        // The pairs with distinct times (at least one: there are two distinct times), and the
+        // 0-based ranks of the Sen slope (the two middle ones when even) and of its interval.
+        let m = (nn * (nn - 1) / 2 - time_ties.pairs / 2) as usize;
+        let mid = m / 2;
+        let median_ranks = if m % 2 == 1 {
+            (mid, mid)
+        } else {
+            (mid - 1, mid)
+        };
+        // scipy forms σ² as (1/18)·base, not base/18; the same here keeps the same rounding at
+        // the index boundaries.
+        let sigsq = (1.0 / 18.0) * base as f64;
+        let ci_ranks = (sigsq >= 0.0).then(|| {
+            let sigma = sigsq.sqrt();
+            let mf = m as f64;
+            let upper = (((mf + Z_975 * sigma) / 2.0).round_ties_even() as usize).min(m - 1);
+            let lower = (((mf - Z_975 * sigma) / 2.0).round_ties_even() as i64 - 1).max(0) as usize;
+            (lower, upper)
+        });
+
+        let limit = self.direct_max_n.unwrap_or(DIRECT_PAIRS_MAX_N);
+        let fast = if n > limit && n < u32::MAX as usize {
+            pair_statistics(
+                pts,
+                &time_ties,
+                &value_ties,
+                median_ranks,
+                ci_ranks,
+                &mut self.pair_scratch,
+            )
+        } else {
+            None
+        };
+        let (s, sen, sen_ci) = match fast {
+            Some(r) => r,
+            None => direct_pair_statistics(pts, &mut self.slopes, median_ranks, ci_ranks),
+        };
         let z = if s == 0 {
             0.0
         } else if var_s > 0.0 {
@@ -296,45 +344,9 @@ impl TrendWorkspace {
         };
         let p = erfc(z.abs() * std::f64::consts::FRAC_1_SQRT_2);
         let tau = s as f64 / (0.5 * n as f64 * (n - 1) as f64);
-
-        // Theil–Sen. At least one pair exists: there are two distinct times. The median is
-        // selected first; selection leaves the smaller slopes before it and the larger after
-        // it, so the interval ends are selected in those halves only.
-        let m = self.slopes.len();
-        let slopes = &mut self.slopes[..];
-        let mid = m / 2;
-        let upper_mid = order_stat(slopes, mid);
-        let sen = if m % 2 == 1 {
-            upper_mid
-        } else {
-            // The largest of the smaller half is the lower middle element.
-            let lower_mid = slopes[..mid]
-                .iter()
-                .copied()
-                .fold(f64::NEG_INFINITY, f64::max);
-            (lower_mid + upper_mid) / 2.0
-        };
         let median_t = median_sorted(n, |k| pts[k].0);
         let median_y = median_sorted(n, |k| self.values[k]);
         let sen_intercept = median_y - sen * median_t;
-        // scipy forms σ² as (1/18)·base, not base/18; the same here keeps the same rounding at
-        // the index boundaries.
-        let sigsq = (1.0 / 18.0) * base as f64;
-        let sen_ci = if sigsq >= 0.0 {
-            let sigma = sigsq.sqrt();
-            let mf = m as f64;
-            let upper = (((mf + Z_975 * sigma) / 2.0).round_ties_even() as usize).min(m - 1);
-            let lower = (((mf - Z_975 * sigma) / 2.0).round_ties_even() as i64 - 1).max(0) as usize;
-            // lower ≤ mid ≤ upper always (σ ≥ 0); each end is found in its own half.
-            let pick = |slopes: &mut [f64], k: usize| match k.cmp(&mid) {
-                std::cmp::Ordering::Less => order_stat(&mut slopes[..mid], k),
-                std::cmp::Ordering::Equal => upper_mid,
-                std::cmp::Ordering::Greater => order_stat(&mut slopes[mid + 1..], k - mid - 1),
-            };
-            [pick(slopes, lower), pick(slopes, upper)]
-        } else {
-            [f64::NAN; 2]
-        };
 
         // OLS. Means shifted by the first sample: exact for a constant series (slope exactly 0)
         // and accurate for times far from 0.
@@ -383,6 +395,110 @@ impl TrendWorkspace {
             ols_se_per_year: ols_se,
         }
     }
+}
+
+/// Mann–Kendall S, the Sen slope and its interval by the direct loop over the pairs: `O(n²)`
+/// time and memory (the slopes go to `slopes`).
+fn direct_pair_statistics(
+    pts: &[(f64, f64)],
+    slopes: &mut Vec<f64>,
+    median_ranks: (usize, usize),
+    ci_ranks: Option<(usize, usize)>,
+) -> (i64, f64, [f64; 2]) {
+    // One pass over the pairs: the Mann–Kendall score and the pairwise slopes. The samples are
+    // in time order, so t_j ≥ t_i for j > i and equal times are skipped.
+    let n = pts.len();
+    slopes.clear();
+    slopes.reserve(n * (n - 1) / 2);
+    let mut s: i64 = 0;
+    for (i, &(ti, yi)) in pts.iter().enumerate() {
+        for &(tj, yj) in &pts[i + 1..] {
+            if tj > ti {
+                s += i64::from(yj > yi) - i64::from(yj < yi);
+                slopes.push((yj - yi) / (tj - ti));
+            }
+        }
+    }
+    // The upper middle slope is selected first; selection leaves the smaller slopes before it
+    // and the larger after it, so the other ranks are selected in those halves only.
+    let slopes = &mut slopes[..];
+    let mid = median_ranks.1;
+    let upper_mid = order_stat(slopes, mid);
+    let sen = if median_ranks.0 == mid {
+        upper_mid
+    } else {
+        // The largest of the smaller half is the lower middle element.
+        let lower_mid = slopes[..mid]
+            .iter()
+            .copied()
+            .fold(f64::NEG_INFINITY, f64::max);
+        (lower_mid + upper_mid) / 2.0
+    };
+    let sen_ci = match ci_ranks {
+        Some((lower, upper)) => {
+            // lower ≤ mid ≤ upper always (σ ≥ 0); each end is found in its own half.
+            let pick = |slopes: &mut [f64], k: usize| match k.cmp(&mid) {
+                std::cmp::Ordering::Less => order_stat(&mut slopes[..mid], k),
+                std::cmp::Ordering::Equal => upper_mid,
+                std::cmp::Ordering::Greater => order_stat(&mut slopes[mid + 1..], k - mid - 1),
+            };
+            [pick(slopes, lower), pick(slopes, upper)]
+        }
+        None => [f64::NAN; 2],
+    };
+    (s, sen, sen_ci)
+}
+
+/// As [`direct_pair_statistics`] in `O(n log n)` time and `O(n)` memory (see [`pairs`]); `None`
+/// when a selection cannot vouch for its result.
+fn pair_statistics(
+    pts: &[(f64, f64)],
+    time_ties: &TieSums,
+    value_ties: &TieSums,
+    median_ranks: (usize, usize),
+    ci_ranks: Option<(usize, usize)>,
+    scratch: &mut pairs::PairScratch,
+) -> Option<(i64, f64, [f64; 2])> {
+    let n = pts.len() as i128;
+    // Pairs equal in both time and value.
+    let mut both: i128 = 0;
+    let mut run: i128 = 1;
+    for w in pts.windows(2) {
+        if w[1] == w[0] {
+            run += 1;
+        } else {
+            both += run * (run - 1) / 2;
+            run = 1;
+        }
+    }
+    both += run * (run - 1) / 2;
+    let d = i128::from(pairs::discordant_pairs(pts, scratch));
+    let differ = n * (n - 1) / 2 - time_ties.pairs / 2 - value_ties.pairs / 2 + both;
+    let s = i64::try_from(differ - 2 * d).ok()?;
+
+    let series = pairs::Series::new(pts, u64::try_from(time_ties.pairs / 2).ok()?);
+    let mid = series.select(median_ranks.0 as u64, median_ranks.1 as u64, scratch)?;
+    let sen = if median_ranks.0 == median_ranks.1 {
+        mid[0]
+    } else {
+        (mid[0] + mid[1]) / 2.0
+    };
+    let sen_ci = match ci_ranks {
+        Some((lower, upper)) => {
+            let one = |k: usize, scratch: &mut pairs::PairScratch| -> Option<f64> {
+                if k == median_ranks.0 {
+                    Some(mid[0])
+                } else if k == median_ranks.1 {
+                    Some(mid[mid.len() - 1])
+                } else {
+                    series.select(k as u64, k as u64, scratch).map(|v| v[0])
+                }
+            };
+            [one(lower, scratch)?, one(upper, scratch)?]
+        }
+        None => [f64::NAN; 2],
+    };
+    Some((s, sen, sen_ci))
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -922,6 +1038,133 @@ mod tests {
             4,
         );
         assert_eq!(ws.trend(&b, 4), ra);
+    }
+
+    /// The statistics with the direct pair loop for every length, or with the `O(n log n)`
+    /// path from length 5 on.
+    fn both_paths(samples: &[(f64, f64)]) -> (TrendStats, TrendStats) {
+        let mut direct = TrendWorkspace::with_direct_pairs_max(usize::MAX);
+        let mut fast = TrendWorkspace::with_direct_pairs_max(4);
+        (direct.trend(samples, 4), fast.trend(samples, 4))
+    }
+
+    /// Every statistic equal to the bit (NaN equal to NaN).
+    fn assert_same(what: &str, a: &TrendStats, b: &TrendStats) {
+        let bits = |t: &TrendStats| {
+            [
+                t.sen_slope_per_year,
+                t.sen_intercept,
+                t.sen_ci_per_year[0],
+                t.sen_ci_per_year[1],
+                t.mk_s,
+                t.mk_var_s,
+                t.mk_z,
+                t.mk_p,
+                t.kendall_tau,
+                t.ols_slope_per_year,
+                t.ols_intercept,
+                t.ols_se_per_year,
+            ]
+            .map(f64::to_bits)
+        };
+        assert_eq!((a.status, a.n), (b.status, b.n), "{what}");
+        assert_eq!(bits(a), bits(b), "{what}:\n direct {a:?}\n   fast {b:?}");
+    }
+
+    /// Whether the `O(n log n)` path vouches for the Sen slope of `samples` itself (without
+    /// falling back to the pair loop).
+    fn fast_path_vouches(samples: &[(f64, f64)]) -> bool {
+        let mut pts: Vec<(f64, f64)> = samples.iter().map(|&(t, y)| (t + 0.0, y + 0.0)).collect();
+        pts.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
+        let time_ties = TieSums::of_sorted(pts.iter().map(|p| p.0));
+        let mut vals: Vec<f64> = pts.iter().map(|p| p.1).collect();
+        vals.sort_unstable_by(f64::total_cmp);
+        let value_ties = TieSums::of_sorted(vals.into_iter());
+        let n = pts.len();
+        let m = n * (n - 1) / 2 - (time_ties.pairs / 2) as usize;
+        m > 0
+            && pair_statistics(
+                &pts,
+                &time_ties,
+                &value_ties,
+                (m / 2, m / 2),
+                None,
+                &mut pairs::PairScratch::default(),
+            )
+            .is_some()
+    }
+
+    #[test]
+    fn long_series_path_equals_the_pair_loop_to_the_bit() {
+        // The O(n log n) path must give exactly the direct loop's numbers (it selects the same
+        // computed slopes, and S is an integer), so the comparison is bit for bit, no
+        // tolerance. Cases: noisy trends on irregular times, values on a 0.1 mm grid and times
+        // on a daily grid with two scans a day (many equal slopes, tied times), few distinct
+        // times and values (heavy ties in both), an exact line, a constant series, all zeros,
+        // a step, the irregular series far from the origin.
+        let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+        let noise = Normal::new(0.0, 1.0).unwrap();
+        let mut cases: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
+        for &n in &[5usize, 6, 7, 12, 33, 64, 101, 250, 400, 1000, 1500] {
+            let irregular: Vec<(f64, f64)> = (0..n)
+                .map(|_| {
+                    let t = rng.random_range(0.0..8.0);
+                    (t, 0.003 * t + 0.002 * noise.sample(&mut rng))
+                })
+                .collect();
+            let grid: Vec<(f64, f64)> = (0..n)
+                .map(|k| {
+                    let t = (k / 2) as f64 / 365.25;
+                    let y = 0.0004 * t + 0.0003 * noise.sample(&mut rng);
+                    (t, (y * 1e4).round() / 1e4)
+                })
+                .collect();
+            let few = (n as u32 / 3).max(2);
+            let repeated: Vec<(f64, f64)> = (0..n)
+                .map(|_| {
+                    let t = f64::from(rng.random_range(0..few)) * 0.1;
+                    (t, f64::from(rng.random_range(-3..4)) * 0.001)
+                })
+                .collect();
+            let times = binary_times(n);
+            let line = times.iter().map(|&t| (t, 0.25 * t - 1.0)).collect();
+            let constant = times.iter().map(|&t| (t, 0.004)).collect();
+            let zeros = times.iter().map(|&t| (t, 0.0)).collect();
+            let step = times
+                .iter()
+                .enumerate()
+                .map(|(k, &t)| (t, if k < n / 2 { 0.0 } else { 0.01 }))
+                .collect();
+            let offset = irregular
+                .iter()
+                .map(|&(t, y)| (t + 2026.0, y + 5.0))
+                .collect();
+            for (name, c) in [
+                ("irregular", irregular),
+                ("grid", grid),
+                ("repeated", repeated),
+                ("line", line),
+                ("constant", constant),
+                ("zeros", zeros),
+                ("step", step),
+                ("offset", offset),
+            ] {
+                cases.push((format!("{name}, n = {n}"), c));
+            }
+        }
+        let mut vouched = 0;
+        for (what, c) in &cases {
+            let (d, f) = both_paths(c);
+            assert_same(what, &d, &f);
+            vouched += usize::from(fast_path_vouches(c));
+        }
+        // The comparison above proves nothing if the fast path always fell back to the loop:
+        // falling back is meant for rare degenerate inputs only.
+        assert!(
+            vouched * 10 >= cases.len() * 9,
+            "the O(n log n) path vouched for only {vouched} of {} cases",
+            cases.len()
+        );
     }
 
     #[test]

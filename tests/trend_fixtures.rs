@@ -284,7 +284,7 @@ fn same(a: &trend::TrendStats, b: &trend::TrendStats) -> bool {
 }
 
 #[test]
-fn order_non_finite_samples_and_workspace_reuse_do_not_change_results() {
+fn order_non_finite_samples_workspace_reuse_and_the_long_series_path_do_not_change_results() {
     let mut ws = TrendWorkspace::new();
     for f in &doc().fixtures {
         let s = samples(f);
@@ -306,6 +306,14 @@ fn order_non_finite_samples_and_workspace_reuse_do_not_change_results() {
             f.name
         );
         assert!(same(&ws.trend(&s, 4), &r), "{}: reused workspace", f.name);
+        // The O(n log n) path for long series, forced on these short ones: the same numbers
+        // to the bit, so it matches the references exactly as the pair loop does.
+        let mut long_path = TrendWorkspace::with_direct_pairs_max(4);
+        assert!(
+            same(&long_path.trend(&s, 4), &r),
+            "{}: O(n log n) path",
+            f.name
+        );
     }
 }
 

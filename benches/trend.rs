@@ -81,7 +81,9 @@ fn main() {
     let mut direct = TrendWorkspace::with_direct_pairs_max(usize::MAX);
     let mut fast = TrendWorkspace::with_direct_pairs_max(0);
     for &(n, per_year) in &[
-        (100usize, 52.0),
+        (40usize, 13.0),
+        (70, 26.0),
+        (100, 52.0),
         (200, 52.0),
         (300, 52.0),
         (500, 52.0),

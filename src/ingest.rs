@@ -981,12 +981,13 @@ async fn update_trends(
         .map(|(i, f)| (f.as_str(), u32::try_from(i).unwrap_or(u32::MAX)))
         .collect();
     let empty = Vec::new();
-    // Theil–Sen and Mann–Kendall are O(n²) in the epochs of a field: over years of epochs this
-    // is the bulk of the work, and fields are independent.
+    // Theil–Sen and Mann–Kendall grow faster than linearly with the epochs of a field (see
+    // `trend`): over years of epochs this is the bulk of the work, and fields are independent.
+    // One workspace per worker thread keeps the buffers of the longest series.
     let trends: Vec<NewFieldTrend> = grid
         .fields
         .par_iter()
-        .map(|def| {
+        .map_init(trend::TrendWorkspace::new, |ws, def| {
             let s = field_index
                 .get(def.id.as_str())
                 .and_then(|i| by_field.get(i))
@@ -994,7 +995,7 @@ async fn update_trends(
             // The metrics in the order of Metric::ALL, as the series values are.
             let stats = std::array::from_fn(|k| {
                 let samples: Vec<(f64, f64)> = s.iter().map(|(t, v)| (*t, v[k])).collect();
-                trend::trend(&samples, trend::MIN_EPOCHS)
+                ws.trend(&samples, trend::MIN_EPOCHS)
             });
             NewFieldTrend {
                 field_id: def.id.clone(),

@@ -185,7 +185,7 @@ pub struct TrendWorkspace {
 /// Longest series for which the direct loop over the `n(n−1)/2` pairs is used; longer series
 /// use the `O(n log n)` algorithms of [`pairs`] (same results, bit for bit). The crossover
 /// measured by `cargo bench --bench trend` is about here.
-pub const DIRECT_PAIRS_MAX_N: usize = 400;
+pub const DIRECT_PAIRS_MAX_N: usize = 100;
 
 /// Tie sums over groups of equal values of size `k`.
 #[derive(Debug, Clone, Copy, Default)]
@@ -477,26 +477,22 @@ fn pair_statistics(
     let s = i64::try_from(differ - 2 * d).ok()?;
 
     let series = pairs::Series::new(pts, u64::try_from(time_ties.pairs / 2).ok()?);
-    let mid = series.select(median_ranks.0 as u64, median_ranks.1 as u64, scratch)?;
-    let sen = if median_ranks.0 == median_ranks.1 {
-        mid[0]
-    } else {
-        (mid[0] + mid[1]) / 2.0
-    };
-    let sen_ci = match ci_ranks {
-        Some((lower, upper)) => {
-            let one = |k: usize, scratch: &mut pairs::PairScratch| -> Option<f64> {
-                if k == median_ranks.0 {
-                    Some(mid[0])
-                } else if k == median_ranks.1 {
-                    Some(mid[mid.len() - 1])
-                } else {
-                    series.select(k as u64, k as u64, scratch).map(|v| v[0])
-                }
-            };
-            [one(lower, scratch)?, one(upper, scratch)?]
+    let (m0, m1) = (median_ranks.0 as u64, median_ranks.1 as u64);
+    let sen_of = |v: &[f64]| if m0 == m1 { v[0] } else { (v[0] + v[1]) / 2.0 };
+    let (sen, sen_ci) = match ci_ranks {
+        // The interval's ends lie about 0.65·n^1.5 ranks apart around the median: up to a
+        // span of 64·n slopes listed, one selection finds all four ranks; beyond, three.
+        Some((lower, upper)) if ((upper - lower) as u64) <= 64 * pts.len() as u64 => {
+            let v = series.select(&[lower as u64, m0, m1, upper as u64], scratch)?;
+            (sen_of(&v[1..3]), [v[0], v[3]])
         }
-        None => [f64::NAN; 2],
+        Some((lower, upper)) => {
+            let mid = series.select(&[m0, m1], scratch)?;
+            let lo = series.select(&[lower as u64], scratch)?;
+            let hi = series.select(&[upper as u64], scratch)?;
+            (sen_of(&mid), [lo[0], hi[0]])
+        }
+        None => (sen_of(&series.select(&[m0, m1], scratch)?), [f64::NAN; 2]),
     };
     Some((s, sen, sen_ci))
 }

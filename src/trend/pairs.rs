@@ -26,7 +26,15 @@
 //! interval to the sampled slopes around the wanted rank; repeat until the interval holds at
 //! most a few `n` pairs, list them, compute their slopes as the direct loop does,
 //! `(y_j − y_i)/(t_j − t_i)`, and select. With `r ≈ 2n` samples a round shrinks the interval
-//! by about `√n`, so two or three rounds reach the listing.
+//! by about `√n`, so two or three rounds reach the listing. The first round samples pairs
+//! directly (two random samples, equal times rejected). Several ranks close together (the two
+//! middle slopes and the ends of the 95 % interval, about `0.65·n^1.5` ranks apart) are found by
+//! one contraction to an interval that holds them all, when that span is at most `64·n`.
+//!
+//! Many pairs with one and the same slope (an exact line, a series that stays put for long
+//! stretches) cannot be narrowed down this way; when every sampled slope around the wanted
+//! ranks is one value, the pairs below and at it are counted exactly by their computed slopes,
+//! in `O(n²)` time but no memory.
 //!
 //! **Rounding.** `w(s)` is rounded, so a pair whose slope lies within `ε(s)` of a bound may be
 //! put on the wrong side of it: `ε(s) = 16u·((max|y| + |s|·max|t|)/Δt_min + |s|)`, with `u` the
@@ -290,26 +298,23 @@ impl<'a> Series<'a> {
         ok.then_some(count)
     }
 
-    /// The slopes of 0-based ranks `first..=last` in the sorted pairwise slopes (`last − first`
-    /// small: the two middle slopes, or one rank), exactly as sorting every pair's slope would
-    /// give them; `None` when that cannot be vouched for (see the module doc).
-    pub(super) fn select(
-        &self,
-        first: u64,
-        last: u64,
-        scratch: &mut PairScratch,
-    ) -> Option<Vec<f64>> {
-        if last < first || last >= self.pairs {
+    /// The slopes of the 0-based `ranks` (ascending; close together, such as the two middle
+    /// slopes and the interval ends) in the sorted pairwise slopes, exactly as sorting every
+    /// pair's slope would give them; `None` when that cannot be vouched for (see the module doc).
+    pub(super) fn select(&self, ranks: &[u64], scratch: &mut PairScratch) -> Option<Vec<f64>> {
+        let (&first, &last) = (ranks.first()?, ranks.last()?);
+        if !ranks.is_sorted() || last >= self.pairs {
             return None;
         }
         if self.max_y == 0.0 {
             // Every value is 0, so every slope is exactly (0 − 0)/Δt = 0 (and w(s) could not
             // tell pairs apart near s = 0).
-            return Some(vec![0.0; (last - first + 1) as usize]);
+            return Some(vec![0.0; ranks.len()]);
         }
         let n = self.pts.len() as u64;
         let samples = (2 * n).max(64);
-        let list_max = LIST_PER_SAMPLE * samples;
+        // The interval must hold the ranks' own span as well.
+        let list_max = LIST_PER_SAMPLE * samples + (last - first);
         let mut rng = SplitMix(0x5EED ^ (n << 20) ^ first);
         let (mut lo, mut hi) = (f64::NEG_INFINITY, f64::INFINITY);
         let (mut below_lo, mut inside) = (0u64, self.pairs);
@@ -320,17 +325,23 @@ impl<'a> Series<'a> {
                 if listed != inside || slopes.len() as u64 != inside {
                     return None;
                 }
-                let (a, b) = (first.checked_sub(below_lo)?, last.checked_sub(below_lo)?);
-                if b >= inside {
+                if first < below_lo || last - below_lo >= inside {
                     return None;
                 }
-                let (a, b) = (a as usize, b as usize);
-                slopes.select_nth_unstable_by(a, f64::total_cmp);
-                if b > a {
-                    slopes[a + 1..].select_nth_unstable_by(b - a - 1, f64::total_cmp);
-                    slopes[a + 1..=b].sort_unstable_by(f64::total_cmp);
+                // Each rank selected in what is right of the previous one.
+                let mut out = Vec::with_capacity(ranks.len());
+                let mut start = 0usize;
+                for &k in ranks {
+                    let k = (k - below_lo) as usize;
+                    if k < start {
+                        // A repeated rank.
+                        out.push(slopes[k]);
+                        continue;
+                    }
+                    slopes[start..].select_nth_unstable_by(k - start, f64::total_cmp);
+                    out.push(slopes[k]);
+                    start = k + 1;
                 }
-                let out = slopes[a..=b].to_vec();
                 let inside_lo = lo == f64::NEG_INFINITY || out[0] - lo > self.eps(lo);
                 let inside_hi = hi == f64::INFINITY || hi - out[out.len() - 1] > self.eps(hi);
                 return (inside_lo && inside_hi).then_some(out);
@@ -368,8 +379,7 @@ impl<'a> Series<'a> {
             );
             if w_lo == w_hi {
                 let (less, equal) = self.exact_counts(w_lo);
-                return (less <= first && last < less + equal)
-                    .then(|| vec![w_lo; (last - first + 1) as usize]);
+                return (less <= first && last < less + equal).then(|| vec![w_lo; ranks.len()]);
             }
             // Bounds a little outside the sampled slopes, so that a run of equal slopes (values
             // and times on a grid) lies well inside the interval, not on its edge.

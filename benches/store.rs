@@ -14,6 +14,10 @@
 //! from `/usr/bin/time` for analyze), because CPU time is much less disturbed by other load on
 //! a shared machine than wall time.
 //!
+//! A long history: `DAMWATCH_BENCH_WIDTH_M=20 DAMWATCH_BENCH_DAYS=1 DAMWATCH_BENCH_EPOCHS=365
+//! DAMWATCH_BENCH_ANALYZE=0` stores a year of daily epochs of 1 000 fields (the mean then
+//! covers every epoch after the reference; the last lines show the cost at the end).
+//!
 //! Run: `cargo bench --bench store` (add `--profile dev` for a quick run: the dependencies,
 //! SQLite and sqlx included, are optimised in the dev profile too).
 
@@ -30,23 +34,31 @@ use damwatch::store::{FailAt, Store, TimeSource};
 use rand::{Rng, SeedableRng, rngs::StdRng};
 use rand_distr::{Distribution, Normal};
 
-const WIDTH_M: f64 = 200.0;
 const HEIGHT_M: f64 = 50.0;
+
+/// Width of the wall, m: `DAMWATCH_BENCH_WIDTH_M`, default 200 (10 000 fields of 1 m).
+fn width_m() -> f64 {
+    std::env::var("DAMWATCH_BENCH_WIDTH_M")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(200.0)
+}
 const POINTS_PER_FIELD: usize = 30;
 
 fn wall(seed: u64) -> MemoryCloud {
+    let width = width_m();
     let mut rng = StdRng::seed_from_u64(seed);
     let noise = Normal::new(0.0, 0.002).unwrap();
-    let n = (WIDTH_M * HEIGHT_M) as usize * POINTS_PER_FIELD;
+    let n = (width * HEIGHT_M) as usize * POINTS_PER_FIELD;
     let mut pts = vec![
         [0.0, 0.0, 0.0],
-        [WIDTH_M, 0.0, 0.0],
+        [width, 0.0, 0.0],
         [0.0, 0.0, HEIGHT_M],
-        [WIDTH_M, 0.0, HEIGHT_M],
+        [width, 0.0, HEIGHT_M],
     ];
     for _ in 0..n {
         pts.push([
-            rng.random_range(0.0..WIDTH_M),
+            rng.random_range(0.0..width),
             noise.sample(&mut rng),
             rng.random_range(0.0..HEIGHT_M),
         ]);
@@ -119,13 +131,21 @@ fn analyze_baseline(dir: &std::path::Path) -> Option<(f64, f64)> {
     Some((*v.first()?, v.get(1)? + v.get(2)?))
 }
 
+/// Days between epochs: `DAMWATCH_BENCH_DAYS`, default 30.
+fn days_between() -> i64 {
+    std::env::var("DAMWATCH_BENCH_DAYS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(30)
+}
+
 fn meta(k: usize) -> EpochMeta {
     EpochMeta {
         path: format!("/bench/epoch-{k}.las").into(),
         sha256: format!("{k:064x}"),
         size_bytes: 1,
         acquired_at: Utc.with_ymd_and_hms(2026, 1, 1, 0, 0, 0).unwrap()
-            + Duration::days(30 * k as i64),
+            + Duration::days(days_between() * k as i64),
         time_source: TimeSource::Name,
         water_level_m: None,
         temperature_c: None,
@@ -191,17 +211,20 @@ async fn main() {
             ),
             None => "-".into(),
         };
-        println!(
-            "{:>5} {:>7} {:>8.2} {:>9.3} {:>7.2} {:>6} {:>8.0}  {share}{}",
-            s.epoch_id,
-            s.fields,
-            fit_s,
-            store_s,
-            cpu,
-            s.rows_written,
-            s.rows_written as f64 / store_s,
-            if s.is_reference { "  (reference)" } else { "" }
-        );
+        // Long histories: the first epochs, every 50th and the last.
+        if epochs <= 10 || k < 5 || k % 50 == 0 || k == epochs {
+            println!(
+                "{:>5} {:>7} {:>8.2} {:>9.3} {:>7.2} {:>6} {:>8.0}  {share}{}",
+                s.epoch_id,
+                s.fields,
+                fit_s,
+                store_s,
+                cpu,
+                s.rows_written,
+                s.rows_written as f64 / store_s,
+                if s.is_reference { "  (reference)" } else { "" }
+            );
+        }
         if !s.is_reference {
             later.push((store_s, cpu));
         }

@@ -306,16 +306,7 @@ impl TrendWorkspace {
         } else {
             (mid - 1, mid)
         };
-        // scipy forms σ² as (1/18)·base, not base/18; the same here keeps the same rounding at
-        // the index boundaries.
-        let sigsq = (1.0 / 18.0) * base as f64;
-        let ci_ranks = (sigsq >= 0.0).then(|| {
-            let sigma = sigsq.sqrt();
-            let mf = m as f64;
-            let upper = (((mf + Z_975 * sigma) / 2.0).round_ties_even() as usize).min(m - 1);
-            let lower = (((mf - Z_975 * sigma) / 2.0).round_ties_even() as i64 - 1).max(0) as usize;
-            (lower, upper)
-        });
+        let ci_ranks = sen_ci_ranks(m, base);
 
         let limit = self.direct_max_n.unwrap_or(DIRECT_PAIRS_MAX_N);
         let fast = if n > limit && n < u32::MAX as usize {
@@ -395,6 +386,21 @@ impl TrendWorkspace {
             ols_se_per_year: ols_se,
         }
     }
+}
+
+/// The 0-based ranks of the ends of Sen's 95 % interval among `m` sorted slopes, from
+/// `base` = 18·σ²; `None` when heavy ties make σ² negative.
+fn sen_ci_ranks(m: usize, base: i128) -> Option<(usize, usize)> {
+    // scipy forms σ² as (1/18)·base, not base/18; the same here keeps the same rounding at the
+    // index boundaries.
+    let sigsq = (1.0 / 18.0) * base as f64;
+    (sigsq >= 0.0).then(|| {
+        let sigma = sigsq.sqrt();
+        let mf = m as f64;
+        let upper = (((mf + Z_975 * sigma) / 2.0).round_ties_even() as usize).min(m - 1);
+        let lower = (((mf - Z_975 * sigma) / 2.0).round_ties_even() as i64 - 1).max(0) as usize;
+        (lower, upper)
+    })
 }
 
 /// Mann–Kendall S, the Sen slope and its interval by the direct loop over the pairs: `O(n²)`
@@ -1067,8 +1073,8 @@ mod tests {
         assert_eq!(bits(a), bits(b), "{what}:\n direct {a:?}\n   fast {b:?}");
     }
 
-    /// Whether the `O(n log n)` path vouches for the Sen slope of `samples` itself (without
-    /// falling back to the pair loop).
+    /// Whether the `O(n log n)` path vouches for the Sen slope and interval of `samples` itself
+    /// (without falling back to the pair loop).
     fn fast_path_vouches(samples: &[(f64, f64)]) -> bool {
         let mut pts: Vec<(f64, f64)> = samples.iter().map(|&(t, y)| (t + 0.0, y + 0.0)).collect();
         pts.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
@@ -1078,16 +1084,27 @@ mod tests {
         let value_ties = TieSums::of_sorted(vals.into_iter());
         let n = pts.len();
         let m = n * (n - 1) / 2 - (time_ties.pairs / 2) as usize;
-        m > 0
-            && pair_statistics(
-                &pts,
-                &time_ties,
-                &value_ties,
-                (m / 2, m / 2),
-                None,
-                &mut pairs::PairScratch::default(),
-            )
-            .is_some()
+        if m == 0 {
+            return false;
+        }
+        // The ranks `trend` asks for: the middle one(s) and the interval ends.
+        let median = if m % 2 == 1 {
+            (m / 2, m / 2)
+        } else {
+            (m / 2 - 1, m / 2)
+        };
+        let nn = n as i128;
+        let base = nn * (nn - 1) * (2 * nn + 5) - time_ties.var_term - value_ties.var_term;
+        let ci = sen_ci_ranks(m, base);
+        pair_statistics(
+            &pts,
+            &time_ties,
+            &value_ties,
+            median,
+            ci,
+            &mut pairs::PairScratch::default(),
+        )
+        .is_some()
     }
 
     #[test]
@@ -1154,10 +1171,11 @@ mod tests {
             assert_same(what, &d, &f);
             vouched += usize::from(fast_path_vouches(c));
         }
-        // The comparison above proves nothing if the fast path always fell back to the loop:
-        // falling back is meant for rare degenerate inputs only.
+        // The comparison above proves nothing if the fast path fell back to the loop: falling
+        // back is meant for inputs it cannot vouch for (absurd magnitudes), and every case here
+        // (ties and runs of equal slopes included) must be handled by the fast path itself.
         assert!(
-            vouched * 10 >= cases.len() * 9,
+            vouched == cases.len(),
             "the O(n log n) path vouched for only {vouched} of {} cases",
             cases.len()
         );

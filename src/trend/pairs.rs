@@ -32,9 +32,10 @@
 //! one contraction to an interval that holds them all, when that span is at most `64·n`.
 //!
 //! Many pairs with one and the same slope (an exact line, a series that stays put for long
-//! stretches) cannot be narrowed down this way; when every sampled slope around the wanted
-//! ranks is one value, the pairs below and at it are counted exactly by their computed slopes,
-//! in `O(n²)` time but no memory.
+//! stretches, values and times on a grid) cannot be narrowed down this way: when one value
+//! covers a quarter of the sampled slopes around the wanted ranks, the pairs below and at it are
+//! counted exactly by their computed slopes (`O(n²)` time, no memory); ranks in that run get its
+//! value, and ranks on either side are selected in intervals that stop `4ε` short of it.
 //!
 //! **Rounding.** `w(s)` is rounded, so a pair whose slope lies within `ε(s)` of a bound may be
 //! put on the wrong side of it: `ε(s) = 16u·((max|y| + |s|·max|t|)/Δt_min + |s|)`, with `u` the
@@ -121,6 +122,30 @@ fn merge_inversions(
         width *= 2;
     }
     count
+}
+
+/// An interval `[lo, hi)` of slopes: `below_lo` pairs lie below it, `inside` in it.
+#[derive(Debug, Clone, Copy)]
+struct Bracket {
+    lo: f64,
+    hi: f64,
+    below_lo: u64,
+    inside: u64,
+}
+
+/// The value of a run of equal slopes that covers at least a quarter (and at least two) of the
+/// sorted `window`, if any: a tie the contraction could not narrow down.
+fn tie_run(window: &[f64]) -> Option<f64> {
+    let need = (window.len() / 4).max(2);
+    let mut k = 0;
+    while k < window.len() {
+        let run = window[k..].iter().take_while(|&&x| x == window[k]).count();
+        if run >= need {
+            return Some(window[k]);
+        }
+        k += run;
+    }
+    None
 }
 
 /// splitmix64: a small, fixed-seed generator, so that a series always gives the same samples.
@@ -311,14 +336,37 @@ impl<'a> Series<'a> {
             // tell pairs apart near s = 0).
             return Some(vec![0.0; ranks.len()]);
         }
+        let mut rng = SplitMix(0x5EED ^ ((self.pts.len() as u64) << 20) ^ first);
+        let all = Bracket {
+            lo: f64::NEG_INFINITY,
+            hi: f64::INFINITY,
+            below_lo: 0,
+            inside: self.pairs,
+        };
+        self.select_in(ranks, all, MAX_ROUNDS, &mut rng, scratch)
+    }
+
+    /// [`Self::select`] within `bracket`, which holds every rank, in at most `rounds` rounds.
+    fn select_in(
+        &self,
+        ranks: &[u64],
+        bracket: Bracket,
+        rounds: usize,
+        rng: &mut SplitMix,
+        scratch: &mut PairScratch,
+    ) -> Option<Vec<f64>> {
+        let (&first, &last) = (ranks.first()?, ranks.last()?);
+        let Bracket {
+            mut lo,
+            mut hi,
+            mut below_lo,
+            mut inside,
+        } = bracket;
         let n = self.pts.len() as u64;
         let samples = (2 * n).max(64);
         // The interval must hold the ranks' own span as well.
         let list_max = LIST_PER_SAMPLE * samples + (last - first);
-        let mut rng = SplitMix(0x5EED ^ (n << 20) ^ first);
-        let (mut lo, mut hi) = (f64::NEG_INFINITY, f64::INFINITY);
-        let (mut below_lo, mut inside) = (0u64, self.pairs);
-        for _ in 0..MAX_ROUNDS {
+        for round in 0..rounds {
             if inside <= list_max {
                 let listed = self.list(lo, hi, None, scratch)?;
                 let slopes = &mut scratch.slopes;
@@ -348,7 +396,7 @@ impl<'a> Series<'a> {
             }
             // Sample pairs of the interval and take the sampled slopes around the wanted ranks,
             // with a margin of four standard deviations of a sampled rank (≤ √r/2) either side.
-            if !(inside == self.pairs && self.sample_all_pairs(samples, &mut rng, scratch)) {
+            if !(inside == self.pairs && self.sample_all_pairs(samples, rng, scratch)) {
                 scratch.ranks.clear();
                 for _ in 0..samples {
                     let r = rng.below(inside);
@@ -373,13 +421,49 @@ impl<'a> Series<'a> {
             // value, count the pairs below and at it exactly, by their computed slopes: O(n²)
             // time but no memory.
             let window = |x: f64| (x.max(0.0) as usize).min(sampled.len() - 1);
-            let (w_lo, w_hi) = (
-                sampled[window((at(first) - margin).floor())],
-                sampled[window((at(last) + margin).ceil())],
+            let (k_lo, k_hi) = (
+                window((at(first) - margin).floor()),
+                window((at(last) + margin).ceil()),
             );
-            if w_lo == w_hi {
-                let (less, equal) = self.exact_counts(w_lo);
-                return (less <= first && last < less + equal).then(|| vec![w_lo; ranks.len()]);
+            if let Some(v) = tie_run(&sampled[k_lo..=k_hi]) {
+                // The ranks below the run, in it and above it; the parts outside are selected
+                // in brackets that stop 4ε short of the run, where w(s) classifies its pairs
+                // without error.
+                let (less, equal) = self.exact_counts(v);
+                let a = ranks.partition_point(|&k| k < less);
+                let b = ranks.partition_point(|&k| k < less + equal);
+                let left = rounds - round - 1;
+                let mut out = Vec::with_capacity(ranks.len());
+                if a > 0 {
+                    let bound = v - 4.0 * self.eps(v);
+                    let below = self.below(bound, scratch);
+                    if bound <= lo || below < below_lo || ranks[a - 1] >= below {
+                        return None;
+                    }
+                    let part = Bracket {
+                        lo,
+                        hi: bound,
+                        below_lo,
+                        inside: below - below_lo,
+                    };
+                    out.extend(self.select_in(&ranks[..a], part, left, rng, scratch)?);
+                }
+                out.extend(std::iter::repeat_n(v, b - a));
+                if b < ranks.len() {
+                    let bound = v + 4.0 * self.eps(v);
+                    let below = self.below(bound, scratch);
+                    if bound >= hi || below > below_lo + inside || ranks[b] < below {
+                        return None;
+                    }
+                    let part = Bracket {
+                        lo: bound,
+                        hi,
+                        below_lo: below,
+                        inside: below_lo + inside - below,
+                    };
+                    out.extend(self.select_in(&ranks[b..], part, left, rng, scratch)?);
+                }
+                return Some(out);
             }
             // Bounds a little outside the sampled slopes, so that a run of equal slopes (values
             // and times on a grid) lies well inside the interval, not on its edge.

@@ -254,7 +254,7 @@ async fn main() {
     let fit = damwatch::store::results::fit_of(&mut c, 2).await.unwrap();
     let fit_read_s = t.elapsed().as_secs_f64();
     let t = Instant::now();
-    let series = damwatch::store::results::series(&mut c, 1, 1)
+    let series = damwatch::store::results::series(&mut c, 1, 1, None)
         .await
         .unwrap();
     let series_s = t.elapsed().as_secs_f64();
@@ -270,6 +270,20 @@ async fn main() {
         .await
         .unwrap();
     drop(c);
+    // What a restarted daemon does at its first epoch: the series into an empty memo, inside a
+    // transaction (streamed into the memo's form, not held as rows).
+    let cold = Store::open(&dir.path().join("bench.db")).await.unwrap();
+    let mut tx = cold.begin(FailAt::never()).await.unwrap();
+    let t = Instant::now();
+    let s = tx.series(1, 1).await.unwrap();
+    let cold_s = t.elapsed().as_secs_f64();
+    let values: usize = s.epochs.values().map(|e| e.values.len()).sum();
+    tx.rollback().await.unwrap();
+    println!(
+        "cold memo: the series of {} epochs ({values} usable field values) {cold_s:.3} s",
+        s.epochs.len()
+    );
+    drop(cold);
     let len = |name: &str| {
         std::fs::metadata(dir.path().join(name))
             .map(|m| m.len())

@@ -11,7 +11,7 @@ mod store_support;
 use damwatch::cluster::GON_PER_RAD;
 use damwatch::ingest::{self, IngestOptions, IngestOutcome};
 use damwatch::store::Metric;
-use damwatch::store::report::field_trends;
+use damwatch::store::report::{field_trends, field_trends_of};
 use damwatch::trend::TrendStatus;
 use store_support::{Wall, epoch, meta, still, structure, temp_store};
 
@@ -146,6 +146,28 @@ async fn one_tilting_field_shows_a_trend_and_the_others_do_not() {
         }
     }
     assert_eq!(tested, 49 * 5);
+
+    // A few fields read on their own (as the daemon reads the fields it plots) are the same
+    // series and statistics as in the read of every field.
+    let (srow, _, all) = field_trends(&store, "tilting-wall", Metric::TiltU, None)
+        .await
+        .unwrap();
+    let some: Vec<&str> = all.iter().step_by(7).map(|t| t.id.as_str()).collect();
+    let mut c = store.conn().await.unwrap();
+    let (_, few) = field_trends_of(&mut c, &srow, Metric::TiltU, &some)
+        .await
+        .unwrap();
+    let expected: Vec<String> = all
+        .iter()
+        .filter(|t| some.contains(&t.id.as_str()))
+        .map(|t| format!("{t:?}"))
+        .collect();
+    assert_eq!(few.len(), some.len());
+    assert_eq!(
+        few.iter().map(|t| format!("{t:?}")).collect::<Vec<_>>(),
+        expected
+    );
+    assert!(few.iter().all(|t| t.series.len() == 6), "{few:?}");
     eprintln!(
         "tilted field {}: Sen {:.4} gon/year, CI {:?}, MK p {:.4}; untouched: {} of {tested} flagged",
         def.id,

@@ -482,12 +482,6 @@ async fn pictures(
         Ok(None) => Err("the structure has no frozen grid".to_string()),
         Err(e) => Err(e.to_string()),
     };
-    let trends = match report::field_trends_of(tx.conn()?, srow, store::Metric::ChangeN, None).await
-    {
-        Ok((_, t)) => Ok(t),
-        Err(report::ReportError::Store(e)) => return Err(e.into()),
-        Err(e) => Err(e.to_string()),
-    };
     // Worst first: a field named by a reported transition, then the largest change N.
     let mut order: Vec<(bool, f64, &str)> = input
         .fields
@@ -511,6 +505,18 @@ async fn pictures(
         .take(TREND_PLOT_FIELDS)
         .map(|o| o.2.to_string())
         .collect();
+    // Only the plotted fields' series are read: over years of epochs the whole series of a
+    // large structure is millions of rows.
+    let worst_ids: Vec<&str> = worst.iter().map(String::as_str).collect();
+    let trends = if worst_ids.is_empty() {
+        Ok(Vec::new())
+    } else {
+        match report::field_trends_of(tx.conn()?, srow, store::Metric::ChangeN, &worst_ids).await {
+            Ok((_, t)) => Ok(t),
+            Err(report::ReportError::Store(e)) => return Err(e.into()),
+            Err(e) => Err(e.to_string()),
+        }
+    };
     let comparison = crate::cluster::Comparison {
         params: st.analysis_options().compare,
         fields: input
@@ -678,25 +684,41 @@ async fn accepted_input(
         for m in store::Metric::ALL {
             trend_rows.push((
                 m,
-                trends::current(tx.conn()?, srow.id, sum.reference_epoch_id, m).await?,
+                trends::current(tx.conn()?, srow.id, sum.reference_epoch_id, m, None).await?,
             ));
         }
+        // By field id (a structure has up to tens of thousands of fields); the first row of a
+        // field, as a search in row order would find it.
+        let by_id = |rows: &[results::ComparisonRow]| {
+            let mut m = std::collections::HashMap::new();
+            for (k, r) in rows.iter().enumerate() {
+                m.entry(r.field_id.clone()).or_insert(k);
+            }
+            m
+        };
+        let (prev_status_of, vs_prev_of) = (by_id(&prev_status), by_id(&vs_prev));
+        let trends_of: Vec<(
+            store::Metric,
+            std::collections::HashMap<&str, &trends::TrendRow>,
+        )> = trend_rows
+            .iter()
+            .map(|(m, rows)| (*m, rows.iter().map(|t| (t.field_id.as_str(), t)).collect()))
+            .collect();
         for r in &vs_ref {
             let c = r.to_comparison()?;
             let mut tmap = std::collections::BTreeMap::new();
-            for (m, rows) in &trend_rows {
-                if let (Some(rm), Some(t)) = (
-                    rules::Metric::parse(m.name()),
-                    rows.iter().find(|t| t.field_id == c.id),
-                ) {
+            for (m, rows) in &trends_of {
+                if let (Some(rm), Some(t)) =
+                    (rules::Metric::parse(m.name()), rows.get(c.id.as_str()))
+                {
                     tmap.insert(rm, t.to_stats()?);
                 }
             }
-            let previous_status = match prev_status.iter().find(|p| p.field_id == c.id) {
+            let previous_status = match prev_status_of.get(&c.id).map(|&k| &prev_status[k]) {
                 Some(p) => Some(p.to_comparison()?.status),
                 None => None,
             };
-            let vs_previous = match vs_prev.iter().find(|p| p.field_id == c.id) {
+            let vs_previous = match vs_prev_of.get(&c.id).map(|&k| &vs_prev[k]) {
                 Some(p) => Some(p.to_comparison()?),
                 None => None,
             };

@@ -511,26 +511,25 @@ pub async fn field_trends(
 ) -> Result<(StructureRow, i64, Vec<FieldTrend>), ReportError> {
     let s = structure(store, name).await?;
     let mut c = store.conn().await?;
-    let (ref_id, out) = field_trends_of(&mut c, &s, metric, field).await?;
+    let (ref_id, out) = field_trends_of(&mut c, &s, metric, field.as_slice()).await?;
     Ok((s, ref_id, out))
 }
 
 /// [`field_trends`] of a structure row already read, on a given connection (the daemon reads
-/// inside the transaction that is writing the epoch, so the series includes it).
+/// inside the transaction that is writing the epoch, so the series includes it), for the given
+/// fields (every field when `fields` is empty; only those are read from the database).
 pub async fn field_trends_of(
     c: &mut sqlx::SqliteConnection,
     s: &StructureRow,
     metric: Metric,
-    field: Option<&str>,
+    fields: &[&str],
 ) -> Result<(i64, Vec<FieldTrend>), ReportError> {
     let name = &s.name;
     let (_, grid) = frame_grid(s)?;
     let ref_id = s
         .reference_epoch_id
         .ok_or_else(|| ReportError::NotFound(format!("structure {name} has no reference")))?;
-    if let Some(f) = field
-        && grid.index_of(f).is_none()
-    {
+    if let Some(f) = fields.iter().find(|f| grid.index_of(f).is_none()) {
         return Err(ReportError::NotFound(format!(
             "structure {name} has no field {f:?} (ids look like {})",
             grid.fields
@@ -539,8 +538,9 @@ pub async fn field_trends_of(
                 .unwrap_or("000_000")
         )));
     }
-    let rows = series(c, s.id, ref_id).await?;
-    let stats = trends::current(c, s.id, ref_id, metric).await?;
+    let wanted = (!fields.is_empty()).then_some(fields);
+    let rows = series(c, s.id, ref_id, wanted).await?;
+    let stats = trends::current(c, s.id, ref_id, metric, wanted).await?;
     let stats: HashMap<&str, &trends::TrendRow> =
         stats.iter().map(|t| (t.field_id.as_str(), t)).collect();
     let mut by_field: HashMap<&str, Vec<(i64, String, f64)>> = HashMap::new();
@@ -564,7 +564,7 @@ pub async fn field_trends_of(
     for d in grid
         .fields
         .iter()
-        .filter(|d| field.is_none_or(|f| f == d.id))
+        .filter(|d| fields.is_empty() || fields.contains(&d.id.as_str()))
     {
         let series = by_field.remove(d.id.as_str()).unwrap_or_default();
         let (st, t0) = match stats.get(d.id.as_str()) {

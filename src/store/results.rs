@@ -5,12 +5,13 @@
 //! SQLite's 8-byte REAL; NaN is stored as NULL and read back as NaN), so a stored epoch can be
 //! compared again without its file, and the time series the trends are computed from.
 
-use sqlx::{QueryBuilder, Sqlite, SqliteConnection};
+use futures_util::TryStreamExt;
+use sqlx::{QueryBuilder, Row, Sqlite, SqliteConnection};
 
 use crate::cluster::c2c::C2c;
 use crate::cluster::{FieldComparison, FieldFit, FieldStatus, OlsPlane};
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::{BTreeMap, HashMap, HashSet};
 use std::sync::Arc;
 
 use super::memo::{Series, SeriesEpoch, SeriesValue};
@@ -369,24 +370,38 @@ pub async fn comparisons_of(
 }
 
 /// The trend series of a structure: every accepted epoch's comparison with `reference`, by
-/// acquisition time (ties by id), all fields.
+/// acquisition time (ties by id); all fields, or only `fields` (looked up through the unique
+/// index per epoch, so a few fields of a long history are read without the rest).
 pub async fn series(
     conn: &mut SqliteConnection,
     structure_id: i64,
     reference_epoch_id: i64,
+    fields: Option<&[&str]>,
 ) -> Result<Vec<SeriesRow>, StoreError> {
-    sqlx::query_as::<_, SeriesRow>(
+    let mut sql = String::from(
         "SELECT c.epoch_id, e.acquired_at, c.field_id, c.status, c.change_n_m, c.angle_gon, \
          c.offset_m, c.tilt_u_gon, c.tilt_v_gon \
          FROM comparisons c JOIN epochs e ON e.id = c.epoch_id \
          WHERE e.structure_id = ? AND e.status = 'accepted' AND c.against = 'reference' \
-         AND c.other_epoch_id = ? ORDER BY e.acquired_at, e.id, c.id",
-    )
-    .bind(structure_id)
-    .bind(reference_epoch_id)
-    .fetch_all(conn)
-    .await
-    .ctx("reading the trend series")
+         AND c.other_epoch_id = ?",
+    );
+    if let Some(f) = fields {
+        if f.is_empty() {
+            return Ok(Vec::new());
+        }
+        sql.push_str(" AND c.field_id IN (");
+        sql.push_str(&vec!["?"; f.len()].join(", "));
+        sql.push(')');
+    }
+    sql.push_str(" ORDER BY e.acquired_at, e.id, c.id");
+    // Only placeholders are added to the text; the field ids are bound.
+    let mut q = sqlx::query_as::<_, SeriesRow>(sqlx::AssertSqlSafe(sql))
+        .bind(structure_id)
+        .bind(reference_epoch_id);
+    for f in fields.unwrap_or_default() {
+        q = q.bind(*f);
+    }
+    q.fetch_all(conn).await.ctx("reading the trend series")
 }
 
 /// Columns of one `field_results` insert.
@@ -577,14 +592,9 @@ impl StoreTx {
         .fetch_all(self.conn()?)
         .await
         .ctx("listing accepted epochs")?;
+        let accepted_ids: HashSet<i64> = accepted.iter().map(|(id, _)| *id).collect();
         let mut series = match self.memo.series(key) {
-            Some(m)
-                if m.covered
-                    .iter()
-                    .all(|e| accepted.iter().any(|(a, _)| a == e)) =>
-            {
-                (*m).clone()
-            }
+            Some(m) if m.covered.iter().all(|e| accepted_ids.contains(e)) => (*m).clone(),
             Some(_) => {
                 self.memo.forget_series(key);
                 Series::default()
@@ -597,9 +607,10 @@ impl StoreTx {
             .enumerate()
             .map(|(i, f)| (f.clone(), u32::try_from(i).unwrap_or(u32::MAX)))
             .collect();
+        let covered: HashSet<i64> = series.covered.iter().copied().collect();
         let missing: Vec<&(i64, String)> = accepted
             .iter()
-            .filter(|(id, _)| !series.covered.contains(id))
+            .filter(|(id, _)| !covered.contains(id))
             .collect();
         // Few missing epochs (the usual case: only this transaction's own, which it has in
         // hand) are read one by one through the unique index; a cold memo reads the whole
@@ -610,6 +621,20 @@ impl StoreTx {
             index.clear();
         }
         let mut by_epoch: BTreeMap<(String, i64), SeriesEpoch> = BTreeMap::new();
+        // Rows come epoch by epoch (in every path below): one epoch is filled at a time and
+        // filed when the next begins, so a row costs no key and no lookup.
+        let mut current: Option<SeriesEpoch> = None;
+        let file = |by_epoch: &mut BTreeMap<(String, i64), SeriesEpoch>, e: SeriesEpoch| {
+            by_epoch
+                .entry((e.acquired_at.clone(), e.epoch_id))
+                .or_insert_with(|| SeriesEpoch {
+                    epoch_id: e.epoch_id,
+                    acquired_at: e.acquired_at.clone(),
+                    values: Vec::new(),
+                })
+                .values
+                .extend(e.values);
+        };
         let mut add = |series: &mut Series,
                        epoch_id: i64,
                        acquired_at: &str,
@@ -617,20 +642,58 @@ impl StoreTx {
                        usable: bool,
                        values: [f64; 5]| {
             let field = series.field_index(field, &mut index);
-            let e = by_epoch
-                .entry((acquired_at.to_string(), epoch_id))
-                .or_insert_with(|| SeriesEpoch {
+            if current.as_ref().is_none_or(|c| c.epoch_id != epoch_id) {
+                if let Some(done) = current.take() {
+                    file(&mut by_epoch, done);
+                }
+                current = Some(SeriesEpoch {
                     epoch_id,
                     acquired_at: acquired_at.to_string(),
                     values: Vec::new(),
                 });
-            if usable {
-                e.values.push(SeriesValue { field, values });
+            }
+            if usable && let Some(c) = current.as_mut() {
+                c.values.push(SeriesValue { field, values });
             }
         };
         let mut rows: Vec<SeriesRow> = Vec::new();
         if whole {
-            rows = self::series(self.conn()?, structure_id, reference_epoch_id).await?;
+            // Streamed, each row taken over as it comes: a long history (10 000 fields × years
+            // of epochs) is never held twice, as rows and as the series.
+            let mut stream = sqlx::query(
+                "SELECT c.epoch_id, e.acquired_at, c.field_id, c.status, c.change_n_m, \
+                 c.angle_gon, c.offset_m, c.tilt_u_gon, c.tilt_v_gon \
+                 FROM comparisons c JOIN epochs e ON e.id = c.epoch_id \
+                 WHERE e.structure_id = ? AND e.status = 'accepted' AND c.against = 'reference' \
+                 AND c.other_epoch_id = ? ORDER BY e.acquired_at, e.id, c.id",
+            )
+            .bind(structure_id)
+            .bind(reference_epoch_id)
+            .fetch(self.conn()?);
+            while let Some(row) = stream.try_next().await.ctx("reading the trend series")? {
+                let got = || -> Result<_, sqlx::Error> {
+                    let v = |k: usize| -> Result<f64, sqlx::Error> {
+                        Ok(super::unnum(row.try_get::<Option<f64>, _>(k)?))
+                    };
+                    Ok((
+                        row.try_get::<i64, _>(0)?,
+                        row.try_get::<&str, _>(1)?,
+                        row.try_get::<&str, _>(2)?,
+                        row.try_get::<&str, _>(3)?,
+                        [v(4)?, v(5)?, v(6)?, v(7)?, v(8)?],
+                    ))
+                };
+                let (epoch_id, acquired_at, field, status, values) =
+                    got().ctx("reading the trend series")?;
+                add(
+                    &mut series,
+                    epoch_id,
+                    acquired_at,
+                    field,
+                    parse_status(status)?.usable(),
+                    values,
+                );
+            }
         } else {
             for (id, acquired_at) in &missing {
                 if let Some(w) = self.pending.written.get(&(*id, reference_epoch_id)) {
@@ -671,6 +734,9 @@ impl StoreTx {
                     u(r.tilt_v_gon),
                 ],
             );
+        }
+        if let Some(done) = current.take() {
+            file(&mut by_epoch, done);
         }
         for (k, e) in by_epoch {
             series.epochs.insert(k, Arc::new(e));

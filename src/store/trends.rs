@@ -127,35 +127,43 @@ const STATISTICS: [&str; 14] = [
     "ols_se_per_year",
 ];
 
-/// The current trend of every field for one metric and reference (the latest row per field),
-/// by field id.
+/// The current trend of every field (or only of `fields`) for one metric and reference (the
+/// latest row per field), by field id.
 pub async fn current(
     conn: &mut SqliteConnection,
     structure_id: i64,
     reference_epoch_id: i64,
     metric: Metric,
+    fields: Option<&[&str]>,
 ) -> Result<Vec<TrendRow>, StoreError> {
     let m = metric.name();
     let columns: Vec<String> = STATISTICS
         .iter()
         .map(|c| format!("t.{m}_{c} AS {c}"))
         .collect();
-    // The metric's name comes from the fixed list of [`Metric`], never from input.
+    let only = match fields {
+        Some([]) => return Ok(Vec::new()),
+        Some(f) => format!(" AND t.field_id IN ({})", vec!["?"; f.len()].join(", ")),
+        None => String::new(),
+    };
+    // The metric's name comes from the fixed list of [`Metric`], never from input; field ids
+    // are bound.
     let sql = format!(
         "SELECT t.id, t.structure_id, t.field_id, '{m}' AS metric, t.reference_epoch_id, \
          t.computed_at_epoch_id, t.computed_at, t.t0, {} FROM field_trends t \
-         WHERE t.structure_id = ? AND t.reference_epoch_id = ? \
+         WHERE t.structure_id = ? AND t.reference_epoch_id = ?{only} \
          AND t.id = (SELECT MAX(t2.id) FROM field_trends t2 \
          WHERE t2.structure_id = t.structure_id AND t2.reference_epoch_id = t.reference_epoch_id \
          AND t2.field_id = t.field_id) ORDER BY t.field_id",
         columns.join(", ")
     );
-    sqlx::query_as::<_, TrendRow>(sqlx::AssertSqlSafe(sql))
+    let mut q = sqlx::query_as::<_, TrendRow>(sqlx::AssertSqlSafe(sql))
         .bind(structure_id)
-        .bind(reference_epoch_id)
-        .fetch_all(conn)
-        .await
-        .ctx("reading trends")
+        .bind(reference_epoch_id);
+    for f in fields.unwrap_or_default() {
+        q = q.bind(*f);
+    }
+    q.fetch_all(conn).await.ctx("reading trends")
 }
 
 /// Columns of one `field_trends` insert.

@@ -265,6 +265,30 @@ async fn main() {
         series.len(),
         series_s
     );
+    // What the daemon reads back after each commit to evaluate its rules: the current trend of
+    // every field, per metric.
+    let ids: Vec<String> = damwatch::store::results::comparisons_of(
+        &mut c,
+        2,
+        damwatch::store::results::Against::Reference,
+        None,
+    )
+    .await
+    .unwrap()
+    .into_iter()
+    .map(|r| r.field_id)
+    .collect();
+    let ids: Vec<&str> = ids.iter().map(String::as_str).collect();
+    let t = Instant::now();
+    let current =
+        damwatch::store::trends::current(&mut c, 1, 1, damwatch::store::Metric::ChangeN, &ids)
+            .await
+            .unwrap();
+    println!(
+        "reads: the current change-N trend of every field ({} rows) {:.3} s",
+        current.len(),
+        t.elapsed().as_secs_f64()
+    );
     let page_size: i64 = sqlx::query_scalar("PRAGMA page_size")
         .fetch_one(&mut *c)
         .await

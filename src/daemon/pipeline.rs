@@ -680,11 +680,12 @@ async fn accepted_input(
             .structure_by_name(&sum.structure)
             .await?
             .context("the structure row vanished")?;
+        let ids: Vec<&str> = vs_ref.iter().map(|r| r.field_id.as_str()).collect();
         let mut trend_rows = Vec::new();
         for m in store::Metric::ALL {
             trend_rows.push((
                 m,
-                trends::current(tx.conn()?, srow.id, sum.reference_epoch_id, m, None).await?,
+                trends::current(tx.conn()?, srow.id, sum.reference_epoch_id, m, &ids).await?,
             ));
         }
         // By field id (a structure has up to tens of thousands of fields); the first row of a

@@ -540,7 +540,14 @@ pub async fn field_trends_of(
     }
     let wanted = (!fields.is_empty()).then_some(fields);
     let rows = series(c, s.id, ref_id, wanted).await?;
-    let stats = trends::current(c, s.id, ref_id, metric, wanted).await?;
+    let all: Vec<&str>;
+    let ids = if fields.is_empty() {
+        all = grid.fields.iter().map(|d| d.id.as_str()).collect();
+        &all[..]
+    } else {
+        fields
+    };
+    let stats = trends::current(c, s.id, ref_id, metric, ids).await?;
     let stats: HashMap<&str, &trends::TrendRow> =
         stats.iter().map(|t| (t.field_id.as_str(), t)).collect();
     let mut by_field: HashMap<&str, Vec<(i64, String, f64)>> = HashMap::new();

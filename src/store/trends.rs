@@ -127,43 +127,57 @@ const STATISTICS: [&str; 14] = [
     "ols_se_per_year",
 ];
 
-/// The current trend of every field (or only of `fields`) for one metric and reference (the
-/// latest row per field), by field id.
+/// Field ids per statement of [`current`] (SQLite binds at most 32 766 values).
+const CURRENT_FIELDS_PER_STATEMENT: usize = 8_192;
+
+/// The current trend of each of `fields` for one metric and reference (the latest row per
+/// field; fields without one are left out), by field id.
+///
+/// Each field's latest row is found by its own index seek (`field_trends_current`), so the cost
+/// grows with the fields asked for, not with the history: a search for the latest row among
+/// all rows of a reference would read every ingest's rows, and over years of epochs that is
+/// millions.
 pub async fn current(
     conn: &mut SqliteConnection,
     structure_id: i64,
     reference_epoch_id: i64,
     metric: Metric,
-    fields: Option<&[&str]>,
+    fields: &[&str],
 ) -> Result<Vec<TrendRow>, StoreError> {
     let m = metric.name();
     let columns: Vec<String> = STATISTICS
         .iter()
         .map(|c| format!("t.{m}_{c} AS {c}"))
         .collect();
-    let only = match fields {
-        Some([]) => return Ok(Vec::new()),
-        Some(f) => format!(" AND t.field_id IN ({})", vec!["?"; f.len()].join(", ")),
-        None => String::new(),
-    };
-    // The metric's name comes from the fixed list of [`Metric`], never from input; field ids
-    // are bound.
-    let sql = format!(
-        "SELECT t.id, t.structure_id, t.field_id, '{m}' AS metric, t.reference_epoch_id, \
-         t.computed_at_epoch_id, t.computed_at, t.t0, {} FROM field_trends t \
-         WHERE t.structure_id = ? AND t.reference_epoch_id = ?{only} \
-         AND t.id = (SELECT MAX(t2.id) FROM field_trends t2 \
-         WHERE t2.structure_id = t.structure_id AND t2.reference_epoch_id = t.reference_epoch_id \
-         AND t2.field_id = t.field_id) ORDER BY t.field_id",
-        columns.join(", ")
-    );
-    let mut q = sqlx::query_as::<_, TrendRow>(sqlx::AssertSqlSafe(sql))
-        .bind(structure_id)
-        .bind(reference_epoch_id);
-    for f in fields.unwrap_or_default() {
-        q = q.bind(*f);
+    let mut out = Vec::with_capacity(fields.len());
+    for chunk in fields.chunks(CURRENT_FIELDS_PER_STATEMENT) {
+        // The metric's name comes from the fixed list of [`Metric`], never from input; field
+        // ids are bound.
+        let sql = format!(
+            "WITH f (field_id) AS (VALUES {}) \
+             SELECT t.id, t.structure_id, t.field_id, '{m}' AS metric, t.reference_epoch_id, \
+             t.computed_at_epoch_id, t.computed_at, t.t0, {} FROM f \
+             JOIN field_trends t ON t.id = (SELECT t2.id FROM field_trends t2 \
+             WHERE t2.structure_id = ? AND t2.reference_epoch_id = ? \
+             AND t2.field_id = f.field_id ORDER BY t2.id DESC LIMIT 1) \
+             ORDER BY t.field_id",
+            vec!["(?)"; chunk.len()].join(", "),
+            columns.join(", ")
+        );
+        let mut q = sqlx::query_as::<_, TrendRow>(sqlx::AssertSqlSafe(sql));
+        for f in chunk {
+            q = q.bind(*f);
+        }
+        out.extend(
+            q.bind(structure_id)
+                .bind(reference_epoch_id)
+                .fetch_all(&mut *conn)
+                .await
+                .ctx("reading trends")?,
+        );
     }
-    q.fetch_all(conn).await.ctx("reading trends")
+    out.sort_by(|a, b| a.field_id.cmp(&b.field_id));
+    Ok(out)
 }
 
 /// Columns of one `field_trends` insert.

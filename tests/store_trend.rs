@@ -10,8 +10,8 @@ mod store_support;
 
 use damwatch::cluster::GON_PER_RAD;
 use damwatch::ingest::{self, IngestOptions, IngestOutcome};
-use damwatch::store::Metric;
 use damwatch::store::report::{field_trends, field_trends_of};
+use damwatch::store::{Metric, trends};
 use damwatch::trend::TrendStatus;
 use store_support::{Wall, epoch, meta, still, structure, temp_store};
 
@@ -149,7 +149,7 @@ async fn one_tilting_field_shows_a_trend_and_the_others_do_not() {
 
     // A few fields read on their own (as the daemon reads the fields it plots) are the same
     // series and statistics as in the read of every field.
-    let (srow, _, all) = field_trends(&store, "tilting-wall", Metric::TiltU, None)
+    let (srow, reference, all) = field_trends(&store, "tilting-wall", Metric::TiltU, None)
         .await
         .unwrap();
     let some: Vec<&str> = all.iter().step_by(7).map(|t| t.id.as_str()).collect();
@@ -168,6 +168,20 @@ async fn one_tilting_field_shows_a_trend_and_the_others_do_not() {
         expected
     );
     assert!(few.iter().all(|t| t.series.len() == 6), "{few:?}");
+
+    // Every metric's current trend in one read (the daemon's) equals the reads per metric.
+    let ids: Vec<&str> = all.iter().map(|t| t.id.as_str()).collect();
+    let together = trends::current_all(&mut c, srow.id, reference, &ids)
+        .await
+        .unwrap();
+    assert_eq!(together.len(), ids.len() * 5);
+    for (k, m) in Metric::ALL.iter().enumerate() {
+        let one = trends::current(&mut c, srow.id, reference, *m, &ids)
+            .await
+            .unwrap();
+        let picked: Vec<_> = together.iter().skip(k).step_by(5).cloned().collect();
+        assert_eq!(picked, one, "{m}");
+    }
     eprintln!(
         "tilted field {}: Sen {:.4} gon/year, CI {:?}, MK p {:.4}; untouched: {} of {tested} flagged",
         def.id,

@@ -681,13 +681,12 @@ async fn accepted_input(
             .await?
             .context("the structure row vanished")?;
         let ids: Vec<&str> = vs_ref.iter().map(|r| r.field_id.as_str()).collect();
-        let mut trend_rows = Vec::new();
-        for m in store::Metric::ALL {
-            trend_rows.push((
-                m,
-                trends::current(tx.conn()?, srow.id, sum.reference_epoch_id, m, &ids).await?,
-            ));
-        }
+        // Every metric's current trend in one read; the rows come per field in metric order.
+        let all = trends::current_all(tx.conn()?, srow.id, sum.reference_epoch_id, &ids).await?;
+        let trend_rows: Vec<(store::Metric, Vec<&trends::TrendRow>)> = store::Metric::ALL
+            .iter()
+            .map(|m| (*m, all.iter().filter(|t| t.metric == m.name()).collect()))
+            .collect();
         // By field id (a structure has up to tens of thousands of fields); the first row of a
         // field, as a search in row order would find it.
         let by_id = |rows: &[results::ComparisonRow]| {
@@ -703,7 +702,7 @@ async fn accepted_input(
             std::collections::HashMap<&str, &trends::TrendRow>,
         )> = trend_rows
             .iter()
-            .map(|(m, rows)| (*m, rows.iter().map(|t| (t.field_id.as_str(), t)).collect()))
+            .map(|(m, rows)| (*m, rows.iter().map(|t| (t.field_id.as_str(), *t)).collect()))
             .collect();
         for r in &vs_ref {
             let c = r.to_comparison()?;

@@ -5,7 +5,7 @@
 //! `field_trends`, one row per field with the five metrics side by side), so the history of how a
 //! trend developed is kept.
 
-use sqlx::{QueryBuilder, Sqlite, SqliteConnection};
+use sqlx::{QueryBuilder, Row, Sqlite, SqliteConnection};
 
 use crate::trend::{TrendStats, TrendStatus};
 
@@ -144,18 +144,44 @@ pub async fn current(
     metric: Metric,
     fields: &[&str],
 ) -> Result<Vec<TrendRow>, StoreError> {
-    let m = metric.name();
-    let columns: Vec<String> = STATISTICS
+    current_of(conn, structure_id, reference_epoch_id, &[metric], fields).await
+}
+
+/// [`current`] for every metric at once (one read of each field's latest row): the rows of a
+/// field are consecutive, in the order of [`Metric::ALL`].
+pub async fn current_all(
+    conn: &mut SqliteConnection,
+    structure_id: i64,
+    reference_epoch_id: i64,
+    fields: &[&str],
+) -> Result<Vec<TrendRow>, StoreError> {
+    current_of(conn, structure_id, reference_epoch_id, &Metric::ALL, fields).await
+}
+
+/// [`current`] for `metrics`, `metrics.len()` rows per field (by field id, then in the order of
+/// `metrics`).
+async fn current_of(
+    conn: &mut SqliteConnection,
+    structure_id: i64,
+    reference_epoch_id: i64,
+    metrics: &[Metric],
+    fields: &[&str],
+) -> Result<Vec<TrendRow>, StoreError> {
+    // Metric names come from the fixed list of [`Metric`], never from input.
+    let columns: Vec<String> = metrics
         .iter()
-        .map(|c| format!("t.{m}_{c} AS {c}"))
+        .flat_map(|m| {
+            STATISTICS
+                .iter()
+                .map(move |c| format!("t.{}_{c}", m.name()))
+        })
         .collect();
-    let mut out = Vec::with_capacity(fields.len());
+    let mut out = Vec::with_capacity(fields.len() * metrics.len());
     for chunk in fields.chunks(CURRENT_FIELDS_PER_STATEMENT) {
-        // The metric's name comes from the fixed list of [`Metric`], never from input; field
-        // ids are bound.
+        // Field ids are bound.
         let sql = format!(
             "WITH f (field_id) AS (VALUES {}) \
-             SELECT t.id, t.structure_id, t.field_id, '{m}' AS metric, t.reference_epoch_id, \
+             SELECT t.id, t.structure_id, t.field_id, t.reference_epoch_id, \
              t.computed_at_epoch_id, t.computed_at, t.t0, {} FROM f \
              JOIN field_trends t ON t.id = (SELECT t2.id FROM field_trends t2 \
              WHERE t2.structure_id = ? AND t2.reference_epoch_id = ? \
@@ -164,18 +190,52 @@ pub async fn current(
             vec!["(?)"; chunk.len()].join(", "),
             columns.join(", ")
         );
-        let mut q = sqlx::query_as::<_, TrendRow>(sqlx::AssertSqlSafe(sql));
+        let mut q = sqlx::query(sqlx::AssertSqlSafe(sql));
         for f in chunk {
             q = q.bind(*f);
         }
-        out.extend(
-            q.bind(structure_id)
-                .bind(reference_epoch_id)
-                .fetch_all(&mut *conn)
-                .await
-                .ctx("reading trends")?,
-        );
+        let rows = q
+            .bind(structure_id)
+            .bind(reference_epoch_id)
+            .fetch_all(&mut *conn)
+            .await
+            .ctx("reading trends")?;
+        for row in &rows {
+            let read = |k: usize, m: Metric| -> Result<TrendRow, sqlx::Error> {
+                // The statistics of metric k start after the 7 common columns.
+                let at = 7 + k * STATISTICS.len();
+                let v = |j: usize| row.try_get::<Option<f64>, _>(at + j);
+                Ok(TrendRow {
+                    id: row.try_get(0)?,
+                    structure_id: row.try_get(1)?,
+                    field_id: row.try_get(2)?,
+                    metric: m.name().to_string(),
+                    reference_epoch_id: row.try_get(3)?,
+                    computed_at_epoch_id: row.try_get(4)?,
+                    computed_at: row.try_get(5)?,
+                    t0: row.try_get(6)?,
+                    n: row.try_get(at)?,
+                    status: row.try_get(at + 1)?,
+                    sen_slope_per_year: v(2)?,
+                    sen_intercept: v(3)?,
+                    sen_ci_lo_per_year: v(4)?,
+                    sen_ci_hi_per_year: v(5)?,
+                    mk_s: v(6)?,
+                    mk_var_s: v(7)?,
+                    mk_z: v(8)?,
+                    mk_p: v(9)?,
+                    kendall_tau: v(10)?,
+                    ols_slope_per_year: v(11)?,
+                    ols_intercept: v(12)?,
+                    ols_se_per_year: v(13)?,
+                })
+            };
+            for (k, m) in metrics.iter().enumerate() {
+                out.push(read(k, *m).ctx("reading trends")?);
+            }
+        }
     }
+    // Chunks are each in field order; the whole is too.
     out.sort_by(|a, b| a.field_id.cmp(&b.field_id));
     Ok(out)
 }

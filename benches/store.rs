@@ -289,6 +289,15 @@ async fn main() {
         current.len(),
         t.elapsed().as_secs_f64()
     );
+    let t = Instant::now();
+    let all = damwatch::store::trends::current_all(&mut c, 1, 1, &ids)
+        .await
+        .unwrap();
+    println!(
+        "reads: every metric's current trend of every field, one read ({} rows) {:.3} s",
+        all.len(),
+        t.elapsed().as_secs_f64()
+    );
     let page_size: i64 = sqlx::query_scalar("PRAGMA page_size")
         .fetch_one(&mut *c)
         .await

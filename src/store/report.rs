@@ -18,7 +18,7 @@ use crate::cluster::{
 };
 use crate::render::{PlotSeries, SenLine};
 
-use super::results::{Against, comparisons_of, fit_of, parse_status, results_of_structure, series};
+use super::results::{Against, comparisons_of, fit_of, parse_status, series};
 use super::{
     EpochRow, Metric, Store, StoreError, StructureRow, epochs, parse_json, parse_ts, structures,
     trends, unnum,
@@ -765,127 +765,131 @@ pub async fn export(
     let s = structure(store, &args.structure).await?;
     let (frame, grid) = frame_grid(&s)?;
     let mut c = store.conn().await?;
-    let epochs: HashMap<i64, EpochRow> = epochs::of_structure(&mut c, s.id)
-        .await?
-        .into_iter()
-        .map(|e| (e.id, e))
-        .collect();
-    let results = results_of_structure(&mut c, s.id).await?;
-    let mut cmp: HashMap<(i64, String), FieldComparison> = HashMap::new();
-    for e in epochs.values() {
+    // One epoch at a time, in acquisition order: over years of epochs the whole history would
+    // not fit in memory (10 000 fields × 3 650 epochs is 36 million field results), so only
+    // the current epoch's results and comparisons are held, and GeoJSON is written feature by
+    // feature.
+    let epochs = epochs::of_structure(&mut c, s.id).await?;
+    let defs: HashMap<&str, &FieldDef> = grid.fields.iter().map(|d| (d.id.as_str(), d)).collect();
+    match args.format {
+        ExportFormat::Csv => writeln!(
+            out,
+            "structure,epoch,acquired_at,acquired_at_source,reference_epoch,field,row,col,status,reason,points,points_used,fill,coverage,centroid_x,centroid_y,centroid_z,normal_x,normal_y,normal_z,rms_m,compare_status,angle_gon,tilt_u_gon,tilt_v_gon,centroid_distance_m,offset_m,change_n_m,lod95_change_n_m,chi2,significant"
+        )?,
+        ExportFormat::Geojson => {
+            // The keys in the order serde_json writes a map (sorted), as the whole document
+            // would have them; RFC 7946 expects WGS 84, and these are the scans' own projected
+            // coordinates, so it says so instead of pretending.
+            write!(
+                out,
+                "{{\"coordinate_note\":\"x, y, z in the coordinate system of the scan files (metres), not WGS 84\",\"features\":["
+            )?;
+        }
+    }
+    let mut first_feature = true;
+    for e in &epochs {
+        let fits = fit_of(&mut c, e.id).await?;
+        if fits.is_empty() {
+            continue;
+        }
+        let mut cmp: HashMap<String, FieldComparison> = HashMap::new();
         if let Some(r) = e.reference_epoch_id {
             for row in comparisons_of(&mut c, e.id, Against::Reference, Some(r)).await? {
-                cmp.insert((e.id, row.field_id.clone()), row.to_comparison()?);
+                cmp.insert(row.field_id.clone(), row.to_comparison()?);
+            }
+        }
+        for f in &fits {
+            let k = cmp.get(&f.id);
+            match args.format {
+                ExportFormat::Csv => {
+                    let d = defs.get(f.id.as_str());
+                    let cn = |g: fn(&FieldComparison) -> f64| {
+                        k.map(|k| csv_num(g(k))).unwrap_or_default()
+                    };
+                    writeln!(
+                        out,
+                        "{},{},{},{},{},{},{},{},{},\"{}\",{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+                        s.name,
+                        e.id,
+                        e.acquired_at,
+                        e.acquired_at_source,
+                        e.reference_epoch_id
+                            .map(|x| x.to_string())
+                            .unwrap_or_default(),
+                        f.id,
+                        d.and_then(|d| d.row)
+                            .map(|x| x.to_string())
+                            .unwrap_or_default(),
+                        d.and_then(|d| d.col)
+                            .map(|x| x.to_string())
+                            .unwrap_or_default(),
+                        f.status.name(),
+                        f.reason.replace('"', "'"),
+                        f.points,
+                        f.points_used,
+                        csv_num(f.fill),
+                        csv_num(f.coverage),
+                        csv_num(f.centroid[0]),
+                        csv_num(f.centroid[1]),
+                        csv_num(f.centroid[2]),
+                        csv_num(f.normal[0]),
+                        csv_num(f.normal[1]),
+                        csv_num(f.normal[2]),
+                        csv_num(f.rms_m),
+                        k.map(|k| k.status.name()).unwrap_or_default(),
+                        cn(|k| k.angle_gon),
+                        cn(|k| k.tilt_u_gon),
+                        cn(|k| k.tilt_v_gon),
+                        cn(|k| k.centroid_distance_m),
+                        cn(|k| k.offset_m),
+                        cn(|k| k.change_n_m),
+                        cn(|k| k.lod95_change_n_m),
+                        cn(|k| k.chi2),
+                        k.map(|k| k.significant.to_string()).unwrap_or_default(),
+                    )?;
+                }
+                ExportFormat::Geojson => {
+                    let Some(d) = defs.get(f.id.as_str()) else {
+                        continue;
+                    };
+                    let feature = json!({
+                        "type": "Feature",
+                        "geometry": { "type": "Polygon", "coordinates": world_ring(&frame, d) },
+                        "properties": {
+                            "structure": s.name,
+                            "epoch": e.id,
+                            "acquired_at": e.acquired_at,
+                            "reference_epoch": e.reference_epoch_id,
+                            "field": f.id,
+                            "row": d.row,
+                            "col": d.col,
+                            "status": f.status,
+                            "points": f.points,
+                            "fill": f.fill,
+                            "rms_m": f.rms_m,
+                            "compare_status": k.map(|k| k.status),
+                            "angle_gon": k.map(|k| k.angle_gon),
+                            "tilt_u_gon": k.map(|k| k.tilt_u_gon),
+                            "tilt_v_gon": k.map(|k| k.tilt_v_gon),
+                            "offset_m": k.map(|k| k.offset_m),
+                            "change_n_m": k.map(|k| k.change_n_m),
+                            "lod95_change_n_m": k.map(|k| k.lod95_change_n_m),
+                            "significant": k.map(|k| k.significant),
+                        }
+                    });
+                    if !first_feature {
+                        write!(out, ",")?;
+                    }
+                    first_feature = false;
+                    serde_json::to_writer(&mut *out, &feature).map_err(std::io::Error::other)?;
+                }
             }
         }
     }
-    let defs: HashMap<&str, &FieldDef> = grid.fields.iter().map(|d| (d.id.as_str(), d)).collect();
-    match args.format {
-        ExportFormat::Csv => {
-            writeln!(
-                out,
-                "structure,epoch,acquired_at,acquired_at_source,reference_epoch,field,row,col,status,reason,points,points_used,fill,coverage,centroid_x,centroid_y,centroid_z,normal_x,normal_y,normal_z,rms_m,compare_status,angle_gon,tilt_u_gon,tilt_v_gon,centroid_distance_m,offset_m,change_n_m,lod95_change_n_m,chi2,significant"
-            )?;
-            for r in &results {
-                let Some(e) = epochs.get(&r.epoch_id) else {
-                    continue;
-                };
-                let f = r.to_fit()?;
-                let d = defs.get(f.id.as_str());
-                let k = cmp.get(&(e.id, f.id.clone()));
-                let cn =
-                    |g: fn(&FieldComparison) -> f64| k.map(|k| csv_num(g(k))).unwrap_or_default();
-                writeln!(
-                    out,
-                    "{},{},{},{},{},{},{},{},{},\"{}\",{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
-                    s.name,
-                    e.id,
-                    e.acquired_at,
-                    e.acquired_at_source,
-                    e.reference_epoch_id
-                        .map(|x| x.to_string())
-                        .unwrap_or_default(),
-                    f.id,
-                    d.and_then(|d| d.row)
-                        .map(|x| x.to_string())
-                        .unwrap_or_default(),
-                    d.and_then(|d| d.col)
-                        .map(|x| x.to_string())
-                        .unwrap_or_default(),
-                    f.status.name(),
-                    f.reason.replace('"', "'"),
-                    f.points,
-                    f.points_used,
-                    csv_num(f.fill),
-                    csv_num(f.coverage),
-                    csv_num(f.centroid[0]),
-                    csv_num(f.centroid[1]),
-                    csv_num(f.centroid[2]),
-                    csv_num(f.normal[0]),
-                    csv_num(f.normal[1]),
-                    csv_num(f.normal[2]),
-                    csv_num(f.rms_m),
-                    k.map(|k| k.status.name()).unwrap_or_default(),
-                    cn(|k| k.angle_gon),
-                    cn(|k| k.tilt_u_gon),
-                    cn(|k| k.tilt_v_gon),
-                    cn(|k| k.centroid_distance_m),
-                    cn(|k| k.offset_m),
-                    cn(|k| k.change_n_m),
-                    cn(|k| k.lod95_change_n_m),
-                    cn(|k| k.chi2),
-                    k.map(|k| k.significant.to_string()).unwrap_or_default(),
-                )?;
-            }
-        }
-        ExportFormat::Geojson => {
-            let mut features = Vec::with_capacity(results.len());
-            for r in &results {
-                let Some(e) = epochs.get(&r.epoch_id) else {
-                    continue;
-                };
-                let f = r.to_fit()?;
-                let Some(d) = defs.get(f.id.as_str()) else {
-                    continue;
-                };
-                let k = cmp.get(&(e.id, f.id.clone()));
-                features.push(json!({
-                    "type": "Feature",
-                    "geometry": { "type": "Polygon", "coordinates": world_ring(&frame, d) },
-                    "properties": {
-                        "structure": s.name,
-                        "epoch": e.id,
-                        "acquired_at": e.acquired_at,
-                        "reference_epoch": e.reference_epoch_id,
-                        "field": f.id,
-                        "row": d.row,
-                        "col": d.col,
-                        "status": f.status,
-                        "points": f.points,
-                        "fill": f.fill,
-                        "rms_m": f.rms_m,
-                        "compare_status": k.map(|k| k.status),
-                        "angle_gon": k.map(|k| k.angle_gon),
-                        "tilt_u_gon": k.map(|k| k.tilt_u_gon),
-                        "tilt_v_gon": k.map(|k| k.tilt_v_gon),
-                        "offset_m": k.map(|k| k.offset_m),
-                        "change_n_m": k.map(|k| k.change_n_m),
-                        "lod95_change_n_m": k.map(|k| k.lod95_change_n_m),
-                        "significant": k.map(|k| k.significant),
-                    }
-                }));
-            }
-            let v = json!({
-                "type": "FeatureCollection",
-                "name": s.name,
-                // RFC 7946 expects WGS 84; these are the scans' own projected coordinates, so say
-                // so instead of pretending.
-                "coordinate_note": "x, y, z in the coordinate system of the scan files (metres), not WGS 84",
-                "features": features,
-            });
-            serde_json::to_writer(&mut *out, &v).map_err(std::io::Error::other)?;
-            writeln!(out)?;
-        }
+    if args.format == ExportFormat::Geojson {
+        write!(out, "],\"name\":")?;
+        serde_json::to_writer(&mut *out, &s.name).map_err(std::io::Error::other)?;
+        writeln!(out, ",\"type\":\"FeatureCollection\"}}")?;
     }
     Ok(())
 }

@@ -316,21 +316,6 @@ pub async fn fit_of(
     rows.iter().map(FieldResultRow::to_fit).collect()
 }
 
-/// Every field result of a structure's epochs, by acquisition time then grid order.
-pub async fn results_of_structure(
-    conn: &mut SqliteConnection,
-    structure_id: i64,
-) -> Result<Vec<FieldResultRow>, StoreError> {
-    sqlx::query_as::<_, FieldResultRow>(
-        "SELECT r.* FROM field_results r JOIN epochs e ON e.id = r.epoch_id \
-         WHERE e.structure_id = ? ORDER BY e.acquired_at, e.id, r.field_index",
-    )
-    .bind(structure_id)
-    .fetch_all(conn)
-    .await
-    .ctx("reading field results")
-}
-
 /// The comparisons of an epoch against one kind of epoch, in the order they were stored (grid
 /// order). `other`: a specific epoch; `None`: the most recently computed set.
 pub async fn comparisons_of(

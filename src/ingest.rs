@@ -39,6 +39,7 @@ use crate::cluster::{
     fit_epoch,
 };
 use crate::config::StructureConfig;
+use crate::store::memo::SeriesValue;
 use crate::store::results::Against;
 use crate::store::trends::NewFieldTrend;
 use crate::store::{
@@ -947,6 +948,41 @@ pub async fn write(
     }
 }
 
+/// Fields per block of the trend update.
+const TREND_BLOCK_FIELDS: usize = 256;
+
+/// The series of the fields `ids` (series field indices), in time order: from each epoch only
+/// the values of those fields (found by binary search where the epoch's values are sorted by
+/// field, as the store keeps them; by a scan otherwise, `sorted` saying which).
+fn block_series(
+    epochs: &[(f64, &[SeriesValue], bool)],
+    ids: &[Option<u32>],
+) -> HashMap<u32, Vec<(f64, [f64; 5])>> {
+    let mut want: Vec<u32> = ids.iter().flatten().copied().collect();
+    want.sort_unstable();
+    want.dedup();
+    let mut out: HashMap<u32, Vec<(f64, [f64; 5])>> = HashMap::with_capacity(want.len());
+    let (Some(&lo), Some(&hi)) = (want.first(), want.last()) else {
+        return out;
+    };
+    for &(t, values, sorted) in epochs {
+        let from = if sorted {
+            values.partition_point(|v| v.field < lo)
+        } else {
+            0
+        };
+        for v in &values[from..] {
+            if sorted && v.field > hi {
+                break;
+            }
+            if want.binary_search(&v.field).is_ok() {
+                out.entry(v.field).or_default().push((t, v.values));
+            }
+        }
+    }
+    out
+}
+
 /// Recomputes the trends of every field and metric over the time-ordered series against
 /// `reference_id` and appends them; returns (rows written, fields with a change-N trend).
 async fn update_trends(
@@ -966,41 +1002,56 @@ async fn update_trends(
     let t = std::time::Instant::now();
     let series = tx.series(structure_id, reference_id).await?;
     let t_series = t.elapsed();
-    let mut by_field: HashMap<u32, Vec<(f64, [f64; 5])>> = HashMap::new();
-    // In time order (the series is kept by acquisition time, then id).
-    for e in series.epochs.values() {
-        let t = years_between(t0, store::parse_ts(&e.acquired_at)?);
-        for v in &e.values {
-            by_field.entry(v.field).or_default().push((t, v.values));
-        }
-    }
+    // In time order (the series is kept by acquisition time, then id), with times in years,
+    // and whether the epoch's values are sorted by field.
+    let epochs: Vec<(f64, &[SeriesValue], bool)> = series
+        .epochs
+        .values()
+        .map(|e| {
+            let sorted = e.values.windows(2).all(|w| w[0].field < w[1].field);
+            let t = years_between(t0, store::parse_ts(&e.acquired_at)?);
+            Ok((t, &e.values[..], sorted))
+        })
+        .collect::<Result<_, StoreError>>()?;
     let field_index: HashMap<&str, u32> = series
         .fields
         .iter()
         .enumerate()
         .map(|(i, f)| (f.as_str(), u32::try_from(i).unwrap_or(u32::MAX)))
         .collect();
-    let empty = Vec::new();
+    let ids: Vec<Option<u32>> = grid
+        .fields
+        .iter()
+        .map(|d| field_index.get(d.id.as_str()).copied())
+        .collect();
     // Theil–Sen and Mann–Kendall grow faster than linearly with the epochs of a field (see
     // `trend`): over years of epochs this is the bulk of the work, and fields are independent.
-    // One workspace per worker thread keeps the buffers of the longest series.
+    // Fields go in blocks: each block gathers its own series from the epochs (whose values are
+    // sorted by field), so the series is never held a second time, field by field, for the
+    // whole structure (10 000 fields × 10 years of daily epochs are 1.75 GB).
     let trends: Vec<NewFieldTrend> = grid
         .fields
-        .par_iter()
-        .map_init(trend::TrendWorkspace::new, |ws, def| {
-            let s = field_index
-                .get(def.id.as_str())
-                .and_then(|i| by_field.get(i))
-                .unwrap_or(&empty);
-            // The metrics in the order of Metric::ALL, as the series values are.
-            let stats = std::array::from_fn(|k| {
-                let samples: Vec<(f64, f64)> = s.iter().map(|(t, v)| (*t, v[k])).collect();
-                ws.trend(&samples, trend::MIN_EPOCHS)
-            });
-            NewFieldTrend {
-                field_id: def.id.clone(),
-                stats,
-            }
+        .par_chunks(TREND_BLOCK_FIELDS)
+        .zip(ids.par_chunks(TREND_BLOCK_FIELDS))
+        .flat_map_iter(|(defs, ids)| {
+            let block = block_series(&epochs, ids);
+            let mut ws = trend::TrendWorkspace::new();
+            let empty = Vec::new();
+            defs.iter()
+                .zip(ids)
+                .map(|(def, id)| {
+                    let s = id.and_then(|i| block.get(&i)).unwrap_or(&empty);
+                    // The metrics in the order of Metric::ALL, as the series values are.
+                    let stats = std::array::from_fn(|k| {
+                        let samples: Vec<(f64, f64)> = s.iter().map(|(t, v)| (*t, v[k])).collect();
+                        ws.trend(&samples, trend::MIN_EPOCHS)
+                    });
+                    NewFieldTrend {
+                        field_id: def.id.clone(),
+                        stats,
+                    }
+                })
+                .collect::<Vec<_>>()
         })
         .collect();
     let ok = trends

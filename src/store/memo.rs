@@ -43,7 +43,7 @@ pub struct SeriesEpoch {
     pub epoch_id: i64,
     /// Its acquisition time as stored (RFC 3339 UTC, fixed width: text order is time order).
     pub acquired_at: String,
-    /// Its usable fields, in grid order.
+    /// Its usable fields, sorted by [`SeriesValue::field`].
     pub values: Vec<SeriesValue>,
 }
 

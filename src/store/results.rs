@@ -609,16 +609,19 @@ impl StoreTx {
         // Rows come epoch by epoch (in every path below): one epoch is filled at a time and
         // filed when the next begins, so a row costs no key and no lookup.
         let mut current: Option<SeriesEpoch> = None;
+        // Filed with the values sorted by field (what the trend update relies on to find a
+        // block of fields; rows come in grid order, so this is a check more than a sort).
         let file = |by_epoch: &mut BTreeMap<(String, i64), SeriesEpoch>, e: SeriesEpoch| {
-            by_epoch
+            let values = &mut by_epoch
                 .entry((e.acquired_at.clone(), e.epoch_id))
                 .or_insert_with(|| SeriesEpoch {
                     epoch_id: e.epoch_id,
                     acquired_at: e.acquired_at.clone(),
                     values: Vec::new(),
                 })
-                .values
-                .extend(e.values);
+                .values;
+            values.extend(e.values);
+            values.sort_by_key(|v| v.field);
         };
         let mut add = |series: &mut Series,
                        epoch_id: i64,

@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # The daemon's cost per epoch against `damwatch analyze` on the same files, in the same run.
 # Usage: benches/daemon.sh [POINTS_PER_EPOCH]   (default 5000000)
+# DAMWATCH_BENCH_FIELD_SIZE=0.5 uses fields of that size (m) instead of 2 m: 8 000 fields on the
+# wall instead of 500, for the per-field costs of the store and the rules.
 # DAMWATCH_BIN=path uses that binary instead of building the release one (a quick smoke test of
 # the script itself with the debug build and a small size; its numbers mean nothing).
 #
@@ -24,6 +26,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 n="${1:-5000000}"
+fs="${DAMWATCH_BENCH_FIELD_SIZE:-2}"
 out=benches/out/daemon
 mkdir -p "$out"
 sh tests/smtp/make_venv.sh
@@ -41,22 +44,22 @@ spacing=$(python3 -c "print(f'{(2000.0/$n)**0.5:.6f}')")
 sim() { # name seed [deformations...]
   local f="$out/$1.las"; shift
   local seed="$1"; shift
-  [ -f "$f" ] || "$bin" simulate --kind wall --size 100x20 --spacing "$spacing" --field-size 2 \
+  [ -f "$f" ] || "$bin" simulate --kind wall --size 100x20 --spacing "$spacing" --field-size "$fs" \
     --vegetation 0,0,100,20:0.005 --seed "$seed" "$@" --format las --out "$f" >/dev/null
 }
 moved=(--tilt 003_010:u:0.05 --tilt 005_020:v:0.2 --offset 007_030:0.004)
-sim "wall-$n-ref" 1
-sim "wall-$n-cur1" 2 "${moved[@]}"
-sim "wall-$n-cur2" 3
-sim "wall-$n-cur3" 4 "${moved[@]}"
+sim "wall-$n-$fs-ref" 1
+sim "wall-$n-$fs-cur1" 2 "${moved[@]}"
+sim "wall-$n-$fs-cur2" 3
+sim "wall-$n-$fs-cur3" 4 "${moved[@]}"
 
-"$py" - "$bin" "$out" "$n" <<'PY'
+"$py" - "$bin" "$out" "$n" "$fs" <<'PY'
 import os, shutil, sqlite3, statistics, subprocess, sys, tempfile, time
 from pathlib import Path
 
-bin_, out, n = sys.argv[1], Path(sys.argv[2]), int(sys.argv[3])
-ref = out / f"wall-{n}-ref.las"
-curs = [out / f"wall-{n}-cur{k}.las" for k in (1, 2, 3)]
+bin_, out, n, fs = sys.argv[1], Path(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
+ref = out / f"wall-{n}-{fs}-ref.las"
+curs = [out / f"wall-{n}-{fs}-cur{k}.las" for k in (1, 2, 3)]
 
 # 1. Baseline: analyze, same files, same run (page cache warm for both after the first read).
 for f in [ref, *curs]:
@@ -66,7 +69,7 @@ for f in [ref, *curs]:
 analyze = []
 for c in curs:
     t0 = time.perf_counter()
-    subprocess.run([bin_, "analyze", str(ref), str(c), "--field-size", "2", "--format", "json"],
+    subprocess.run([bin_, "analyze", str(ref), str(c), "--field-size", fs, "--format", "json"],
                    check=True, stdout=subprocess.DEVNULL)
     analyze.append(time.perf_counter() - t0)
 
@@ -93,7 +96,7 @@ from = "damwatch <damwatch@dam.example.org>"
 name = "wall"
 drop = "drop"
 surface = "concrete"
-field_size = 2.0
+field_size = {float(fs)}
   [structure.recipients]
   warning = ["eng@dam.example.org"]
   [[structure.rule]]
@@ -153,7 +156,7 @@ print()
 print(f"| points/epoch | analyze s (median of 3) | daemon arrival→commit s (median of 3) | overhead | arrival→email accepted s | reference arrival→commit s |")
 print("|---|---|---|---|---|---|")
 over = (med(commit) - med(analyze)) / med(analyze)
-print(f"| {n:,} | {med(analyze):.2f} | {med(commit):.2f} | {over:+.0%} | {med(email):.2f} | {ref_commit:.2f} |")
+print(f"| {n:,} ({fs} m fields) | {med(analyze):.2f} | {med(commit):.2f} | {over:+.0%} | {med(email):.2f} | {ref_commit:.2f} |")
 print()
 print("per epoch: analyze " + ", ".join(f"{x:.2f}" for x in analyze)
       + " s; daemon commit " + ", ".join(f"{x:.2f}" for x in commit)

@@ -566,3 +566,64 @@ async fn the_in_memory_memo_stores_exactly_what_a_cold_store_stores() {
     let last = wt.iter().map(|t| t.1).max().unwrap();
     assert!(wt.iter().filter(|t| t.1 == last).all(|t| t.2 == 6));
 }
+
+/// The daemon evaluates its rules on the copy of the comparisons and trends a transaction kept
+/// of what it wrote, instead of reading them back: that copy must be exactly what a read of the
+/// rows returns, every number (NaN for NULL included), for every kind and every field.
+#[tokio::test]
+async fn written_copies_equal_what_a_read_of_the_rows_returns() {
+    let cfg = structure("wall-copy", 2.0);
+    let (_dir, store) = temp_store().await;
+    let tilt = |p: [f64; 3]| [0.0, 0.002 * p[2], 0.0];
+    for (k, (tag, days, tilted)) in [("c0", 0, false), ("c1", 30, true), ("c2", 60, true)]
+        .iter()
+        .enumerate()
+    {
+        let cloud = if *tilted {
+            epoch(&SMALL, 20 + k as u64, tilt)
+        } else {
+            epoch(&SMALL, 20 + k as u64, still)
+        };
+        let p = ingest::prepare(&store, &cfg, &cloud, &meta(tag, *days), None)
+            .await
+            .unwrap();
+        let mut tx = store.begin(FailAt::never()).await.unwrap();
+        let IngestOutcome::Accepted(s) = ingest::write(&mut tx, &p, 2).await.unwrap() else {
+            panic!("{tag} not accepted");
+        };
+        if k > 0 {
+            // Debug text compares NaN equal to NaN and shows every digit.
+            let text = |v: &[damwatch::cluster::FieldComparison]| format!("{v:?}");
+            for against in [Against::Reference, Against::Previous] {
+                let kept = text(tx.written_comparisons(s.epoch_id, against).unwrap());
+                let rows = results::comparisons_of(tx.conn().unwrap(), s.epoch_id, against, None)
+                    .await
+                    .unwrap();
+                let read: Vec<_> = rows.iter().map(|r| r.to_comparison().unwrap()).collect();
+                assert_eq!(kept, text(&read), "{tag} {against:?}");
+            }
+            let srow = tx.structure_by_name("wall-copy").await.unwrap().unwrap();
+            let kept = tx
+                .written_trends(srow.id, s.reference_epoch_id)
+                .unwrap()
+                .to_vec();
+            let ids: Vec<&str> = kept.iter().map(|t| t.field_id.as_str()).collect();
+            let read = damwatch::store::trends::current_all(
+                tx.conn().unwrap(),
+                srow.id,
+                s.reference_epoch_id,
+                &ids,
+            )
+            .await
+            .unwrap();
+            assert_eq!(read.len(), kept.len() * 5);
+            let mut kept_sorted = kept.clone();
+            kept_sorted.sort_by(|a, b| a.field_id.cmp(&b.field_id));
+            for (t, rows) in kept_sorted.iter().zip(read.chunks_exact(5)) {
+                let stats: Vec<_> = rows.iter().map(|r| r.to_stats().unwrap()).collect();
+                assert_eq!(format!("{:?}", t.stats), format!("{stats:?}"), "{tag}");
+            }
+        }
+        tx.commit().await.unwrap();
+    }
+}

@@ -559,6 +559,23 @@ async fn pictures(
     Ok(drawn)
 }
 
+/// The comparisons of `epoch_id` of one kind as stored: the copy the transaction kept of what it
+/// wrote, or a read.
+async fn comparisons(
+    tx: &mut StoreTx,
+    epoch_id: i64,
+    against: Against,
+) -> anyhow::Result<Vec<crate::cluster::FieldComparison>> {
+    if let Some(w) = tx.written_comparisons(epoch_id, against) {
+        return Ok(w.to_vec());
+    }
+    let rows = results::comparisons_of(tx.conn()?, epoch_id, against, None).await?;
+    Ok(rows
+        .iter()
+        .map(|r| r.to_comparison())
+        .collect::<Result<_, _>>()?)
+}
+
 /// Firing alerts without a transition in `ev` (listed as "still firing" in the email).
 fn still_firing(ev: &Evaluation) -> Vec<AlertState> {
     ev.states
@@ -668,65 +685,77 @@ async fn accepted_input(
 ) -> anyhow::Result<EpochInput> {
     let mut fields = Vec::new();
     if !sum.is_reference {
-        let vs_ref =
-            results::comparisons_of(tx.conn()?, sum.epoch_id, Against::Reference, None).await?;
-        let vs_prev =
-            results::comparisons_of(tx.conn()?, sum.epoch_id, Against::Previous, None).await?;
+        // The comparisons and trends this transaction has just written, exactly as a read of
+        // their rows would return them (the store keeps that copy), so the rules evaluate what
+        // is stored without reading 4 × (fields) rows back; read only if it wrote none.
+        let vs_ref = comparisons(tx, sum.epoch_id, Against::Reference).await?;
+        let vs_prev = comparisons(tx, sum.epoch_id, Against::Previous).await?;
         let prev_status = match sum.previous_epoch_id {
-            Some(p) => results::comparisons_of(tx.conn()?, p, Against::Reference, None).await?,
+            Some(p) => results::comparisons_of(tx.conn()?, p, Against::Reference, None)
+                .await?
+                .iter()
+                .map(|r| Ok((r.field_id.clone(), results::parse_status(&r.status)?)))
+                .collect::<Result<Vec<_>, store::StoreError>>()?,
             None => Vec::new(),
         };
         let srow = tx
             .structure_by_name(&sum.structure)
             .await?
             .context("the structure row vanished")?;
-        let ids: Vec<&str> = vs_ref.iter().map(|r| r.field_id.as_str()).collect();
-        // Every metric's current trend in one read; the rows come per field in metric order.
-        let all = trends::current_all(tx.conn()?, srow.id, sum.reference_epoch_id, &ids).await?;
-        let trend_rows: Vec<(store::Metric, Vec<&trends::TrendRow>)> = store::Metric::ALL
-            .iter()
-            .map(|m| (*m, all.iter().filter(|t| t.metric == m.name()).collect()))
-            .collect();
-        // By field id (a structure has up to tens of thousands of fields); the first row of a
+        let trend_sets: Vec<(String, [crate::trend::TrendStats; 5])> = match tx
+            .written_trends(srow.id, sum.reference_epoch_id)
+        {
+            Some(w) => w
+                .iter()
+                .map(|t| (t.field_id.clone(), t.stats.clone()))
+                .collect(),
+            None => {
+                let ids: Vec<&str> = vs_ref.iter().map(|c| c.id.as_str()).collect();
+                // Every metric's current trend in one read; per field in metric order.
+                let all =
+                    trends::current_all(tx.conn()?, srow.id, sum.reference_epoch_id, &ids).await?;
+                let mut out = Vec::with_capacity(all.len() / 5);
+                for rows in all.chunks_exact(5) {
+                    let stats = [
+                        rows[0].to_stats()?,
+                        rows[1].to_stats()?,
+                        rows[2].to_stats()?,
+                        rows[3].to_stats()?,
+                        rows[4].to_stats()?,
+                    ];
+                    out.push((rows[0].field_id.clone(), stats));
+                }
+                out
+            }
+        };
+        // By field id (a structure has up to tens of thousands of fields); the first entry of a
         // field, as a search in row order would find it.
-        let by_id = |rows: &[results::ComparisonRow]| {
+        fn first_by_id<'a, T>(
+            items: impl Iterator<Item = (&'a str, T)>,
+        ) -> std::collections::HashMap<&'a str, T> {
             let mut m = std::collections::HashMap::new();
-            for (k, r) in rows.iter().enumerate() {
-                m.entry(r.field_id.clone()).or_insert(k);
+            for (id, v) in items {
+                m.entry(id).or_insert(v);
             }
             m
-        };
-        let (prev_status_of, vs_prev_of) = (by_id(&prev_status), by_id(&vs_prev));
-        let trends_of: Vec<(
-            store::Metric,
-            std::collections::HashMap<&str, &trends::TrendRow>,
-        )> = trend_rows
-            .iter()
-            .map(|(m, rows)| (*m, rows.iter().map(|t| (t.field_id.as_str(), *t)).collect()))
-            .collect();
-        for r in &vs_ref {
-            let c = r.to_comparison()?;
+        }
+        let prev_status_of = first_by_id(prev_status.iter().map(|(id, st)| (id.as_str(), *st)));
+        let vs_prev_of = first_by_id(vs_prev.iter().map(|c| (c.id.as_str(), c)));
+        let trends_of = first_by_id(trend_sets.iter().map(|(id, st)| (id.as_str(), st)));
+        for c in &vs_ref {
             let mut tmap = std::collections::BTreeMap::new();
-            for (m, rows) in &trends_of {
-                if let (Some(rm), Some(t)) =
-                    (rules::Metric::parse(m.name()), rows.get(c.id.as_str()))
-                {
-                    tmap.insert(rm, t.to_stats()?);
+            if let Some(stats) = trends_of.get(c.id.as_str()) {
+                for (m, st) in store::Metric::ALL.iter().zip(stats.iter()) {
+                    if let Some(rm) = rules::Metric::parse(m.name()) {
+                        tmap.insert(rm, st.clone());
+                    }
                 }
             }
-            let previous_status = match prev_status_of.get(&c.id).map(|&k| &prev_status[k]) {
-                Some(p) => Some(p.to_comparison()?.status),
-                None => None,
-            };
-            let vs_previous = match vs_prev_of.get(&c.id).map(|&k| &vs_prev[k]) {
-                Some(p) => Some(p.to_comparison()?),
-                None => None,
-            };
             fields.push(FieldInput {
                 field: c.id.clone(),
-                previous_status,
-                vs_reference: c,
-                vs_previous,
+                previous_status: prev_status_of.get(c.id.as_str()).copied(),
+                vs_reference: c.clone(),
+                vs_previous: vs_prev_of.get(c.id.as_str()).map(|p| (*p).clone()),
                 trends: tmap,
             });
         }

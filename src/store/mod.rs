@@ -234,6 +234,7 @@ impl Store {
             fail_at,
             memo: self.memo.clone(),
             pending: memo::Pending::default(),
+            written: Written::default(),
         })
     }
 
@@ -270,6 +271,25 @@ pub struct StoreTx {
     memo: memo::SharedMemo,
     /// Handed to the memo only once the commit succeeded.
     pending: memo::Pending,
+    /// What this transaction wrote, as a read would give it back: comparisons by (epoch,
+    /// kind), trends by (structure, reference). Gone with the transaction.
+    written: Written,
+}
+
+/// Comparisons and trends a transaction wrote, each exactly as a read of its rows would return
+/// it (NaN for NULL, −0 as +0), so that the rules can be evaluated on them without reading
+/// them back.
+#[derive(Debug, Default)]
+struct Written {
+    comparisons:
+        std::collections::HashMap<(i64, &'static str), Vec<crate::cluster::FieldComparison>>,
+    trends: std::collections::HashMap<(i64, i64), Vec<trends::NewFieldTrend>>,
+}
+
+/// A stored f64 as a read gives it back: NULL for NaN, and SQLite writes a REAL without a
+/// fractional part as an integer, which loses the sign of −0.
+pub(crate) fn as_read(v: f64) -> f64 {
+    unnum(num(v)) + 0.0
 }
 
 impl StoreTx {

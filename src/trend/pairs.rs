@@ -46,10 +46,10 @@
 //! either way. Otherwise, or when a listed pair is out of time order (possible only by
 //! rounding), or after repeated unlucky samples, the selection returns `None`.
 
-/// A sample's position in time order and its sort key.
+/// A sort key and the sample's position in time order.
 type Keyed = (f64, u32);
 
-/// The samples sorted by (time, value), and scratch buffers that grow to the longest series.
+/// Scratch buffers of the pair statistics; they grow to the longest series seen.
 #[derive(Debug, Clone, Default)]
 pub(super) struct PairScratch {
     items: Vec<Keyed>,
@@ -58,15 +58,16 @@ pub(super) struct PairScratch {
     slopes: Vec<f64>,
 }
 
-/// The `k`-th slopes and the facts of the series they need.
+/// A series sorted by (time, value), and the facts of it the slope selection needs.
 pub(super) struct Series<'a> {
     pts: &'a [(f64, f64)],
     /// Number of pairs with distinct times.
     pairs: u64,
     /// Smallest gap between distinct times.
     min_gap: f64,
-    /// Largest |t| and |y|.
+    /// Largest |t|.
     max_t: f64,
+    /// Largest |y|.
     max_y: f64,
 }
 

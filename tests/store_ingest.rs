@@ -588,6 +588,7 @@ async fn written_copies_equal_what_a_read_of_the_rows_returns() {
             .await
             .unwrap();
         let mut tx = store.begin(FailAt::never()).await.unwrap();
+        tx.keep_written();
         let IngestOutcome::Accepted(s) = ingest::write(&mut tx, &p, 2).await.unwrap() else {
             panic!("{tag} not accepted");
         };
@@ -595,7 +596,7 @@ async fn written_copies_equal_what_a_read_of_the_rows_returns() {
             // Debug text compares NaN equal to NaN and shows every digit.
             let text = |v: &[damwatch::cluster::FieldComparison]| format!("{v:?}");
             for against in [Against::Reference, Against::Previous] {
-                let kept = text(tx.written_comparisons(s.epoch_id, against).unwrap());
+                let kept = text(&tx.take_written_comparisons(s.epoch_id, against).unwrap());
                 let rows = results::comparisons_of(tx.conn().unwrap(), s.epoch_id, against, None)
                     .await
                     .unwrap();
@@ -604,9 +605,8 @@ async fn written_copies_equal_what_a_read_of_the_rows_returns() {
             }
             let srow = tx.structure_by_name("wall-copy").await.unwrap().unwrap();
             let kept = tx
-                .written_trends(srow.id, s.reference_epoch_id)
-                .unwrap()
-                .to_vec();
+                .take_written_trends(srow.id, s.reference_epoch_id)
+                .unwrap();
             let ids: Vec<&str> = kept.iter().map(|t| t.field_id.as_str()).collect();
             let read = damwatch::store::trends::current_all(
                 tx.conn().unwrap(),

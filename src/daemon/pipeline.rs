@@ -110,6 +110,8 @@ impl Pipeline {
         info!(structure = %self.structure.name, path = %path.display(), "processing");
         let prep = self.prepare(path).await?;
         let mut tx = self.store.begin(store::FailAt::never()).await?;
+        // The rules below evaluate the transaction's copy of what it stores.
+        tx.keep_written();
         let now = Utc::now();
         let (epoch_id, input) = match &prep {
             Prep::Unreadable {
@@ -566,8 +568,8 @@ async fn comparisons(
     epoch_id: i64,
     against: Against,
 ) -> anyhow::Result<Vec<crate::cluster::FieldComparison>> {
-    if let Some(w) = tx.written_comparisons(epoch_id, against) {
-        return Ok(w.to_vec());
+    if let Some(w) = tx.take_written_comparisons(epoch_id, against) {
+        return Ok(w);
     }
     let rows = results::comparisons_of(tx.conn()?, epoch_id, against, None).await?;
     Ok(rows
@@ -703,12 +705,9 @@ async fn accepted_input(
             .await?
             .context("the structure row vanished")?;
         let trend_sets: Vec<(String, [crate::trend::TrendStats; 5])> = match tx
-            .written_trends(srow.id, sum.reference_epoch_id)
+            .take_written_trends(srow.id, sum.reference_epoch_id)
         {
-            Some(w) => w
-                .iter()
-                .map(|t| (t.field_id.clone(), t.stats.clone()))
-                .collect(),
+            Some(w) => w.into_iter().map(|t| (t.field_id, t.stats)).collect(),
             None => {
                 let ids: Vec<&str> = vs_ref.iter().map(|c| c.id.as_str()).collect();
                 // Every metric's current trend in one read; per field in metric order.
@@ -742,7 +741,7 @@ async fn accepted_input(
         let prev_status_of = first_by_id(prev_status.iter().map(|(id, st)| (id.as_str(), *st)));
         let vs_prev_of = first_by_id(vs_prev.iter().map(|c| (c.id.as_str(), c)));
         let trends_of = first_by_id(trend_sets.iter().map(|(id, st)| (id.as_str(), st)));
-        for c in &vs_ref {
+        for c in vs_ref {
             let mut tmap = std::collections::BTreeMap::new();
             if let Some(stats) = trends_of.get(c.id.as_str()) {
                 for (m, st) in store::Metric::ALL.iter().zip(stats.iter()) {
@@ -754,8 +753,8 @@ async fn accepted_input(
             fields.push(FieldInput {
                 field: c.id.clone(),
                 previous_status: prev_status_of.get(c.id.as_str()).copied(),
-                vs_reference: c.clone(),
                 vs_previous: vs_prev_of.get(c.id.as_str()).map(|p| (*p).clone()),
+                vs_reference: c,
                 trends: tmap,
             });
         }

@@ -271,8 +271,9 @@ pub struct StoreTx {
     memo: memo::SharedMemo,
     /// Handed to the memo only once the commit succeeded.
     pending: memo::Pending,
-    /// What this transaction wrote, as a read would give it back: comparisons by (epoch,
-    /// kind), trends by (structure, reference). Gone with the transaction.
+    /// What this transaction wrote, as a read would give it back, when asked for with
+    /// [`StoreTx::keep_written`]: comparisons by (epoch, kind), trends by (structure,
+    /// reference). Gone with the transaction.
     written: Written,
 }
 
@@ -281,6 +282,8 @@ pub struct StoreTx {
 /// them back.
 #[derive(Debug, Default)]
 struct Written {
+    /// Whether to keep them at all (only the daemon evaluates rules in the transaction).
+    keep: bool,
     comparisons:
         std::collections::HashMap<(i64, &'static str), Vec<crate::cluster::FieldComparison>>,
     trends: std::collections::HashMap<(i64, i64), Vec<trends::NewFieldTrend>>,
@@ -306,6 +309,14 @@ impl StoreTx {
         self.tx.commit().await.ctx("committing")?;
         self.memo.commit(self.pending);
         Ok(())
+    }
+
+    /// Keeps a copy of the comparisons and trends this transaction writes from now on, as a
+    /// read would return them ([`StoreTx::take_written_comparisons`],
+    /// [`StoreTx::take_written_trends`]), for evaluating rules on what was stored without
+    /// reading it back.
+    pub fn keep_written(&mut self) {
+        self.written.keep = true;
     }
 
     /// Rolls back explicitly.

@@ -495,33 +495,9 @@ impl StoreTx {
         }
         // What a read of these rows gives back (each number through the store's round trip;
         // the histogram's JSON keeps every f64), for the rules evaluated in this transaction.
-        let back = super::as_read;
-        let as_read: Vec<FieldComparison> = fields
-            .iter()
-            .map(|f| FieldComparison {
-                angle_gon: back(f.angle_gon),
-                tilt_u_gon: back(f.tilt_u_gon),
-                tilt_v_gon: back(f.tilt_v_gon),
-                centroid_distance_m: back(f.centroid_distance_m),
-                offset_m: back(f.offset_m),
-                change_n_m: back(f.change_n_m),
-                diagonal_m: back(f.diagonal_m),
-                sigma_tilt_u_gon: back(f.sigma_tilt_u_gon),
-                sigma_tilt_v_gon: back(f.sigma_tilt_v_gon),
-                sigma_offset_m: back(f.sigma_offset_m),
-                lod95_change_n_m: back(f.lod95_change_n_m),
-                chi2: back(f.chi2),
-                c2c: f.c2c.as_ref().map(|c| C2c {
-                    pct_within_change: back(c.pct_within_change),
-                    median_m: back(c.median_m),
-                    ..c.clone()
-                }),
-                ..f.clone()
-            })
-            .collect();
-        self.written
-            .comparisons
-            .insert((epoch_id, against.name()), as_read);
+        if self.written.keep {
+            self.keep_comparisons(epoch_id, against, fields);
+        }
         let per = rows_per_statement(batch_rows, COMPARISON_COLUMNS);
         for chunk in fields.chunks(per) {
             let hist: Vec<Option<String>> = chunk
@@ -581,17 +557,46 @@ impl StoreTx {
         Ok(fields.len())
     }
 
-    /// The comparisons of `epoch_id` of one kind this transaction wrote (the last set), as a
-    /// read of their rows would return them; `None` when it wrote none.
-    pub fn written_comparisons(
-        &self,
-        epoch_id: i64,
-        against: Against,
-    ) -> Option<&[FieldComparison]> {
+    /// Keeps `fields` as a read of their rows would return them (see [`StoreTx::keep_written`]).
+    fn keep_comparisons(&mut self, epoch_id: i64, against: Against, fields: &[FieldComparison]) {
+        let back = super::as_read;
+        let as_read: Vec<FieldComparison> = fields
+            .iter()
+            .map(|f| FieldComparison {
+                angle_gon: back(f.angle_gon),
+                tilt_u_gon: back(f.tilt_u_gon),
+                tilt_v_gon: back(f.tilt_v_gon),
+                centroid_distance_m: back(f.centroid_distance_m),
+                offset_m: back(f.offset_m),
+                change_n_m: back(f.change_n_m),
+                diagonal_m: back(f.diagonal_m),
+                sigma_tilt_u_gon: back(f.sigma_tilt_u_gon),
+                sigma_tilt_v_gon: back(f.sigma_tilt_v_gon),
+                sigma_offset_m: back(f.sigma_offset_m),
+                lod95_change_n_m: back(f.lod95_change_n_m),
+                chi2: back(f.chi2),
+                c2c: f.c2c.as_ref().map(|c| C2c {
+                    pct_within_change: back(c.pct_within_change),
+                    median_m: back(c.median_m),
+                    ..c.clone()
+                }),
+                ..f.clone()
+            })
+            .collect();
         self.written
             .comparisons
-            .get(&(epoch_id, against.name()))
-            .map(Vec::as_slice)
+            .insert((epoch_id, against.name()), as_read);
+    }
+
+    /// Takes the comparisons of `epoch_id` of one kind this transaction wrote (the last set), as
+    /// a read of their rows would return them; `None` when it wrote none, was not asked to keep
+    /// them ([`StoreTx::keep_written`]) or they were taken already.
+    pub fn take_written_comparisons(
+        &mut self,
+        epoch_id: i64,
+        against: Against,
+    ) -> Option<Vec<FieldComparison>> {
+        self.written.comparisons.remove(&(epoch_id, against.name()))
     }
 
     /// The fit of an epoch, inside the transaction (from the memo when it has it).

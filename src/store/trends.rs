@@ -244,17 +244,17 @@ async fn current_of(
 const TREND_COLUMNS: usize = 6 + 5 * STATISTICS.len();
 
 impl StoreTx {
-    /// The trends of (structure, reference) this transaction wrote (every field, the last set),
-    /// as a read of their rows would return them; `None` when it wrote none.
-    pub fn written_trends(
-        &self,
+    /// Takes the trends of (structure, reference) this transaction wrote (every field, the last
+    /// set), as a read of their rows would return them; `None` when it wrote none, was not asked
+    /// to keep them ([`StoreTx::keep_written`]) or they were taken already.
+    pub fn take_written_trends(
+        &mut self,
         structure_id: i64,
         reference_epoch_id: i64,
-    ) -> Option<&[NewFieldTrend]> {
+    ) -> Option<Vec<NewFieldTrend>> {
         self.written
             .trends
-            .get(&(structure_id, reference_epoch_id))
-            .map(Vec::as_slice)
+            .remove(&(structure_id, reference_epoch_id))
     }
 
     /// Appends one set of trends (a row per field); returns the number of rows.
@@ -270,30 +270,32 @@ impl StoreTx {
         batch_rows: usize,
     ) -> Result<usize, StoreError> {
         // What a read of these rows gives back, for the rules evaluated in this transaction.
-        let back = super::as_read;
-        let as_read: Vec<NewFieldTrend> = trends
-            .iter()
-            .map(|t| NewFieldTrend {
-                field_id: t.field_id.clone(),
-                stats: t.stats.clone().map(|s| TrendStats {
-                    sen_slope_per_year: back(s.sen_slope_per_year),
-                    sen_intercept: back(s.sen_intercept),
-                    sen_ci_per_year: s.sen_ci_per_year.map(back),
-                    mk_s: back(s.mk_s),
-                    mk_var_s: back(s.mk_var_s),
-                    mk_z: back(s.mk_z),
-                    mk_p: back(s.mk_p),
-                    kendall_tau: back(s.kendall_tau),
-                    ols_slope_per_year: back(s.ols_slope_per_year),
-                    ols_intercept: back(s.ols_intercept),
-                    ols_se_per_year: back(s.ols_se_per_year),
-                    ..s
-                }),
-            })
-            .collect();
-        self.written
-            .trends
-            .insert((structure_id, reference_epoch_id), as_read);
+        if self.written.keep {
+            let back = super::as_read;
+            let as_read: Vec<NewFieldTrend> = trends
+                .iter()
+                .map(|t| NewFieldTrend {
+                    field_id: t.field_id.clone(),
+                    stats: t.stats.clone().map(|s| TrendStats {
+                        sen_slope_per_year: back(s.sen_slope_per_year),
+                        sen_intercept: back(s.sen_intercept),
+                        sen_ci_per_year: s.sen_ci_per_year.map(back),
+                        mk_s: back(s.mk_s),
+                        mk_var_s: back(s.mk_var_s),
+                        mk_z: back(s.mk_z),
+                        mk_p: back(s.mk_p),
+                        kendall_tau: back(s.kendall_tau),
+                        ols_slope_per_year: back(s.ols_slope_per_year),
+                        ols_intercept: back(s.ols_intercept),
+                        ols_se_per_year: back(s.ols_se_per_year),
+                        ..s
+                    }),
+                })
+                .collect();
+            self.written
+                .trends
+                .insert((structure_id, reference_epoch_id), as_read);
+        }
         let per = rows_per_statement(batch_rows, TREND_COLUMNS);
         let mut head = String::from(
             "INSERT INTO field_trends (structure_id, field_id, reference_epoch_id, \

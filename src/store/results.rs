@@ -354,6 +354,25 @@ pub async fn comparisons_of(
     .ctx("reading comparisons")
 }
 
+/// The columns of a trend series row ([`SeriesRow`]), and where they come from.
+const SERIES_SELECT: &str = "SELECT c.epoch_id, e.acquired_at, c.field_id, c.status, \
+     c.change_n_m, c.angle_gon, c.offset_m, c.tilt_u_gon, c.tilt_v_gon \
+     FROM comparisons c JOIN epochs e ON e.id = c.epoch_id";
+
+/// The whole series of (structure, reference) in time order, for all fields or for `fields`
+/// of them (placeholders only: the ids are bound after the structure and the reference).
+fn series_sql(fields: Option<usize>) -> String {
+    let only = match fields {
+        Some(n) => format!(" AND c.field_id IN ({})", vec!["?"; n].join(", ")),
+        None => String::new(),
+    };
+    format!(
+        "{SERIES_SELECT} WHERE e.structure_id = ? AND e.status = 'accepted' \
+         AND c.against = 'reference' AND c.other_epoch_id = ?{only} \
+         ORDER BY e.acquired_at, e.id, c.id"
+    )
+}
+
 /// The trend series of a structure: every accepted epoch's comparison with `reference`, by
 /// acquisition time (ties by id); all fields, or only `fields` (looked up through the unique
 /// index per epoch, so a few fields of a long history are read without the rest).
@@ -363,26 +382,13 @@ pub async fn series(
     reference_epoch_id: i64,
     fields: Option<&[&str]>,
 ) -> Result<Vec<SeriesRow>, StoreError> {
-    let mut sql = String::from(
-        "SELECT c.epoch_id, e.acquired_at, c.field_id, c.status, c.change_n_m, c.angle_gon, \
-         c.offset_m, c.tilt_u_gon, c.tilt_v_gon \
-         FROM comparisons c JOIN epochs e ON e.id = c.epoch_id \
-         WHERE e.structure_id = ? AND e.status = 'accepted' AND c.against = 'reference' \
-         AND c.other_epoch_id = ?",
-    );
-    if let Some(f) = fields {
-        if f.is_empty() {
-            return Ok(Vec::new());
-        }
-        sql.push_str(" AND c.field_id IN (");
-        sql.push_str(&vec!["?"; f.len()].join(", "));
-        sql.push(')');
+    if fields.is_some_and(<[&str]>::is_empty) {
+        return Ok(Vec::new());
     }
-    sql.push_str(" ORDER BY e.acquired_at, e.id, c.id");
-    // Only placeholders are added to the text; the field ids are bound.
-    let mut q = sqlx::query_as::<_, SeriesRow>(sqlx::AssertSqlSafe(sql))
-        .bind(structure_id)
-        .bind(reference_epoch_id);
+    let mut q =
+        sqlx::query_as::<_, SeriesRow>(sqlx::AssertSqlSafe(series_sql(fields.map(<[&str]>::len))))
+            .bind(structure_id)
+            .bind(reference_epoch_id);
     for f in fields.unwrap_or_default() {
         q = q.bind(*f);
     }
@@ -695,16 +701,11 @@ impl StoreTx {
         if whole {
             // Streamed, each row taken over as it comes: a long history (10 000 fields × years
             // of epochs) is never held twice, as rows and as the series.
-            let mut stream = sqlx::query(
-                "SELECT c.epoch_id, e.acquired_at, c.field_id, c.status, c.change_n_m, \
-                 c.angle_gon, c.offset_m, c.tilt_u_gon, c.tilt_v_gon \
-                 FROM comparisons c JOIN epochs e ON e.id = c.epoch_id \
-                 WHERE e.structure_id = ? AND e.status = 'accepted' AND c.against = 'reference' \
-                 AND c.other_epoch_id = ? ORDER BY e.acquired_at, e.id, c.id",
-            )
-            .bind(structure_id)
-            .bind(reference_epoch_id)
-            .fetch(self.conn()?);
+            let sql = series_sql(None);
+            let mut stream = sqlx::query(sqlx::AssertSqlSafe(sql.as_str()))
+                .bind(structure_id)
+                .bind(reference_epoch_id)
+                .fetch(self.conn()?);
             while let Some(row) = stream.try_next().await.ctx("reading the trend series")? {
                 let got = || -> Result<_, sqlx::Error> {
                     let v = |k: usize| -> Result<f64, sqlx::Error> {
@@ -738,13 +739,10 @@ impl StoreTx {
                     continue;
                 }
                 rows.extend(
-                    sqlx::query_as::<_, SeriesRow>(
-                        "SELECT c.epoch_id, e.acquired_at, c.field_id, c.status, c.change_n_m, \
-                         c.angle_gon, c.offset_m, c.tilt_u_gon, c.tilt_v_gon \
-                         FROM comparisons c JOIN epochs e ON e.id = c.epoch_id \
-                         WHERE c.epoch_id = ? AND c.against = 'reference' \
-                         AND c.other_epoch_id = ? ORDER BY c.id",
-                    )
+                    sqlx::query_as::<_, SeriesRow>(sqlx::AssertSqlSafe(format!(
+                        "{SERIES_SELECT} WHERE c.epoch_id = ? AND c.against = 'reference' \
+                         AND c.other_epoch_id = ? ORDER BY c.id"
+                    )))
                     .bind(id)
                     .bind(reference_epoch_id)
                     .fetch_all(self.conn()?)

@@ -595,7 +595,10 @@ pub fn collect_fields(
             Ok(())
         },
     )?;
-    // Concatenated in part order: file order within every field.
+    // Concatenated in part order: file order within every field (one part is the answer).
+    if parts.len() == 1 {
+        return Ok(parts.into_iter().next().unwrap_or_default());
+    }
     let mut out: Vec<Vec<[f32; 3]>> = (0..wanted.len())
         .map(|k| Vec::with_capacity(parts.iter().map(|p| p[k].len()).sum()))
         .collect();

@@ -1036,6 +1036,7 @@ async fn update_trends(
         .flat_map_iter(|(defs, ids)| {
             let block = block_series(&epochs, ids);
             let mut ws = trend::TrendWorkspace::new();
+            let mut samples: Vec<(f64, f64)> = Vec::new();
             let empty = Vec::new();
             defs.iter()
                 .zip(ids)
@@ -1043,7 +1044,8 @@ async fn update_trends(
                     let s = id.and_then(|i| block.get(&i)).unwrap_or(&empty);
                     // The metrics in the order of Metric::ALL, as the series values are.
                     let stats = std::array::from_fn(|k| {
-                        let samples: Vec<(f64, f64)> = s.iter().map(|(t, v)| (*t, v[k])).collect();
+                        samples.clear();
+                        samples.extend(s.iter().map(|(t, v)| (*t, v[k])));
                         ws.trend(&samples, trend::MIN_EPOCHS)
                     });
                     NewFieldTrend {

@@ -3,7 +3,8 @@
 //! 1. The store's workload unit: 50 000 series of n = 40 (10 000 fields × 5 metrics per epoch).
 //! 2. Long series (years of daily or hourly epochs): the direct loop over the n(n−1)/2 pairs
 //!    against the O(n log n) path, on the same series in the same run, with the speed-up as
-//!    their ratio (the results are checked equal).
+//!    their ratio (the results are checked equal), and the counting fallback of a long series
+//!    the O(n log n) path cannot vouch for (forced here; also checked equal).
 //!
 //! `cargo bench --bench trend` (`-- quick` skips the longest direct runs).
 #![allow(missing_docs, clippy::unwrap_used)]
@@ -77,9 +78,14 @@ fn main() {
         "\nlong series (default path switch above n = {}):",
         trend::DIRECT_PAIRS_MAX_N
     );
-    println!("      n  per year   direct loop   O(n log n)   speed-up   direct slopes MB");
-    let mut direct = TrendWorkspace::with_direct_pairs_max(usize::MAX);
+    println!(
+        "      n  per year   direct loop   O(n log n)   speed-up   direct slopes MB   counting fallback"
+    );
+    // The loop at every length (never the counting fallback), as before that existed.
+    let mut direct = TrendWorkspace::with_direct_pairs_max(usize::MAX).with_pair_loop_max(u64::MAX);
     let mut fast = TrendWorkspace::with_direct_pairs_max(0);
+    // The fallback of a long series the O(n log n) path cannot vouch for, forced.
+    let mut counted = TrendWorkspace::with_direct_pairs_max(usize::MAX).with_pair_loop_max(0);
     for &(n, per_year) in &[
         (40usize, 13.0),
         (70, 26.0),
@@ -95,9 +101,20 @@ fn main() {
         let s = series(n, per_year);
         let (tf, rf) = time_per_call(&mut fast, &s, 10_000);
         let pairs_mb = (n * (n - 1) / 2 * 8) as f64 / 1e6;
+        let counting = if quick && n > 4_000 || n < 1_000 {
+            "-".to_string()
+        } else {
+            let (tc, rc) = time_per_call(&mut counted, &s, 3);
+            assert_eq!(
+                format!("{rc:?}"),
+                format!("{rf:?}"),
+                "counting differs at n = {n}"
+            );
+            format!("{:.1} ms", tc * 1e3)
+        };
         if quick && n > 4_000 || pairs_mb > 1_500.0 {
             println!(
-                "{n:>7} {per_year:>9} {:>13} {:>10.3} ms {:>10} {pairs_mb:>18.0}",
+                "{n:>7} {per_year:>9} {:>13} {:>10.3} ms {:>10} {pairs_mb:>18.0} {counting:>19}",
                 "skipped",
                 tf * 1e3,
                 "-"
@@ -111,7 +128,7 @@ fn main() {
             "the two paths differ at n = {n}"
         );
         println!(
-            "{n:>7} {per_year:>9} {:>10.3} ms {:>10.3} ms {:>9.1}× {pairs_mb:>18.0}",
+            "{n:>7} {per_year:>9} {:>10.3} ms {:>10.3} ms {:>9.1}× {pairs_mb:>18.0} {counting:>19}",
             td * 1e3,
             tf * 1e3,
             td / tf

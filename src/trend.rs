@@ -44,8 +44,10 @@
 //! statistics by selection, not sorting), `O(n²)` time and memory. Longer series (years of daily
 //! or hourly epochs) count S by a merge sort and select the Sen slope and its interval ends by
 //! randomized slope selection, `O(n log n)` expected time and `O(n)` memory, with the same
-//! results to the bit; see the `pairs` module (it falls back to the loop in the rare case it
-//! cannot vouch for a selection). A [`TrendWorkspace`] reuses its vectors across calls.
+//! results to the bit; see the `pairs` module. In the rare case it cannot vouch for a selection
+//! it falls back to the loop, or, beyond [`PAIR_LOOP_MAX_PAIRS`] pairs, to counting over the
+//! pairs in a few passes (the `counting` module: `O(n²)` time, memory independent of `n²`,
+//! again the same results to the bit). A [`TrendWorkspace`] reuses its vectors across calls.
 //!
 //! # The seasonal (HST) model ([`seasonal_trend`])
 //! The hydrostatic–season–time model of dam surveillance (Willm & Beaujoint, 1967) separates a
@@ -71,6 +73,7 @@
 
 use chrono::{DateTime, Utc};
 
+mod counting;
 mod pairs;
 
 /// Days in the year used for times: the Julian year, 365.25 days of 86 400 s (no calendar, no
@@ -180,7 +183,19 @@ pub struct TrendWorkspace {
     /// Longest series that takes the direct loop over the pairs; longer ones use [`pairs`].
     /// (`None`: [`DIRECT_PAIRS_MAX_N`].)
     direct_max_n: Option<usize>,
+    /// Most pairs the direct loop may list when a long series falls back to it; beyond, the
+    /// fallback counts instead ([`counting`]). (`None`: [`PAIR_LOOP_MAX_PAIRS`].)
+    loop_max_pairs: Option<u64>,
+    /// Slopes the counting fallback lists per rank at the end (`None`: its default).
+    count_collect_max: Option<u64>,
 }
+
+/// Most pairs (8 bytes of slope each: 32 MiB) the direct loop lists for a long series that the
+/// `O(n log n)` path could not vouch for (about 2 900 epochs); a longer series is counted over
+/// its pairs in a few passes instead, with memory that does not grow with `n²`. The loop is
+/// faster, the counting bounded: 3 years of hourly epochs would need 2.8 GB of slopes per
+/// series and worker thread.
+pub const PAIR_LOOP_MAX_PAIRS: u64 = 4 << 20;
 
 /// Longest series for which the direct loop over the `n(n−1)/2` pairs is used; longer series
 /// use the `O(n log n)` algorithms of [`pairs`] (same results, bit for bit). The crossover
@@ -258,6 +273,13 @@ impl TrendWorkspace {
         }
     }
 
+    /// This workspace with the fallback of long series counting over the pairs whenever it
+    /// would list more than `pairs` slopes (instead of [`PAIR_LOOP_MAX_PAIRS`]).
+    pub fn with_pair_loop_max(mut self, pairs: u64) -> Self {
+        self.loop_max_pairs = Some(pairs);
+        self
+    }
+
     /// As [`trend`], reusing this workspace's buffers.
     pub fn trend(&mut self, samples: &[(f64, f64)], min_epochs: usize) -> TrendStats {
         // `+ 0.0` turns −0 into +0, so that sorting by `total_cmp` never separates equal values.
@@ -321,8 +343,15 @@ impl TrendWorkspace {
         } else {
             None
         };
+        let loop_max = self.loop_max_pairs.unwrap_or(PAIR_LOOP_MAX_PAIRS);
         let (s, sen, sen_ci) = match fast {
             Some(r) => r,
+            None if m as u64 > loop_max => counted_statistics(
+                pts,
+                median_ranks,
+                ci_ranks,
+                self.count_collect_max.unwrap_or(counting::COLLECT_MAX),
+            ),
             None => direct_pair_statistics(pts, &mut self.slopes, median_ranks, ci_ranks),
         };
         let z = if s == 0 {
@@ -451,6 +480,33 @@ fn direct_pair_statistics(
             [pick(slopes, lower), pick(slopes, upper)]
         }
         None => [f64::NAN; 2],
+    };
+    (s, sen, sen_ci)
+}
+
+/// As [`direct_pair_statistics`] by counting over the pairs ([`counting`]): `O(n²)` time in a
+/// few passes, memory bounded by [`counting::COLLECT_MAX`] slopes per rank.
+fn counted_statistics(
+    pts: &[(f64, f64)],
+    median_ranks: (usize, usize),
+    ci_ranks: Option<(usize, usize)>,
+    collect_max: u64,
+) -> (i64, f64, [f64; 2]) {
+    let mut ranks = vec![median_ranks.0 as u64, median_ranks.1 as u64];
+    if let Some((lower, upper)) = ci_ranks {
+        ranks.extend([lower as u64, upper as u64]);
+    }
+    let (s, v) = counting::counted_pair_statistics(pts, &ranks, collect_max);
+    // As the direct loop: the middle slope, or the mean of the two middle ones.
+    let sen = if median_ranks.0 == median_ranks.1 {
+        v[1]
+    } else {
+        (v[0] + v[1]) / 2.0
+    };
+    let sen_ci = if ci_ranks.is_some() {
+        [v[2], v[3]]
+    } else {
+        [f64::NAN; 2]
     };
     (s, sen, sen_ci)
 }
@@ -1045,7 +1101,8 @@ mod tests {
     /// The statistics with the direct pair loop for every length, or with the `O(n log n)`
     /// path from length 5 on.
     fn both_paths(samples: &[(f64, f64)]) -> (TrendStats, TrendStats) {
-        let mut direct = TrendWorkspace::with_direct_pairs_max(usize::MAX);
+        let mut direct =
+            TrendWorkspace::with_direct_pairs_max(usize::MAX).with_pair_loop_max(u64::MAX);
         let mut fast = TrendWorkspace::with_direct_pairs_max(4);
         (direct.trend(samples, 4), fast.trend(samples, 4))
     }
@@ -1107,14 +1164,11 @@ mod tests {
         .is_some()
     }
 
-    #[test]
-    fn long_series_path_equals_the_pair_loop_to_the_bit() {
-        // The O(n log n) path must give exactly the direct loop's numbers (it selects the same
-        // computed slopes, and S is an integer), so the comparison is bit for bit, no
-        // tolerance. Cases: noisy trends on irregular times, values on a 0.1 mm grid and times
-        // on a daily grid with two scans a day (many equal slopes, tied times), few distinct
-        // times and values (heavy ties in both), an exact line, a constant series, all zeros,
-        // a step, the irregular series far from the origin.
+    /// The cases of the bit-for-bit comparisons: lengths 5…1500 of noisy trends on irregular
+    /// times, values on a 0.1 mm grid and times on a daily grid with two scans a day (many
+    /// equal slopes, tied times), few distinct times and values (heavy ties in both), an exact
+    /// line, a constant series, all zeros, a step, the irregular series far from the origin.
+    fn long_series_cases() -> Vec<(String, Vec<(f64, f64)>)> {
         let mut rng = rand::rngs::StdRng::seed_from_u64(7);
         let noise = Normal::new(0.0, 1.0).unwrap();
         let mut cases: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
@@ -1165,6 +1219,15 @@ mod tests {
                 cases.push((format!("{name}, n = {n}"), c));
             }
         }
+        cases
+    }
+
+    #[test]
+    fn long_series_path_equals_the_pair_loop_to_the_bit() {
+        // The O(n log n) path must give exactly the direct loop's numbers (it selects the same
+        // computed slopes, and S is an integer), so the comparison is bit for bit, no
+        // tolerance.
+        let cases = long_series_cases();
         let mut vouched = 0;
         for (what, c) in &cases {
             let (d, f) = both_paths(c);
@@ -1179,6 +1242,68 @@ mod tests {
             "the O(n log n) path vouched for only {vouched} of {} cases",
             cases.len()
         );
+    }
+
+    #[test]
+    fn counting_fallback_equals_the_pair_loop_to_the_bit() {
+        // The fallback of long series computes the same slopes as the loop and selects the same
+        // ranks in the same total order, so again bit for bit. Run once with the real listing
+        // size (one or two passes at these lengths) and once listing at most 16 slopes per
+        // rank, which makes every case go through the narrowing passes down to brackets of a
+        // few keys or a single key (the runs of equal slopes).
+        let mut direct =
+            TrendWorkspace::with_direct_pairs_max(usize::MAX).with_pair_loop_max(u64::MAX);
+        let mut counted = TrendWorkspace::with_direct_pairs_max(usize::MAX).with_pair_loop_max(0);
+        let mut narrow = TrendWorkspace::with_direct_pairs_max(usize::MAX).with_pair_loop_max(0);
+        narrow.count_collect_max = Some(16);
+        // And slopes over 300 orders of magnitude, where splitting by value alone would shrink
+        // the brackets slowly and the key splits take over.
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        let spread: Vec<(f64, f64)> = (0..400)
+            .map(|_| {
+                let y = 10f64.powf(rng.random_range(-150.0..150.0));
+                (
+                    rng.random_range(0.0..3.0),
+                    if rng.random() { y } else { -y },
+                )
+            })
+            .collect();
+        let mut cases = long_series_cases();
+        cases.push(("values of 1e-150 to 1e150".to_string(), spread));
+        for (what, c) in &cases {
+            let d = direct.trend(c, 4);
+            assert_same(what, &d, &counted.trend(c, 4));
+            assert_same(&format!("{what}, narrowed"), &d, &narrow.trend(c, 4));
+        }
+    }
+
+    #[test]
+    fn a_series_the_fast_path_cannot_vouch_for_is_counted_not_listed() {
+        // Two scans 1e-12 years (30 µs) apart make the smallest time gap, and with it the
+        // rounding bound of the fast path's keys (w = y − s·t, an error of a few ulp of y over
+        // that gap), larger than the slopes themselves: it cannot vouch for a selection. Such a
+        // series falls back; with more pairs than the loop may list (set to 1 000 here, to keep
+        // the test small) it is counted, and the result is still the loop's to the bit.
+        let mut rng = rand::rngs::StdRng::seed_from_u64(11);
+        let noise = Normal::new(0.0, 1.0).unwrap();
+        let mut samples: Vec<(f64, f64)> = (0..300)
+            .map(|_| {
+                let t = rng.random_range(0.0..5.0);
+                (t, 0.003 * t + 0.002 * noise.sample(&mut rng))
+            })
+            .collect();
+        let (t, y) = samples[0];
+        samples.push((t + 1e-12, y + 0.001));
+        assert!(
+            !fast_path_vouches(&samples),
+            "the case must reach the fallback"
+        );
+        let d = TrendWorkspace::with_direct_pairs_max(usize::MAX)
+            .with_pair_loop_max(u64::MAX)
+            .trend(&samples, 4);
+        let mut ws = TrendWorkspace::with_direct_pairs_max(4).with_pair_loop_max(1000);
+        ws.count_collect_max = Some(64);
+        assert_same("a 1e-12 year gap", &d, &ws.trend(&samples, 4));
     }
 
     #[test]

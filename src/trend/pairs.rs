@@ -4,7 +4,7 @@
 //! In: the samples of [`super::TrendWorkspace`], finite, −0 turned into +0 and sorted by
 //! (time, value). Out: the same integers and the same slope values, bit for bit, as the direct
 //! loop over the pairs there; a selection that cannot vouch for its answer returns `None` and
-//! the caller uses the direct loop.
+//! the caller falls back (to the direct loop, or for a long series to [`super::counting`]).
 //!
 //! Why: a field scanned daily for ten years has 3 650 epochs, 6.7 million pairs per series and
 //! metric; scanned hourly for one year, 38 million pairs (300 MB of slopes). The direct loop

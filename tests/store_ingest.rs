@@ -206,6 +206,27 @@ async fn a_late_older_epoch_is_placed_by_acquisition_time() {
     assert_eq!(new.len(), 6);
     assert!(new.iter().all(|x| x.other_epoch_id == s1.epoch_id));
     assert!(new.iter().all(|x| x.computed_in_epoch_id == s1.epoch_id));
+    // The statuses alone (what the daemon reads of the previous epoch) come from the same,
+    // latest set, in the same order; an epoch without such comparisons has none.
+    let statuses = results::statuses_of(&mut c, s2.epoch_id, Against::Previous)
+        .await
+        .unwrap();
+    let expected: Vec<_> = new
+        .iter()
+        .map(|x| {
+            (
+                x.field_id.clone(),
+                results::parse_status(&x.status).unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(statuses, expected);
+    assert!(
+        results::statuses_of(&mut c, sr.epoch_id, Against::Previous)
+            .await
+            .unwrap()
+            .is_empty()
+    );
     // e1 is pushed 5 mm out, e2 is not: e2 against e1 shows the 5 mm going back in; against r
     // it shows none. Tolerance: 5σ of the offset difference, σ = 2 mm/sqrt(400 points)·sqrt(2).
     let tol = 5.0 * 0.002 / 400f64.sqrt() * 2f64.sqrt();

@@ -693,11 +693,7 @@ async fn accepted_input(
         let vs_ref = comparisons(tx, sum.epoch_id, Against::Reference).await?;
         let vs_prev = comparisons(tx, sum.epoch_id, Against::Previous).await?;
         let prev_status = match sum.previous_epoch_id {
-            Some(p) => results::comparisons_of(tx.conn()?, p, Against::Reference, None)
-                .await?
-                .iter()
-                .map(|r| Ok((r.field_id.clone(), results::parse_status(&r.status)?)))
-                .collect::<Result<Vec<_>, store::StoreError>>()?,
+            Some(p) => results::statuses_of(tx.conn()?, p, Against::Reference).await?,
             None => Vec::new(),
         };
         let srow = tx

@@ -316,6 +316,50 @@ pub async fn fit_of(
     rows.iter().map(FieldResultRow::to_fit).collect()
 }
 
+/// The epoch of the most recently computed set of comparisons of `epoch_id` against one kind
+/// of epoch; `None` when it has none.
+async fn latest_other(
+    conn: &mut SqliteConnection,
+    epoch_id: i64,
+    against: Against,
+) -> Result<Option<i64>, StoreError> {
+    sqlx::query_scalar(
+        "SELECT other_epoch_id FROM comparisons WHERE epoch_id = ? AND against = ? \
+         ORDER BY id DESC LIMIT 1",
+    )
+    .bind(epoch_id)
+    .bind(against.name())
+    .fetch_optional(conn)
+    .await
+    .ctx("reading comparisons")
+}
+
+/// The field statuses of [`comparisons_of`]`(conn, epoch_id, against, None)`, in the same
+/// order, without reading the rest of each row (the daemon needs only these of the previous
+/// epoch).
+pub async fn statuses_of(
+    conn: &mut SqliteConnection,
+    epoch_id: i64,
+    against: Against,
+) -> Result<Vec<(String, FieldStatus)>, StoreError> {
+    let Some(other) = latest_other(&mut *conn, epoch_id, against).await? else {
+        return Ok(Vec::new());
+    };
+    let rows: Vec<(String, String)> = sqlx::query_as(
+        "SELECT field_id, status FROM comparisons \
+         WHERE epoch_id = ? AND against = ? AND other_epoch_id = ? ORDER BY id",
+    )
+    .bind(epoch_id)
+    .bind(against.name())
+    .bind(other)
+    .fetch_all(conn)
+    .await
+    .ctx("reading comparison statuses")?;
+    rows.into_iter()
+        .map(|(field, status)| Ok((field, parse_status(&status)?)))
+        .collect()
+}
+
 /// The comparisons of an epoch against one kind of epoch, in the order they were stored (grid
 /// order). `other`: a specific epoch; `None`: the most recently computed set.
 pub async fn comparisons_of(
@@ -326,21 +370,10 @@ pub async fn comparisons_of(
 ) -> Result<Vec<ComparisonRow>, StoreError> {
     let other = match other {
         Some(o) => o,
-        None => {
-            let latest: Option<i64> = sqlx::query_scalar(
-                "SELECT other_epoch_id FROM comparisons WHERE epoch_id = ? AND against = ? \
-                 ORDER BY id DESC LIMIT 1",
-            )
-            .bind(epoch_id)
-            .bind(against.name())
-            .fetch_optional(&mut *conn)
-            .await
-            .ctx("reading comparisons")?;
-            match latest {
-                Some(o) => o,
-                None => return Ok(Vec::new()),
-            }
-        }
+        None => match latest_other(&mut *conn, epoch_id, against).await? {
+            Some(o) => o,
+            None => return Ok(Vec::new()),
+        },
     };
     sqlx::query_as::<_, ComparisonRow>(
         "SELECT * FROM comparisons WHERE epoch_id = ? AND against = ? AND other_epoch_id = ? \

@@ -257,6 +257,17 @@ impl<'a> Series<'a> {
         true
     }
 
+    /// `count` slopes of pairs drawn uniformly among the pairs with distinct times (fixed seed),
+    /// sorted by `total_cmp`; fewer or none when tied times make most draws fail.
+    pub(super) fn sampled_slopes(&self, count: u64) -> Vec<f64> {
+        let mut rng = SplitMix(0xC0FF ^ ((self.pts.len() as u64) << 20));
+        let mut scratch = PairScratch::default();
+        self.sample_all_pairs(count, &mut rng, &mut scratch);
+        let mut v = scratch.slopes;
+        v.sort_unstable_by(f64::total_cmp);
+        v
+    }
+
     /// Pairs whose computed slope is below `v`, and equal to it, by the direct loop.
     fn exact_counts(&self, v: f64) -> (u64, u64) {
         let (mut less, mut equal) = (0u64, 0u64);

@@ -350,6 +350,7 @@ impl TrendWorkspace {
                 pts,
                 median_ranks,
                 ci_ranks,
+                m,
                 self.count_collect_max.unwrap_or(counting::COLLECT_MAX),
             ),
             None => direct_pair_statistics(pts, &mut self.slopes, median_ranks, ci_ranks),
@@ -490,13 +491,14 @@ fn counted_statistics(
     pts: &[(f64, f64)],
     median_ranks: (usize, usize),
     ci_ranks: Option<(usize, usize)>,
+    pairs: usize,
     collect_max: u64,
 ) -> (i64, f64, [f64; 2]) {
     let mut ranks = vec![median_ranks.0 as u64, median_ranks.1 as u64];
     if let Some((lower, upper)) = ci_ranks {
         ranks.extend([lower as u64, upper as u64]);
     }
-    let (s, v) = counting::counted_pair_statistics(pts, &ranks, collect_max);
+    let (s, v) = counting::counted_pair_statistics(pts, &ranks, pairs as u64, collect_max);
     // As the direct loop: the middle slope, or the mean of the two middle ones.
     let sen = if median_ranks.0 == median_ranks.1 {
         v[1]

@@ -596,6 +596,9 @@ async fn written_copies_equal_what_a_read_of_the_rows_returns() {
     let cfg = structure("wall-copy", 2.0);
     let (_dir, store) = temp_store().await;
     let tilt = |p: [f64; 3]| [0.0, 0.002 * p[2], 0.0];
+    // The reference's points are passed to the later epochs, so their changed fields get the
+    // C2C detail (a histogram per field) and its copy is compared too.
+    let reference = epoch(&SMALL, 20, still);
     for (k, (tag, days, tilted)) in [("c0", 0, false), ("c1", 30, true), ("c2", 60, true)]
         .iter()
         .enumerate()
@@ -605,7 +608,9 @@ async fn written_copies_equal_what_a_read_of_the_rows_returns() {
         } else {
             epoch(&SMALL, 20 + k as u64, still)
         };
-        let p = ingest::prepare(&store, &cfg, &cloud, &meta(tag, *days), None)
+        let reference_points: Option<&dyn damwatch::cloud::spill::Replay> =
+            (k > 0).then_some(&reference as &dyn damwatch::cloud::spill::Replay);
+        let p = ingest::prepare(&store, &cfg, &cloud, &meta(tag, *days), reference_points)
             .await
             .unwrap();
         let mut tx = store.begin(FailAt::never()).await.unwrap();
@@ -617,7 +622,13 @@ async fn written_copies_equal_what_a_read_of_the_rows_returns() {
             // Debug text compares NaN equal to NaN and shows every digit.
             let text = |v: &[damwatch::cluster::FieldComparison]| format!("{v:?}");
             for against in [Against::Reference, Against::Previous] {
-                let kept = text(&tx.take_written_comparisons(s.epoch_id, against).unwrap());
+                let kept_v = tx.take_written_comparisons(s.epoch_id, against).unwrap();
+                // The tilted epochs changed against the reference, so their copy carries C2C
+                // detail (histograms) too, and that is compared as well.
+                if against == Against::Reference {
+                    assert!(kept_v.iter().any(|c| c.c2c.is_some()), "{tag}: no C2C");
+                }
+                let kept = text(&kept_v);
                 let rows = results::comparisons_of(tx.conn().unwrap(), s.epoch_id, against, None)
                     .await
                     .unwrap();

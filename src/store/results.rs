@@ -599,27 +599,33 @@ impl StoreTx {
     /// Keeps `fields` as a read of their rows would return them (see [`StoreTx::keep_written`]).
     fn keep_comparisons(&mut self, epoch_id: i64, against: Against, fields: &[FieldComparison]) {
         let back = super::as_read;
+        // One clone of each comparison (its C2C histogram included), then every number that
+        // is stored as a REAL mapped in place.
         let as_read: Vec<FieldComparison> = fields
             .iter()
-            .map(|f| FieldComparison {
-                angle_gon: back(f.angle_gon),
-                tilt_u_gon: back(f.tilt_u_gon),
-                tilt_v_gon: back(f.tilt_v_gon),
-                centroid_distance_m: back(f.centroid_distance_m),
-                offset_m: back(f.offset_m),
-                change_n_m: back(f.change_n_m),
-                diagonal_m: back(f.diagonal_m),
-                sigma_tilt_u_gon: back(f.sigma_tilt_u_gon),
-                sigma_tilt_v_gon: back(f.sigma_tilt_v_gon),
-                sigma_offset_m: back(f.sigma_offset_m),
-                lod95_change_n_m: back(f.lod95_change_n_m),
-                chi2: back(f.chi2),
-                c2c: f.c2c.as_ref().map(|c| C2c {
-                    pct_within_change: back(c.pct_within_change),
-                    median_m: back(c.median_m),
-                    ..c.clone()
-                }),
-                ..f.clone()
+            .map(|f| {
+                let mut r = f.clone();
+                for v in [
+                    &mut r.angle_gon,
+                    &mut r.tilt_u_gon,
+                    &mut r.tilt_v_gon,
+                    &mut r.centroid_distance_m,
+                    &mut r.offset_m,
+                    &mut r.change_n_m,
+                    &mut r.diagonal_m,
+                    &mut r.sigma_tilt_u_gon,
+                    &mut r.sigma_tilt_v_gon,
+                    &mut r.sigma_offset_m,
+                    &mut r.lod95_change_n_m,
+                    &mut r.chi2,
+                ] {
+                    *v = back(*v);
+                }
+                if let Some(c) = r.c2c.as_mut() {
+                    c.pct_within_change = back(c.pct_within_change);
+                    c.median_m = back(c.median_m);
+                }
+                r
             })
             .collect();
         self.written

@@ -242,6 +242,22 @@ impl TieSums {
     }
 }
 
+/// What [`TrendWorkspace::prepare`] finds from the sorted samples and their ties alone.
+struct Prepared {
+    /// Ties among the times.
+    time_ties: TieSums,
+    /// Ties among the values.
+    value_ties: TieSums,
+    /// Var(S), tie-corrected.
+    var_s: f64,
+    /// Pairs with distinct times (the slopes).
+    m: usize,
+    /// 0-based ranks of the Sen slope among the slopes: the two middle ones (equal when odd).
+    median_ranks: (usize, usize),
+    /// 0-based ranks of the ends of Sen's 95 % interval (`None` when σ² < 0).
+    ci_ranks: Option<(usize, usize)>,
+}
+
 /// The `k`-th smallest element (0-based) of `v`, in `O(len)`; reorders `v`.
 fn order_stat(v: &mut [f64], k: usize) -> f64 {
     *v.select_nth_unstable_by(k, f64::total_cmp).1
@@ -280,8 +296,10 @@ impl TrendWorkspace {
         self
     }
 
-    /// As [`trend`], reusing this workspace's buffers.
-    pub fn trend(&mut self, samples: &[(f64, f64)], min_epochs: usize) -> TrendStats {
+    /// Sorts the finite samples into `self.samples` and their values into `self.values`, and
+    /// computes what needs only the ties; `None` when there are too few samples or distinct
+    /// times for a trend.
+    fn prepare(&mut self, samples: &[(f64, f64)], min_epochs: usize) -> Option<Prepared> {
         // `+ 0.0` turns −0 into +0, so that sorting by `total_cmp` never separates equal values.
         self.samples.clear();
         self.samples.extend(
@@ -300,7 +318,7 @@ impl TrendWorkspace {
             1 + pts.windows(2).filter(|w| w[1].0 != w[0].0).count()
         };
         if n < min_epochs.max(MIN_EPOCHS) || distinct_times < 2 {
-            return TrendStats::insufficient(n);
+            return None;
         }
 
         self.values.clear();
@@ -328,7 +346,31 @@ impl TrendWorkspace {
         } else {
             (mid - 1, mid)
         };
-        let ci_ranks = sen_ci_ranks(m, base);
+        Some(Prepared {
+            time_ties,
+            value_ties,
+            var_s,
+            m,
+            median_ranks,
+            ci_ranks: sen_ci_ranks(m, base),
+        })
+    }
+
+    /// As [`trend`], reusing this workspace's buffers.
+    pub fn trend(&mut self, samples: &[(f64, f64)], min_epochs: usize) -> TrendStats {
+        let Some(Prepared {
+            time_ties,
+            value_ties,
+            var_s,
+            m,
+            median_ranks,
+            ci_ranks,
+        }) = self.prepare(samples, min_epochs)
+        else {
+            return TrendStats::insufficient(self.samples.len());
+        };
+        let pts = &self.samples;
+        let n = pts.len();
 
         let limit = self.direct_max_n.unwrap_or(DIRECT_PAIRS_MAX_N);
         let fast = if n > limit && n < u32::MAX as usize {
@@ -1135,33 +1177,17 @@ mod tests {
     /// Whether the `O(n log n)` path vouches for the Sen slope and interval of `samples` itself
     /// (without falling back to the pair loop).
     fn fast_path_vouches(samples: &[(f64, f64)]) -> bool {
-        let mut pts: Vec<(f64, f64)> = samples.iter().map(|&(t, y)| (t + 0.0, y + 0.0)).collect();
-        pts.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
-        let time_ties = TieSums::of_sorted(pts.iter().map(|p| p.0));
-        let mut vals: Vec<f64> = pts.iter().map(|p| p.1).collect();
-        vals.sort_unstable_by(f64::total_cmp);
-        let value_ties = TieSums::of_sorted(vals.into_iter());
-        let n = pts.len();
-        let m = n * (n - 1) / 2 - (time_ties.pairs / 2) as usize;
-        if m == 0 {
+        let mut ws = TrendWorkspace::new();
+        let Some(p) = ws.prepare(samples, 4) else {
             return false;
-        }
-        // The ranks `trend` asks for: the middle one(s) and the interval ends.
-        let median = if m % 2 == 1 {
-            (m / 2, m / 2)
-        } else {
-            (m / 2 - 1, m / 2)
         };
-        let nn = n as i128;
-        let base = nn * (nn - 1) * (2 * nn + 5) - time_ties.var_term - value_ties.var_term;
-        let ci = sen_ci_ranks(m, base);
         pair_statistics(
-            &pts,
-            &time_ties,
-            &value_ties,
-            median,
-            ci,
-            &mut pairs::PairScratch::default(),
+            &ws.samples,
+            &p.time_ties,
+            &p.value_ties,
+            p.median_ranks,
+            p.ci_ranks,
+            &mut ws.pair_scratch,
         )
         .is_some()
     }

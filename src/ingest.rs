@@ -260,6 +260,7 @@ pub fn hash_file(path: &Path) -> Result<(String, u64), IngestError> {
         };
         h.update(&buf[..n]);
         size += n as u64;
+        crate::progress::tick();
     }
     let hex: String = h.finalize().iter().map(|b| format!("{b:02x}")).collect();
     Ok((hex, size))
@@ -1046,7 +1047,9 @@ async fn update_trends(
                     let stats = std::array::from_fn(|k| {
                         samples.clear();
                         samples.extend(s.iter().map(|(t, v)| (*t, v[k])));
-                        ws.trend(&samples, trend::MIN_EPOCHS)
+                        let stats = ws.trend(&samples, trend::MIN_EPOCHS);
+                        crate::progress::tick();
+                        stats
                     });
                     NewFieldTrend {
                         field_id: def.id.clone(),

@@ -20,6 +20,7 @@ pub mod demo;
 pub mod info;
 pub mod ingest;
 pub mod ops;
+pub mod progress;
 pub mod render;
 pub mod simulate;
 pub mod store;

@@ -311,7 +311,9 @@ impl Replay for SpillCloud {
             drop(guard);
             let mut writer = self.open()?;
             let mut chunk = PointChunk::with_capacity(super::DEFAULT_CHUNK_POINTS);
-            while writer.next_chunk(&mut chunk, super::DEFAULT_CHUNK_POINTS)? {}
+            while writer.next_chunk(&mut chunk, super::DEFAULT_CHUNK_POINTS)? {
+                crate::progress::tick();
+            }
             drop(writer);
             let spilled = self.state.lock().map_err(|_| {
                 CloudError::io(&self.path, std::io::Error::other("spill state poisoned"))

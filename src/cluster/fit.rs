@@ -541,7 +541,9 @@ pub fn fit_epoch_with_points(
         fields.par_extend(group.clone().into_par_iter().map(|i| {
             let g = i - group.start;
             let pts = &buf[start[g]..start[g + 1]];
-            fit_field(frame, grid, i, pts, census.cover[i], density, params)
+            let fit = fit_field(frame, grid, i, pts, census.cover[i], density, params);
+            crate::progress::tick();
+            fit
         }));
         if groups.len() == 1 {
             kept = Some(FieldPoints { buf, start });

@@ -71,6 +71,7 @@ fn run<S: Send>(
             let mut chunk = PointChunk::with_capacity(PASS_CHUNK_POINTS);
             while src.next_chunk(&mut chunk, PASS_CHUNK_POINTS)? {
                 step(&mut state, &chunk)?;
+                crate::progress::tick();
             }
             Ok(state)
         })

@@ -42,6 +42,7 @@ use tracing::{error, info, warn};
 
 use crate::alert::smtp::Mailer;
 use crate::config::Config;
+use crate::progress;
 use crate::store::Store;
 use pipeline::{FileOutcome, Pipeline};
 use watcher::Settler;
@@ -278,12 +279,29 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                         // dropped, its transaction (not committed) rolls back and the file
                         // stays for the next start. A numerical step still running on a
                         // blocking thread is left behind (`run_main` does not wait for it).
-                        let result = tokio::select! {
-                            r = f.pipeline.process(&p) => r,
-                            () = &mut shutdown => {
-                                info!(path = %p.display(), "stopping during this file: it is left for the next start");
-                                stopping = true;
-                                break 'folders;
+                        //
+                        // The watchdog is pinged meanwhile only while the work moves
+                        // (`progress`): a long epoch is not killed, a hung one is.
+                        let work = f.pipeline.process(&p);
+                        tokio::pin!(work);
+                        let mut seen = progress::ticks();
+                        let result = loop {
+                            tokio::select! {
+                                r = &mut work => break r,
+                                () = &mut shutdown => {
+                                    info!(path = %p.display(), "stopping during this file: it is left for the next start");
+                                    stopping = true;
+                                    break 'folders;
+                                }
+                                _ = watchdog.tick(), if watchdog_every.is_some() => {
+                                    let now = progress::ticks();
+                                    if now != seen {
+                                        service::watchdog();
+                                        seen = now;
+                                    } else {
+                                        warn!(path = %p.display(), "no progress on this file since the last watchdog check");
+                                    }
+                                }
                             }
                         };
                         match result {

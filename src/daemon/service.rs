@@ -21,10 +21,14 @@ pub fn stopping() {
     let _ = sd_notify::notify(&[NotifyState::Stopping]);
 }
 
-/// Half the watchdog interval when `WATCHDOG_USEC` is set (systemd's advice: ping at half).
+/// How often the daemon checks in with the watchdog when `WATCHDOG_USEC` is set: a quarter of
+/// the interval (systemd advises pinging at half). Idle, it pings at every check; during an
+/// epoch only if the work moved since the previous check ([`crate::progress`]), so a stall of
+/// up to three quarters of the interval (a busy database lock: 30 s of a 60 s watchdog) is
+/// survived and a longer one restarts the daemon.
 pub fn watchdog_interval() -> Option<Duration> {
     let usec: u64 = std::env::var("WATCHDOG_USEC").ok()?.parse().ok()?;
-    (usec > 0).then(|| Duration::from_micros(usec / 2))
+    (usec > 0).then(|| Duration::from_micros(usec / 4))
 }
 
 /// One watchdog ping.

@@ -494,6 +494,7 @@ impl StoreTx {
                 .execute(self.conn()?)
                 .await
                 .ctx("inserting field results")?;
+            crate::progress::tick();
         }
         Ok(fits.len())
     }
@@ -592,6 +593,7 @@ impl StoreTx {
                 .execute(self.conn()?)
                 .await
                 .ctx("inserting comparisons")?;
+            crate::progress::tick();
         }
         Ok(fields.len())
     }
@@ -746,6 +748,7 @@ impl StoreTx {
                 .bind(reference_epoch_id)
                 .fetch(self.conn()?);
             while let Some(row) = stream.try_next().await.ctx("reading the trend series")? {
+                crate::progress::tick();
                 let got = || -> Result<_, sqlx::Error> {
                     let v = |k: usize| -> Result<f64, sqlx::Error> {
                         Ok(super::unnum(row.try_get::<Option<f64>, _>(k)?))

@@ -344,6 +344,7 @@ impl StoreTx {
                 .execute(self.conn()?)
                 .await
                 .ctx("inserting trends")?;
+            crate::progress::tick();
         }
         Ok(trends.len())
     }

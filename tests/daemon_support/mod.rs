@@ -35,6 +35,11 @@ pub struct Daemon {
 impl Daemon {
     /// Starts the daemon; its log goes to `log` (appended, so restarts keep the history).
     pub fn start(config: &Path, log: &Path) -> Daemon {
+        Self::start_with_env(config, log, &[])
+    }
+
+    /// As [`Daemon::start`], with more environment variables (systemd's `NOTIFY_SOCKET`, ...).
+    pub fn start_with_env(config: &Path, log: &Path, env: &[(&str, &str)]) -> Daemon {
         let err = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
@@ -44,6 +49,7 @@ impl Daemon {
             .args(["run", "--config"])
             .arg(config)
             .env("RUST_LOG", "info")
+            .envs(env.iter().copied())
             .stdin(Stdio::null())
             .stdout(Stdio::null())
             .stderr(err)

@@ -295,7 +295,7 @@ pub fn escape_html(s: &str) -> String {
 }
 
 /// Keeps `[A-Za-z0-9-]` and replaces anything else by `_` (for ids and boundaries).
-fn token(s: &str) -> String {
+pub(crate) fn token(s: &str) -> String {
     s.chars()
         .map(|c| {
             if c.is_ascii_alphanumeric() || c == '-' {

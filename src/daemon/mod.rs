@@ -23,6 +23,7 @@
 //! run every day (start-up scan, outbox kept in the database, nothing half-done, since every
 //! epoch is one transaction). So: `damwatch check-config`, then `systemctl restart damwatch`.
 
+pub mod interrupted;
 pub mod notifier;
 pub mod pipeline;
 pub mod service;
@@ -51,6 +52,8 @@ struct Folder {
     drop: PathBuf,
     settler: Settler,
     pipeline: Pipeline,
+    /// Whether its epochs currently fail to be processed (see [`interrupted`]).
+    interruption: interrupted::Interruption,
 }
 
 /// Oldest first: the time in the name, else the mtime (the sidecar's time is read later, by
@@ -105,6 +108,68 @@ const NOTIFIER_STOP: Duration = Duration::from_secs(3);
 /// abandoned fit) before the process exits anyway.
 const BLOCKING_STOP: Duration = Duration::from_secs(1);
 
+/// Emails the structure's recipients directly that its epochs cannot be processed (see
+/// [`interrupted`]); says so in the log when it cannot.
+async fn tell_interrupted(
+    f: &mut Folder,
+    mailer: Option<&Mailer>,
+    file: &Path,
+    reason: &str,
+    retry_every: Duration,
+) {
+    let st = &f.pipeline.structure;
+    let (Some(mailer), Some(lists)) = (mailer, &st.recipient_lists) else {
+        error!(structure = %st.name, "monitoring interrupted, and no [smtp] or no recipients to tell");
+        return;
+    };
+    let Some((since, failures)) = f.interruption.current() else {
+        return;
+    };
+    let from = &mailer.config().from;
+    let message = match interrupted::interrupted_message(
+        from,
+        lists,
+        &st.name,
+        file,
+        reason,
+        since,
+        failures,
+        retry_every,
+    ) {
+        Ok(m) => m,
+        Err(e) => {
+            error!(structure = %st.name, error = %e, "cannot build the interruption email");
+            return;
+        }
+    };
+    match mailer.send(&message).await {
+        Ok(_) => {
+            warn!(structure = %st.name, failures, "monitoring interrupted: emailed the recipients directly");
+            f.interruption.sent(Instant::now());
+        }
+        Err(e) => {
+            error!(structure = %st.name, error = %e, "monitoring interrupted, and the email saying so failed (tried again at the next failure)")
+        }
+    }
+}
+
+/// Emails the structure's recipients directly that its epochs are processed again.
+async fn tell_resumed(f: &Folder, mailer: Option<&Mailer>, file: &Path) {
+    let st = &f.pipeline.structure;
+    let (Some(mailer), Some(lists)) = (mailer, &st.recipient_lists) else {
+        return;
+    };
+    match interrupted::resumed_message(&mailer.config().from, lists, &st.name, file) {
+        Ok(m) => match mailer.send(&m).await {
+            Ok(_) => info!(structure = %st.name, "monitoring resumed: emailed the recipients"),
+            Err(e) => {
+                error!(structure = %st.name, error = %e, "monitoring resumed, but the email saying so failed")
+            }
+        },
+        Err(e) => error!(structure = %st.name, error = %e, "cannot build the resumed email"),
+    }
+}
+
 /// Runs the daemon until `shutdown` completes.
 pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::Result<()> {
     let store = Store::open(&config.store.path)
@@ -113,9 +178,16 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
     let (stop_tx, stop_rx) = watch::channel(false);
     let wake = Arc::new(Notify::new());
     let smtp = config.smtp.clone().map(Arc::new);
-    let notifier = match &smtp {
-        Some(s) => {
-            let mailer = Arc::new(Mailer::new(s).context("setting up email delivery")?);
+    // One mailer: the notifier's (the outbox) and the direct emails of an interruption.
+    let mailer = match &smtp {
+        Some(s) => Some(Arc::new(
+            Mailer::new(s).context("setting up email delivery")?,
+        )),
+        None => None,
+    };
+    let notifier = match (&smtp, &mailer) {
+        (Some(s), Some(mailer)) => {
+            let mailer = mailer.clone();
             // Poll at most as slowly as the first retry wait, so a short configured backoff
             // (tests, a local relay) is honoured; at least every minute otherwise.
             let poll = s.retry.initial.min(Duration::from_secs(60));
@@ -127,7 +199,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                 poll,
             )))
         }
-        None => None,
+        _ => None,
     };
 
     let (ev_tx, mut ev_rx) = mpsc::unbounded_channel::<notify::Event>();
@@ -167,6 +239,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                 smtp: smtp.clone(),
                 on_done: d.on_done,
             },
+            interruption: interrupted::Interruption::default(),
         });
     }
     let rescan = |folders: &mut Vec<Folder>| {
@@ -282,30 +355,35 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                         //
                         // The watchdog is pinged meanwhile only while the work moves
                         // (`progress`): a long epoch is not killed, a hung one is.
-                        let work = f.pipeline.process(&p);
-                        tokio::pin!(work);
-                        let mut seen = progress::ticks();
-                        let result = loop {
-                            tokio::select! {
-                                r = &mut work => break r,
-                                () = &mut shutdown => {
-                                    info!(path = %p.display(), "stopping during this file: it is left for the next start");
-                                    stopping = true;
-                                    break 'folders;
-                                }
-                                _ = watchdog.tick(), if watchdog_every.is_some() => {
-                                    let now = progress::ticks();
-                                    if now != seen {
-                                        service::watchdog();
-                                        seen = now;
-                                    } else {
-                                        warn!(path = %p.display(), "no progress on this file since the last watchdog check");
+                        let result = {
+                            let work = f.pipeline.process(&p);
+                            tokio::pin!(work);
+                            let mut seen = progress::ticks();
+                            loop {
+                                tokio::select! {
+                                    r = &mut work => break r,
+                                    () = &mut shutdown => {
+                                        info!(path = %p.display(), "stopping during this file: it is left for the next start");
+                                        stopping = true;
+                                        break 'folders;
+                                    }
+                                    _ = watchdog.tick(), if watchdog_every.is_some() => {
+                                        let now = progress::ticks();
+                                        if now != seen {
+                                            service::watchdog();
+                                            seen = now;
+                                        } else {
+                                            warn!(path = %p.display(), "no progress on this file since the last watchdog check");
+                                        }
                                     }
                                 }
                             }
                         };
                         match result {
                             Ok(o) => {
+                                if f.interruption.succeeded() {
+                                    tell_resumed(f, mailer.as_deref(), &p).await;
+                                }
                                 processed += 1;
                                 match &o {
                                     FileOutcome::Accepted { epoch_id, emails } => info!(path = %p.display(), epoch = epoch_id, emails, "epoch accepted"),
@@ -323,8 +401,12 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                                 // epoch): nothing was committed and the file stays. Forgotten
                                 // here, the next rescan offers it again (after `settle`), so
                                 // it is retried every `rescan_every` until it goes through.
-                                error!(path = %p.display(), error = %format!("{e:#}"), "epoch not processed; retried at the next rescan");
+                                let reason = format!("{e:#}");
+                                error!(path = %p.display(), error = %reason, "epoch not processed; retried at the next rescan");
                                 f.settler.forget(&p);
+                                if f.interruption.failed(Instant::now()) {
+                                    tell_interrupted(f, mailer.as_deref(), &p, &reason, d.rescan_every).await;
+                                }
                             }
                         }
                     }

@@ -1,0 +1,201 @@
+//! Telling the operators that monitoring is interrupted, when the database is what failed.
+//!
+//! Every alert email goes through the outbox, a table of the database, so that none is lost.
+//! When an epoch cannot be processed at all because storing fails (a full disk, a damaged or
+//! read-only database file, a lock held for longer than the busy timeout), that path is closed
+//! too: nothing is recorded, the file stays and is retried every `rescan_every`, and without
+//! this module nobody would hear of it until someone read the journal. Here the daemon sends a
+//! plain-text email **directly** (not through the outbox) to every recipient of the structure,
+//! alarm and warning lists both: at the first failure, then at most once every
+//! [`RESEND_EVERY`] while it lasts, and one "resumed" email when an epoch of the structure is
+//! processed again. These emails carry no result (there is none to trace); the journal has the
+//! same lines. A failed send is logged and tried again at the next failure.
+//!
+//! Files rejected for what they contain are not this: they are stored as failed epochs and
+//! reported through the outbox (`system:epoch_failed`).
+
+use std::path::Path;
+use std::time::{Duration, Instant, SystemTime};
+
+use chrono::{DateTime, Utc};
+use lettre::Message;
+use lettre::message::Mailbox;
+
+use crate::alert::mail::{RecipientLists, token};
+
+/// How often the interruption email is repeated while processing keeps failing.
+pub const RESEND_EVERY: Duration = Duration::from_secs(24 * 3600);
+
+/// The interruption state of one structure.
+#[derive(Debug, Default)]
+pub struct Interruption {
+    /// When the current run of failures began (wall clock, for the email).
+    since: Option<DateTime<Utc>>,
+    /// Failures in the current run.
+    failures: u64,
+    /// When the last interruption email went out.
+    last_sent: Option<Instant>,
+}
+
+impl Interruption {
+    /// Records a failure; true when an interruption email is due now (the first failure of a
+    /// run, or [`RESEND_EVERY`] after the last one sent).
+    pub fn failed(&mut self, now: Instant) -> bool {
+        self.since.get_or_insert_with(Utc::now);
+        self.failures += 1;
+        self.last_sent
+            .is_none_or(|t| now.duration_since(t) >= RESEND_EVERY)
+    }
+
+    /// Notes that the interruption email was sent at `now`.
+    pub fn sent(&mut self, now: Instant) {
+        self.last_sent = Some(now);
+    }
+
+    /// When the current run of failures began and how many failures it has: `None` when
+    /// processing works.
+    pub fn current(&self) -> Option<(DateTime<Utc>, u64)> {
+        self.since.map(|s| (s, self.failures))
+    }
+
+    /// Records a success: the run of failures, if any, is over. Returns whether an
+    /// interruption email had gone out for it (then a "resumed" email is due).
+    pub fn succeeded(&mut self) -> bool {
+        let told = self.since.is_some() && self.last_sent.is_some();
+        *self = Self::default();
+        told
+    }
+}
+
+/// Every address of `lists`, alarm list first, each once.
+fn everyone(lists: &RecipientLists) -> Vec<Mailbox> {
+    let mut to: Vec<Mailbox> = Vec::new();
+    for m in lists.alarm.iter().chain(&lists.warning) {
+        if !to.iter().any(|t| t.email == m.email) {
+            to.push(m.clone());
+        }
+    }
+    to
+}
+
+fn build(
+    from: &Mailbox,
+    lists: &RecipientLists,
+    subject: String,
+    tag: &str,
+    body: String,
+) -> Result<Message, lettre::error::Error> {
+    let stamp = SystemTime::now()
+        .duration_since(SystemTime::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis());
+    let mut b = Message::builder()
+        .from(from.clone())
+        .subject(subject)
+        .message_id(Some(format!(
+            "<damwatch.{tag}.{stamp}@{}>",
+            from.email.domain()
+        )))
+        .date(SystemTime::now())
+        .user_agent(format!("damwatch {}", env!("CARGO_PKG_VERSION")));
+    for m in everyone(lists) {
+        b = b.to(m);
+    }
+    b.body(body)
+}
+
+/// The email saying that epochs of `structure` cannot be processed.
+#[allow(clippy::too_many_arguments)]
+pub fn interrupted_message(
+    from: &Mailbox,
+    lists: &RecipientLists,
+    structure: &str,
+    file: &Path,
+    error: &str,
+    since: DateTime<Utc>,
+    failures: u64,
+    retry_every: Duration,
+) -> Result<Message, lettre::error::Error> {
+    let subject = format!("[SYSTEM] {structure}: monitoring interrupted: epochs cannot be stored");
+    let body = format!(
+        "damwatch cannot process the epochs of {structure}: no new results are stored and no \
+         deformation alarm can be raised for it until this is fixed.\n\n\
+         File:    {}\n\
+         Error:   {error}\n\
+         Since:   {} ({failures} failed attempt{})\n\n\
+         The file is kept in the drop folder and tried again every {}. Check the disk space and \
+         the database file of damwatch (`damwatch status`, `journalctl -u damwatch`).\n\
+         This message is sent directly, not through the database; it is repeated every {} \
+         hours while the problem lasts, and a message follows when processing works again.\n",
+        file.display(),
+        since.format("%Y-%m-%d %H:%M UTC"),
+        if failures == 1 { "" } else { "s" },
+        every(retry_every),
+        RESEND_EVERY.as_secs() / 3600,
+    );
+    build(
+        from,
+        lists,
+        subject,
+        &format!("interrupted.{}", token(structure)),
+        body,
+    )
+}
+
+/// `d` as a reader would say it: whole hours, minutes or seconds.
+fn every(d: Duration) -> String {
+    let s = d.as_secs();
+    if s >= 3600 && s.is_multiple_of(3600) {
+        format!("{} h", s / 3600)
+    } else if s >= 60 && s.is_multiple_of(60) {
+        format!("{} min", s / 60)
+    } else {
+        format!("{:.0} s", d.as_secs_f64())
+    }
+}
+
+/// The email saying that processing of `structure` works again.
+pub fn resumed_message(
+    from: &Mailbox,
+    lists: &RecipientLists,
+    structure: &str,
+    file: &Path,
+) -> Result<Message, lettre::error::Error> {
+    let subject = format!("[SYSTEM] {structure}: monitoring resumed");
+    let body = format!(
+        "damwatch processes the epochs of {structure} again: {} was stored. Epochs that \
+         arrived meanwhile are processed in order of acquisition; their alerts are emailed as \
+         usual.\n",
+        file.display()
+    );
+    build(
+        from,
+        lists,
+        subject,
+        &format!("resumed.{}", token(structure)),
+        body,
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn first_failure_sends_then_once_a_day_and_success_ends_the_run() {
+        let t0 = Instant::now();
+        let mut i = Interruption::default();
+        assert!(i.failed(t0));
+        i.sent(t0);
+        assert!(!i.failed(t0 + Duration::from_secs(600)));
+        assert!(i.failed(t0 + RESEND_EVERY));
+        assert_eq!(i.current().map(|c| c.1), Some(3));
+        assert!(
+            i.succeeded(),
+            "a run that was emailed asks for a resumed email"
+        );
+        assert!(i.current().is_none());
+        // A run whose email could not be sent ends without a resumed email.
+        assert!(i.failed(t0));
+        assert!(!i.succeeded());
+    }
+}

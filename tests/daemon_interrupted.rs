@@ -1,9 +1,9 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 //! When the database refuses an epoch (here: a trigger that aborts every new epoch row, as a
 //! full disk or a damaged file would), nothing can be recorded and no alert can go through
-//! the outbox. The real `damwatch run` binary then emails the recipients directly that
-//! monitoring is interrupted (once, not at every retry), keeps the file and retries it, and
-//! emails again when the epoch goes through.
+//! the outbox. The real `damwatch run` binary then keeps the file and retries it, emails the
+//! recipients directly that monitoring is interrupted once the retry failed too (once, not at
+//! every retry), and emails again when the epoch goes through.
 
 mod daemon_support;
 

@@ -6,9 +6,10 @@
 //! too: nothing is recorded, the file stays and is retried every `rescan_every`, and without
 //! this module nobody would hear of it until someone read the journal. Here the daemon sends a
 //! plain-text email **directly** (not through the outbox) to every recipient of the structure,
-//! alarm and warning lists both: at the first failure, then at most once every
-//! [`RESEND_EVERY`] while it lasts, and one "resumed" email when an epoch of the structure is
-//! processed again. These emails carry no result (there is none to trace); the journal has the
+//! alarm and warning lists both: when the retry of a failed epoch fails too (one failure alone
+//! may be a passing lock, or a re-baseline made while the epoch was compared; the retry comes
+//! `rescan_every` later), then at most once every [`RESEND_EVERY`] while it lasts, and one
+//! "resumed" email when an epoch of the structure is processed again. These emails carry no result (there is none to trace); the journal has the
 //! same lines. A failed send is logged and tried again at the next failure.
 //!
 //! Files rejected for what they contain are not this: they are stored as failed epochs and
@@ -38,13 +39,16 @@ pub struct Interruption {
 }
 
 impl Interruption {
-    /// Records a failure; true when an interruption email is due now (the first failure of a
-    /// run, or [`RESEND_EVERY`] after the last one sent).
+    /// Records a failure; true when an interruption email is due now: from the second failure
+    /// of a run on (the retry failed too), if none was sent yet or [`RESEND_EVERY`] has passed
+    /// since the last one.
     pub fn failed(&mut self, now: Instant) -> bool {
         self.since.get_or_insert_with(Utc::now);
         self.failures += 1;
-        self.last_sent
-            .is_none_or(|t| now.duration_since(t) >= RESEND_EVERY)
+        self.failures >= 2
+            && self
+                .last_sent
+                .is_none_or(|t| now.duration_since(t) >= RESEND_EVERY)
     }
 
     /// Notes that the interruption email was sent at `now`.
@@ -181,20 +185,26 @@ mod tests {
     use super::*;
 
     #[test]
-    fn first_failure_sends_then_once_a_day_and_success_ends_the_run() {
+    fn a_failed_retry_sends_then_once_a_day_and_success_ends_the_run() {
         let t0 = Instant::now();
+        let later = |s: u64| t0 + Duration::from_secs(s);
         let mut i = Interruption::default();
-        assert!(i.failed(t0));
-        i.sent(t0);
-        assert!(!i.failed(t0 + Duration::from_secs(600)));
-        assert!(i.failed(t0 + RESEND_EVERY));
-        assert_eq!(i.current().map(|c| c.1), Some(3));
+        assert!(!i.failed(t0), "one failure alone is not reported");
+        assert!(i.failed(later(600)), "its retry failed too");
+        i.sent(later(600));
+        assert!(!i.failed(later(1200)));
+        assert!(i.failed(later(600) + RESEND_EVERY));
+        assert_eq!(i.current().map(|c| c.1), Some(4));
         assert!(
             i.succeeded(),
             "a run that was emailed asks for a resumed email"
         );
         assert!(i.current().is_none());
-        // A run whose email could not be sent ends without a resumed email.
+        // A run that was not emailed (a passing failure, or a send that failed) ends without a
+        // resumed email.
+        assert!(!i.failed(t0));
+        assert!(!i.succeeded());
+        assert!(!i.failed(t0));
         assert!(i.failed(t0));
         assert!(!i.succeeded());
     }

@@ -16,6 +16,8 @@
 //! reported through the outbox (`system:epoch_failed`).
 
 use std::path::Path;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant, SystemTime};
 
 use chrono::{DateTime, Utc};
@@ -34,8 +36,10 @@ pub struct Interruption {
     since: Option<DateTime<Utc>>,
     /// Failures in the current run.
     failures: u64,
-    /// When the last interruption email went out.
+    /// When the last interruption email was handed to the mailer.
     last_sent: Option<Instant>,
+    /// Set by the sending task when that email failed: the next failure tries again.
+    send_failed: Arc<AtomicBool>,
 }
 
 impl Interruption {
@@ -45,15 +49,20 @@ impl Interruption {
     pub fn failed(&mut self, now: Instant) -> bool {
         self.since.get_or_insert_with(Utc::now);
         self.failures += 1;
+        if self.send_failed.swap(false, Ordering::Relaxed) {
+            self.last_sent = None;
+        }
         self.failures >= 2
             && self
                 .last_sent
                 .is_none_or(|t| now.duration_since(t) >= RESEND_EVERY)
     }
 
-    /// Notes that the interruption email was sent at `now`.
-    pub fn sent(&mut self, now: Instant) {
+    /// Notes that the interruption email was handed over at `now`; returns the flag its
+    /// sender sets when the email fails (the next failure then sends again).
+    pub fn sent(&mut self, now: Instant) -> Arc<AtomicBool> {
         self.last_sent = Some(now);
+        self.send_failed.clone()
     }
 
     /// When the current run of failures began and how many failures it has: `None` when
@@ -65,7 +74,9 @@ impl Interruption {
     /// Records a success: the run of failures, if any, is over. Returns whether an
     /// interruption email had gone out for it (then a "resumed" email is due).
     pub fn succeeded(&mut self) -> bool {
-        let told = self.since.is_some() && self.last_sent.is_some();
+        let told = self.since.is_some()
+            && self.last_sent.is_some()
+            && !self.send_failed.load(Ordering::Relaxed);
         *self = Self::default();
         told
     }
@@ -200,8 +211,17 @@ mod tests {
             "a run that was emailed asks for a resumed email"
         );
         assert!(i.current().is_none());
-        // A run that was not emailed (a passing failure, or a send that failed) ends without a
-        // resumed email.
+        // A send that failed: the next failure sends again, and a run whose only email failed
+        // ends without a resumed email.
+        assert!(!i.failed(t0));
+        assert!(i.failed(t0));
+        let flag = i.sent(t0);
+        assert!(!i.failed(t0));
+        flag.store(true, Ordering::Relaxed);
+        assert!(i.failed(t0), "the email failed: sent again");
+        i.sent(t0).store(true, Ordering::Relaxed);
+        assert!(!i.succeeded());
+        // A run that was not emailed (a passing failure) ends without a resumed email.
         assert!(!i.failed(t0));
         assert!(!i.succeeded());
         assert!(!i.failed(t0));

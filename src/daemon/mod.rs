@@ -109,15 +109,16 @@ const NOTIFIER_STOP: Duration = Duration::from_secs(3);
 const BLOCKING_STOP: Duration = Duration::from_secs(1);
 
 /// Emails the structure's recipients directly that its epochs cannot be processed (see
-/// [`interrupted`]); says so in the log when it cannot.
-async fn tell_interrupted(
+/// [`interrupted`]), from a task of its own: a slow or dead mail server must not hold up the
+/// loop (nor its watchdog pings). Says so in the log when it cannot.
+fn tell_interrupted(
     f: &mut Folder,
-    mailer: Option<&Mailer>,
+    mailer: Option<&Arc<Mailer>>,
     file: &Path,
     reason: &str,
     retry_every: Duration,
 ) {
-    let st = &f.pipeline.structure;
+    let st = f.pipeline.structure.clone();
     let (Some(mailer), Some(lists)) = (mailer, &st.recipient_lists) else {
         error!(structure = %st.name, "monitoring interrupted, and no [smtp] or no recipients to tell");
         return;
@@ -125,9 +126,8 @@ async fn tell_interrupted(
     let Some((since, failures)) = f.interruption.current() else {
         return;
     };
-    let from = &mailer.config().from;
     let message = match interrupted::interrupted_message(
-        from,
+        &mailer.config().from,
         lists,
         &st.name,
         file,
@@ -142,32 +142,44 @@ async fn tell_interrupted(
             return;
         }
     };
-    match mailer.send(&message).await {
-        Ok(_) => {
-            warn!(structure = %st.name, failures, "monitoring interrupted: emailed the recipients directly");
-            f.interruption.sent(Instant::now());
+    let failed = f.interruption.sent(Instant::now());
+    let mailer = mailer.clone();
+    tokio::spawn(async move {
+        match mailer.send(&message).await {
+            Ok(_) => {
+                warn!(structure = %st.name, failures, "monitoring interrupted: emailed the recipients directly")
+            }
+            Err(e) => {
+                failed.store(true, std::sync::atomic::Ordering::Relaxed);
+                error!(structure = %st.name, error = %e, "monitoring interrupted, and the email saying so failed (tried again at the next failure)")
+            }
         }
-        Err(e) => {
-            error!(structure = %st.name, error = %e, "monitoring interrupted, and the email saying so failed (tried again at the next failure)")
-        }
-    }
+    });
 }
 
-/// Emails the structure's recipients directly that its epochs are processed again.
-async fn tell_resumed(f: &Folder, mailer: Option<&Mailer>, file: &Path) {
-    let st = &f.pipeline.structure;
+/// Emails the structure's recipients directly, from a task of its own, that its epochs are
+/// processed again.
+fn tell_resumed(f: &Folder, mailer: Option<&Arc<Mailer>>, file: &Path) {
+    let st = f.pipeline.structure.clone();
     let (Some(mailer), Some(lists)) = (mailer, &st.recipient_lists) else {
         return;
     };
-    match interrupted::resumed_message(&mailer.config().from, lists, &st.name, file) {
-        Ok(m) => match mailer.send(&m).await {
+    let message = match interrupted::resumed_message(&mailer.config().from, lists, &st.name, file) {
+        Ok(m) => m,
+        Err(e) => {
+            error!(structure = %st.name, error = %e, "cannot build the resumed email");
+            return;
+        }
+    };
+    let mailer = mailer.clone();
+    tokio::spawn(async move {
+        match mailer.send(&message).await {
             Ok(_) => info!(structure = %st.name, "monitoring resumed: emailed the recipients"),
             Err(e) => {
                 error!(structure = %st.name, error = %e, "monitoring resumed, but the email saying so failed")
             }
-        },
-        Err(e) => error!(structure = %st.name, error = %e, "cannot build the resumed email"),
-    }
+        }
+    });
 }
 
 /// Runs the daemon until `shutdown` completes.
@@ -382,7 +394,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                         match result {
                             Ok(o) => {
                                 if f.interruption.succeeded() {
-                                    tell_resumed(f, mailer.as_deref(), &p).await;
+                                    tell_resumed(f, mailer.as_ref(), &p);
                                 }
                                 processed += 1;
                                 match &o {
@@ -405,7 +417,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                                 error!(path = %p.display(), error = %reason, "epoch not processed; retried at the next rescan");
                                 f.settler.forget(&p);
                                 if f.interruption.failed(Instant::now()) {
-                                    tell_interrupted(f, mailer.as_deref(), &p, &reason, d.rescan_every).await;
+                                    tell_interrupted(f, mailer.as_ref(), &p, &reason, d.rescan_every);
                                 }
                             }
                         }

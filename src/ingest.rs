@@ -933,7 +933,8 @@ pub async fn write(
                 sum.next_epoch_id = Some(next.id);
             }
             let t_previous = t.elapsed();
-            let (n, ok) = update_trends(tx, s.id, ref_id, e.id, grid, &now, batch_rows).await?;
+            let (n, ok) =
+                update_trends(tx, &s.name, s.id, ref_id, e.id, grid, &now, batch_rows).await?;
             tracing::debug!(
                 field_results_s = t_results.as_secs_f64(),
                 vs_reference_s = (t_reference - t_results).as_secs_f64(),
@@ -984,25 +985,12 @@ fn block_series(
     out
 }
 
-/// Recomputes the trends of every field and metric over the time-ordered series against
-/// `reference_id` and appends them; returns (rows written, fields with a change-N trend).
-async fn update_trends(
-    tx: &mut StoreTx,
-    structure_id: i64,
-    reference_id: i64,
-    computed_at_epoch: i64,
+/// The trend statistics of every field of `grid` over `series` (times in years from `t0`).
+fn trend_statistics(
+    series: &store::memo::Series,
     grid: &Grid,
-    now: &str,
-    batch_rows: usize,
-) -> Result<(usize, usize), IngestError> {
-    let reference = tx
-        .epoch_by_id(reference_id)
-        .await?
-        .ok_or_else(|| StoreError::Corrupt(format!("reference epoch {reference_id} is missing")))?;
-    let t0 = store::parse_ts(&reference.acquired_at)?;
-    let t = std::time::Instant::now();
-    let series = tx.series(structure_id, reference_id).await?;
-    let t_series = t.elapsed();
+    t0: chrono::DateTime<chrono::Utc>,
+) -> Result<Vec<NewFieldTrend>, StoreError> {
     // In time order (the series is kept by acquisition time, then id), with times in years,
     // and whether the epoch's values are sorted by field.
     let epochs: Vec<(f64, &[SeriesValue], bool)> = series
@@ -1059,6 +1047,47 @@ async fn update_trends(
                 .collect::<Vec<_>>()
         })
         .collect();
+    Ok(trends)
+}
+
+/// Recomputes the trends of every field and metric over the time-ordered series against
+/// `reference_id` and appends them; returns (rows written, fields with a change-N trend).
+///
+/// The statistics run on a blocking thread (and from there on all cores): over years of
+/// epochs they take minutes for a large structure, and the daemon's event loop, which awaits
+/// this transaction, must keep running meanwhile (its watchdog pings, its stop signal).
+#[allow(clippy::too_many_arguments)]
+async fn update_trends(
+    tx: &mut StoreTx,
+    structure: &str,
+    structure_id: i64,
+    reference_id: i64,
+    computed_at_epoch: i64,
+    grid: &Grid,
+    now: &str,
+    batch_rows: usize,
+) -> Result<(usize, usize), IngestError> {
+    let reference = tx
+        .epoch_by_id(reference_id)
+        .await?
+        .ok_or_else(|| StoreError::Corrupt(format!("reference epoch {reference_id} is missing")))?;
+    let t0 = store::parse_ts(&reference.acquired_at)?;
+    let t = std::time::Instant::now();
+    let series = tx.series(structure_id, reference_id).await?;
+    let t_series = t.elapsed();
+    let grid = grid.clone();
+    let trends =
+        match tokio::task::spawn_blocking(move || trend_statistics(&series, &grid, t0)).await {
+            Ok(r) => r?,
+            // A panic stays a panic, as it was when this ran inline.
+            Err(e) if e.is_panic() => std::panic::resume_unwind(e.into_panic()),
+            Err(_) => {
+                return Err(IngestError::Conflict {
+                    structure: structure.to_string(),
+                    reason: "the trend update was cancelled (the runtime is stopping)".into(),
+                });
+            }
+        };
     let ok = trends
         .iter()
         .filter(|t| t.stats[0].status == trend::TrendStatus::Ok)

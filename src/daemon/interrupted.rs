@@ -130,7 +130,8 @@ pub fn interrupted_message(
     failures: u64,
     retry_every: Duration,
 ) -> Result<Message, lettre::error::Error> {
-    let subject = format!("[SYSTEM] {structure}: monitoring interrupted: epochs cannot be stored");
+    let subject =
+        format!("[SYSTEM] {structure}: monitoring interrupted: epochs cannot be processed");
     let body = format!(
         "damwatch cannot process the epochs of {structure}: no new results are stored and no \
          deformation alarm can be raised for it until this is fixed.\n\n\
@@ -138,7 +139,9 @@ pub fn interrupted_message(
          Error:   {error}\n\
          Since:   {} ({failures} failed attempt{})\n\n\
          The file is kept in the drop folder and tried again every {}. Check the disk space and \
-         the database file of damwatch (`damwatch status`, `journalctl -u damwatch`).\n\
+         the database file of damwatch (`damwatch status`, `journalctl -u damwatch`). If the \
+         error is about this one file rather than the database, move the file out of the drop \
+         folder (later scans are processed meanwhile) and tell the engineer.\n\
          This message is sent directly, not through the database; it is repeated every {} \
          hours while the problem lasts, and a message follows when processing works again.\n",
         file.display(),

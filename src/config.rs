@@ -112,6 +112,7 @@ struct RawConfig {
 #[serde(deny_unknown_fields)]
 struct RawStore {
     path: Option<PathBuf>,
+    min_free_mb: Option<u64>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -174,7 +175,14 @@ pub struct Config {
 pub struct StoreConfig {
     /// The SQLite database file (resolved against the config file's directory).
     pub path: PathBuf,
+    /// Free space below which the daemon raises `system:disk_low`, MiB (at least; it asks for
+    /// more when 30 epochs at the database's mean growth need more). Default
+    /// [`DEFAULT_MIN_FREE_MB`].
+    pub min_free_mb: u64,
 }
+
+/// Default of `[store] min_free_mb`: 1 GiB.
+pub const DEFAULT_MIN_FREE_MB: u64 = 1024;
 
 /// What the daemon does with a processed file.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
@@ -487,12 +495,18 @@ impl Config {
                 return Err(ck.err("version", "missing: the file must start with `version = 1`"));
             }
         }
+        let min_free_mb = raw
+            .store
+            .as_ref()
+            .and_then(|s| s.min_free_mb)
+            .unwrap_or(DEFAULT_MIN_FREE_MB);
         let store = StoreConfig {
             path: raw
                 .store
                 .and_then(|s| s.path)
                 .map(|p| ck.resolve(&p))
                 .unwrap_or_else(|| PathBuf::from(DEFAULT_STORE_PATH)),
+            min_free_mb,
         };
         let daemon = match raw.daemon {
             None => DaemonConfig::default(),

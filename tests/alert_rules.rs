@@ -10,10 +10,10 @@ use std::collections::BTreeMap;
 
 use chrono::{DateTime, TimeDelta, Utc};
 use damwatch::alert::rules::{
-    Ack, AlertState, EpochInput, EpochOutcome, Evaluation, FieldInput, Level, Metric, Phase,
-    RuleConfig, RuleMetric, SYSTEM_CONTROL_MOVED, SYSTEM_EPOCH_FAILED, SYSTEM_FIELD_UNUSABLE,
-    SYSTEM_OVERDUE, Silence, StructureRules, Transition, TransitionKind, acknowledge, evaluate,
-    tick, validate_rules,
+    Ack, AlertState, DiskSpace, EpochInput, EpochOutcome, Evaluation, FieldInput, Level, Metric,
+    Phase, RuleConfig, RuleMetric, SYSTEM_CONTROL_MOVED, SYSTEM_DISK_LOW, SYSTEM_EPOCH_FAILED,
+    SYSTEM_FIELD_UNUSABLE, SYSTEM_OVERDUE, Silence, StructureRules, Transition, TransitionKind,
+    acknowledge, evaluate, tick, tick_with, validate_rules,
 };
 use damwatch::cluster::{FieldComparison, FieldStatus};
 use damwatch::trend::{TrendStats, TrendStatus};
@@ -284,6 +284,46 @@ fn reminders_come_every_repeat_every_while_firing() {
     assert_eq!(kinds(&esc), [(Some("f"), A, TransitionKind::Escalated)]);
     let ev = tick(&r, &esc.states, Some(h(50)), &[], h(50 + 24));
     assert_eq!(kinds(&ev), [(Some("f"), A, TransitionKind::Reminder)]);
+}
+
+#[test]
+fn disk_low_fires_below_the_need_and_resolves_only_at_half_as_much_again() {
+    let r = rules(&[]);
+    let gib: u64 = 1 << 30;
+    let disk = |free_gib: f64| {
+        Some(DiskSpace {
+            free_bytes: (free_gib * gib as f64) as u64,
+            needed_bytes: 2 * gib,
+        })
+    };
+    let at = |h: i64| day(0) + TimeDelta::hours(h);
+    let ev = tick_with(&r, &[], Some(day(0)), &[], at(1), disk(1.9));
+    assert_eq!(
+        kinds(&ev),
+        [(None, SYSTEM_DISK_LOW, TransitionKind::Firing)]
+    );
+    assert!(ev.transitions[0].notify);
+    assert!(
+        ev.transitions[0].message.contains("1945 MiB free"),
+        "{}",
+        ev.transitions[0].message
+    );
+    // Still low, or back above the need but below 1.5 × it: no new transition.
+    let ev = tick_with(&r, &ev.states, Some(day(0)), &[], at(2), disk(1.0));
+    assert!(ev.transitions.is_empty());
+    let ev = tick_with(&r, &ev.states, Some(day(0)), &[], at(3), disk(2.9));
+    assert!(ev.transitions.is_empty());
+    assert_eq!(state(&ev, None, SYSTEM_DISK_LOW).phase, Phase::Firing);
+    let ev = tick_with(&r, &ev.states, Some(day(0)), &[], at(4), disk(3.0));
+    assert_eq!(
+        kinds(&ev),
+        [(None, SYSTEM_DISK_LOW, TransitionKind::Resolved)]
+    );
+    // Without a measurement nothing changes, and enough space never fires.
+    let ev = tick_with(&r, &ev.states, Some(day(0)), &[], at(5), None);
+    assert!(ev.transitions.is_empty());
+    let ev = tick_with(&r, &[], Some(day(0)), &[], at(6), disk(2.0));
+    assert!(ev.transitions.is_empty());
 }
 
 #[test]

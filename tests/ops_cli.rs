@@ -108,6 +108,7 @@ field_size = 2.0
             structure: Arc::new(self.config.structure(structure).unwrap().clone()),
             smtp: self.config.smtp.clone().map(Arc::new),
             on_done: damwatch::config::OnDone::Keep,
+            disk: None,
         }
     }
 

@@ -652,13 +652,17 @@ fn subject(
             .count()
     };
     use super::rules::{
-        SYSTEM_CONTROL_MOVED, SYSTEM_EPOCH_FAILED, SYSTEM_FIELD_UNUSABLE, SYSTEM_OVERDUE,
+        SYSTEM_CONTROL_MOVED, SYSTEM_DISK_LOW, SYSTEM_EPOCH_FAILED, SYSTEM_FIELD_UNUSABLE,
+        SYSTEM_OVERDUE,
     };
     if sys(SYSTEM_EPOCH_FAILED) > 0 {
         parts.push("epoch failed".to_string());
     }
     if sys(SYSTEM_OVERDUE) > 0 {
         parts.push("overdue".to_string());
+    }
+    if sys(SYSTEM_DISK_LOW) > 0 {
+        parts.push("disk low".to_string());
     }
     if sys(SYSTEM_CONTROL_MOVED) > 0 {
         parts.push("control fields moved".to_string());

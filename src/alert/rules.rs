@@ -43,6 +43,9 @@
 //!   data or failed a plausibility check; resolved when it is usable again.
 //! - [`SYSTEM_OVERDUE`]: no accepted epoch within `expect_every` (raised by [`tick`]). Staleness
 //!   never resolves anything, and only a new accepted epoch resolves the overdue alert itself.
+//! - [`SYSTEM_DISK_LOW`]: the database's filesystem has less free space than it needs (raised
+//!   by [`tick_with`]); resolved when it has half as much again, so that a filesystem hovering
+//!   at the limit does not fire and resolve at every check.
 //! - [`SYSTEM_CONTROL_MOVED`]: a configured stable control field moved (over the limit of a
 //!   reference rule; significance alone is not enough): the epoch is probably misregistered, so its deformation
 //!   transitions are held back (not emitted, states not advanced) and this one data-quality
@@ -67,6 +70,17 @@ pub const SYSTEM_FIELD_UNUSABLE: &str = "system:field_unusable";
 pub const SYSTEM_OVERDUE: &str = "system:overdue";
 /// Alert id of moved control fields (a data-quality alert).
 pub const SYSTEM_CONTROL_MOVED: &str = "system:control_moved";
+/// Alert id of too little free space for the database.
+pub const SYSTEM_DISK_LOW: &str = "system:disk_low";
+
+/// Free space on the database's filesystem, as measured for [`tick_with`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DiskSpace {
+    /// Bytes available to the daemon.
+    pub free_bytes: u64,
+    /// Bytes it should have: below this the alert fires.
+    pub needed_bytes: u64,
+}
 
 /// Default `max_p` of trend rules: the usual 5 % significance level.
 pub const DEFAULT_MAX_P: f64 = 0.05;
@@ -1298,7 +1312,54 @@ pub fn tick(
     silences: &[Silence],
     now: DateTime<Utc>,
 ) -> Evaluation {
+    tick_with(rules, previous, last_accepted_at, silences, now, None)
+}
+
+/// [`tick`], with the free space of the database's filesystem when it was measured:
+/// [`SYSTEM_DISK_LOW`] fires below `needed_bytes` and resolves at 1.5 × that.
+pub fn tick_with(
+    rules: &StructureRules,
+    previous: &[AlertState],
+    last_accepted_at: Option<DateTime<Utc>>,
+    silences: &[Silence],
+    now: DateTime<Utc>,
+    disk: Option<DiskSpace>,
+) -> Evaluation {
     let mut m = Machine::new(rules, previous, now);
+    if let Some(d) = disk {
+        let phase = m.phase(None, SYSTEM_DISK_LOW);
+        let mib = |b: u64| b / (1 << 20);
+        if d.free_bytes < d.needed_bytes && phase != Phase::Firing {
+            m.system(
+                None,
+                SYSTEM_DISK_LOW,
+                TransitionKind::Firing,
+                Phase::Firing,
+                None,
+                format!(
+                    "the database's disk has {} MiB free, less than the {} MiB it needs: when it \
+                     is full no epoch can be stored and no alarm raised",
+                    mib(d.free_bytes),
+                    mib(d.needed_bytes)
+                ),
+            );
+        } else if phase == Phase::Firing
+            && u128::from(d.free_bytes) * 2 >= u128::from(d.needed_bytes) * 3
+        {
+            m.system(
+                None,
+                SYSTEM_DISK_LOW,
+                TransitionKind::Resolved,
+                Phase::Resolved,
+                None,
+                format!(
+                    "the database's disk has {} MiB free again (needs {} MiB)",
+                    mib(d.free_bytes),
+                    mib(d.needed_bytes)
+                ),
+            );
+        }
+    }
     if let (Some(every), Some(last)) = (rules.expect_every, last_accepted_at)
         && now - last > every
         && m.phase(None, SYSTEM_OVERDUE) != Phase::Firing

@@ -250,6 +250,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                 structure: Arc::new(st.clone()),
                 smtp: smtp.clone(),
                 on_done: d.on_done,
+                disk: Some((config.store.path.clone(), config.store.min_free_mb)),
             },
             interruption: interrupted::Interruption::default(),
         });

@@ -43,6 +43,51 @@ pub struct Pipeline {
     pub smtp: Option<Arc<Smtp>>,
     /// Keep or archive processed files.
     pub on_done: OnDone,
+    /// The database file and `[store] min_free_mb`, for the disk-low check of the time-driven
+    /// ticks (`None`: not checked).
+    pub disk: Option<(PathBuf, u64)>,
+}
+
+/// Epochs of headroom the disk-low check asks for, at the database's mean growth per epoch.
+pub const DISK_EPOCHS_AHEAD: u64 = 30;
+
+/// Free space of the filesystem holding `db`, against what it should have: at least
+/// `min_free_mb` MiB, and at least [`DISK_EPOCHS_AHEAD`] epochs at the mean size per accepted
+/// epoch of the database (and its WAL) so far. `None` when the filesystem cannot be asked (the
+/// check is then skipped, and said so in the log).
+async fn disk_space(
+    conn: &mut SqliteConnection,
+    db: &Path,
+    min_free_mb: u64,
+) -> anyhow::Result<Option<rules::DiskSpace>> {
+    let dir = db
+        .parent()
+        .filter(|d| !d.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let st = match rustix::fs::statvfs(dir) {
+        Ok(st) => st,
+        Err(e) => {
+            warn!(path = %dir.display(), error = %e, "cannot read the free disk space; the disk-low check is skipped");
+            return Ok(None);
+        }
+    };
+    let free_bytes = st.f_bavail.saturating_mul(st.f_frsize);
+    let size = |p: &Path| std::fs::metadata(p).map_or(0, |m| m.len());
+    let mut wal = db.as_os_str().to_owned();
+    wal.push("-wal");
+    let db_bytes = size(db) + size(Path::new(&wal));
+    let epochs: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM epochs WHERE status = 'accepted'")
+        .fetch_one(&mut *conn)
+        .await
+        .context("counting the accepted epochs")?;
+    let per_epoch = db_bytes / u64::try_from(epochs.max(1)).unwrap_or(1);
+    let needed_bytes = min_free_mb
+        .saturating_mul(1 << 20)
+        .max(per_epoch.saturating_mul(DISK_EPOCHS_AHEAD));
+    Ok(Some(rules::DiskSpace {
+        free_bytes,
+        needed_bytes,
+    }))
 }
 
 /// How a file ended.
@@ -374,7 +419,11 @@ impl Pipeline {
         };
         let previous = load_states_in(conn, srow.id).await?;
         let silences = store::silences::active(conn, &st.name, now).await?;
-        let ev = rules::tick(&st.structure_rules(), &previous, last, &silences, now);
+        let disk = match &self.disk {
+            Some((db, min_free_mb)) => disk_space(conn, db, *min_free_mb).await?,
+            None => None,
+        };
+        let ev = rules::tick_with(&st.structure_rules(), &previous, last, &silences, now, disk);
         if ev.transitions.is_empty() {
             return Ok(None);
         }

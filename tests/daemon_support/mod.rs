@@ -430,6 +430,8 @@ pub struct SiteConfig<'a> {
     pub alarm_recipients: bool,
     /// `[[structure.rule]]` tables ([`moved_rule`]), after the recipients.
     pub rules: String,
+    /// More keys of `[store]` (`min_free_mb = ...`), one a line.
+    pub store: &'a str,
 }
 
 impl Default for SiteConfig<'_> {
@@ -444,6 +446,7 @@ impl Default for SiteConfig<'_> {
             structure: "",
             alarm_recipients: false,
             rules: String::new(),
+            store: "",
         }
     }
 }
@@ -452,8 +455,8 @@ impl SiteConfig<'_> {
     /// The TOML text.
     pub fn toml(&self) -> String {
         let mut t = format!(
-            "version = 1\n[store]\npath = \"damwatch.db\"\n[daemon]\nsettle = \"{}\"\n",
-            self.settle
+            "version = 1\n[store]\npath = \"damwatch.db\"\n{}[daemon]\nsettle = \"{}\"\n",
+            self.store, self.settle
         );
         if let Some(r) = self.rescan_every {
             t.push_str(&format!("rescan_every = \"{r}\"\n"));

@@ -244,10 +244,10 @@ impl Pipeline {
             ingest::epoch_meta(&p, points.as_ref()).map(|m| (points, m))
         })
         .await
-        .context("the epoch's worker thread failed")?
         {
-            Ok(v) => v,
-            Err(e) => return Ok(unreadable(path, e.to_string())),
+            Ok(Ok(v)) => v,
+            Ok(Err(e)) => return Ok(unreadable(path, e.to_string())),
+            Err(e) => return Ok(unreadable(path, worker_failed("reading", e)?)),
         };
         let reads = match ingest::prepare_reads(&self.store, &self.structure, &meta.sha256).await {
             Ok(r) => r,
@@ -255,8 +255,9 @@ impl Pipeline {
             Err(e) => return Ok(unreadable(path, e.to_string())),
         };
         let cfg = self.structure.clone();
+        let path2 = path;
         let path = path.to_path_buf();
-        tokio::task::spawn_blocking(move || -> anyhow::Result<Prep> {
+        match tokio::task::spawn_blocking(move || -> anyhow::Result<Prep> {
             // The reference's file, kept for the C2C detail of changed fields.
             let ref_cloud = reads
                 .reference_file()
@@ -269,7 +270,10 @@ impl Pipeline {
             }
         })
         .await
-        .context("the epoch's worker thread failed")?
+        {
+            Ok(r) => r,
+            Err(e) => Ok(unreadable(path2, worker_failed("processing", e)?)),
+        }
     }
 
     /// Evaluates the rules, stores states and transitions, queues the email; returns the
@@ -472,6 +476,28 @@ fn send_replay(path: &Path, read: &ReadOptions) -> Box<dyn Replay + Send> {
         Ok(crate::cloud::Format::Las) | Err(_) => Box::new(FileCloud::new(path, read.clone())),
         Ok(_) => Box::new(SpillCloud::new(path, read.clone(), None)),
     }
+}
+
+/// The reason recorded for a file whose `what` step panicked: a fault of damwatch met on this
+/// file, which would meet it again at every retry, so the file is failed and quarantined like a
+/// broken one (nothing is lost; it can be dropped again after a fix) instead of being retried
+/// for ever. A cancelled task (the runtime stopping) is an error: the file stays.
+fn worker_failed(what: &str, e: tokio::task::JoinError) -> anyhow::Result<String> {
+    if !e.is_panic() {
+        return Err(anyhow::anyhow!(
+            "the epoch's worker thread was cancelled: {e}"
+        ));
+    }
+    let payload = e.into_panic();
+    let message = payload
+        .downcast_ref::<&str>()
+        .map(|s| (*s).to_string())
+        .or_else(|| payload.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "no message".to_string());
+    warn!(step = what, panic = %message, "a fault of damwatch while {what} a file: the file is failed and quarantined");
+    Ok(format!(
+        "{what} the file failed unexpectedly (a fault in damwatch, please report it with this file): {message}"
+    ))
 }
 
 fn unreadable(path: &Path, reason: String) -> Prep {
@@ -810,4 +836,31 @@ async fn accepted_input(
         outcome: EpochOutcome::Accepted,
         fields,
     })
+}
+
+#[cfg(test)]
+mod worker_tests {
+    use super::*;
+
+    #[tokio::test]
+    async fn a_panicking_worker_fails_the_file_with_its_message_and_a_cancelled_one_is_an_error() {
+        let e = tokio::task::spawn_blocking(|| panic!("index 7 out of range"))
+            .await
+            .unwrap_err();
+        let reason = worker_failed("processing", e).unwrap();
+        assert!(
+            reason.starts_with("processing the file failed unexpectedly")
+                && reason.ends_with("index 7 out of range"),
+            "{reason}"
+        );
+        let e = tokio::task::spawn_blocking(|| std::panic::panic_any(7u8))
+            .await
+            .unwrap_err();
+        assert!(worker_failed("reading", e).unwrap().ends_with("no message"));
+        // Cancelled (the runtime stopping): not the file's fault, so the file must stay.
+        let h = tokio::spawn(tokio::time::sleep(std::time::Duration::from_secs(3600)));
+        h.abort();
+        let e = h.await.unwrap_err();
+        assert!(worker_failed("processing", e).is_err());
+    }
 }

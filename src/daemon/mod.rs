@@ -292,7 +292,28 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                 config.source.display()
             );
         }
-        match f.pipeline.reference_first().await? {
+        // Before READY=1, so systemd's start timeout runs: while the reference's work moves
+        // (a large file takes minutes), ask for more time, as the watchdog pings do later.
+        let first = {
+            let work = f.pipeline.reference_first();
+            tokio::pin!(work);
+            let mut seen = progress::ticks();
+            let mut extend = tokio::time::interval(service::START_EXTEND_EVERY);
+            extend.tick().await;
+            loop {
+                tokio::select! {
+                    r = &mut work => break r?,
+                    _ = extend.tick() => {
+                        let now = progress::ticks();
+                        if now != seen {
+                            service::extend_start_timeout();
+                            seen = now;
+                        }
+                    }
+                }
+            }
+        };
+        match first {
             Some(o) => {
                 info!(structure = %st.name, reference = %r.display(), outcome = ?o, "configured reference processed")
             }

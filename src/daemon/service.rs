@@ -16,6 +16,20 @@ pub fn status(text: &str) {
     let _ = sd_notify::notify(&[NotifyState::Status(text)]);
 }
 
+/// How often, before READY=1, the daemon asks for more start-up time while its work moves.
+pub const START_EXTEND_EVERY: Duration = Duration::from_secs(30);
+
+/// How much more start-up time each request asks for: three of its intervals, so one late
+/// request does not let the timeout run out.
+pub const START_EXTEND_BY: Duration = Duration::from_secs(90);
+
+/// Asks systemd to extend the start timeout to [`START_EXTEND_BY`] from now (a configured
+/// reference is processed before READY=1 and may take minutes).
+pub fn extend_start_timeout() {
+    let usec = u32::try_from(START_EXTEND_BY.as_micros()).unwrap_or(u32::MAX);
+    let _ = sd_notify::notify(&[NotifyState::ExtendTimeoutUsec(usec)]);
+}
+
 /// Tells systemd the daemon is stopping.
 pub fn stopping() {
     let _ = sd_notify::notify(&[NotifyState::Stopping]);

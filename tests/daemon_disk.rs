@@ -11,6 +11,13 @@ use std::time::Duration;
 
 use daemon_support::{Site, SiteConfig, eml_files, header, plain, wall};
 
+/// The email in `outbox` whose subject contains `part`, if any.
+fn mail_with(outbox: &std::path::Path, part: &str) -> Option<Vec<u8>> {
+    eml_files(outbox)
+        .into_iter()
+        .find(|m| header(m, "Subject").contains(part))
+}
+
 #[test]
 fn too_little_free_space_for_the_database_is_emailed_and_resolves() {
     let test = "too_little_free_space_for_the_database_is_emailed_and_resolves";
@@ -31,16 +38,10 @@ fn too_little_free_space_for_the_database_is_emailed_and_resolves() {
     let (outbox, db) = (&site.outbox, &site.db);
     let mut d = site.start(&low);
     d.wait_for(Duration::from_secs(60), "no disk-low email", || {
-        eml_files(outbox)
-            .iter()
-            .any(|m| header(m, "Subject").contains("disk low"))
+        mail_with(outbox, "disk low").is_some()
     });
     d.stop_ok();
-    let mails = eml_files(outbox);
-    let m = mails
-        .iter()
-        .find(|m| header(m, "Subject").contains("disk low"))
-        .unwrap();
+    let m = &mail_with(outbox, "disk low").unwrap();
     assert!(header(m, "Subject").starts_with("[WARNING] wall: disk low"));
     let text = plain(m);
     assert!(text.contains("MiB free, less than the"), "{text}");
@@ -55,14 +56,9 @@ fn too_little_free_space_for_the_database_is_emailed_and_resolves() {
     let normal = site.write_config(&SiteConfig::default());
     let mut d = site.start(&normal);
     d.wait_for(Duration::from_secs(60), "no resolution email", || {
-        eml_files(outbox)
-            .iter()
-            .any(|m| header(m, "Subject").contains("resolved"))
+        mail_with(outbox, "resolved").is_some()
     });
     d.stop_ok();
-    let resolved = eml_files(outbox)
-        .into_iter()
-        .find(|m| header(m, "Subject").contains("resolved"))
-        .unwrap();
+    let resolved = mail_with(outbox, "resolved").unwrap();
     assert!(plain(&resolved).contains("MiB free again"));
 }

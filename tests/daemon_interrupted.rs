@@ -90,3 +90,53 @@ fn a_database_that_refuses_epochs_is_reported_directly_and_its_recovery_too() {
         .expect("a resumed email");
     assert!(plain(&resumed).contains(&name));
 }
+
+#[test]
+fn failing_periodic_checks_are_reported_directly_and_their_recovery_too() {
+    let test = "failing_periodic_checks_are_reported_directly_and_their_recovery_too";
+    let Some(site) = Site::new(test, &wall(0, &[])) else {
+        return;
+    };
+    // Time-driven checks every 200 ms (a tenth of expect_every).
+    let cfg = site.write_config(&SiteConfig {
+        expect_every: Some("2s"),
+        ..SiteConfig::default()
+    });
+    let outbox = &site.outbox;
+    let db_path = site.dir.path().join("damwatch.db");
+    let mut d = site.start(&cfg);
+    d.wait_for(Duration::from_secs(60), "reference not accepted", || {
+        site.accepted() == 1
+    });
+    let with = |part: &str| {
+        eml_files(outbox)
+            .into_iter()
+            .filter(|m| header(m, "Subject").contains(part))
+            .count()
+    };
+    // The checks read the silences; without that table every check fails.
+    execute(&db_path, "ALTER TABLE silences RENAME TO silences_gone");
+    d.wait_for(Duration::from_secs(60), "no email about the checks", || {
+        with("the periodic checks fail") == 1
+    });
+    let m = eml_files(outbox)
+        .into_iter()
+        .find(|m| header(m, "Subject").contains("the periodic checks fail"))
+        .unwrap();
+    assert!(
+        plain(&m).contains("silences"),
+        "names the error: {}",
+        plain(&m)
+    );
+    // A second of checks (five more failures): still one email.
+    std::thread::sleep(Duration::from_secs(1));
+    assert_eq!(with("the periodic checks fail"), 1);
+
+    execute(&db_path, "ALTER TABLE silences_gone RENAME TO silences");
+    d.wait_for(
+        Duration::from_secs(60),
+        "no email about the recovery",
+        || with("the periodic checks work again") == 1,
+    );
+    d.stop_ok();
+}

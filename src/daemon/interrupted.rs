@@ -12,6 +12,10 @@
 //! "resumed" email when an epoch of the structure is processed again. These emails carry no result (there is none to trace); the journal has the
 //! same lines. A failed send is logged and tried again at the next failure.
 //!
+//! The time-driven checks (overdue, reminders, disk space) run on their own clock and can fail
+//! while no scan arrives; they have their own state and emails ("the periodic checks fail"),
+//! since a check that reads fine says nothing about epochs that fail to be written.
+//!
 //! Files rejected for what they contain are not this: they are stored as failed epochs and
 //! reported through the outbox (`system:epoch_failed`).
 
@@ -118,18 +122,44 @@ fn build(
     b.body(body)
 }
 
-/// The email saying that epochs of `structure` cannot be processed.
+/// The email saying that epochs of `structure` cannot be processed (`file`: the epoch that
+/// failed), or, without a file, that its time-driven checks fail.
 #[allow(clippy::too_many_arguments)]
 pub fn interrupted_message(
     from: &Mailbox,
     lists: &RecipientLists,
     structure: &str,
-    file: &Path,
+    file: Option<&Path>,
     error: &str,
     since: DateTime<Utc>,
     failures: u64,
     retry_every: Duration,
 ) -> Result<Message, lettre::error::Error> {
+    let Some(file) = file else {
+        let subject =
+            format!("[SYSTEM] {structure}: monitoring interrupted: the periodic checks fail");
+        let body = format!(
+            "damwatch cannot run its periodic checks of {structure} (overdue scans, reminders of \
+             firing alerts, free disk space): a missing scan or a full disk would not be \
+             reported.\n\n\
+             Error:   {error}\n\
+             Since:   {} ({failures} failed checks)\n\n\
+             The checks run again every {}. Check the database file of damwatch and its disk \
+             (`damwatch status`, `journalctl -u damwatch`).\n\
+             This message is sent directly, not through the database; it is repeated every {} \
+             hours while the problem lasts, and a message follows when the checks work again.\n",
+            since.format("%Y-%m-%d %H:%M UTC"),
+            every(retry_every),
+            RESEND_EVERY.as_secs() / 3600,
+        );
+        return build(
+            from,
+            lists,
+            subject,
+            &format!("checks-interrupted.{}", token(structure)),
+            body,
+        );
+    };
     let subject =
         format!("[SYSTEM] {structure}: monitoring interrupted: epochs cannot be processed");
     let body = format!(
@@ -171,13 +201,26 @@ fn every(d: Duration) -> String {
     }
 }
 
-/// The email saying that processing of `structure` works again.
+/// The email saying that processing of `structure` works again (`file`: the epoch stored), or,
+/// without a file, that its time-driven checks work again.
 pub fn resumed_message(
     from: &Mailbox,
     lists: &RecipientLists,
     structure: &str,
-    file: &Path,
+    file: Option<&Path>,
 ) -> Result<Message, lettre::error::Error> {
+    let Some(file) = file else {
+        return build(
+            from,
+            lists,
+            format!("[SYSTEM] {structure}: monitoring resumed: the periodic checks work again"),
+            &format!("checks-resumed.{}", token(structure)),
+            format!(
+                "damwatch runs its periodic checks of {structure} again (overdue scans, \
+                 reminders, free disk space).\n"
+            ),
+        );
+    };
     let subject = format!("[SYSTEM] {structure}: monitoring resumed");
     let body = format!(
         "damwatch processes the epochs of {structure} again: {} was stored. Epochs that \

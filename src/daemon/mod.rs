@@ -54,6 +54,9 @@ struct Folder {
     pipeline: Pipeline,
     /// Whether its epochs currently fail to be processed (see [`interrupted`]).
     interruption: interrupted::Interruption,
+    /// Whether its time-driven checks (overdue, reminders, disk space) currently fail: kept
+    /// apart, since a check that reads fine says nothing about epochs that fail to be written.
+    checks_interruption: interrupted::Interruption,
 }
 
 /// Oldest first: the time in the name, else the mtime (the sidecar's time is read later, by
@@ -114,16 +117,21 @@ const BLOCKING_STOP: Duration = Duration::from_secs(1);
 fn tell_interrupted(
     f: &mut Folder,
     mailer: Option<&Arc<Mailer>>,
-    file: &Path,
+    file: Option<&Path>,
     reason: &str,
     retry_every: Duration,
 ) {
     let st = f.pipeline.structure.clone();
+    let state = if file.is_some() {
+        &mut f.interruption
+    } else {
+        &mut f.checks_interruption
+    };
     let (Some(mailer), Some(lists)) = (mailer, &st.recipient_lists) else {
         error!(structure = %st.name, "monitoring interrupted, and no [smtp] or no recipients to tell");
         return;
     };
-    let Some((since, failures)) = f.interruption.current() else {
+    let Some((since, failures)) = state.current() else {
         return;
     };
     let message = match interrupted::interrupted_message(
@@ -142,7 +150,7 @@ fn tell_interrupted(
             return;
         }
     };
-    let failed = f.interruption.sent(Instant::now());
+    let failed = state.sent(Instant::now());
     let mailer = mailer.clone();
     tokio::spawn(async move {
         match mailer.send(&message).await {
@@ -159,7 +167,7 @@ fn tell_interrupted(
 
 /// Emails the structure's recipients directly, from a task of its own, that its epochs are
 /// processed again.
-fn tell_resumed(f: &Folder, mailer: Option<&Arc<Mailer>>, file: &Path) {
+fn tell_resumed(f: &Folder, mailer: Option<&Arc<Mailer>>, file: Option<&Path>) {
     let st = f.pipeline.structure.clone();
     let (Some(mailer), Some(lists)) = (mailer, &st.recipient_lists) else {
         return;
@@ -253,6 +261,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                 disk: Some((config.store.path.clone(), config.store.min_free_mb)),
             },
             interruption: interrupted::Interruption::default(),
+            checks_interruption: interrupted::Interruption::default(),
         });
     }
     let rescan = |folders: &mut Vec<Folder>| {
@@ -339,7 +348,8 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
     rescan_tick.tick().await;
     let watchdog_every = service::watchdog_interval();
     let mut watchdog = tokio::time::interval(watchdog_every.unwrap_or(Duration::from_secs(3600)));
-    let mut alert_tick = tokio::time::interval(tick_interval(&config));
+    let alert_every = tick_interval(&config);
+    let mut alert_tick = tokio::time::interval(alert_every);
     alert_tick.set_missed_tick_behavior(MissedTickBehavior::Delay);
     let mut processed: u64 = 0;
     let mut stopping = false;
@@ -360,14 +370,24 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
             _ = watchdog.tick(), if watchdog_every.is_some() => service::watchdog(),
             _ = alert_tick.tick() => {
                 let now = chrono::Utc::now();
-                for f in &folders {
+                for f in folders.iter_mut() {
                     match f.pipeline.tick(now).await {
-                        Ok(0) => {}
                         Ok(n) => {
-                            info!(structure = %f.pipeline.structure.name, emails = n, "time-driven alert");
-                            wake.notify_one();
+                            if n > 0 {
+                                info!(structure = %f.pipeline.structure.name, emails = n, "time-driven alert");
+                                wake.notify_one();
+                            }
+                            if f.checks_interruption.succeeded() {
+                                tell_resumed(f, mailer.as_ref(), None);
+                            }
                         }
-                        Err(e) => error!(structure = %f.pipeline.structure.name, error = %format!("{e:#}"), "time-driven alert check failed"),
+                        Err(e) => {
+                            let reason = format!("{e:#}");
+                            error!(structure = %f.pipeline.structure.name, error = %reason, "time-driven alert check failed");
+                            if f.checks_interruption.failed(Instant::now()) {
+                                tell_interrupted(f, mailer.as_ref(), None, &reason, alert_every);
+                            }
+                        }
                     }
                 }
             }
@@ -416,7 +436,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                         match result {
                             Ok(o) => {
                                 if f.interruption.succeeded() {
-                                    tell_resumed(f, mailer.as_ref(), &p);
+                                    tell_resumed(f, mailer.as_ref(), Some(&p));
                                 }
                                 processed += 1;
                                 match &o {
@@ -439,7 +459,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                                 error!(path = %p.display(), error = %reason, "epoch not processed; retried at the next rescan");
                                 f.settler.forget(&p);
                                 if f.interruption.failed(Instant::now()) {
-                                    tell_interrupted(f, mailer.as_ref(), &p, &reason, d.rescan_every);
+                                    tell_interrupted(f, mailer.as_ref(), Some(&p), &reason, d.rescan_every);
                                 }
                             }
                         }

@@ -889,7 +889,8 @@ fn fmt_time(t: DateTime<Utc>) -> String {
 
 /// A span in the largest whole unit that keeps it non-zero (days, hours, minutes, seconds):
 /// `expect_every` is days in service and seconds in tests, and "0 days" would say nothing.
-fn fmt_span(d: TimeDelta) -> String {
+/// A span as a reader says it, in its largest whole unit (`3 days`, `1 hour`, `10 minutes`).
+pub(crate) fn fmt_span(d: TimeDelta) -> String {
     let s = d.num_seconds().max(0);
     let (n, unit) = if s >= 86_400 {
         (s / 86_400, "day")

@@ -29,6 +29,12 @@ use lettre::Message;
 use lettre::message::Mailbox;
 
 use crate::alert::mail::{RecipientLists, token};
+use crate::alert::rules::fmt_span;
+
+/// `d` as the alert messages say spans.
+fn span(d: Duration) -> String {
+    fmt_span(chrono::TimeDelta::from_std(d).unwrap_or(chrono::TimeDelta::MAX))
+}
 
 /// How often the interruption email is repeated while processing keeps failing.
 pub const RESEND_EVERY: Duration = Duration::from_secs(24 * 3600);
@@ -149,7 +155,7 @@ pub fn interrupted_message(
              This message is sent directly, not through the database; it is repeated every {} \
              hours while the problem lasts, and a message follows when the checks work again.\n",
             since.format("%Y-%m-%d %H:%M UTC"),
-            every(retry_every),
+            span(retry_every),
             RESEND_EVERY.as_secs() / 3600,
         );
         return build(
@@ -177,7 +183,7 @@ pub fn interrupted_message(
         file.display(),
         since.format("%Y-%m-%d %H:%M UTC"),
         if failures == 1 { "" } else { "s" },
-        every(retry_every),
+        span(retry_every),
         RESEND_EVERY.as_secs() / 3600,
     );
     build(
@@ -187,18 +193,6 @@ pub fn interrupted_message(
         &format!("interrupted.{}", token(structure)),
         body,
     )
-}
-
-/// `d` as a reader would say it: whole hours, minutes or seconds.
-fn every(d: Duration) -> String {
-    let s = d.as_secs();
-    if s >= 3600 && s.is_multiple_of(3600) {
-        format!("{} h", s / 3600)
-    } else if s >= 60 && s.is_multiple_of(60) {
-        format!("{} min", s / 60)
-    } else {
-        format!("{:.0} s", d.as_secs_f64())
-    }
 }
 
 /// The email saying that processing of `structure` works again (`file`: the epoch stored), or,

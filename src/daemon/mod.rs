@@ -151,15 +151,28 @@ fn tell_interrupted(
         }
     };
     let failed = state.sent(Instant::now());
+    info!(structure = %st.name, failures, "monitoring interrupted: emailing the recipients directly");
+    send_direct(mailer, message, st, "interruption", Some(failed));
+}
+
+/// Sends `message` (the `what` email of structure `st`) from a task of its own and logs how it
+/// went; a failure sets `failed`, when given, so the next occasion sends again.
+fn send_direct(
+    mailer: &Arc<Mailer>,
+    message: lettre::Message,
+    st: Arc<crate::config::StructureConfig>,
+    what: &'static str,
+    failed: Option<Arc<std::sync::atomic::AtomicBool>>,
+) {
     let mailer = mailer.clone();
     tokio::spawn(async move {
         match mailer.send(&message).await {
-            Ok(_) => {
-                warn!(structure = %st.name, failures, "monitoring interrupted: emailed the recipients directly")
-            }
+            Ok(_) => info!(structure = %st.name, email = what, "emailed the recipients directly"),
             Err(e) => {
-                failed.store(true, std::sync::atomic::Ordering::Relaxed);
-                error!(structure = %st.name, error = %e, "monitoring interrupted, and the email saying so failed (tried again at the next failure)")
+                if let Some(f) = failed {
+                    f.store(true, std::sync::atomic::Ordering::Relaxed);
+                }
+                error!(structure = %st.name, email = what, error = %e, "the direct email failed")
             }
         }
     });
@@ -179,15 +192,8 @@ fn tell_resumed(f: &Folder, mailer: Option<&Arc<Mailer>>, file: Option<&Path>) {
             return;
         }
     };
-    let mailer = mailer.clone();
-    tokio::spawn(async move {
-        match mailer.send(&message).await {
-            Ok(_) => info!(structure = %st.name, "monitoring resumed: emailed the recipients"),
-            Err(e) => {
-                error!(structure = %st.name, error = %e, "monitoring resumed, but the email saying so failed")
-            }
-        }
-    });
+    info!(structure = %st.name, "monitoring resumed: emailing the recipients directly");
+    send_direct(mailer, message, st, "resumed", None);
 }
 
 /// Runs the daemon until `shutdown` completes.

@@ -255,8 +255,7 @@ impl Pipeline {
             Err(e) => return Ok(unreadable(path, e.to_string())),
         };
         let cfg = self.structure.clone();
-        let path2 = path;
-        let path = path.to_path_buf();
+        let owned = path.to_path_buf();
         match tokio::task::spawn_blocking(move || -> anyhow::Result<Prep> {
             // The reference's file, kept for the C2C detail of changed fields.
             let ref_cloud = reads
@@ -266,13 +265,13 @@ impl Pipeline {
             match ingest::prepare_with(&cfg, reads, points.as_ref(), &meta, ref_cloud.as_deref()) {
                 Ok(p) => Ok(Prep::Ready(Box::new(p))),
                 Err(ingest::IngestError::Store(e)) => Err(e.into()),
-                Err(e) => Ok(unreadable(&path, e.to_string())),
+                Err(e) => Ok(unreadable(&owned, e.to_string())),
             }
         })
         .await
         {
             Ok(r) => r,
-            Err(e) => Ok(unreadable(path2, worker_failed("processing", e)?)),
+            Err(e) => Ok(unreadable(path, worker_failed("processing", e)?)),
         }
     }
 

@@ -245,22 +245,29 @@ pub(super) fn counted_pair_statistics(
     }
     let s = s.unwrap_or(0);
 
-    // List the slopes of each bracket that is not a single key, and select.
-    let mut listed: Vec<Vec<f64>> = brackets
+    // List the slopes of each distinct bracket that is not a single key (ranks in the same
+    // bracket, often the two middle ones, share one list), and select.
+    let mut lists: Vec<((i64, i64), Vec<f64>)> = Vec::new();
+    let list_of: Vec<Option<usize>> = brackets
         .iter()
         .map(|b| {
-            if b.lo < b.hi {
-                Vec::with_capacity(usize::try_from(b.inside).unwrap_or(0))
-            } else {
-                Vec::new()
-            }
+            (b.lo < b.hi).then(|| {
+                lists
+                    .iter()
+                    .position(|(r, _)| *r == (b.lo, b.hi))
+                    .unwrap_or_else(|| {
+                        let cap = usize::try_from(b.inside).unwrap_or(0);
+                        lists.push(((b.lo, b.hi), Vec::with_capacity(cap)));
+                        lists.len() - 1
+                    })
+            })
         })
         .collect();
-    if brackets.iter().any(|b| b.lo < b.hi) {
+    if !lists.is_empty() {
         for_each_slope(pts, |x| {
             let k = key(x);
-            for (b, list) in brackets.iter().zip(listed.iter_mut()) {
-                if b.lo < b.hi && k >= b.lo && k <= b.hi {
+            for ((lo, hi), list) in lists.iter_mut() {
+                if k >= *lo && k <= *hi {
                     list.push(x);
                 }
             }
@@ -268,13 +275,15 @@ pub(super) fn counted_pair_statistics(
     }
     let values = brackets
         .iter()
-        .zip(listed.iter_mut())
-        .map(|(b, list)| {
-            if b.lo == b.hi {
-                unkey(b.lo)
-            } else {
+        .zip(&list_of)
+        .map(|(b, l)| match l {
+            None => unkey(b.lo),
+            Some(i) => {
                 // The passes compute the same slopes, so the counts agree and the rank is in
-                // the list; the guards only keep a broken invariant from panicking.
+                // the list; the guards only keep a broken invariant from panicking. Selecting
+                // one rank reorders the list but leaves it the same multiset, so a second rank
+                // selected in it is still right.
+                let list = &mut lists[*i].1;
                 let r = usize::try_from(b.rank - b.below).unwrap_or(0);
                 if list.is_empty() {
                     f64::NAN

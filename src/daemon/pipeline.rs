@@ -809,7 +809,13 @@ async fn accepted_input(
             m
         }
         let prev_status_of = first_by_id(prev_status.iter().map(|(id, st)| (id.as_str(), *st)));
-        let vs_prev_of = first_by_id(vs_prev.iter().map(|c| (c.id.as_str(), c)));
+        // Owned, to be moved into the fields' inputs rather than cloned (an epoch's
+        // comparisons have one row per field: the unique key).
+        let mut vs_prev_of: std::collections::HashMap<String, crate::cluster::FieldComparison> =
+            std::collections::HashMap::with_capacity(vs_prev.len());
+        for p in vs_prev {
+            vs_prev_of.entry(p.id.clone()).or_insert(p);
+        }
         let trends_of = first_by_id(trend_sets.iter().map(|(id, st)| (id.as_str(), st)));
         for c in vs_ref {
             let mut tmap = std::collections::BTreeMap::new();
@@ -823,7 +829,7 @@ async fn accepted_input(
             fields.push(FieldInput {
                 field: c.id.clone(),
                 previous_status: prev_status_of.get(c.id.as_str()).copied(),
-                vs_previous: vs_prev_of.get(c.id.as_str()).map(|p| (*p).clone()),
+                vs_previous: vs_prev_of.remove(c.id.as_str()),
                 vs_reference: c,
                 trends: tmap,
             });

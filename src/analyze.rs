@@ -350,7 +350,7 @@ pub fn detail_changed_fields(
     }
     let t = std::time::Instant::now();
     let cp = match current {
-        CurrentPoints::Kept(p) => wanted.iter().map(|&i| p.field(i).to_vec()).collect(),
+        CurrentPoints::Kept(p) => wanted.iter().map(|&i| p.field(i)).collect(),
         CurrentPoints::Read(r) => collect_fields(r, frame, grid, &wanted)?,
     };
     let rp = collect_fields(reference, frame, grid, &wanted)?;

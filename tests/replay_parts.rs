@@ -207,10 +207,20 @@ fn an_epoch_that_changes_between_passes_is_an_error_not_a_wrong_fit() {
     let reference = MemoryCloud::new(patch(0.0, 400), None);
     let frame = build_frame(&reference, &FrameOptions::default()).unwrap();
     let grid = Grid::new(&frame, &Layout::square(2.0)).unwrap();
-    let params = FitParams::default();
+    // Only an epoch fitted in groups is read more than once: a limit below the 80 000 points
+    // makes the one-pass placement stop (pass 0), then a counting pass (pass 1) and one placing
+    // pass per group follow. The file changes after the count.
+    let params = FitParams {
+        max_points_in_memory: 50_000,
+        ..FitParams::default()
+    };
     let fit = |second: Vec<[f64; 3]>| {
         let epoch = Changing {
-            clouds: vec![reference.clone(), MemoryCloud::new(second, None)],
+            clouds: vec![
+                reference.clone(),
+                reference.clone(),
+                MemoryCloud::new(second, None),
+            ],
             passes: Default::default(),
         };
         fit_epoch(&epoch, &frame, &grid, &params, None)
@@ -254,7 +264,17 @@ fn fits_in_groups_of_fields_are_identical_to_one_buffer() {
     let (a, kept) =
         damwatch::cluster::fit::fit_epoch_with_points(replay.as_ref(), &frame, &grid, &whole, None)
             .unwrap();
-    assert!(kept.is_some(), "an epoch under the limit keeps its points");
+    let kept = kept.expect("an epoch under the limit keeps its points");
+    // The one-pass placement keeps every field's points in file order: exactly what a pass
+    // collecting the fields one by one finds (bit for bit: the same f32 offsets).
+    let all: Vec<usize> = (0..grid.fields.len()).collect();
+    let collected =
+        damwatch::cluster::fit::collect_fields(replay.as_ref(), &frame, &grid, &all).unwrap();
+    assert!(collected.iter().filter(|p| p.len() > 10_000).count() >= 20);
+    for (i, pts) in collected.iter().enumerate() {
+        assert!(kept.field(i) == *pts, "field {i}");
+    }
+    assert!(kept.field(grid.fields.len()).is_empty());
     // About 20 000 points a field: a limit of 50 000 makes groups of two fields, and a limit
     // of 1 groups of one (a field larger than the limit is held whole).
     for limit in [50_000, 1] {

@@ -1,14 +1,22 @@
 //! Steps 2–5: per-field quality, plane fit, outlier removal, residual clipping and uncertainty.
 //!
-//! In: one epoch (a [`Replay`]: it is read twice, once to count the points of every field and
-//! once to place them, each time in parallel parts of the file, see [`super::pass`]), the frozen
-//! [`Frame`], the [`Grid`] and the [`FitParams`]. Out: an [`EpochFit`] with one [`FieldFit`] per
-//! field.
+//! In: one epoch (a [`Replay`], read in parallel parts of the file, see [`super::pass`]), the
+//! frozen [`Frame`], the [`Grid`] and the [`FitParams`]. Out: an [`EpochFit`] with one
+//! [`FieldFit`] per field.
 //!
 //! Memory: the points are held once, as f32 offsets from their field's centre in the frame
-//! (12 bytes a point; exact to about a micrometre over a few metres), in one allocation sized by
-//! the counting pass. Nothing else grows with the point count. The per-field work (SOR, clipping,
-//! the sandwich covariance) then runs in cache, in parallel over fields.
+//! (12 bytes a point; exact to about a micrometre over a few metres). They are placed in one
+//! pass: each part of the file appends every field's points to a chain of small blocks of its
+//! own (at most half a block per part and field unused, sized from the declared point count to
+//! a few per cent of the points), so no counting pass is needed. When the file declares more
+//! points than [`FitParams::max_points_in_memory`], or the placed points would exceed it, the
+//! epoch is fitted in groups of whole fields instead (the pass stops where it got to): a
+//! counting pass, then one placing pass per group into one exact allocation.
+//! Both ways give the same points in the same (file) order per field, so the same results to
+//! the bit. The per-field work (SOR, clipping, the sandwich covariance) runs in cache, in
+//! parallel over fields.
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 use rayon::prelude::*;
 
@@ -18,7 +26,7 @@ use super::ClusterError;
 use super::frame::Frame;
 use super::grid::Grid;
 use super::moments::Moments;
-use super::pass::{over_parts, over_same_parts};
+use super::pass::{over_parts, over_parts_informed, over_same_parts};
 use super::sor;
 
 /// Parameters of steps 2–4.
@@ -196,6 +204,173 @@ struct Census {
 
 /// No field: the point is cropped, excluded or outside the grid.
 const NONE: u32 = u32::MAX;
+
+/// Smallest and largest block of the one-pass placement, points (powers of two).
+const MIN_BLOCK: usize = 16;
+const MAX_BLOCK: usize = 1024;
+/// Points per slab (96 KiB): the unit a part's blocks are allocated in, and counted against
+/// [`FitParams::max_points_in_memory`]. A multiple of [`MAX_BLOCK`].
+const SLAB_POINTS: usize = 8192;
+/// Share of the points the unused ends of the blocks may take (half a block per part and field).
+const BLOCK_SLACK: f64 = 0.04;
+
+/// log2 of the block size for `parts` parts and `fields` fields: the largest power of two
+/// (within [`MIN_BLOCK`]..=[`MAX_BLOCK`]) whose half-empty last blocks, one per part and field,
+/// hold at most [`BLOCK_SLACK`] of the `declared` points (a hint only: an undeclared or wrong
+/// count changes the slack, never the results).
+fn block_shift(declared: Option<u64>, parts: usize, fields: usize) -> u32 {
+    let per_list = match declared {
+        Some(n) => 2.0 * BLOCK_SLACK * n as f64 / (parts.max(1) * fields.max(1)) as f64,
+        None => 64.0,
+    };
+    let b = (per_list.max(1.0) as usize).clamp(MIN_BLOCK, MAX_BLOCK);
+    // The largest power of two not above b.
+    usize::BITS - 1 - b.leading_zeros()
+}
+
+/// One part's points of every field, placed as they come: each field's points of the part are
+/// a chain of fixed-size blocks, in file order. Blocks are numbered in allocation order and
+/// stored back to back in slabs, so block `b` starts at point `b << shift` of the slabs.
+#[derive(Debug, Clone)]
+struct PartBlocks {
+    /// log2 of the block size, points.
+    shift: u32,
+    slabs: Vec<Box<[[f32; 3]]>>,
+    /// Per block, the next block of its field's chain (`NONE` at the end).
+    next: Vec<u32>,
+    /// Per field, the first and the last block of its chain (`NONE` before its first point).
+    head: Vec<u32>,
+    tail: Vec<u32>,
+    /// Per field, the points placed and the 4 × 4 sub-cell occupancy.
+    counts: Vec<u64>,
+    cover: Vec<u16>,
+    /// Points read in this part.
+    read: u64,
+}
+
+impl PartBlocks {
+    fn new(fields: usize, shift: u32) -> Self {
+        Self {
+            shift,
+            slabs: Vec::new(),
+            next: Vec::new(),
+            head: vec![NONE; fields],
+            tail: vec![NONE; fields],
+            counts: vec![0; fields],
+            cover: vec![0; fields],
+            read: 0,
+        }
+    }
+
+    /// Appends `p` to field `f`. False, with nothing placed, when a new slab would take the
+    /// points allocated by all parts (`used`) over `limit`.
+    #[inline]
+    fn push(&mut self, f: usize, p: [f32; 3], used: &AtomicU64, limit: u64) -> bool {
+        let n = self.counts[f];
+        let at = n as usize & ((1 << self.shift) - 1);
+        if at == 0 {
+            let id = self.next.len();
+            if (id << self.shift).is_multiple_of(SLAB_POINTS) {
+                let before = used.fetch_add(SLAB_POINTS as u64, Ordering::Relaxed);
+                if before + SLAB_POINTS as u64 > limit || id >= NONE as usize {
+                    return false;
+                }
+                self.slabs
+                    .push(vec![[0f32; 3]; SLAB_POINTS].into_boxed_slice());
+            }
+            self.next.push(NONE);
+            let id = id as u32;
+            match self.tail[f] {
+                NONE => self.head[f] = id,
+                t => self.next[t as usize] = id,
+            }
+            self.tail[f] = id;
+        }
+        let pos = ((self.tail[f] as usize) << self.shift) + at;
+        self.slabs[pos / SLAB_POINTS][pos % SLAB_POINTS] = p;
+        self.counts[f] = n + 1;
+        true
+    }
+
+    /// Appends field `f`'s points of this part to `out`, in file order.
+    fn extend_field(&self, f: usize, out: &mut Vec<[f32; 3]>) {
+        let size = 1usize << self.shift;
+        let mut left = self.counts[f] as usize;
+        let mut b = self.head[f];
+        while left > 0 && b != NONE {
+            let pos = (b as usize) << self.shift;
+            let take = left.min(size);
+            let o = pos % SLAB_POINTS;
+            out.extend_from_slice(&self.slabs[pos / SLAB_POINTS][o..o + take]);
+            left -= take;
+            b = self.next[b as usize];
+        }
+    }
+}
+
+/// Field `f`'s points from every part, in file order.
+fn gather(parts: &[PartBlocks], f: usize) -> Vec<[f32; 3]> {
+    let total: u64 = parts.iter().map(|p| p.counts[f]).sum();
+    let mut out = Vec::with_capacity(total as usize);
+    for p in parts {
+        p.extend_field(f, &mut out);
+    }
+    out
+}
+
+/// Places every field's points in one pass (see the module doc). `None` when they would take
+/// more than `limit` points of blocks: the caller fits in groups instead.
+fn place_in_one_pass(
+    epoch: &dyn Replay,
+    frame: &Frame,
+    grid: &Grid,
+    limit: u64,
+) -> Result<Option<Vec<PartBlocks>>, ClusterError> {
+    let nf = grid.fields.len();
+    let asg = Assigner::new(frame, grid);
+    let used = AtomicU64::new(0);
+    let over = AtomicBool::new(false);
+    let placed = over_parts_informed(
+        epoch,
+        |_, parts, info| {
+            // A file that declares more points than the limit is not tried (it would be read
+            // up to the limit for nothing).
+            if info.declared_points.is_some_and(|n| n > limit) {
+                over.store(true, Ordering::Relaxed);
+                return Err(ClusterError::Params("over the memory limit".into()));
+            }
+            Ok(PartBlocks::new(
+                nf,
+                block_shift(info.declared_points, parts, nf),
+            ))
+        },
+        |part, chunk| {
+            if over.load(Ordering::Relaxed) {
+                return Err(ClusterError::Params("over the memory limit".into()));
+            }
+            part.read += chunk.xyz.len() as u64;
+            let mut full = false;
+            for &p in &chunk.xyz {
+                asg.each(p, |f, q| {
+                    if !full {
+                        part.cover[f] |= 1 << asg.sub(f, q);
+                        full = !part.push(f, asg.offsets(f, q), &used, limit);
+                    }
+                });
+                if full {
+                    over.store(true, Ordering::Relaxed);
+                    return Err(ClusterError::Params("over the memory limit".into()));
+                }
+            }
+            Ok(())
+        },
+    );
+    match placed {
+        Ok(parts) => Ok(Some(parts)),
+        Err(_) if over.load(Ordering::Relaxed) => Ok(None),
+        Err(e) => Err(e),
+    }
+}
 
 /// Assignment of frame points to fields, with the divisions precomputed.
 struct Assigner<'a> {
@@ -500,16 +675,36 @@ pub fn fit_epoch(
 /// in u and v, and w), kept for the detailed C2C analysis of changed fields.
 #[derive(Debug, Clone, Default)]
 pub struct FieldPoints {
-    buf: Vec<[f32; 3]>,
-    start: Vec<usize>,
+    held: Held,
+}
+
+/// How [`FieldPoints`] holds the points.
+#[derive(Debug, Clone, Default)]
+enum Held {
+    #[default]
+    Nothing,
+    /// One buffer, field after field (`start[i]..start[i + 1]` is field `i`).
+    Contiguous {
+        buf: Vec<[f32; 3]>,
+        start: Vec<usize>,
+    },
+    /// The blocks of the one-pass placement, one set per part of the file.
+    Blocks(Vec<PartBlocks>),
 }
 
 impl FieldPoints {
-    /// The points of field `index` (empty for an unknown index).
-    pub fn field(&self, index: usize) -> &[[f32; 3]] {
-        match (self.start.get(index), self.start.get(index + 1)) {
-            (Some(&a), Some(&b)) => &self.buf[a..b],
-            _ => &[],
+    /// A copy of the points of field `index`, in file order (empty for an unknown index).
+    pub fn field(&self, index: usize) -> Vec<[f32; 3]> {
+        match &self.held {
+            Held::Nothing => Vec::new(),
+            Held::Contiguous { buf, start } => match (start.get(index), start.get(index + 1)) {
+                (Some(&a), Some(&b)) => buf[a..b].to_vec(),
+                _ => Vec::new(),
+            },
+            Held::Blocks(parts) if parts.iter().all(|p| index < p.counts.len()) => {
+                gather(parts, index)
+            }
+            Held::Blocks(_) => Vec::new(),
         }
     }
 }
@@ -525,6 +720,67 @@ pub fn fit_epoch_with_points(
     density_per_m2: Option<f64>,
 ) -> Result<(EpochFit, Option<FieldPoints>), ClusterError> {
     let t = std::time::Instant::now();
+    if let Some(parts) = place_in_one_pass(epoch, frame, grid, params.max_points_in_memory)? {
+        let t_place = t.elapsed();
+        let nf = grid.fields.len();
+        let mut census = Census {
+            counts: vec![0; nf],
+            cover: vec![0; nf],
+            read: 0,
+            per_part: Vec::new(),
+        };
+        for p in &parts {
+            for f in 0..nf {
+                census.counts[f] += p.counts[f];
+                census.cover[f] |= p.cover[f];
+            }
+            census.read += p.read;
+        }
+        let density = params
+            .density_per_m2
+            .or(density_per_m2)
+            .unwrap_or_else(|| reference_density(grid, &census));
+        let fields: Vec<FieldFit> = (0..nf)
+            .into_par_iter()
+            .map(|i| {
+                let fit = fit_field(
+                    frame,
+                    grid,
+                    i,
+                    gather(&parts, i),
+                    census.cover[i],
+                    density,
+                    params,
+                );
+                crate::progress::tick();
+                fit
+            })
+            .collect();
+        let in_fields = census.counts.iter().sum();
+        tracing::debug!(
+            place_s = t_place.as_secs_f64(),
+            fit_s = (t.elapsed() - t_place).as_secs_f64(),
+            block_points = parts.first().map_or(0, |p| 1u64 << p.shift),
+            slabs = parts.iter().map(|p| p.slabs.len()).sum::<usize>(),
+            points = in_fields,
+            "epoch fit timing (one pass)"
+        );
+        let fit = EpochFit {
+            frame: *frame,
+            grid: grid.clone(),
+            params: params.clone(),
+            density_per_m2: density,
+            points_read: census.read,
+            points_in_fields: in_fields,
+            fields,
+        };
+        return Ok((
+            fit,
+            Some(FieldPoints {
+                held: Held::Blocks(parts),
+            }),
+        ));
+    }
     let census = census(epoch, frame, grid)?;
     let t_census = t.elapsed();
     let density = params
@@ -540,13 +796,15 @@ pub fn fit_epoch_with_points(
         in_fields += buf.len() as u64;
         fields.par_extend(group.clone().into_par_iter().map(|i| {
             let g = i - group.start;
-            let pts = &buf[start[g]..start[g + 1]];
+            let pts = buf[start[g]..start[g + 1]].to_vec();
             let fit = fit_field(frame, grid, i, pts, census.cover[i], density, params);
             crate::progress::tick();
             fit
         }));
         if groups.len() == 1 {
-            kept = Some(FieldPoints { buf, start });
+            kept = Some(FieldPoints {
+                held: Held::Contiguous { buf, start },
+            });
         }
     }
     tracing::debug!(
@@ -617,7 +875,7 @@ pub fn fit_field(
     frame: &Frame,
     grid: &Grid,
     index: usize,
-    pts: &[[f32; 3]],
+    pts: Vec<[f32; 3]>,
     cover: u16,
     density: f64,
     params: &FitParams,
@@ -671,7 +929,7 @@ pub fn fit_field(
     if n0 < 10 {
         reject.push(format!("{n0} points are too few for a plane fit"));
     }
-    let Some(mut plane) = Moments::of_f32(pts).plane() else {
+    let Some(mut plane) = Moments::of_f32(&pts).plane() else {
         out.status = FieldStatus::Rejected;
         reject.push("the points do not span a plane".into());
         out.reason = reject.join("; ");
@@ -680,7 +938,7 @@ pub fn fit_field(
     out.rms_initial_m = plane.rms;
 
     // Step 4: SOR while the RMS is over the limit.
-    let mut kept: Vec<[f32; 3]> = pts.to_vec();
+    let mut kept: Vec<[f32; 3]> = pts;
     if plane.rms > params.rms_max && kept.len() > params.sor_k + 1 {
         for _ in 0..params.sor_rounds {
             let before = kept.len();
@@ -834,5 +1092,67 @@ pub fn ols_sandwich(pts: &[[f32; 3]]) -> OlsPlane {
         b: beta[1],
         c: beta[2],
         cov: c,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn block_size_keeps_the_unused_block_ends_to_a_few_per_cent() {
+        // 5 M points, 19 parts, 500 fields: 2 × 0.04 × 5e6 / 9500 = 42 → 32 points.
+        assert_eq!(1 << block_shift(Some(5_000_000), 19, 500), 32);
+        // Few fields: capped at MAX_BLOCK; many: floored at MIN_BLOCK; no count: 64.
+        assert_eq!(1 << block_shift(Some(20_000_000), 32, 2), MAX_BLOCK);
+        assert_eq!(1 << block_shift(Some(1000), 4, 10_000), MIN_BLOCK);
+        assert_eq!(1 << block_shift(Some(0), 1, 0), MIN_BLOCK);
+        assert_eq!(1 << block_shift(None, 1, 100), 64);
+    }
+
+    #[test]
+    fn block_chains_give_back_each_fields_points_in_order() {
+        // Three fields filled in an irregular interleaving, with 16-point blocks, across several
+        // slabs (30 000 points > 3 × 8192).
+        let mut part = PartBlocks::new(3, 4);
+        let used = AtomicU64::new(0);
+        let mut expected: Vec<Vec<[f32; 3]>> = vec![Vec::new(); 3];
+        let mut x = 12345u32;
+        for k in 0..30_000u32 {
+            x = x.wrapping_mul(1_103_515_245).wrapping_add(12_345);
+            let f = match (x >> 16) % 7 {
+                0 => 0,
+                1..=4 => 1,
+                _ => 2,
+            };
+            let p = [k as f32, f as f32, -(k as f32)];
+            assert!(part.push(f, p, &used, u64::MAX));
+            expected[f].push(p);
+        }
+        assert_eq!(
+            part.slabs.len(),
+            (used.load(Ordering::Relaxed) / 8192) as usize
+        );
+        for (f, want) in expected.iter().enumerate() {
+            let mut got = Vec::new();
+            part.extend_field(f, &mut got);
+            assert!(got == *want, "field {f}");
+            assert_eq!(part.counts[f], want.len() as u64);
+        }
+        assert!(gather(std::slice::from_ref(&part), 1) == expected[1]);
+    }
+
+    #[test]
+    fn a_slab_over_the_limit_is_refused_and_nothing_placed() {
+        // A limit of two slabs: the 2 × 8192 points fit, the next point would need a third.
+        let mut part = PartBlocks::new(1, 4);
+        let used = AtomicU64::new(0);
+        let limit = 2 * SLAB_POINTS as u64;
+        for k in 0..2 * SLAB_POINTS {
+            assert!(part.push(0, [k as f32; 3], &used, limit), "point {k}");
+        }
+        assert!(!part.push(0, [1.0; 3], &used, limit));
+        assert_eq!(part.counts[0], limit);
+        assert_eq!(part.slabs.len(), 2);
     }
 }

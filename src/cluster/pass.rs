@@ -10,8 +10,8 @@
 
 use rayon::prelude::*;
 
-use crate::cloud::PointChunk;
 use crate::cloud::spill::Replay;
+use crate::cloud::{PointChunk, SourceInfo};
 
 use super::ClusterError;
 
@@ -30,9 +30,23 @@ pub fn over_parts<S: Send>(
     init: impl Fn(usize, usize) -> Result<S, ClusterError> + Sync,
     step: impl Fn(&mut S, &PointChunk) -> Result<(), ClusterError> + Sync,
 ) -> Result<Vec<S>, ClusterError> {
+    over_parts_informed(epoch, |k, n, _| init(k, n), step)
+}
+
+/// Like [`over_parts`], with `init(k, parts, info)` also given the file's [`SourceInfo`] (its
+/// declared point count sizes per-part tables).
+pub fn over_parts_informed<S: Send>(
+    epoch: &dyn Replay,
+    init: impl Fn(usize, usize, &SourceInfo) -> Result<S, ClusterError> + Sync,
+    step: impl Fn(&mut S, &PointChunk) -> Result<(), ClusterError> + Sync,
+) -> Result<Vec<S>, ClusterError> {
     let parts = epoch.open_parts(MAX_PARTS)?;
     let n = parts.len();
-    let states = (0..n).map(|k| init(k, n)).collect::<Result<Vec<S>, _>>()?;
+    let states = parts
+        .iter()
+        .enumerate()
+        .map(|(k, p)| init(k, n, p.info()))
+        .collect::<Result<Vec<S>, _>>()?;
     run(parts, states, step)
 }
 

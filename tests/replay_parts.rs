@@ -301,6 +301,65 @@ fn fits_in_groups_of_fields_are_identical_to_one_buffer() {
 }
 
 #[test]
+fn one_pass_and_groups_agree_with_named_rectangles_exclusions_and_crop() {
+    // Named rectangles put a point into two fields (grid cell and rectangle), exclusions and
+    // the crop drop points: the one-pass placement and the grouped path (limit 1: one field
+    // per group, one pass each) must still hold the same points per field, so equal results.
+    use damwatch::cluster::grid::{NamedRect, Rect};
+    let dir = tempfile::tempdir().unwrap();
+    let path = wall(dir.path(), "las");
+    let replay = replay_file(&path, &ReadOptions::default()).unwrap();
+    let frame = build_frame(replay.as_ref(), &FrameOptions::default()).unwrap();
+    let rect = |u0, v0, u1, v1| Rect { u0, v0, u1, v1 };
+    let layout = Layout {
+        named: vec![
+            NamedRect {
+                name: "joint".into(),
+                rect: rect(3.0, 1.0, 5.5, 6.0),
+            },
+            NamedRect {
+                name: "crest".into(),
+                rect: rect(0.0, 6.5, 16.0, 8.0),
+            },
+        ],
+        exclusions: vec![rect(9.2, 2.3, 10.7, 4.1)],
+        max_offset: Some(0.004),
+        ..Layout::square(2.0)
+    };
+    let grid = Grid::new(&frame, &layout).unwrap();
+    let whole = FitParams::default();
+    let (a, kept) =
+        damwatch::cluster::fit::fit_epoch_with_points(replay.as_ref(), &frame, &grid, &whole, None)
+            .unwrap();
+    let kept = kept.expect("under the limit: one pass");
+    let grouped = FitParams {
+        max_points_in_memory: 1,
+        ..FitParams::default()
+    };
+    let mut b = fit_epoch(replay.as_ref(), &frame, &grid, &grouped, None).unwrap();
+    b.params = whole.clone();
+    assert_eq!(a, b);
+    // The layout did what it says: the rectangles hold points, and the crop and the exclusion
+    // removed points from the grid cells: the 4 mm crop is 1.33 σ of the simulator's 3 mm
+    // noise (18 % of 650 000 points outside, about 118 000) and the exclusion is 2 % of the
+    // wall (about 14 000), so more than 100 000 are missing from the cells.
+    let named = grid.n_cells;
+    assert!(a.fields[named].points > 10_000 && a.fields[named + 1].points > 10_000);
+    let in_cells: u64 = a.fields[..named].iter().map(|f| f.points).sum();
+    assert!(
+        in_cells + 100_000 < a.points_read,
+        "{in_cells} of {} points in the grid cells",
+        a.points_read
+    );
+    let all: Vec<usize> = (0..grid.fields.len()).collect();
+    let collected =
+        damwatch::cluster::fit::collect_fields(replay.as_ref(), &frame, &grid, &all).unwrap();
+    for (i, pts) in collected.iter().enumerate() {
+        assert!(kept.field(i) == *pts, "field {i}");
+    }
+}
+
+#[test]
 fn analyze_in_groups_reads_the_current_epoch_again_for_c2c_and_agrees() {
     use damwatch::analyze::{AnalysisOptions, analyze};
     use damwatch::simulate::FieldDeformation;

@@ -272,7 +272,10 @@ impl PartBlocks {
             let id = self.next.len();
             if (id << self.shift).is_multiple_of(SLAB_POINTS) {
                 let before = used.fetch_add(SLAB_POINTS as u64, Ordering::Relaxed);
-                if before + SLAB_POINTS as u64 > limit || id >= NONE as usize {
+                // (A slab holds fewer than SLAB_POINTS blocks: the ids stay below NONE.)
+                if before.saturating_add(SLAB_POINTS as u64) > limit
+                    || id + SLAB_POINTS >= NONE as usize
+                {
                     return false;
                 }
                 self.slabs

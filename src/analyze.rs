@@ -194,7 +194,7 @@ pub struct AnalyzeArgs {
     #[arg(long)]
     pub no_robust: bool,
     /// Most points held in memory at once (12 bytes each): a larger epoch is fitted in groups
-    /// of fields, reading the file once more per group. Results do not change.
+    /// of fields, reading the file once to count and once more per group. Results do not change.
     #[arg(long, default_value_t = crate::cluster::fit::DEFAULT_MAX_POINTS_IN_MEMORY,
           value_parser = clap::value_parser!(u64).range(1..))]
     pub max_points_in_memory: u64,

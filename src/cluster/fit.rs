@@ -329,6 +329,7 @@ fn place_in_one_pass(
     grid: &Grid,
     limit: u64,
 ) -> Result<Option<Vec<PartBlocks>>, ClusterError> {
+    let t = std::time::Instant::now();
     let nf = grid.fields.len();
     let asg = Assigner::new(frame, grid);
     let used = AtomicU64::new(0);
@@ -369,8 +370,18 @@ fn place_in_one_pass(
         },
     );
     match placed {
-        Ok(parts) => Ok(Some(parts)),
-        Err(_) if over.load(Ordering::Relaxed) => Ok(None),
+        Ok(parts) => {
+            tracing::debug!(place_s = t.elapsed().as_secs_f64(), "one-pass placement");
+            Ok(Some(parts))
+        }
+        Err(_) if over.load(Ordering::Relaxed) => {
+            tracing::debug!(
+                limit,
+                s = t.elapsed().as_secs_f64(),
+                "over max_points_in_memory: fitting in groups"
+            );
+            Ok(None)
+        }
         Err(e) => Err(e),
     }
 }
@@ -722,74 +733,102 @@ pub fn fit_epoch_with_points(
     params: &FitParams,
     density_per_m2: Option<f64>,
 ) -> Result<(EpochFit, Option<FieldPoints>), ClusterError> {
-    let t = std::time::Instant::now();
-    if let Some(parts) = place_in_one_pass(epoch, frame, grid, params.max_points_in_memory)? {
-        let t_place = t.elapsed();
-        let nf = grid.fields.len();
-        let mut census = Census {
-            counts: vec![0; nf],
-            cover: vec![0; nf],
-            read: 0,
-            per_part: Vec::new(),
-        };
-        for p in &parts {
-            for f in 0..nf {
-                census.counts[f] += p.counts[f];
-                census.cover[f] |= p.cover[f];
-            }
-            census.read += p.read;
-        }
-        let density = params
+    let density = |census: &Census| {
+        params
             .density_per_m2
             .or(density_per_m2)
-            .unwrap_or_else(|| reference_density(grid, &census));
-        let fields: Vec<FieldFit> = (0..nf)
-            .into_par_iter()
-            .map(|i| {
-                let fit = fit_field(
-                    frame,
-                    grid,
-                    i,
-                    gather(&parts, i),
-                    census.cover[i],
-                    density,
-                    params,
-                );
-                crate::progress::tick();
-                fit
-            })
-            .collect();
-        let in_fields = census.counts.iter().sum();
-        tracing::debug!(
-            place_s = t_place.as_secs_f64(),
-            fit_s = (t.elapsed() - t_place).as_secs_f64(),
-            block_points = parts.first().map_or(0, |p| 1u64 << p.shift),
-            slabs = parts.iter().map(|p| p.slabs.len()).sum::<usize>(),
-            points = in_fields,
-            "epoch fit timing (one pass)"
-        );
-        let fit = EpochFit {
-            frame: *frame,
-            grid: grid.clone(),
-            params: params.clone(),
-            density_per_m2: density,
-            points_read: census.read,
-            points_in_fields: in_fields,
-            fields,
-        };
-        return Ok((
-            fit,
-            Some(FieldPoints {
-                held: Held::Blocks(parts),
-            }),
-        ));
+            .unwrap_or_else(|| reference_density(grid, census))
+    };
+    let fitted = match place_in_one_pass(epoch, frame, grid, params.max_points_in_memory)? {
+        Some(parts) => fit_placed(frame, grid, params, parts, density),
+        None => fit_in_groups(epoch, frame, grid, params, density)?,
+    };
+    let fit = EpochFit {
+        frame: *frame,
+        grid: grid.clone(),
+        params: params.clone(),
+        density_per_m2: fitted.density,
+        points_read: fitted.read,
+        points_in_fields: fitted.in_fields,
+        fields: fitted.fields,
+    };
+    Ok((fit, fitted.kept))
+}
+
+/// What either way of fitting an epoch found.
+struct Fitted {
+    density: f64,
+    read: u64,
+    in_fields: u64,
+    fields: Vec<FieldFit>,
+    kept: Option<FieldPoints>,
+}
+
+/// Fits every field from the blocks of the one-pass placement (which it keeps).
+fn fit_placed(
+    frame: &Frame,
+    grid: &Grid,
+    params: &FitParams,
+    parts: Vec<PartBlocks>,
+    density_of: impl Fn(&Census) -> f64,
+) -> Fitted {
+    let t = std::time::Instant::now();
+    let nf = grid.fields.len();
+    let mut census = Census {
+        counts: vec![0; nf],
+        cover: vec![0; nf],
+        read: 0,
+        per_part: Vec::new(),
+    };
+    for p in &parts {
+        for f in 0..nf {
+            census.counts[f] += p.counts[f];
+            census.cover[f] |= p.cover[f];
+        }
+        census.read += p.read;
     }
+    let density = density_of(&census);
+    let fields: Vec<FieldFit> = (0..nf)
+        .into_par_iter()
+        .map(|i| {
+            let pts = gather(&parts, i);
+            let fit = fit_field(frame, grid, i, pts, census.cover[i], density, params);
+            crate::progress::tick();
+            fit
+        })
+        .collect();
+    let in_fields = census.counts.iter().sum();
+    tracing::debug!(
+        fit_s = t.elapsed().as_secs_f64(),
+        block_points = parts.first().map_or(0, |p| 1u64 << p.shift),
+        slabs = parts.iter().map(|p| p.slabs.len()).sum::<usize>(),
+        points = in_fields,
+        "epoch fit timing (placed in one pass)"
+    );
+    Fitted {
+        density,
+        read: census.read,
+        in_fields,
+        fields,
+        kept: Some(FieldPoints {
+            held: Held::Blocks(parts),
+        }),
+    }
+}
+
+/// Fits the epoch in groups of whole fields: a counting pass, then one placing pass per group.
+/// The points are kept when one group held them all.
+fn fit_in_groups(
+    epoch: &dyn Replay,
+    frame: &Frame,
+    grid: &Grid,
+    params: &FitParams,
+    density_of: impl Fn(&Census) -> f64,
+) -> Result<Fitted, ClusterError> {
+    let t = std::time::Instant::now();
     let census = census(epoch, frame, grid)?;
     let t_census = t.elapsed();
-    let density = params
-        .density_per_m2
-        .or(density_per_m2)
-        .unwrap_or_else(|| reference_density(grid, &census));
+    let density = density_of(&census);
     let groups = field_groups(&census.counts, params.max_points_in_memory.max(1));
     let mut fields: Vec<FieldFit> = Vec::with_capacity(grid.fields.len());
     let mut kept = None;
@@ -815,18 +854,15 @@ pub fn fit_epoch_with_points(
         place_and_fit_s = (t.elapsed() - t_census).as_secs_f64(),
         groups = groups.len(),
         points = in_fields,
-        "epoch fit timing"
+        "epoch fit timing (in groups)"
     );
-    let fit = EpochFit {
-        frame: *frame,
-        grid: grid.clone(),
-        params: params.clone(),
-        density_per_m2: density,
-        points_read: census.read,
-        points_in_fields: in_fields,
+    Ok(Fitted {
+        density,
+        read: census.read,
+        in_fields,
         fields,
-    };
-    Ok((fit, kept))
+        kept,
+    })
 }
 
 /// Collects the points of the given fields only (for C2C), as f32 offsets from each field centre.

@@ -150,6 +150,7 @@ fn meta(k: usize) -> EpochMeta {
         water_level_m: None,
         temperature_c: None,
         notes: None,
+        stamp: None,
     }
 }
 

@@ -92,6 +92,17 @@ pub enum IngestError {
         /// What changed.
         reason: String,
     },
+    /// The file changed while it was being read: nothing was stored.
+    #[error(
+        "{}: the file changed while it was being read ({reason}); nothing was stored, ingest it again once it is complete",
+        path.display()
+    )]
+    Changed {
+        /// The file.
+        path: PathBuf,
+        /// What changed.
+        reason: String,
+    },
     /// A request that cannot be carried out as asked (an unknown structure or epoch, a
     /// rebaseline without a reason, ...).
     #[error("{0}")]
@@ -117,6 +128,53 @@ pub struct EpochMeta {
     pub temperature_c: Option<f64>,
     /// Notes from the sidecar.
     pub notes: Option<String>,
+    /// The version of the file that was hashed (`None`: not from a file, nothing to check);
+    /// [`changed_since`] tells whether the file is still that version after reading it.
+    pub stamp: Option<FileStamp>,
+}
+
+/// One version of a file on disk: its size, modification time and inode. A file rewritten in
+/// place, appended to, truncated or replaced by a rename has another stamp.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FileStamp {
+    size: u64,
+    modified: Option<std::time::SystemTime>,
+    inode: u64,
+}
+
+/// The stamp of `path` now; `None` when it cannot be read (the reading that follows reports
+/// why).
+pub fn file_stamp(path: &Path) -> Option<FileStamp> {
+    use std::os::unix::fs::MetadataExt;
+    let m = std::fs::metadata(path).ok()?;
+    Some(FileStamp {
+        size: m.len(),
+        modified: m.modified().ok(),
+        inode: m.ino(),
+    })
+}
+
+/// Why `path` is no longer the version `before` stamped (`None`: it is, or there is no stamp
+/// to compare with). Checked after an epoch's points were read and fitted, before anything is
+/// stored: a file that changed under the reader gave a hash and points of different versions,
+/// or a read error of a file that is not broken but being rewritten.
+pub fn changed_since(path: &Path, before: Option<FileStamp>) -> Option<String> {
+    let before = before?;
+    let Some(now) = file_stamp(path) else {
+        return Some("it was removed or renamed".into());
+    };
+    if now.inode != before.inode {
+        Some("it was replaced by another file".into())
+    } else if now.size != before.size {
+        Some(format!(
+            "its size went from {} to {} bytes",
+            before.size, now.size
+        ))
+    } else if now.modified != before.modified {
+        Some("its modification time changed".into())
+    } else {
+        None
+    }
 }
 
 /// The sidecar `NAME.json` beside a scan (DESIGN.md, drop-folder protocol).
@@ -269,6 +327,8 @@ pub fn hash_file(path: &Path) -> Result<(String, u64), IngestError> {
 /// The metadata of an epoch file. Acquisition time, first source that has one: the sidecar, the
 /// file itself (as its reader reports it), a timestamp in the name, the file's mtime.
 pub fn epoch_meta(path: &Path, points: &dyn Replay) -> Result<EpochMeta, IngestError> {
+    // Before the hash: a change from here on shows in `changed_since`.
+    let stamp = file_stamp(path);
     let (sha256, size_bytes) = hash_file(path)?;
     let sidecar = read_sidecar(path)?;
     let mut meta = EpochMeta {
@@ -280,6 +340,7 @@ pub fn epoch_meta(path: &Path, points: &dyn Replay) -> Result<EpochMeta, IngestE
         water_level_m: None,
         temperature_c: None,
         notes: None,
+        stamp,
     };
     let mut from_sidecar = None;
     if let Some((spath, s)) = sidecar {
@@ -1122,6 +1183,12 @@ pub async fn ingest(
     opts: &IngestOptions<'_>,
 ) -> Result<IngestOutcome, IngestError> {
     let p = prepare(store, cfg, points, meta, opts.reference_points).await?;
+    if let Some(reason) = changed_since(&meta.path, meta.stamp) {
+        return Err(IngestError::Changed {
+            path: meta.path.clone(),
+            reason,
+        });
+    }
     if let Work::Duplicate(e) = &p.work {
         return Ok(IngestOutcome::Duplicate {
             structure: p.structure.clone(),
@@ -1269,6 +1336,39 @@ pub async fn rebaseline(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_file_is_changed_when_rewritten_resized_replaced_or_removed() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("scan.las");
+        std::fs::write(&path, b"version A").unwrap();
+        let stamp = file_stamp(&path);
+        assert!(stamp.is_some());
+        assert_eq!(changed_since(&path, stamp), None);
+        // No stamp (not from a file): nothing to compare.
+        assert_eq!(changed_since(&path, None), None);
+        // Same size, new content: the modification time tells (set explicitly, so that a
+        // coarse file-system clock cannot hide it).
+        let f = std::fs::OpenOptions::new().write(true).open(&path).unwrap();
+        f.set_modified(std::time::SystemTime::UNIX_EPOCH).unwrap();
+        drop(f);
+        let why = changed_since(&path, stamp).unwrap();
+        assert!(why.contains("modification time"), "{why}");
+        let stamp = file_stamp(&path);
+        std::fs::write(&path, b"version A and more").unwrap();
+        let why = changed_since(&path, stamp).unwrap();
+        assert!(why.contains("size went from 9"), "{why}");
+        let stamp = file_stamp(&path);
+        let other = dir.path().join("other.las");
+        std::fs::write(&other, b"version A and more").unwrap();
+        std::fs::rename(&other, &path).unwrap();
+        let why = changed_since(&path, stamp).unwrap();
+        assert!(why.contains("replaced"), "{why}");
+        let stamp = file_stamp(&path);
+        std::fs::remove_file(&path).unwrap();
+        let why = changed_since(&path, stamp).unwrap();
+        assert!(why.contains("removed"), "{why}");
+    }
 
     #[test]
     fn times_in_names() {

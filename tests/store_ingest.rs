@@ -125,6 +125,64 @@ async fn report_json_has_the_analyze_keys_and_values_plus_previous() {
 }
 
 #[tokio::test]
+async fn a_file_that_changed_while_it_was_read_is_not_stored() {
+    use damwatch::simulate::{SimFormat, SimSpec, write_epoch};
+    let (dir, store) = temp_store().await;
+    let cfg = structure("wall-changed", 2.0);
+    let path = dir.path().join("scan.las");
+    let spec = SimSpec {
+        size_m: [6.0, 4.0],
+        spacing_m: 0.05,
+        ..SimSpec::default()
+    };
+    write_epoch(&spec, &path, SimFormat::Las).unwrap();
+    let points =
+        damwatch::cloud::spill::replay_file(&path, &damwatch::cloud::ReadOptions::default())
+            .unwrap();
+    let meta = ingest::epoch_meta(&path, points.as_ref()).unwrap();
+    // The scanner program appends to the file after it was hashed.
+    let mut f = std::fs::OpenOptions::new()
+        .append(true)
+        .open(&path)
+        .unwrap();
+    std::io::Write::write_all(&mut f, &[0u8; 30]).unwrap();
+    drop(f);
+    let e = ingest::ingest(
+        &store,
+        &cfg,
+        points.as_ref(),
+        &meta,
+        &IngestOptions::default(),
+    )
+    .await
+    .unwrap_err();
+    assert!(matches!(e, IngestError::Changed { .. }), "{e}");
+    let msg = e.to_string();
+    assert!(
+        msg.contains("scan.las") && msg.contains("changed while it was being read"),
+        "{msg}"
+    );
+    assert!(msg.contains("nothing was stored"), "{msg}");
+    assert!(
+        counts(&store).await.iter().all(|(_, n)| *n == 0),
+        "{:?}",
+        counts(&store).await
+    );
+    // Unchanged since its new hash, the same file goes in.
+    let meta = ingest::epoch_meta(&path, points.as_ref()).unwrap();
+    let o = ingest::ingest(
+        &store,
+        &cfg,
+        points.as_ref(),
+        &meta,
+        &IngestOptions::default(),
+    )
+    .await
+    .unwrap();
+    assert!(matches!(o, IngestOutcome::Accepted(_)), "{o}");
+}
+
+#[tokio::test]
 async fn the_same_content_twice_is_a_no_op() {
     let (_dir, store) = temp_store().await;
     let cfg = structure("wall-b", 2.0);

@@ -329,6 +329,11 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
             }
         };
         match first {
+            Some(FileOutcome::Changed { reason }) => anyhow::bail!(
+                "structure {}: the configured reference {} changed while it was being read ({reason}); nothing was stored, damwatch reads it again when it starts next",
+                st.name,
+                r.display()
+            ),
             Some(o) => {
                 info!(structure = %st.name, reference = %r.display(), outcome = ?o, "configured reference processed")
             }
@@ -440,6 +445,12 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                             }
                         };
                         match result {
+                            Ok(FileOutcome::Changed { reason }) => {
+                                // Not the database's doing, and nothing stored: the file is
+                                // offered again once it is stable (forgotten, it settles anew).
+                                warn!(path = %p.display(), reason = %reason, "the file changed while it was being read; nothing stored, it is read again once it is stable");
+                                f.settler.forget(&p);
+                            }
                             Ok(o) => {
                                 if f.interruption.succeeded() {
                                     tell_resumed(f, mailer.as_ref(), Some(&p));
@@ -449,6 +460,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                                     FileOutcome::Accepted { epoch_id, emails } => info!(path = %p.display(), epoch = epoch_id, emails, "epoch accepted"),
                                     FileOutcome::Duplicate { epoch_id } => info!(path = %p.display(), epoch = epoch_id, "already processed (same content)"),
                                     FileOutcome::Failed { epoch_id, reason } => warn!(path = %p.display(), epoch = epoch_id, reason = %reason, "epoch failed, file quarantined"),
+                                    FileOutcome::Changed { .. } => {}
                                 }
                                 if !p.exists() {
                                     f.settler.forget(&p);

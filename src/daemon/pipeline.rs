@@ -105,6 +105,12 @@ pub enum FileOutcome {
         /// The existing epoch.
         epoch_id: i64,
     },
+    /// The file changed while it was being read (rewritten in place, appended to, replaced):
+    /// nothing was stored and the file stays, to be read again once it is stable.
+    Changed {
+        /// What changed.
+        reason: String,
+    },
     /// Failed: recorded, quarantined, a system alert raised.
     Failed {
         /// The failed epoch.
@@ -122,6 +128,9 @@ enum Prep {
         reason: String,
     },
 }
+
+/// The file changed while it was read (see [`ingest::changed_since`]): why.
+struct Changed(String);
 
 impl Pipeline {
     /// Processes one complete file; only database problems are errors (the file stays where
@@ -153,7 +162,10 @@ impl Pipeline {
 
     async fn process_at(&self, path: &Path, file_away: bool) -> anyhow::Result<FileOutcome> {
         info!(structure = %self.structure.name, path = %path.display(), "processing");
-        let prep = self.prepare(path).await?;
+        let prep = match self.prepare(path).await? {
+            Ok(prep) => prep,
+            Err(Changed(reason)) => return Ok(FileOutcome::Changed { reason }),
+        };
         let mut tx = self.store.begin(store::FailAt::never()).await?;
         // The rules below evaluate the transaction's copy of what it stores.
         tx.keep_written();
@@ -235,7 +247,29 @@ impl Pipeline {
     /// Reads and fits the file: the file's metadata (hash, times) on a blocking thread, then
     /// the store's reads on the async executor, then the fit on a blocking thread again. No
     /// database access happens on a blocking thread and no numerical work on the executor.
-    async fn prepare(&self, path: &Path) -> anyhow::Result<Prep> {
+    ///
+    /// Whatever the outcome, a file that is no longer the version found at the start (a scanner
+    /// program rewriting it in place, say) gives [`Changed`] instead: its read error, or its
+    /// hash and points of two versions, say nothing about the scan.
+    async fn prepare(&self, path: &Path) -> anyhow::Result<Result<Prep, Changed>> {
+        let p = path.to_path_buf();
+        let before = tokio::task::spawn_blocking(move || ingest::file_stamp(&p))
+            .await
+            .ok()
+            .flatten();
+        let prep = self.prepare_file(path).await?;
+        let p = path.to_path_buf();
+        let changed = tokio::task::spawn_blocking(move || ingest::changed_since(&p, before))
+            .await
+            .ok()
+            .flatten();
+        Ok(match changed {
+            Some(reason) => Err(Changed(reason)),
+            None => Ok(prep),
+        })
+    }
+
+    async fn prepare_file(&self, path: &Path) -> anyhow::Result<Prep> {
         let read = ReadOptions::default();
         let p = path.to_path_buf();
         let r = read.clone();

@@ -82,6 +82,7 @@ pub fn meta(tag: &str, days: i64) -> EpochMeta {
         water_level_m: Some(231.5),
         temperature_c: Some(4.0),
         notes: Some(format!("epoch {tag}")),
+        stamp: None,
     }
 }
 

@@ -1,0 +1,118 @@
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+//! A scan rewritten in place while the real `damwatch run` binary reads it (a scanner program
+//! exporting again over the same file) is neither stored from a mix of two versions nor
+//! quarantined as broken: nothing is stored, the file stays, and its final version is taken
+//! once it is stable.
+
+mod daemon_support;
+
+use std::io::Write;
+use std::time::{Duration, Instant};
+
+use daemon_support::{Site, SiteConfig, drop_epoch, wall};
+use damwatch::simulate::{SimFormat, SimSpec, write_epoch};
+
+fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::Digest;
+    sha2::Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
+/// Epoch 1 of the test wall at 5 mm spacing (2.4 M points, about 72 MB): long enough to read
+/// that the rewrite below starts while the daemon is still reading it.
+fn dense(seed: u64) -> SimSpec {
+    SimSpec {
+        spacing_m: 0.005,
+        seed,
+        ..wall(1, &[])
+    }
+}
+
+#[test]
+fn a_file_rewritten_while_it_is_read_is_taken_again_once_complete_not_quarantined() {
+    let test = "a_file_rewritten_while_it_is_read_is_taken_again_once_complete_not_quarantined";
+    let Some(site) = Site::new(test, &wall(0, &[])) else {
+        return;
+    };
+    let config = site.write_config(&SiteConfig {
+        settle: "300ms",
+        ..SiteConfig::default()
+    });
+    let mut d = site.start(&config);
+    d.wait_for(
+        Duration::from_secs(60),
+        "the reference was not accepted",
+        || site.accepted() == 1,
+    );
+
+    // Version B, the one the scanner program ends up writing, made outside the drop folder.
+    let b_path = site.dir.path().join("version-b.las");
+    write_epoch(&dense(7), &b_path, SimFormat::Las).unwrap();
+    let b = std::fs::read(&b_path).unwrap();
+    // Version A arrives complete (by a rename) ...
+    let path = drop_epoch(&site.drop, &dense(6));
+    let a = std::fs::read(&path).unwrap();
+    assert_ne!(sha256_hex(&a), sha256_hex(&b));
+    // ... and is rewritten in place as soon as the daemon starts on it: truncated, then B
+    // written in 4 MiB pieces 10 ms apart (about 0.2 s in all).
+    let name = path.file_name().unwrap().to_string_lossy().into_owned();
+    let start = Instant::now();
+    while !d
+        .log_text()
+        .lines()
+        .any(|l| l.contains("processing") && l.contains(&name))
+    {
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "the daemon did not start on the file; log:\n{}",
+            d.log_text()
+        );
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    {
+        let mut f = std::fs::File::create(&path).unwrap();
+        for piece in b.chunks(4 << 20) {
+            f.write_all(piece).unwrap();
+            f.flush().unwrap();
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+    // Until a second epoch is stored, accepted or failed.
+    d.wait_for(
+        Duration::from_secs(120),
+        "no epoch of the rewritten file was stored",
+        || {
+            site.db.count("SELECT COUNT(*) FROM epochs") >= 2 && site.accepted() != 1
+                || site
+                    .db
+                    .count("SELECT COUNT(*) FROM epochs WHERE status <> 'accepted'")
+                    > 0
+        },
+    );
+    // Give a second chance to anything still queued (a late duplicate or failure would show).
+    std::thread::sleep(Duration::from_millis(800));
+    d.stop_ok();
+    let log = d.log_text();
+
+    let rows = site
+        .db
+        .rows("SELECT status, sha256, point_count FROM epochs ORDER BY id");
+    // The reference and exactly one current epoch, accepted, with B's hash and B's points; no
+    // failed epoch, and nothing in quarantine.
+    assert_eq!(rows.len(), 2, "{rows:?}; log:\n{log}");
+    assert_eq!(rows[1][0], "accepted", "{rows:?}; log:\n{log}");
+    assert_eq!(rows[1][1], sha256_hex(&b), "{rows:?}; log:\n{log}");
+    let quarantine = site.drop.join("quarantine");
+    let quarantined = std::fs::read_dir(&quarantine)
+        .map(|r| r.count())
+        .unwrap_or(0);
+    assert_eq!(quarantined, 0, "log:\n{log}");
+    // The daemon saw the change (the rewrite began while it read A; had it finished A first,
+    // A would be stored as a third epoch, which the count above rules out).
+    assert!(
+        log.contains("the file changed while it was being read"),
+        "log:\n{log}"
+    );
+}

@@ -177,6 +177,70 @@ pub fn changed_since(path: &Path, before: Option<FileStamp>) -> Option<String> {
     }
 }
 
+/// The reference epoch's file as last checked against its stored hash: the path, the stamp
+/// it had then and the hash. Kept between epochs (by the daemon, per structure), so a file is
+/// hashed once and then trusted while its stamp stays the same.
+#[derive(Debug, Default)]
+pub struct CheckedReference(std::sync::Mutex<Option<(PathBuf, FileStamp, String)>>);
+
+impl CheckedReference {
+    /// The file of `reference` (an epoch row) for the C2C detail of changed fields, when it
+    /// still holds what was stored: the same size and SHA-256. `None` when it is missing, or,
+    /// with a warning naming the file and why, when it is another file now (C2C then does not
+    /// run, and the epoch says so): C2C figures from other points than the stored fit's would
+    /// be wrong without showing it.
+    ///
+    /// The file is looked for where it was read from, then in the `archive/` folder beside it
+    /// (where the daemon moves processed files with `on_done = "archive"`).
+    pub fn file(&self, reference: &EpochRow) -> Option<PathBuf> {
+        let stored = PathBuf::from(&reference.file_path);
+        let archived = match (stored.parent(), stored.file_name()) {
+            (Some(dir), Some(name)) => Some(dir.join("archive").join(name)),
+            _ => None,
+        };
+        let path = std::iter::once(stored)
+            .chain(archived)
+            .find(|p| p.is_file())?;
+        let stamp = file_stamp(&path)?;
+        let mut known = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some((p, s, h)) = known.as_ref()
+            && *p == path
+            && *s == stamp
+            && *h == reference.sha256
+        {
+            return Some(path);
+        }
+        let why = if i64::try_from(stamp.size).ok() != Some(reference.size_bytes) {
+            Some(format!(
+                "it has {} bytes, the stored reference {}",
+                stamp.size, reference.size_bytes
+            ))
+        } else {
+            match hash_file(&path) {
+                Ok((h, _)) if h == reference.sha256 => None,
+                Ok(_) => Some("its content differs from the stored reference (SHA-256)".into()),
+                Err(e) => Some(e.to_string()),
+            }
+        };
+        match why {
+            None => {
+                *known = Some((path.clone(), stamp, reference.sha256.clone()));
+                Some(path)
+            }
+            Some(why) => {
+                tracing::warn!(
+                    file = %path.display(),
+                    epoch = reference.id,
+                    reason = %why,
+                    "the reference epoch's file is not the one stored: the C2C detail does not run"
+                );
+                *known = None;
+                None
+            }
+        }
+    }
+}
+
 /// The sidecar `NAME.json` beside a scan (DESIGN.md, drop-folder protocol).
 #[derive(Debug, Clone, Default, PartialEq, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -634,15 +698,6 @@ pub struct PrepareReads {
     /// The reference epoch and its stored per-field fit, in grid order (`None`: no frozen frame
     /// yet, so this epoch becomes the reference).
     pub reference: Option<(EpochRow, Vec<FieldFit>)>,
-}
-
-impl PrepareReads {
-    /// The file the reference epoch was read from (for the C2C detail of changed fields).
-    pub fn reference_file(&self) -> Option<PathBuf> {
-        self.reference
-            .as_ref()
-            .map(|(e, _)| PathBuf::from(&e.file_path))
-    }
 }
 
 /// Step 1a (async, database only): reads the structure, an epoch with the same content hash and
@@ -1260,15 +1315,13 @@ pub async fn ingest_file(
     let reference_id = structures::by_name(&mut conn, &cfg.name)
         .await?
         .and_then(|s| s.reference_epoch_id);
-    let ref_file = match reference_id {
-        Some(r) => epochs::by_id(&mut conn, r)
-            .await?
-            .map(|e| PathBuf::from(e.file_path)),
+    let ref_epoch = match reference_id {
+        Some(r) => epochs::by_id(&mut conn, r).await?,
         None => None,
     };
     drop(conn);
-    let ref_cloud = ref_file
-        .filter(|p| p.is_file())
+    let ref_cloud = ref_epoch
+        .and_then(|e| CheckedReference::default().file(&e))
         .map(|p| replay_for(&p, read));
     let opts = IngestOptions {
         reference_points: ref_cloud.as_deref(),

@@ -109,6 +109,7 @@ field_size = 2.0
             smtp: self.config.smtp.clone().map(Arc::new),
             on_done: damwatch::config::OnDone::Keep,
             disk: None,
+            checked_reference: Default::default(),
         }
     }
 

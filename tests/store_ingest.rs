@@ -183,6 +183,100 @@ async fn a_file_that_changed_while_it_was_read_is_not_stored() {
 }
 
 #[tokio::test]
+async fn c2c_runs_against_the_reference_file_only_while_it_is_the_stored_one() {
+    use damwatch::cluster::Surface;
+    use damwatch::config::StructureConfig;
+    use damwatch::simulate::{FieldDeformation, SimFormat, SimSpec, write_epoch};
+    let (dir, store) = temp_store().await;
+    let cfg = StructureConfig::new("wall-ref-file", Surface::Concrete, [2.0, 2.0]);
+    let read = damwatch::cloud::ReadOptions::default();
+    let spec = |seed: u64, offset_m: f64| {
+        let mut s = SimSpec {
+            size_m: [8.0, 6.0],
+            spacing_m: 0.02,
+            seed,
+            ..SimSpec::default()
+        };
+        s.deformations.insert(
+            "001_002".into(),
+            FieldDeformation {
+                offset_m,
+                ..FieldDeformation::default()
+            },
+        );
+        s
+    };
+    let file = |name: &str, s: &SimSpec| {
+        let p = dir.path().join(name);
+        write_epoch(s, &p, SimFormat::Las).unwrap();
+        p
+    };
+    let reference = file("ref.las", &spec(1, 0.0));
+    // A 1 cm move of one field: far over its level of detection, so C2C runs for it.
+    let moved = [
+        file("cur1.las", &spec(2, 0.01)),
+        file("cur2.las", &spec(3, 0.01)),
+        file("cur3.las", &spec(4, 0.01)),
+    ];
+    let c2c_rows = |epoch_id: i64| {
+        let store = store.clone();
+        async move {
+            sqlx::query_scalar::<_, i64>(
+                "SELECT COUNT(*) FROM comparisons WHERE epoch_id = ? AND c2c_points IS NOT NULL",
+            )
+            .bind(epoch_id)
+            .fetch_one(store.pool())
+            .await
+            .unwrap()
+        }
+    };
+    let accepted = |o: Vec<IngestOutcome>| match o.last() {
+        Some(IngestOutcome::Accepted(s)) => s.clone(),
+        other => panic!("not accepted: {other:?}"),
+    };
+    accepted(
+        ingest::ingest_file(&store, &cfg, &reference, &read)
+            .await
+            .unwrap(),
+    );
+    let s = accepted(
+        ingest::ingest_file(&store, &cfg, &moved[0], &read)
+            .await
+            .unwrap(),
+    );
+    assert!(c2c_rows(s.epoch_id).await >= 1, "{s:?}");
+    assert_eq!(s.c2c_note, None);
+    // Moved to archive/ beside it (what the daemon does with on_done = "archive"): still found.
+    let archived = dir.path().join("archive").join("ref.las");
+    std::fs::create_dir_all(archived.parent().unwrap()).unwrap();
+    std::fs::rename(&reference, &archived).unwrap();
+    let s = accepted(
+        ingest::ingest_file(&store, &cfg, &moved[1], &read)
+            .await
+            .unwrap(),
+    );
+    assert!(c2c_rows(s.epoch_id).await >= 1, "{s:?}");
+    // The reference's file is edited afterwards (same size, other bytes: one point's
+    // coordinates): its points are no longer the stored fit's, so C2C must not use them.
+    let mut bytes = std::fs::read(&archived).unwrap();
+    let n = bytes.len();
+    bytes[n - 20] ^= 0x55;
+    std::fs::write(&archived, &bytes).unwrap();
+    let s = accepted(
+        ingest::ingest_file(&store, &cfg, &moved[2], &read)
+            .await
+            .unwrap(),
+    );
+    assert_eq!(c2c_rows(s.epoch_id).await, 0, "{s:?}");
+    assert!(
+        s.c2c_note
+            .as_deref()
+            .is_some_and(|n| n.contains("not available")),
+        "{s:?}"
+    );
+}
+
+#[tokio::test]
 async fn the_same_content_twice_is_a_no_op() {
     let (_dir, store) = temp_store().await;
     let cfg = structure("wall-b", 2.0);

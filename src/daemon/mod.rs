@@ -265,6 +265,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                 smtp: smtp.clone(),
                 on_done: d.on_done,
                 disk: Some((config.store.path.clone(), config.store.min_free_mb)),
+                checked_reference: Arc::default(),
             },
             interruption: interrupted::Interruption::default(),
             checks_interruption: interrupted::Interruption::default(),

@@ -46,6 +46,8 @@ pub struct Pipeline {
     /// The database file and `[store] min_free_mb`, for the disk-low check of the time-driven
     /// ticks (`None`: not checked).
     pub disk: Option<(PathBuf, u64)>,
+    /// The reference's file as last checked against its stored hash (for C2C).
+    pub checked_reference: Arc<ingest::CheckedReference>,
 }
 
 /// Epochs of headroom the disk-low check asks for, at the database's mean growth per epoch.
@@ -290,11 +292,14 @@ impl Pipeline {
         };
         let cfg = self.structure.clone();
         let owned = path.to_path_buf();
+        let checked = self.checked_reference.clone();
         match tokio::task::spawn_blocking(move || -> anyhow::Result<Prep> {
-            // The reference's file, kept for the C2C detail of changed fields.
+            // The reference's file, kept for the C2C detail of changed fields, if it is still
+            // the file the reference was read from.
             let ref_cloud = reads
-                .reference_file()
-                .filter(|p| p.is_file())
+                .reference
+                .as_ref()
+                .and_then(|(e, _)| checked.file(e))
                 .map(|p| replay_for(&p, &read));
             match ingest::prepare_with(&cfg, reads, points.as_ref(), &meta, ref_cloud.as_deref()) {
                 Ok(p) => Ok(Prep::Ready(Box::new(p))),

@@ -147,15 +147,11 @@ async fn a_file_that_changed_while_it_was_read_is_not_stored() {
         .unwrap();
     std::io::Write::write_all(&mut f, &[0u8; 30]).unwrap();
     drop(f);
-    let e = ingest::ingest(
-        &store,
-        &cfg,
-        points.as_ref(),
-        &meta,
-        &IngestOptions::default(),
-    )
-    .await
-    .unwrap_err();
+    let ingest_with = async |meta: &ingest::EpochMeta| {
+        let opts = IngestOptions::default();
+        ingest::ingest(&store, &cfg, points.as_ref(), meta, &opts).await
+    };
+    let e = ingest_with(&meta).await.unwrap_err();
     assert!(matches!(e, IngestError::Changed { .. }), "{e}");
     let msg = e.to_string();
     assert!(
@@ -170,15 +166,7 @@ async fn a_file_that_changed_while_it_was_read_is_not_stored() {
     );
     // Unchanged since its new hash, the same file goes in.
     let meta = ingest::epoch_meta(&path, points.as_ref()).unwrap();
-    let o = ingest::ingest(
-        &store,
-        &cfg,
-        points.as_ref(),
-        &meta,
-        &IngestOptions::default(),
-    )
-    .await
-    .unwrap();
+    let o = ingest_with(&meta).await.unwrap();
     assert!(matches!(o, IngestOutcome::Accepted(_)), "{o}");
 }
 

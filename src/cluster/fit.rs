@@ -26,7 +26,7 @@ use super::ClusterError;
 use super::frame::Frame;
 use super::grid::Grid;
 use super::moments::Moments;
-use super::pass::{over_parts, over_parts_informed, over_same_parts};
+use super::pass::{MAX_PARTS, over_parts, over_parts_informed, over_same_parts};
 use super::sor;
 
 /// Parameters of steps 2–4.
@@ -214,6 +214,17 @@ const SLAB_POINTS: usize = 8192;
 /// Share of the points the unused ends of the blocks may take (half a block per part and field).
 const BLOCK_SLACK: f64 = 0.04;
 
+/// Most (part, field) pairs of the one-pass placement: its per-part tables take 18 bytes a pair
+/// (72 MiB at this bound), which the memory limit does not count.
+const MAX_PART_FIELDS: usize = 1 << 22;
+
+/// Parts the one-pass placement reads an epoch in: [`MAX_PARTS`], fewer for a grid so large
+/// that the per-part tables would pass [`MAX_PART_FIELDS`] (each field's points come out in
+/// file order however the file splits, so the number changes no result).
+fn one_pass_parts(fields: usize) -> usize {
+    (MAX_PART_FIELDS / fields.max(1)).clamp(1, MAX_PARTS)
+}
+
 /// log2 of the block size for `parts` parts and `fields` fields: the largest power of two
 /// (within [`MIN_BLOCK`]..=[`MAX_BLOCK`]) whose half-empty last blocks, one per part and field,
 /// hold at most [`BLOCK_SLACK`] of the `declared` points (a hint only: an undeclared or wrong
@@ -336,6 +347,7 @@ fn place_in_one_pass(
     let over = AtomicBool::new(false);
     let placed = over_parts_informed(
         epoch,
+        one_pass_parts(nf),
         |_, parts, info| {
             // A file that declares more points than the limit is not tried (it would be read
             // up to the limit for nothing).
@@ -1147,6 +1159,15 @@ mod tests {
         assert_eq!(1 << block_shift(Some(1000), 4, 10_000), MIN_BLOCK);
         assert_eq!(1 << block_shift(Some(0), 1, 0), MIN_BLOCK);
         assert_eq!(1 << block_shift(None, 1, 100), 64);
+    }
+
+    #[test]
+    fn a_huge_grid_is_placed_in_fewer_parts() {
+        assert_eq!(one_pass_parts(0), MAX_PARTS);
+        assert_eq!(one_pass_parts(10_000), MAX_PARTS);
+        // 1 M fields: 4 parts (72 MiB of tables); the grid's limit of 4 M fields: one part.
+        assert_eq!(one_pass_parts(1 << 20), 4);
+        assert_eq!(one_pass_parts(4_000_000), 1);
     }
 
     #[test]

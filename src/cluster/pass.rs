@@ -30,17 +30,19 @@ pub fn over_parts<S: Send>(
     init: impl Fn(usize, usize) -> Result<S, ClusterError> + Sync,
     step: impl Fn(&mut S, &PointChunk) -> Result<(), ClusterError> + Sync,
 ) -> Result<Vec<S>, ClusterError> {
-    over_parts_informed(epoch, |k, n, _| init(k, n), step)
+    over_parts_informed(epoch, MAX_PARTS, |k, n, _| init(k, n), step)
 }
 
-/// Like [`over_parts`], with `init(k, parts, info)` also given the file's [`SourceInfo`] (its
-/// declared point count sizes per-part tables).
+/// Like [`over_parts`], in at most `max_parts` parts, with `init(k, parts, info)` also given the
+/// file's [`SourceInfo`] (its declared point count sizes per-part tables). Another `max_parts`
+/// splits the file differently: for a pass that counts nothing per part for a later pass.
 pub fn over_parts_informed<S: Send>(
     epoch: &dyn Replay,
+    max_parts: usize,
     init: impl Fn(usize, usize, &SourceInfo) -> Result<S, ClusterError> + Sync,
     step: impl Fn(&mut S, &PointChunk) -> Result<(), ClusterError> + Sync,
 ) -> Result<Vec<S>, ClusterError> {
-    let parts = epoch.open_parts(MAX_PARTS)?;
+    let parts = epoch.open_parts(max_parts)?;
     let n = parts.len();
     let states = parts
         .iter()

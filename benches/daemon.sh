@@ -3,6 +3,8 @@
 # Usage: benches/daemon.sh [POINTS_PER_EPOCH]   (default 5000000)
 # DAMWATCH_BENCH_FIELD_SIZE=0.5 uses fields of that size (m) instead of 2 m: 8 000 fields on the
 # wall instead of 500, for the per-field costs of the store and the rules.
+# DAMWATCH_BENCH_KEEP=1 keeps the run's work folder (the epochs it dropped, the database, the
+# daemon's log and the emails) instead of removing it.
 # DAMWATCH_BIN=path uses that binary instead of building the release one (a quick smoke test of
 # the script itself with the debug build and a small size; its numbers mean nothing).
 #
@@ -161,6 +163,12 @@ print()
 print("per epoch: analyze " + ", ".join(f"{x:.2f}" for x in analyze)
       + " s; daemon commit " + ", ".join(f"{x:.2f}" for x in commit)
       + " s; email " + ", ".join(f"{x:.2f}" for x in email) + " s")
-print(f"emails received: {len(list(mails.glob('*.eml')))}; work folder {work}")
+received = len(list(mails.glob('*.eml')))
+if os.environ.get("DAMWATCH_BENCH_KEEP") == "1":
+    print(f"emails received: {received}; work folder kept: {work}")
+else:
+    # Copies of every epoch and the database: hundreds of MB a run.
+    shutil.rmtree(work, ignore_errors=True)
+    print(f"emails received: {received}; work folder removed (DAMWATCH_BENCH_KEEP=1 keeps it)")
 PY
 echo "load average after: $(cut -d' ' -f1-3 /proc/loadavg)"

@@ -741,7 +741,29 @@ pub async fn prepare_reads(
 
 /// Step 1b (synchronous, CPU and the epoch's file only): with what [`prepare_reads`] read, runs
 /// the numerical core. Call it on a blocking thread or rayon, never on the async executor.
+///
+/// [`IngestError::Changed`] when the file is no longer the version `meta` stamped before it
+/// was hashed ([`changed_since`]), whatever the outcome otherwise: a read error or a fit of a
+/// file being rewritten says nothing about the scan, and its hash and points would be of two
+/// versions.
 pub fn prepare_with(
+    cfg: &StructureConfig,
+    reads: PrepareReads,
+    points: &dyn Replay,
+    meta: &EpochMeta,
+    reference_points: Option<&dyn Replay>,
+) -> Result<Prepared, IngestError> {
+    let prepared = prepare_points(cfg, reads, points, meta, reference_points);
+    if let Some(reason) = changed_since(&meta.path, meta.stamp) {
+        return Err(IngestError::Changed {
+            path: meta.path.clone(),
+            reason,
+        });
+    }
+    prepared
+}
+
+fn prepare_points(
     cfg: &StructureConfig,
     reads: PrepareReads,
     points: &dyn Replay,
@@ -1238,12 +1260,6 @@ pub async fn ingest(
     opts: &IngestOptions<'_>,
 ) -> Result<IngestOutcome, IngestError> {
     let p = prepare(store, cfg, points, meta, opts.reference_points).await?;
-    if let Some(reason) = changed_since(&meta.path, meta.stamp) {
-        return Err(IngestError::Changed {
-            path: meta.path.clone(),
-            reason,
-        });
-    }
     if let Work::Duplicate(e) = &p.work {
         return Ok(IngestOutcome::Duplicate {
             structure: p.structure.clone(),

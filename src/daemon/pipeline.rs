@@ -250,28 +250,9 @@ impl Pipeline {
     /// the store's reads on the async executor, then the fit on a blocking thread again. No
     /// database access happens on a blocking thread and no numerical work on the executor.
     ///
-    /// Whatever the outcome, a file that is no longer the version found at the start (a scanner
-    /// program rewriting it in place, say) gives [`Changed`] instead: its read error, or its
-    /// hash and points of two versions, say nothing about the scan.
+    /// A file that changed while it was read (a scanner program rewriting it in place, say)
+    /// gives [`Changed`] (see [`ingest::prepare_with`]).
     async fn prepare(&self, path: &Path) -> anyhow::Result<Result<Prep, Changed>> {
-        let p = path.to_path_buf();
-        let before = tokio::task::spawn_blocking(move || ingest::file_stamp(&p))
-            .await
-            .ok()
-            .flatten();
-        let prep = self.prepare_file(path).await?;
-        let p = path.to_path_buf();
-        let changed = tokio::task::spawn_blocking(move || ingest::changed_since(&p, before))
-            .await
-            .ok()
-            .flatten();
-        Ok(match changed {
-            Some(reason) => Err(Changed(reason)),
-            None => Ok(prep),
-        })
-    }
-
-    async fn prepare_file(&self, path: &Path) -> anyhow::Result<Prep> {
         let read = ReadOptions::default();
         let p = path.to_path_buf();
         let r = read.clone();
@@ -282,18 +263,18 @@ impl Pipeline {
         .await
         {
             Ok(Ok(v)) => v,
-            Ok(Err(e)) => return Ok(unreadable(path, e.to_string())),
-            Err(e) => return Ok(unreadable(path, worker_failed("reading", e)?)),
+            Ok(Err(e)) => return Ok(Ok(unreadable(path, e.to_string()))),
+            Err(e) => return Ok(Ok(unreadable(path, worker_failed("reading", e)?))),
         };
         let reads = match ingest::prepare_reads(&self.store, &self.structure, &meta.sha256).await {
             Ok(r) => r,
             Err(ingest::IngestError::Store(e)) => return Err(e.into()),
-            Err(e) => return Ok(unreadable(path, e.to_string())),
+            Err(e) => return Ok(Ok(unreadable(path, e.to_string()))),
         };
         let cfg = self.structure.clone();
         let owned = path.to_path_buf();
         let checked = self.checked_reference.clone();
-        match tokio::task::spawn_blocking(move || -> anyhow::Result<Prep> {
+        match tokio::task::spawn_blocking(move || -> anyhow::Result<Result<Prep, Changed>> {
             // The reference's file, kept for the C2C detail of changed fields, if it is still
             // the file the reference was read from.
             let ref_cloud = reads
@@ -302,15 +283,16 @@ impl Pipeline {
                 .and_then(|(e, _)| checked.file(e))
                 .map(|p| replay_for(&p, &read));
             match ingest::prepare_with(&cfg, reads, points.as_ref(), &meta, ref_cloud.as_deref()) {
-                Ok(p) => Ok(Prep::Ready(Box::new(p))),
+                Ok(p) => Ok(Ok(Prep::Ready(Box::new(p)))),
                 Err(ingest::IngestError::Store(e)) => Err(e.into()),
-                Err(e) => Ok(unreadable(&owned, e.to_string())),
+                Err(ingest::IngestError::Changed { reason, .. }) => Ok(Err(Changed(reason))),
+                Err(e) => Ok(Ok(unreadable(&owned, e.to_string()))),
             }
         })
         .await
         {
             Ok(r) => r,
-            Err(e) => Ok(unreadable(path, worker_failed("processing", e)?)),
+            Err(e) => Ok(Ok(unreadable(path, worker_failed("processing", e)?))),
         }
     }
 

@@ -648,8 +648,8 @@ fn epoch_path(epoch: &dyn Replay) -> std::path::PathBuf {
 
 /// Median density of the fields that lie wholly inside the data: interior grid cells with all
 /// 16 sub-cells occupied. Falls back to any fully covered field, then to any field with points.
-fn reference_density(grid: &Grid, census: &Census) -> f64 {
-    let density = |i: usize| census.counts[i] as f64 / grid.fields[i].rect.area();
+fn reference_density(grid: &Grid, counts: &[u64], cover: &[u16]) -> f64 {
+    let density = |i: usize| counts[i] as f64 / grid.fields[i].rect.area();
     let (rows, cols) = (grid.rows(), grid.cols());
     let interior = |i: usize| {
         let f = &grid.fields[i];
@@ -676,9 +676,9 @@ fn reference_density(grid: &Grid, census: &Census) -> f64 {
             (d[m - 1] + d[m]) / 2.0
         })
     };
-    pick(&|i| i < grid.n_cells && interior(i) && census.cover[i] == u16::MAX)
-        .or_else(|| pick(&|i| census.cover[i] == u16::MAX))
-        .or_else(|| pick(&|i| census.counts[i] > 0))
+    pick(&|i| i < grid.n_cells && interior(i) && cover[i] == u16::MAX)
+        .or_else(|| pick(&|i| cover[i] == u16::MAX))
+        .or_else(|| pick(&|i| counts[i] > 0))
         .unwrap_or(0.0)
 }
 
@@ -745,11 +745,11 @@ pub fn fit_epoch_with_points(
     params: &FitParams,
     density_per_m2: Option<f64>,
 ) -> Result<(EpochFit, Option<FieldPoints>), ClusterError> {
-    let density = |census: &Census| {
+    let density = |counts: &[u64], cover: &[u16]| {
         params
             .density_per_m2
             .or(density_per_m2)
-            .unwrap_or_else(|| reference_density(grid, census))
+            .unwrap_or_else(|| reference_density(grid, counts, cover))
     };
     let fitted = match place_in_one_pass(epoch, frame, grid, params.max_points_in_memory)? {
         Some(parts) => fit_placed(frame, grid, params, parts, density),
@@ -782,34 +782,29 @@ fn fit_placed(
     grid: &Grid,
     params: &FitParams,
     parts: Vec<PartBlocks>,
-    density_of: impl Fn(&Census) -> f64,
+    density_of: impl Fn(&[u64], &[u16]) -> f64,
 ) -> Fitted {
     let t = std::time::Instant::now();
     let nf = grid.fields.len();
-    let mut census = Census {
-        counts: vec![0; nf],
-        cover: vec![0; nf],
-        read: 0,
-        per_part: Vec::new(),
-    };
+    let (mut counts, mut cover, mut read) = (vec![0u64; nf], vec![0u16; nf], 0u64);
     for p in &parts {
         for f in 0..nf {
-            census.counts[f] += p.counts[f];
-            census.cover[f] |= p.cover[f];
+            counts[f] += p.counts[f];
+            cover[f] |= p.cover[f];
         }
-        census.read += p.read;
+        read += p.read;
     }
-    let density = density_of(&census);
+    let density = density_of(&counts, &cover);
     let fields: Vec<FieldFit> = (0..nf)
         .into_par_iter()
         .map(|i| {
             let pts = gather(&parts, i);
-            let fit = fit_field(frame, grid, i, pts, census.cover[i], density, params);
+            let fit = fit_field(frame, grid, i, pts, cover[i], density, params);
             crate::progress::tick();
             fit
         })
         .collect();
-    let in_fields = census.counts.iter().sum();
+    let in_fields = counts.iter().sum();
     tracing::debug!(
         fit_s = t.elapsed().as_secs_f64(),
         block_points = parts.first().map_or(0, |p| 1u64 << p.shift),
@@ -819,7 +814,7 @@ fn fit_placed(
     );
     Fitted {
         density,
-        read: census.read,
+        read,
         in_fields,
         fields,
         kept: Some(FieldPoints {
@@ -835,12 +830,12 @@ fn fit_in_groups(
     frame: &Frame,
     grid: &Grid,
     params: &FitParams,
-    density_of: impl Fn(&Census) -> f64,
+    density_of: impl Fn(&[u64], &[u16]) -> f64,
 ) -> Result<Fitted, ClusterError> {
     let t = std::time::Instant::now();
     let census = census(epoch, frame, grid)?;
     let t_census = t.elapsed();
-    let density = density_of(&census);
+    let density = density_of(&census.counts, &census.cover);
     let groups = field_groups(&census.counts, params.max_points_in_memory.max(1));
     let mut fields: Vec<FieldFit> = Vec::with_capacity(grid.fields.len());
     let mut kept = None;

@@ -25,7 +25,7 @@ use crate::cloud::spill::Replay;
 use super::ClusterError;
 use super::frame::Frame;
 use super::grid::Grid;
-use super::moments::Moments;
+use super::moments::{Moments, ShiftedSums};
 use super::pass::{MAX_PARTS, over_parts, over_parts_informed, over_same_parts};
 use super::sor;
 
@@ -975,7 +975,11 @@ pub fn fit_field(
     if n0 < 10 {
         reject.push(format!("{n0} points are too few for a plane fit"));
     }
-    let Some(mut plane) = Moments::of_f32(&pts).plane() else {
+    // One pass per fit: the moments come from sums about a point of the set (the first
+    // moments) or the previous centroid (each later round), see [`Moments::of_f32_shifted`].
+    let first = pts.first().map_or([0.0; 3], |p| p.map(f64::from));
+    let mut moments = Moments::of_f32_shifted(&pts, first);
+    let Some(mut plane) = moments.plane() else {
         out.status = FieldStatus::Rejected;
         reject.push("the points do not span a plane".into());
         out.reason = reject.join("; ");
@@ -993,7 +997,10 @@ pub fn fit_field(
             if kept.len() == before {
                 break;
             }
-            match Moments::of_f32(&kept).plane() {
+            // The moments always describe `kept` (the OLS below uses them); the plane stays
+            // the last one that could be fitted.
+            moments = Moments::of_f32_shifted(&kept, plane.centroid);
+            match moments.plane() {
                 Some(p) => plane = p,
                 None => break,
             }
@@ -1009,24 +1016,27 @@ pub fn fit_field(
         let lim = params.clip_sigma * plane.rms;
         let before = kept.len();
         let (c, n) = (plane.centroid, plane.normal);
-        // The kept points are summed on the way (the first half of their moments).
-        let mut sum = [0.0f64; 3];
-        kept.retain(|p| {
-            let r = (f64::from(p[0]) - c[0]) * n[0]
+        // The kept points are compacted in place and their moments summed on the way, about
+        // the centroid they are clipped against: one pass a round.
+        let mut sums = ShiftedSums::new(c);
+        let mut w = 0;
+        for r in 0..before {
+            let p = kept[r];
+            let res = (f64::from(p[0]) - c[0]) * n[0]
                 + (f64::from(p[1]) - c[1]) * n[1]
                 + (f64::from(p[2]) - c[2]) * n[2];
-            let keep = r.abs() <= lim;
-            if keep {
-                sum[0] += f64::from(p[0]);
-                sum[1] += f64::from(p[1]);
-                sum[2] += f64::from(p[2]);
+            if res.abs() <= lim {
+                sums.add(&p);
+                kept[w] = p;
+                w += 1;
             }
-            keep
-        });
-        if kept.len() == before {
+        }
+        kept.truncate(w);
+        if w == before {
             break;
         }
-        match Moments::of_f32_with_sum(&kept, sum).plane() {
+        moments = sums.moments();
+        match moments.plane() {
             Some(p) => plane = p,
             None => break,
         }
@@ -1051,7 +1061,7 @@ pub fn fit_field(
     out.normal = frame.dir_to_world(nf);
     out.rms_m = plane.rms;
     out.lambda = [plane.lambda[1], plane.lambda[2]];
-    out.ols = ols_sandwich(&kept);
+    out.ols = ols_sandwich(&kept, &moments);
 
     if plane.rms > params.rms_max {
         if params.reject_high_rms {
@@ -1077,8 +1087,10 @@ pub fn fit_field(
 }
 
 /// OLS fit `w = a·u + b·v + c` (points relative to the field centre) with the sandwich
-/// covariance `(XᵀX)⁻¹ (Σ rᵢ² xᵢxᵢᵀ) (XᵀX)⁻¹ · N/(N−3)`, `xᵢ = (uᵢ, vᵢ, 1)`.
-pub fn ols_sandwich(pts: &[[f32; 3]]) -> OlsPlane {
+/// covariance `(XᵀX)⁻¹ (Σ rᵢ² xᵢxᵢᵀ) (XᵀX)⁻¹ · N/(N−3)`, `xᵢ = (uᵢ, vᵢ, 1)`. `m` are the
+/// moments of `pts`: XᵀX and Xᵀw follow from them (Σuv = m2ᵤᵥ + n·ū·v̄, …), so the points are
+/// read once, for the residuals.
+pub fn ols_sandwich(pts: &[[f32; 3]], m: &Moments) -> OlsPlane {
     use nalgebra::{Matrix3, Vector3};
     let n = pts.len();
     if n < 4 {
@@ -1087,21 +1099,12 @@ pub fn ols_sandwich(pts: &[[f32; 3]]) -> OlsPlane {
             ..OlsPlane::default()
         };
     }
-    // The design rows are x = (u, v, 1). Both sums are symmetric: six distinct entries each,
-    // accumulated as the same products a full 3 × 3 outer product would form.
-    let (mut suu, mut suv, mut su, mut svv, mut sv) = (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0f64);
-    let (mut suw, mut svw, mut sw) = (0.0f64, 0.0f64, 0.0f64);
-    for p in pts {
-        let (u, v, w) = (f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
-        suu += u * u;
-        suv += u * v;
-        su += u;
-        svv += v * v;
-        sv += v;
-        suw += u * w;
-        svw += v * w;
-        sw += w;
-    }
+    debug_assert_eq!(m.n, n as u64);
+    let nf = n as f64;
+    let [mu_, mv_, mw_] = m.mean;
+    let raw = |i: usize, j: usize| m.m2[i][j] + nf * m.mean[i] * m.mean[j];
+    let (suu, suv, svv, suw, svw) = (raw(0, 0), raw(0, 1), raw(1, 1), raw(0, 2), raw(1, 2));
+    let (su, sv, sw) = (nf * mu_, nf * mv_, nf * mw_);
     let xtx = Matrix3::new(suu, suv, su, suv, svv, sv, su, sv, n as f64);
     let xtw = Vector3::new(suw, svw, sw);
     let Some(inv) = xtx.try_inverse() else {
@@ -1144,6 +1147,56 @@ pub fn ols_sandwich(pts: &[[f32; 3]]) -> OlsPlane {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn ols_from_moments_equals_ols_from_point_sums() {
+        // A tilted, noisy field: w = 0.01·u − 0.02·v + 0.3 plus ±2 mm.
+        let pts: Vec<[f32; 3]> = (0..2000)
+            .map(|i| {
+                let t = i as f64;
+                let (u, v) = ((t * 0.37).sin(), (t * 0.11).cos());
+                [
+                    u as f32,
+                    v as f32,
+                    (0.01 * u - 0.02 * v + 0.3 + 0.002 * (t * 1.3).sin()) as f32,
+                ]
+            })
+            .collect();
+        let got = ols_sandwich(&pts, &Moments::of_f32(&pts));
+        // The same estimate with XᵀX and Xᵀw summed point by point.
+        use nalgebra::{Matrix3, Vector3};
+        let (mut xtx, mut xtw) = (Matrix3::<f64>::zeros(), Vector3::<f64>::zeros());
+        for p in &pts {
+            let x = Vector3::new(f64::from(p[0]), f64::from(p[1]), 1.0);
+            xtx += x * x.transpose();
+            xtw += x * f64::from(p[2]);
+        }
+        let inv = xtx.try_inverse().unwrap();
+        let beta = inv * xtw;
+        let mut meat = Matrix3::<f64>::zeros();
+        for p in &pts {
+            let x = Vector3::new(f64::from(p[0]), f64::from(p[1]), 1.0);
+            let r = f64::from(p[2]) - beta.dot(&x);
+            meat += x * x.transpose() * (r * r);
+        }
+        let n = pts.len() as f64;
+        let cov = inv * meat * inv * (n / (n - 3.0));
+        // Coefficients: round-off of sums of 2000 terms, ~1e-13; the covariance entries are
+        // ~1e-9 and agree to 1e-6 relative (the residuals differ by the coefficients' ~1e-13
+        // against residuals of ~1e-3).
+        assert!((got.a - beta[0]).abs() < 1e-12);
+        assert!((got.b - beta[1]).abs() < 1e-12);
+        assert!((got.c - beta[2]).abs() < 1e-12);
+        for i in 0..3 {
+            for j in 0..3 {
+                let want = cov[(i, j)];
+                assert!(
+                    (got.cov[i][j] - want).abs() <= 1e-6 * want.abs().max(1e-12),
+                    "{i}{j}"
+                );
+            }
+        }
+    }
 
     #[test]
     fn block_size_keeps_the_unused_block_ends_to_a_few_per_cent() {

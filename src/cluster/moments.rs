@@ -72,23 +72,15 @@ impl Moments {
         self.n += other.n;
     }
 
-    /// Moments of a slice of f32 points given relative to `local` (their own origin), reported
-    /// relative to that origin.
+    /// Moments of a slice of f32 points, two-pass: the exact mean first, then co-moments
+    /// about it (the reference the one-pass [`Moments::of_f32_shifted`] is checked against).
     pub fn of_f32(points: &[[f32; 3]]) -> Self {
-        // Two-pass: exact mean first, then co-moments about it. Cheaper and more accurate than
-        // Welford when the points are in memory.
         let mut s = [0.0f64; 3];
         for p in points {
             s[0] += f64::from(p[0]);
             s[1] += f64::from(p[1]);
             s[2] += f64::from(p[2]);
         }
-        Self::of_f32_with_sum(points, s)
-    }
-
-    /// [`Moments::of_f32`] for a caller that already summed the points (as f64, in slice order:
-    /// then the result is the same to the last bit).
-    pub fn of_f32_with_sum(points: &[[f32; 3]], s: [f64; 3]) -> Self {
         let n = points.len();
         if n == 0 {
             return Self::default();
@@ -117,6 +109,20 @@ impl Moments {
             mean,
             m2,
         }
+    }
+
+    /// Moments of f32 points in one pass, from sums of the deviations from `shift`: Σd and
+    /// Σddᵀ with d = p − shift, then co-moments Σddᵀ − (Σd)(Σd)ᵀ/n. With `shift` near the
+    /// mean (the caller's previous centroid, or a point of the set) the subtraction loses
+    /// nothing that matters: the spread of a field is metres in u, v and millimetres in w, so
+    /// the cancelled part is of the order of the co-moments themselves, not 10¹⁰ times them as
+    /// it would be for raw world coordinates.
+    pub fn of_f32_shifted(points: &[[f32; 3]], shift: [f64; 3]) -> Self {
+        let mut sums = ShiftedSums::new(shift);
+        for p in points {
+            sums.add(p);
+        }
+        sums.moments()
     }
 
     /// Moments of f64 points relative to `local` (two-pass per slice; callers merge slices).
@@ -191,6 +197,76 @@ impl Moments {
     }
 }
 
+/// Running sums of deviations from a fixed shift, for the one-pass moments of
+/// [`Moments::of_f32_shifted`] (and of a caller that filters points on the way).
+#[derive(Debug, Clone, Copy)]
+pub struct ShiftedSums {
+    shift: [f64; 3],
+    n: u64,
+    s: [f64; 3],
+    // Σ dᵢdⱼ for (0,0), (0,1), (0,2), (1,1), (1,2), (2,2).
+    ss: [f64; 6],
+}
+
+impl ShiftedSums {
+    /// Empty sums about `shift`.
+    pub fn new(shift: [f64; 3]) -> Self {
+        Self {
+            shift,
+            n: 0,
+            s: [0.0; 3],
+            ss: [0.0; 6],
+        }
+    }
+
+    /// Adds one point.
+    #[inline]
+    pub fn add(&mut self, p: &[f32; 3]) {
+        let d = [
+            f64::from(p[0]) - self.shift[0],
+            f64::from(p[1]) - self.shift[1],
+            f64::from(p[2]) - self.shift[2],
+        ];
+        self.n += 1;
+        self.s[0] += d[0];
+        self.s[1] += d[1];
+        self.s[2] += d[2];
+        self.ss[0] += d[0] * d[0];
+        self.ss[1] += d[0] * d[1];
+        self.ss[2] += d[0] * d[2];
+        self.ss[3] += d[1] * d[1];
+        self.ss[4] += d[1] * d[2];
+        self.ss[5] += d[2] * d[2];
+    }
+
+    /// The moments of the points added.
+    pub fn moments(&self) -> Moments {
+        if self.n == 0 {
+            return Moments::default();
+        }
+        let nf = self.n as f64;
+        let m = [self.s[0] / nf, self.s[1] / nf, self.s[2] / nf];
+        let c = |k: usize, i: usize, j: usize| self.ss[k] - self.s[i] * m[j];
+        let (m00, m01, m02, m11, m12, m22) = (
+            c(0, 0, 0),
+            c(1, 0, 1),
+            c(2, 0, 2),
+            c(3, 1, 1),
+            c(4, 1, 2),
+            c(5, 2, 2),
+        );
+        Moments {
+            n: self.n,
+            mean: [
+                self.shift[0] + m[0],
+                self.shift[1] + m[1],
+                self.shift[2] + m[2],
+            ],
+            m2: [[m00, m01, m02], [m01, m11, m12], [m02, m12, m22]],
+        }
+    }
+}
+
 /// A plane fitted by orthogonal least squares.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PlaneFit {
@@ -230,6 +306,39 @@ mod tests {
             for j in 0..3 {
                 assert!((a.m2[i][j] - all.m2[i][j]).abs() < 1e-9);
             }
+        }
+    }
+
+    #[test]
+    fn one_pass_shifted_moments_equal_the_two_pass_ones() {
+        // A field as the fit holds it: u, v within ±1 m of the centre, w a few mm about 0.4 m.
+        let pts: Vec<[f32; 3]> = (0..5000)
+            .map(|i| {
+                let t = i as f32;
+                [
+                    (t * 0.37).sin(),
+                    (t * 0.11).cos(),
+                    0.4 + 0.003 * (t * 1.7).sin() + 0.002 * (t * 0.37).sin(),
+                ]
+            })
+            .collect();
+        let two = Moments::of_f32(&pts);
+        // Shifted by a point of the set (first moments) and by the mean (a later round).
+        for shift in [pts[17].map(f64::from), two.mean] {
+            let one = Moments::of_f32_shifted(&pts, shift);
+            assert_eq!(one.n, two.n);
+            for i in 0..3 {
+                // Means: sums of 5000 terms of ≤ 1.4 m, f64 round-off ~5000 × 1e-16 m.
+                assert!((one.mean[i] - two.mean[i]).abs() < 1e-12, "mean {i}");
+                for j in 0..3 {
+                    // Co-moments: Σd² up to 5000 × 2 m² with f64 round-off ~1e-16 relative
+                    // per term, so about 1e-12 m² absolute; the smallest (w, w) entry is
+                    // ~0.03 m², so this also bounds the relative error of the RMS at ~1e-10.
+                    assert!((one.m2[i][j] - two.m2[i][j]).abs() < 1e-10, "m2 {i}{j}");
+                }
+            }
+            let (p1, p2) = (one.plane().unwrap(), two.plane().unwrap());
+            assert!((p1.rms - p2.rms).abs() < 1e-12 * p2.rms.max(1e-3));
         }
     }
 

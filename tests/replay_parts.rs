@@ -6,7 +6,7 @@
 use std::path::Path;
 
 use damwatch::cloud::spill::{
-    MemoryCloud, PART_POINTS, Replay, part_count, part_range, replay_file,
+    MemoryCloud, PART_POINTS, Replay, SpillCloud, part_count, part_range, replay_file,
 };
 use damwatch::cloud::{PointChunk, PointSource, ReadOptions};
 use damwatch::cluster::frame::FrameOptions;
@@ -103,20 +103,31 @@ fn las_parts_are_the_file_in_order() {
 fn spilled_parts_are_the_file_in_order_and_split_the_same_every_time() {
     let dir = tempfile::tempdir().unwrap();
     let path = wall(dir.path(), "laz");
-    let replay = replay_file(&path, &ReadOptions::default()).unwrap();
-    // The first call decodes and spills, so it already splits like every later call.
+    let spills = tempfile::tempdir().unwrap();
+    let spill_files = || std::fs::read_dir(spills.path()).unwrap().count();
+    let replay = SpillCloud::new(&path, ReadOptions::default(), Some(spills.path()));
+    // The first pass reads the file itself, in one part, and writes no spill.
     let first = replay.open_parts(32).unwrap();
-    let n_first = first.len();
-    let from_parts = concatenated(first);
+    assert_eq!(first.len(), 1);
+    let whole = concatenated(first);
+    assert_eq!(spill_files(), 0, "the first pass wrote a spill");
+    // The second decodes and spills before it returns, so it already splits like every later
+    // call.
     let second = replay.open_parts(32).unwrap();
-    assert_eq!(second.len(), n_first);
+    assert_eq!(spill_files(), 1, "the second pass did not spill");
+    let n_second = second.len();
     assert!(
-        n_first > 1,
+        n_second > 1,
         "a spill of {} points in one part",
-        from_parts.len()
+        whole.len()
     );
-    assert_eq!(concatenated(second), from_parts);
-    assert_eq!(drain(replay.open().unwrap()), from_parts);
+    assert_eq!(concatenated(second), whole);
+    let third = replay.open_parts(32).unwrap();
+    assert_eq!(third.len(), n_second);
+    assert_eq!(concatenated(third), whole);
+    assert_eq!(drain(replay.open().unwrap()), whole);
+    drop(replay);
+    assert_eq!(spill_files(), 0, "the spill outlived its cloud");
 }
 
 #[test]

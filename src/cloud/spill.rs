@@ -218,9 +218,15 @@ impl Replay for FileCloud {
     }
 }
 
-/// A file whose format is expensive to decode (LAZ, E57, text): the first pass decodes it and
-/// writes the points to a temporary spill file (raw little-endian f64 triplets, chunk by chunk);
-/// later passes read the spill. The spill is deleted when this value is dropped. If the first
+/// A file whose format is expensive to decode (LAZ, E57, text), read in several passes.
+///
+/// The first pass ([`Replay::open_parts`]) reads the file itself, in one part, and writes
+/// nothing: most epochs need a single pass (the fit places every point in one pass and keeps
+/// them), and a spill of 24 bytes a point written for nothing costs time and temporary space
+/// (2.4 GB for a 100 M point scan). The second pass decodes the file into a temporary spill file
+/// (raw little-endian f64 triplets, chunk by chunk) and reads it; every later pass reads the
+/// spill, split the same way as the second, so a pass that needs what the one before counted per
+/// part gets the same parts. The spill is deleted when this value is dropped. If the spilling
 /// pass does not finish, the next pass decodes the file again.
 #[derive(Debug)]
 pub struct SpillCloud {
@@ -228,6 +234,8 @@ pub struct SpillCloud {
     options: ReadOptions,
     dir: Option<PathBuf>,
     state: std::sync::Arc<std::sync::Mutex<Option<Spilled>>>,
+    /// Set once the first pass has been handed the file itself.
+    first_pass_taken: std::sync::atomic::AtomicBool,
 }
 
 #[derive(Debug)]
@@ -246,6 +254,7 @@ impl SpillCloud {
             options,
             dir: dir.map(Path::to_path_buf),
             state: Default::default(),
+            first_pass_taken: Default::default(),
         }
     }
 }
@@ -300,11 +309,16 @@ impl Replay for SpillCloud {
         }))
     }
 
-    /// Once the spill is written: parts of whole spilled chunks, of about equal point counts.
+    /// The first pass: the file itself, one part. Later passes: parts of whole spilled chunks,
+    /// of about equal point counts.
     fn open_parts(&self, max_parts: usize) -> Result<Vec<Box<dyn PointSource>>, CloudError> {
+        use std::sync::atomic::Ordering;
         let guard = self.state.lock().map_err(|_| {
             CloudError::io(&self.path, std::io::Error::other("spill state poisoned"))
         })?;
+        if guard.is_none() && !self.first_pass_taken.swap(true, Ordering::SeqCst) {
+            return Ok(vec![super::open(&self.path, &self.options)?]);
+        }
         let Some(s) = guard.as_ref() else {
             // Decode and spill the whole file first, so that this pass and every later one
             // split the same spill the same way.

@@ -32,7 +32,7 @@ use sha2::{Digest, Sha256};
 
 use crate::analyze::{AnalysisOptions, CurrentPoints, detail_changed_fields};
 use crate::cloud::ReadOptions;
-use crate::cloud::spill::{Replay, replay_for};
+use crate::cloud::spill::{Replay, replay_for, replay_once_for};
 use crate::cluster::fit::fit_epoch_with_points;
 use crate::cluster::{
     ClusterError, CompareParams, Comparison, EpochFit, FieldFit, Frame, Grid, build_frame, compare,
@@ -1338,7 +1338,7 @@ pub async fn ingest_file(
     drop(conn);
     let ref_cloud = ref_epoch
         .and_then(|e| CheckedReference::default().file(&e))
-        .map(|p| replay_for(&p, read));
+        .map(|p| replay_once_for(&p, read));
     let opts = IngestOptions {
         reference_points: ref_cloud.as_deref(),
         ..IngestOptions::default()

@@ -105,27 +105,42 @@ fn spilled_parts_are_the_file_in_order_and_split_the_same_every_time() {
     let path = wall(dir.path(), "laz");
     let spills = tempfile::tempdir().unwrap();
     let spill_files = || std::fs::read_dir(spills.path()).unwrap().count();
+    let whole = drain(
+        replay_file(&path, &ReadOptions::default())
+            .unwrap()
+            .open()
+            .unwrap(),
+    );
+
+    // The default: the first call decodes and spills before it returns, so it already splits
+    // like every later call.
     let replay = SpillCloud::new(&path, ReadOptions::default(), Some(spills.path()));
-    // The first pass reads the file itself, in one part, and writes no spill.
+    let first = replay.open_parts(32).unwrap();
+    assert_eq!(spill_files(), 1, "the first pass did not spill");
+    let n_first = first.len();
+    assert!(n_first > 1, "a spill of {} points in one part", whole.len());
+    assert_eq!(concatenated(first), whole);
+    let second = replay.open_parts(32).unwrap();
+    assert_eq!(second.len(), n_first);
+    assert_eq!(concatenated(second), whole);
+    assert_eq!(drain(replay.open().unwrap()), whole);
+    drop(replay);
+    assert_eq!(spill_files(), 0, "the spill outlived its cloud");
+
+    // Read once: the first pass reads the file itself, in one part, and writes no spill; the
+    // second spills, and the third splits like the second.
+    let replay = SpillCloud::read_once(&path, ReadOptions::default(), Some(spills.path()));
     let first = replay.open_parts(32).unwrap();
     assert_eq!(first.len(), 1);
-    let whole = concatenated(first);
+    assert_eq!(concatenated(first), whole);
     assert_eq!(spill_files(), 0, "the first pass wrote a spill");
-    // The second decodes and spills before it returns, so it already splits like every later
-    // call.
     let second = replay.open_parts(32).unwrap();
     assert_eq!(spill_files(), 1, "the second pass did not spill");
-    let n_second = second.len();
-    assert!(
-        n_second > 1,
-        "a spill of {} points in one part",
-        whole.len()
-    );
+    assert_eq!(second.len(), n_first);
     assert_eq!(concatenated(second), whole);
     let third = replay.open_parts(32).unwrap();
-    assert_eq!(third.len(), n_second);
+    assert_eq!(third.len(), n_first);
     assert_eq!(concatenated(third), whole);
-    assert_eq!(drain(replay.open().unwrap()), whole);
     drop(replay);
     assert_eq!(spill_files(), 0, "the spill outlived its cloud");
 }

@@ -218,22 +218,28 @@ impl Replay for FileCloud {
     }
 }
 
-/// A file whose format is expensive to decode (LAZ, E57, text), read in several passes.
+/// A file whose format is expensive to decode (LAZ, E57, text), read in several passes: the
+/// first pass decodes it and writes the points to a temporary spill file (raw little-endian f64
+/// triplets, chunk by chunk); later passes read the spill, split the same way every time. The
+/// spill is deleted when this value is dropped. If the spilling pass does not finish, the next
+/// pass decodes the file again.
 ///
-/// The first pass ([`Replay::open_parts`]) reads the file itself, in one part, and writes
-/// nothing: most epochs need a single pass (the fit places every point in one pass and keeps
-/// them), and a spill of 24 bytes a point written for nothing costs time and temporary space
-/// (2.4 GB for a 100 M point scan). The second pass decodes the file into a temporary spill file
-/// (raw little-endian f64 triplets, chunk by chunk) and reads it; every later pass reads the
-/// spill, split the same way as the second, so a pass that needs what the one before counted per
-/// part gets the same parts. The spill is deleted when this value is dropped. If the spilling
-/// pass does not finish, the next pass decodes the file again.
+/// [`SpillCloud::read_once`] is for a file that is usually read once, by a pass that keeps
+/// little of it (the reference's changed fields for C2C): its first pass reads the file itself,
+/// in one part, and writes nothing, and only a second pass spills. It is not the default because
+/// a first pass that keeps every point (the fit's placement) would then allocate its blocks
+/// while the parallel LAZ decoder allocates and frees its chunk buffers on the same threads: the
+/// allocator's per-thread heaps fragment, and the peak memory of a 20 M point LAZ pair rose from
+/// 270 MB to 340–460 MB when that was tried. Decoding first, while nothing else is allocated,
+/// does not fragment.
 #[derive(Debug)]
 pub struct SpillCloud {
     path: PathBuf,
     options: ReadOptions,
     dir: Option<PathBuf>,
     state: std::sync::Arc<std::sync::Mutex<Option<Spilled>>>,
+    /// The first pass reads the file itself ([`SpillCloud::read_once`]).
+    direct_first: bool,
     /// Set once the first pass has been handed the file itself.
     first_pass_taken: std::sync::atomic::AtomicBool,
 }
@@ -254,7 +260,17 @@ impl SpillCloud {
             options,
             dir: dir.map(Path::to_path_buf),
             state: Default::default(),
+            direct_first: false,
             first_pass_taken: Default::default(),
+        }
+    }
+
+    /// A file that is usually read once: the first pass reads the file itself and writes no
+    /// spill; a second pass spills, and every later one reads the spill.
+    pub fn read_once(path: &Path, options: ReadOptions, dir: Option<&Path>) -> Self {
+        Self {
+            direct_first: true,
+            ..Self::new(path, options, dir)
         }
     }
 }
@@ -274,6 +290,16 @@ pub fn replay_for(path: &Path, options: &ReadOptions) -> Box<dyn Replay> {
     match super::detect(path) {
         Ok(Format::Las) | Err(_) => Box::new(FileCloud::new(path, options.clone())),
         Ok(_) => Box::new(SpillCloud::new(path, options.clone(), None)),
+    }
+}
+
+/// Like [`replay_for`], for a file that is usually read once by a pass that keeps little of
+/// it: a LAZ, E57 or text file is spilled only if a second pass comes
+/// ([`SpillCloud::read_once`]).
+pub fn replay_once_for(path: &Path, options: &ReadOptions) -> Box<dyn Replay> {
+    match super::detect(path) {
+        Ok(Format::Las) | Err(_) => Box::new(FileCloud::new(path, options.clone())),
+        Ok(_) => Box::new(SpillCloud::read_once(path, options.clone(), None)),
     }
 }
 
@@ -309,14 +335,17 @@ impl Replay for SpillCloud {
         }))
     }
 
-    /// The first pass: the file itself, one part. Later passes: parts of whole spilled chunks,
-    /// of about equal point counts.
+    /// Parts of whole spilled chunks, of about equal point counts (for [`SpillCloud::read_once`],
+    /// the first pass is the file itself, in one part).
     fn open_parts(&self, max_parts: usize) -> Result<Vec<Box<dyn PointSource>>, CloudError> {
         use std::sync::atomic::Ordering;
         let guard = self.state.lock().map_err(|_| {
             CloudError::io(&self.path, std::io::Error::other("spill state poisoned"))
         })?;
-        if guard.is_none() && !self.first_pass_taken.swap(true, Ordering::SeqCst) {
+        if self.direct_first
+            && guard.is_none()
+            && !self.first_pass_taken.swap(true, Ordering::SeqCst)
+        {
             return Ok(vec![super::open(&self.path, &self.options)?]);
         }
         let Some(s) = guard.as_ref() else {

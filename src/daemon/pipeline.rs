@@ -25,7 +25,7 @@ use crate::alert::rules::{
 };
 use crate::alert::smtp::Smtp;
 use crate::cloud::ReadOptions;
-use crate::cloud::spill::{FileCloud, Replay, SpillCloud, replay_for};
+use crate::cloud::spill::{FileCloud, Replay, SpillCloud, replay_once_for};
 use crate::config::{OnDone, StructureConfig};
 use crate::ingest::{self, IngestOutcome, Prepared};
 use crate::store::alerts::NewOutbox;
@@ -281,7 +281,7 @@ impl Pipeline {
                 .reference
                 .as_ref()
                 .and_then(|(e, _)| checked.file(e))
-                .map(|p| replay_for(&p, &read));
+                .map(|p| replay_once_for(&p, &read));
             match ingest::prepare_with(&cfg, reads, points.as_ref(), &meta, ref_cloud.as_deref()) {
                 Ok(p) => Ok(Ok(Prep::Ready(Box::new(p)))),
                 Err(ingest::IngestError::Store(e)) => Err(e.into()),

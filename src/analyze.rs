@@ -14,7 +14,7 @@ use crate::cloud::spill::{Replay, replay_file};
 use crate::cluster::c2c;
 use rayon::prelude::*;
 
-use crate::cluster::fit::{FieldPoints, collect_fields, fit_epoch_with_points};
+use crate::cluster::fit::{FieldPoints, collect_field_points, fit_epoch_with_points};
 use crate::cluster::frame::FrameOptions;
 use crate::cluster::grid::{NamedRect, Rect};
 use crate::cluster::{
@@ -319,6 +319,16 @@ pub struct Analysis {
     pub comparison: Comparison,
 }
 
+/// The changed fields' current points, element `k` for the `k`-th changed field.
+enum Wanted {
+    /// Copied out of the fit's points (the rest freed).
+    Copied(Vec<Vec<[f32; 3]>>),
+    /// Read again for C2C: element `k` is the `k`-th changed field.
+    Held(FieldPoints),
+    /// All of the fit's points (most fields changed): field `i` is field `i` of the grid.
+    Kept(FieldPoints),
+}
+
 /// The current epoch's points for C2C: already in memory, or to be read again.
 pub enum CurrentPoints<'a> {
     /// Kept from the fit. The changed fields' points are copied out and the rest freed before
@@ -349,16 +359,31 @@ pub fn detail_changed_fields(
         return Ok(());
     }
     let t = std::time::Instant::now();
-    let cp = match current {
-        CurrentPoints::Kept(p) => wanted.iter().map(|&i| p.field(i)).collect(),
-        CurrentPoints::Read(r) => collect_fields(r, frame, grid, &wanted)?,
+    // The kept current points: the changed fields copied out, the rest freed before the
+    // reference is read (usually a few fields, so the two epochs are not both in memory). Points
+    // read for C2C stay in their blocks, and each field is gathered only while its C2C runs:
+    // every field can be wanted when a whole wall moved.
+    let cur = match current {
+        // Most fields wanted: copying them out would hold them twice for a while; they are
+        // gathered one by one from what the fit kept instead.
+        CurrentPoints::Kept(p) if 2 * wanted.len() > comparison.fields.len() => Wanted::Kept(p),
+        CurrentPoints::Kept(p) => Wanted::Copied(wanted.iter().map(|&i| p.field(i)).collect()),
+        CurrentPoints::Read(r) => Wanted::Held(collect_field_points(r, frame, grid, &wanted)?),
     };
-    let rp = collect_fields(reference, frame, grid, &wanted)?;
+    let rp = collect_field_points(reference, frame, grid, &wanted)?;
     let t_collect = t.elapsed();
+    let fields = &comparison.fields;
     let results: Vec<_> = wanted
         .par_iter()
-        .zip(rp.par_iter().zip(&cp))
-        .map(|(&i, (r, c))| c2c::c2c(r, c, comparison.fields[i].change_n_m))
+        .enumerate()
+        .map(|(k, &i)| {
+            let c = match &cur {
+                Wanted::Copied(v) => std::borrow::Cow::Borrowed(v[k].as_slice()),
+                Wanted::Held(h) => std::borrow::Cow::Owned(h.field(k)),
+                Wanted::Kept(p) => std::borrow::Cow::Owned(p.field(i)),
+            };
+            c2c::c2c(&rp.field(k), &c, fields[i].change_n_m)
+        })
         .collect();
     for (&i, r) in wanted.iter().zip(results) {
         comparison.fields[i].c2c = r;

@@ -429,3 +429,54 @@ fn analyze_in_groups_reads_the_current_epoch_again_for_c2c_and_agrees() {
     assert!(with_c2c >= 1, "the moved field gets its C2C detail");
     assert_eq!(whole.comparison, grouped.comparison);
 }
+
+#[test]
+fn c2c_of_a_wall_that_moved_as_a_whole_agrees_kept_and_read_again() {
+    // Every field moved 10 mm: all of them are changed, and C2C takes the fit's kept points
+    // field by field (more than half the fields wanted) instead of copying them out; in groups
+    // the current epoch is read again into blocks. Both give the same details.
+    use damwatch::analyze::{AnalysisOptions, analyze};
+    use damwatch::simulate::FieldDeformation;
+    let dir = tempfile::tempdir().unwrap();
+    let reference = wall(dir.path(), "las");
+    let cur = dir.path().join("cur.las");
+    let mut spec = SimSpec {
+        kind: SurfaceKind::Wall,
+        size_m: [16.0, 8.0],
+        spacing_m: 0.014,
+        field_size_m: [2.0, 2.0],
+        seed: 2,
+        ..SimSpec::default()
+    };
+    for row in 0..4 {
+        for col in 0..8 {
+            spec.deformations.insert(
+                format!("{row:03}_{col:03}"),
+                FieldDeformation {
+                    offset_m: 0.01,
+                    ..FieldDeformation::default()
+                },
+            );
+        }
+    }
+    write_epoch(&spec, &cur, SimFormat::Las).unwrap();
+    let r = replay_file(&reference, &ReadOptions::default()).unwrap();
+    let c = replay_file(&cur, &ReadOptions::default()).unwrap();
+    let mut opts = AnalysisOptions {
+        frame: FrameOptions::default(),
+        layout: Layout::square(2.0),
+        fit: FitParams::default(),
+        compare: Default::default(),
+        c2c: true,
+    };
+    let whole = analyze(r.as_ref(), c.as_ref(), &opts).unwrap();
+    opts.fit.max_points_in_memory = 50_000;
+    let grouped = analyze(r.as_ref(), c.as_ref(), &opts).unwrap();
+    let fields = &whole.comparison.fields;
+    assert_eq!(fields.len(), 32);
+    let with_c2c = fields.iter().filter(|f| f.c2c.is_some()).count();
+    // A 10 mm offset against 3 mm noise and ~2 500 points a field is far beyond the LoD
+    // (sub-millimetre): every field is significant and gets its detail.
+    assert_eq!(with_c2c, fields.len(), "every field gets its C2C detail");
+    assert_eq!(whole.comparison, grouped.comparison);
+}

@@ -872,48 +872,75 @@ fn fit_in_groups(
     })
 }
 
-/// Collects the points of the given fields only (for C2C), as f32 offsets from each field centre.
+/// Collects the points of the given fields only (for C2C), as f32 offsets from each field
+/// centre: element `k` holds field `wanted[k]`, in file order. (All of them gathered at once:
+/// for a caller that needs them so; C2C takes [`collect_field_points`].)
 pub fn collect_fields(
     epoch: &dyn Replay,
     frame: &Frame,
     grid: &Grid,
     wanted: &[usize],
 ) -> Result<Vec<Vec<[f32; 3]>>, ClusterError> {
-    let mut slot = vec![usize::MAX; grid.fields.len()];
+    let held = collect_field_points(epoch, frame, grid, wanted)?;
+    Ok((0..wanted.len()).map(|k| held.field(k)).collect())
+}
+
+/// Reads the points of the given fields only (for C2C), as f32 offsets from each field centre,
+/// into the blocks of the one-pass placement: `.field(k)` gives field `wanted[k]`'s points in
+/// file order. Each point is held once, in fixed-size slabs (a growing vector per field and part
+/// would hold them up to twice while it grows, and twice again while the parts were joined, and
+/// fragment the heap): every field of a wall that moved as a whole can be wanted.
+pub fn collect_field_points(
+    epoch: &dyn Replay,
+    frame: &Frame,
+    grid: &Grid,
+    wanted: &[usize],
+) -> Result<FieldPoints, ClusterError> {
+    if wanted.is_empty() {
+        return Ok(FieldPoints::default());
+    }
+    let nf = grid.fields.len();
+    let mut slot = vec![usize::MAX; nf];
     for (k, &f) in wanted.iter().enumerate() {
         slot[f] = k;
     }
-    if wanted.is_empty() {
-        return Ok(Vec::new());
-    }
     let asg = Assigner::new(frame, grid);
-    let parts = over_parts(
+    let used = AtomicU64::new(0);
+    let parts = over_parts_informed(
         epoch,
-        |_, _| Ok(vec![Vec::new(); wanted.len()]),
-        |out: &mut Vec<Vec<[f32; 3]>>, chunk| {
+        MAX_PARTS,
+        |_, parts, info| {
+            // Block size from the share of the points the wanted fields can expect.
+            let share = info
+                .declared_points
+                .map(|n| (n as f64 * wanted.len() as f64 / nf.max(1) as f64) as u64);
+            Ok(PartBlocks::new(
+                wanted.len(),
+                block_shift(share, parts, wanted.len()),
+            ))
+        },
+        |part, chunk| {
+            part.read += chunk.xyz.len() as u64;
+            let mut full = false;
             for &p in &chunk.xyz {
                 asg.each(p, |f, q| {
-                    if slot[f] != usize::MAX {
-                        out[slot[f]].push(asg.offsets(f, q));
+                    let k = slot[f];
+                    if k != usize::MAX && !full {
+                        full = !part.push(k, asg.offsets(f, q), &used, u64::MAX);
                     }
                 });
+                if full {
+                    return Err(ClusterError::Params(
+                        "too many points in the changed fields to hold for C2C".into(),
+                    ));
+                }
             }
             Ok(())
         },
     )?;
-    // Concatenated in part order: file order within every field (one part is the answer).
-    if parts.len() == 1 {
-        return Ok(parts.into_iter().next().unwrap_or_default());
-    }
-    let mut out: Vec<Vec<[f32; 3]>> = (0..wanted.len())
-        .map(|k| Vec::with_capacity(parts.iter().map(|p| p[k].len()).sum()))
-        .collect();
-    for part in parts {
-        for (k, pts) in part.into_iter().enumerate() {
-            out[k].extend_from_slice(&pts);
-        }
-    }
-    Ok(out)
+    Ok(FieldPoints {
+        held: Held::Blocks(parts),
+    })
 }
 
 /// Fits one field from its points (f32 offsets from the field centre, frame axes).

@@ -385,8 +385,12 @@ fn one_pass_and_groups_agree_with_named_rectangles_exclusions_and_crop() {
     }
 }
 
-#[test]
-fn analyze_in_groups_reads_the_current_epoch_again_for_c2c_and_agrees() {
+/// `analyze` of the test wall against a second epoch with the fields `moved` offset by 10 mm,
+/// twice: with the current epoch's points kept from the fit, and fitted in groups (limit 50 000
+/// points), which reads the current epoch again for C2C.
+fn analyze_kept_and_in_groups(
+    moved: &[String],
+) -> (damwatch::analyze::Analysis, damwatch::analyze::Analysis) {
     use damwatch::analyze::{AnalysisOptions, analyze};
     use damwatch::simulate::FieldDeformation;
     let dir = tempfile::tempdir().unwrap();
@@ -400,13 +404,13 @@ fn analyze_in_groups_reads_the_current_epoch_again_for_c2c_and_agrees() {
         seed: 2,
         ..SimSpec::default()
     };
-    spec.deformations.insert(
-        "001_002".into(),
-        FieldDeformation {
+    for id in moved {
+        let offset = FieldDeformation {
             offset_m: 0.01,
             ..FieldDeformation::default()
-        },
-    );
+        };
+        spec.deformations.insert(id.clone(), offset);
+    }
     write_epoch(&spec, &cur, SimFormat::Las).unwrap();
     let r = replay_file(&reference, &ReadOptions::default()).unwrap();
     let c = replay_file(&cur, &ReadOptions::default()).unwrap();
@@ -417,9 +421,15 @@ fn analyze_in_groups_reads_the_current_epoch_again_for_c2c_and_agrees() {
         compare: Default::default(),
         c2c: true,
     };
-    let whole = analyze(r.as_ref(), c.as_ref(), &opts).unwrap();
+    let kept = analyze(r.as_ref(), c.as_ref(), &opts).unwrap();
     opts.fit.max_points_in_memory = 50_000;
     let grouped = analyze(r.as_ref(), c.as_ref(), &opts).unwrap();
+    (kept, grouped)
+}
+
+#[test]
+fn analyze_in_groups_reads_the_current_epoch_again_for_c2c_and_agrees() {
+    let (whole, grouped) = analyze_kept_and_in_groups(&["001_002".to_string()]);
     let with_c2c = whole
         .comparison
         .fields
@@ -435,43 +445,10 @@ fn c2c_of_a_wall_that_moved_as_a_whole_agrees_kept_and_read_again() {
     // Every field moved 10 mm: all of them are changed, and C2C takes the fit's kept points
     // field by field (more than half the fields wanted) instead of copying them out; in groups
     // the current epoch is read again into blocks. Both give the same details.
-    use damwatch::analyze::{AnalysisOptions, analyze};
-    use damwatch::simulate::FieldDeformation;
-    let dir = tempfile::tempdir().unwrap();
-    let reference = wall(dir.path(), "las");
-    let cur = dir.path().join("cur.las");
-    let mut spec = SimSpec {
-        kind: SurfaceKind::Wall,
-        size_m: [16.0, 8.0],
-        spacing_m: 0.014,
-        field_size_m: [2.0, 2.0],
-        seed: 2,
-        ..SimSpec::default()
-    };
-    for row in 0..4 {
-        for col in 0..8 {
-            spec.deformations.insert(
-                format!("{row:03}_{col:03}"),
-                FieldDeformation {
-                    offset_m: 0.01,
-                    ..FieldDeformation::default()
-                },
-            );
-        }
-    }
-    write_epoch(&spec, &cur, SimFormat::Las).unwrap();
-    let r = replay_file(&reference, &ReadOptions::default()).unwrap();
-    let c = replay_file(&cur, &ReadOptions::default()).unwrap();
-    let mut opts = AnalysisOptions {
-        frame: FrameOptions::default(),
-        layout: Layout::square(2.0),
-        fit: FitParams::default(),
-        compare: Default::default(),
-        c2c: true,
-    };
-    let whole = analyze(r.as_ref(), c.as_ref(), &opts).unwrap();
-    opts.fit.max_points_in_memory = 50_000;
-    let grouped = analyze(r.as_ref(), c.as_ref(), &opts).unwrap();
+    let all: Vec<String> = (0..4)
+        .flat_map(|row| (0..8).map(move |col| format!("{row:03}_{col:03}")))
+        .collect();
+    let (whole, grouped) = analyze_kept_and_in_groups(&all);
     let fields = &whole.comparison.fields;
     assert_eq!(fields.len(), 32);
     let with_c2c = fields.iter().filter(|f| f.c2c.is_some()).count();

@@ -319,12 +319,12 @@ pub struct Analysis {
     pub comparison: Comparison,
 }
 
-/// The changed fields' current points, element `k` for the `k`-th changed field.
-enum Wanted {
-    /// Copied out of the fit's points (the rest freed).
+/// The changed fields' current points.
+enum Wanted<'a> {
+    /// Copied out of the fit's points (the rest freed): element `k` is the `k`-th changed field.
     Copied(Vec<Vec<[f32; 3]>>),
-    /// Read again for C2C: element `k` is the `k`-th changed field.
-    Held(FieldPoints),
+    /// Read again for C2C, group by group.
+    Read(&'a dyn Replay),
     /// All of the fit's points (most fields changed): field `i` is field `i` of the grid.
     Kept(FieldPoints),
 }
@@ -338,14 +338,47 @@ pub enum CurrentPoints<'a> {
     Read(&'a dyn Replay),
 }
 
+/// What bounds the memory of [`detail_changed_fields`]: the fits of both epochs (their
+/// per-field point counts) and the most points to read for C2C at a time.
+pub struct C2cBudget<'a> {
+    /// The reference epoch's fit (its per-field counts are what reading its fields takes).
+    pub reference: &'a EpochFit,
+    /// The current epoch's fit.
+    pub current: &'a EpochFit,
+    /// Points read for C2C at a time, at most (the fit's `max_points_in_memory`); a single
+    /// field over it is still read whole.
+    pub limit: u64,
+}
+
+/// Splits `wanted` (in order) into runs whose `points` sum to at most `limit` each; a field over
+/// the limit is a run of its own.
+pub fn c2c_groups(wanted: &[usize], points: impl Fn(usize) -> u64, limit: u64) -> Vec<&[usize]> {
+    let mut out = Vec::new();
+    let (mut start, mut sum) = (0usize, 0u64);
+    for (k, &i) in wanted.iter().enumerate() {
+        let n = points(i);
+        if k > start && sum.saturating_add(n) > limit {
+            out.push(&wanted[start..k]);
+            (start, sum) = (k, 0);
+        }
+        sum = sum.saturating_add(n);
+    }
+    if start < wanted.len() {
+        out.push(&wanted[start..]);
+    }
+    out
+}
+
 /// Runs C2C for the fields of `comparison` selected by `changed`, reading the reference points
-/// of those fields again.
+/// of those fields again: in groups of fields whose points fit `budget.limit`, one reading of
+/// the reference per group (usually one; more when most fields of a large epoch changed).
 pub fn detail_changed_fields(
     reference: &dyn Replay,
     current: CurrentPoints<'_>,
     frame: &Frame,
     grid: &Grid,
     comparison: &mut Comparison,
+    budget: &C2cBudget<'_>,
     changed: impl Fn(&FieldComparison) -> bool,
 ) -> Result<(), ClusterError> {
     let wanted: Vec<usize> = comparison
@@ -360,38 +393,60 @@ pub fn detail_changed_fields(
     }
     let t = std::time::Instant::now();
     // The kept current points: the changed fields copied out, the rest freed before the
-    // reference is read (usually a few fields, so the two epochs are not both in memory). Points
-    // read for C2C stay in their blocks, and each field is gathered only while its C2C runs:
-    // every field can be wanted when a whole wall moved.
+    // reference is read (usually a few fields, so the two epochs are not both in memory). With
+    // most fields changed, copying them out would hold them twice for a while: they are
+    // gathered one by one from what the fit kept. Points read for C2C stay in their blocks, and
+    // each field is gathered only while its C2C runs.
     let cur = match current {
-        // Most fields wanted: copying them out would hold them twice for a while; they are
-        // gathered one by one from what the fit kept instead.
         CurrentPoints::Kept(p) if 2 * wanted.len() > comparison.fields.len() => Wanted::Kept(p),
         CurrentPoints::Kept(p) => Wanted::Copied(wanted.iter().map(|&i| p.field(i)).collect()),
-        CurrentPoints::Read(r) => Wanted::Held(collect_field_points(r, frame, grid, &wanted)?),
+        CurrentPoints::Read(r) => Wanted::Read(r),
     };
-    let rp = collect_field_points(reference, frame, grid, &wanted)?;
-    let t_collect = t.elapsed();
-    let fields = &comparison.fields;
-    let results: Vec<_> = wanted
-        .par_iter()
-        .enumerate()
-        .map(|(k, &i)| {
-            let c = match &cur {
-                Wanted::Copied(v) => std::borrow::Cow::Borrowed(v[k].as_slice()),
-                Wanted::Held(h) => std::borrow::Cow::Owned(h.field(k)),
-                Wanted::Kept(p) => std::borrow::Cow::Owned(p.field(i)),
-            };
-            c2c::c2c(&rp.field(k), &c, fields[i].change_n_m)
-        })
-        .collect();
-    for (&i, r) in wanted.iter().zip(results) {
-        comparison.fields[i].c2c = r;
+    let reads_current = matches!(cur, Wanted::Read(_));
+    let count = |fit: &EpochFit, i: usize| fit.fields.get(i).map_or(0, |f| f.points);
+    let groups = c2c_groups(
+        &wanted,
+        |i| {
+            count(budget.reference, i)
+                + if reads_current {
+                    count(budget.current, i)
+                } else {
+                    0
+                }
+        },
+        budget.limit,
+    );
+    let n_groups = groups.len();
+    let mut first = 0usize;
+    for group in groups {
+        let rp = collect_field_points(reference, frame, grid, group)?;
+        let cp = match &cur {
+            Wanted::Read(r) => Some(collect_field_points(*r, frame, grid, group)?),
+            _ => None,
+        };
+        let fields = &comparison.fields;
+        let results: Vec<_> = group
+            .par_iter()
+            .enumerate()
+            .map(|(j, &i)| {
+                let c = match (&cur, &cp) {
+                    (Wanted::Copied(v), _) => std::borrow::Cow::Borrowed(v[first + j].as_slice()),
+                    (Wanted::Kept(p), _) => std::borrow::Cow::Owned(p.field(i)),
+                    (Wanted::Read(_), Some(cp)) => std::borrow::Cow::Owned(cp.field(j)),
+                    (Wanted::Read(_), None) => std::borrow::Cow::Owned(Vec::new()),
+                };
+                c2c::c2c(&rp.field(j), &c, fields[i].change_n_m)
+            })
+            .collect();
+        for (&i, r) in group.iter().zip(results) {
+            comparison.fields[i].c2c = r;
+        }
+        first += group.len();
     }
     tracing::debug!(
         fields = wanted.len(),
-        collect_s = t_collect.as_secs_f64(),
-        c2c_s = (t.elapsed() - t_collect).as_secs_f64(),
+        groups = n_groups,
+        s = t.elapsed().as_secs_f64(),
         "C2C timing"
     );
     Ok(())
@@ -430,6 +485,11 @@ pub fn analyze(
             &frame,
             &grid,
             &mut comparison,
+            &C2cBudget {
+                reference: &ref_fit,
+                current: &cur_fit,
+                limit: opts.fit.max_points_in_memory,
+            },
             |f| f.significant,
         )?;
     }
@@ -681,4 +741,23 @@ pub fn run(args: &AnalyzeArgs) -> anyhow::Result<()> {
             .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", path.display()))?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::c2c_groups;
+
+    #[test]
+    fn c2c_groups_keep_each_under_the_limit_and_every_field_once_in_order() {
+        let wanted = [3usize, 5, 7, 8, 9, 12];
+        let points = |i: usize| if i == 8 { 250 } else { 40 };
+        let groups = c2c_groups(&wanted, points, 100);
+        // 40 + 40 fit, a third would not; field 8 (250) is over the limit and alone.
+        let want: Vec<&[usize]> = vec![&[3, 5], &[7], &[8], &[9, 12]];
+        assert_eq!(groups, want);
+        assert_eq!(groups.concat(), wanted);
+        // A limit no group reaches: one group; nothing wanted: none.
+        assert_eq!(c2c_groups(&wanted, points, u64::MAX), vec![&wanted[..]]);
+        assert!(c2c_groups(&[], points, 100).is_empty());
+    }
 }

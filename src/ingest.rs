@@ -30,7 +30,7 @@ use chrono::{DateTime, NaiveDate, NaiveDateTime, NaiveTime, Utc};
 use serde_json::json;
 use sha2::{Digest, Sha256};
 
-use crate::analyze::{AnalysisOptions, CurrentPoints, detail_changed_fields};
+use crate::analyze::{AnalysisOptions, C2cBudget, CurrentPoints, detail_changed_fields};
 use crate::cloud::ReadOptions;
 use crate::cloud::spill::{Replay, replay_for, replay_once_for};
 use crate::cluster::fit::fit_epoch_with_points;
@@ -858,6 +858,11 @@ fn prepare_points(
             &frame,
             &grid,
             &mut vs_reference,
+            &C2cBudget {
+                reference: &ref_fit,
+                current: &fit,
+                limit: opts.fit.max_points_in_memory,
+            },
             |f| f.significant,
         )
         .err()

@@ -443,8 +443,9 @@ fn analyze_in_groups_reads_the_current_epoch_again_for_c2c_and_agrees() {
 #[test]
 fn c2c_of_a_wall_that_moved_as_a_whole_agrees_kept_and_read_again() {
     // Every field moved 10 mm: all of them are changed, and C2C takes the fit's kept points
-    // field by field (more than half the fields wanted) instead of copying them out; in groups
-    // the current epoch is read again into blocks. Both give the same details.
+    // field by field (more than half the fields wanted) instead of copying them out. With the
+    // 50 000 point limit the current epoch is read again into blocks, and C2C reads both epochs
+    // in groups of about ten fields (2 × 2 500 points each). Both give the same details.
     let all: Vec<String> = (0..4)
         .flat_map(|row| (0..8).map(move |col| format!("{row:03}_{col:03}")))
         .collect();

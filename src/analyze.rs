@@ -331,8 +331,9 @@ enum Wanted<'a> {
 
 /// The current epoch's points for C2C: already in memory, or to be read again.
 pub enum CurrentPoints<'a> {
-    /// Kept from the fit. The changed fields' points are copied out and the rest freed before
-    /// the reference is read again, so the two epochs are never both in memory.
+    /// Kept from the fit. When a few fields changed, their points are copied out and the rest
+    /// freed before the reference is read again; when most changed, they are gathered from
+    /// these in place (both epochs' points are then held, see [`C2cBudget`]).
     Kept(FieldPoints),
     /// Read again from the epoch.
     Read(&'a dyn Replay),

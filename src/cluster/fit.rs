@@ -342,58 +342,81 @@ fn place_in_one_pass(
 ) -> Result<Option<Vec<PartBlocks>>, ClusterError> {
     let t = std::time::Instant::now();
     let nf = grid.fields.len();
+    let placed = place_blocks(epoch, frame, grid, one_pass_parts(nf), nf, Some, limit)?;
+    match &placed {
+        Some(_) => tracing::debug!(place_s = t.elapsed().as_secs_f64(), "one-pass placement"),
+        None => tracing::debug!(
+            limit,
+            s = t.elapsed().as_secs_f64(),
+            "over max_points_in_memory: fitting in groups"
+        ),
+    }
+    Ok(placed)
+}
+
+/// Reads `epoch` once, in at most `max_parts` parts, and appends the points of every field `f`
+/// with `list(f) = Some(k)` to block chain `k < lists` of its part (with the chain's sub-cell
+/// cover). `None` when the blocks would take more than `limit` points, or when the file
+/// declares more than that (it would be read up to the limit for nothing).
+fn place_blocks(
+    epoch: &dyn Replay,
+    frame: &Frame,
+    grid: &Grid,
+    max_parts: usize,
+    lists: usize,
+    list: impl Fn(usize) -> Option<usize> + Sync,
+    limit: u64,
+) -> Result<Option<Vec<PartBlocks>>, ClusterError> {
+    let nf = grid.fields.len();
     let asg = Assigner::new(frame, grid);
     let used = AtomicU64::new(0);
     let over = AtomicBool::new(false);
+    let over_limit = || {
+        over.store(true, Ordering::Relaxed);
+        ClusterError::Params("over the memory limit".into())
+    };
     let placed = over_parts_informed(
         epoch,
-        one_pass_parts(nf),
+        max_parts,
         |_, parts, info| {
-            // A file that declares more points than the limit is not tried (it would be read
-            // up to the limit for nothing).
             if info.declared_points.is_some_and(|n| n > limit) {
-                over.store(true, Ordering::Relaxed);
-                return Err(ClusterError::Params("over the memory limit".into()));
+                return Err(over_limit());
             }
-            Ok(PartBlocks::new(
-                nf,
-                block_shift(info.declared_points, parts, nf),
-            ))
+            // Blocks sized from the share of the points the lists can expect.
+            let share = info.declared_points.map(|n| {
+                if lists == nf {
+                    n
+                } else {
+                    (n as f64 * lists as f64 / nf.max(1) as f64) as u64
+                }
+            });
+            Ok(PartBlocks::new(lists, block_shift(share, parts, lists)))
         },
         |part, chunk| {
             if over.load(Ordering::Relaxed) {
-                return Err(ClusterError::Params("over the memory limit".into()));
+                return Err(over_limit());
             }
             part.read += chunk.xyz.len() as u64;
             let mut full = false;
             for &p in &chunk.xyz {
                 asg.each(p, |f, q| {
-                    if !full {
-                        part.cover[f] |= 1 << asg.sub(f, q);
-                        full = !part.push(f, asg.offsets(f, q), &used, limit);
+                    if let Some(k) = list(f)
+                        && !full
+                    {
+                        part.cover[k] |= 1 << asg.sub(f, q);
+                        full = !part.push(k, asg.offsets(f, q), &used, limit);
                     }
                 });
                 if full {
-                    over.store(true, Ordering::Relaxed);
-                    return Err(ClusterError::Params("over the memory limit".into()));
+                    return Err(over_limit());
                 }
             }
             Ok(())
         },
     );
     match placed {
-        Ok(parts) => {
-            tracing::debug!(place_s = t.elapsed().as_secs_f64(), "one-pass placement");
-            Ok(Some(parts))
-        }
-        Err(_) if over.load(Ordering::Relaxed) => {
-            tracing::debug!(
-                limit,
-                s = t.elapsed().as_secs_f64(),
-                "over max_points_in_memory: fitting in groups"
-            );
-            Ok(None)
-        }
+        Ok(parts) => Ok(Some(parts)),
+        Err(_) if over.load(Ordering::Relaxed) => Ok(None),
         Err(e) => Err(e),
     }
 }
@@ -899,45 +922,22 @@ pub fn collect_field_points(
     if wanted.is_empty() {
         return Ok(FieldPoints::default());
     }
-    let nf = grid.fields.len();
-    let mut slot = vec![usize::MAX; nf];
+    let mut slot = vec![None; grid.fields.len()];
     for (k, &f) in wanted.iter().enumerate() {
-        slot[f] = k;
+        slot[f] = Some(k);
     }
-    let asg = Assigner::new(frame, grid);
-    let used = AtomicU64::new(0);
-    let parts = over_parts_informed(
+    let parts = place_blocks(
         epoch,
+        frame,
+        grid,
         MAX_PARTS,
-        |_, parts, info| {
-            // Block size from the share of the points the wanted fields can expect.
-            let share = info
-                .declared_points
-                .map(|n| (n as f64 * wanted.len() as f64 / nf.max(1) as f64) as u64);
-            Ok(PartBlocks::new(
-                wanted.len(),
-                block_shift(share, parts, wanted.len()),
-            ))
-        },
-        |part, chunk| {
-            part.read += chunk.xyz.len() as u64;
-            let mut full = false;
-            for &p in &chunk.xyz {
-                asg.each(p, |f, q| {
-                    let k = slot[f];
-                    if k != usize::MAX && !full {
-                        full = !part.push(k, asg.offsets(f, q), &used, u64::MAX);
-                    }
-                });
-                if full {
-                    return Err(ClusterError::Params(
-                        "too many points in the changed fields to hold for C2C".into(),
-                    ));
-                }
-            }
-            Ok(())
-        },
-    )?;
+        wanted.len(),
+        |f| slot[f],
+        u64::MAX,
+    )?
+    .ok_or_else(|| {
+        ClusterError::Params("too many points in the changed fields to hold for C2C".into())
+    })?;
     Ok(FieldPoints {
         held: Held::Blocks(parts),
     })

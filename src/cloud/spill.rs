@@ -285,21 +285,27 @@ pub fn replay_file(path: &Path, options: &ReadOptions) -> Result<Box<dyn Replay>
 }
 
 /// Like [`replay_file`], but infallible: a file whose format cannot be detected is returned as a
-/// plain [`FileCloud`], whose first `open` then reports why.
-pub fn replay_for(path: &Path, options: &ReadOptions) -> Box<dyn Replay> {
-    match super::detect(path) {
-        Ok(Format::Las) | Err(_) => Box::new(FileCloud::new(path, options.clone())),
-        Ok(_) => Box::new(SpillCloud::new(path, options.clone(), None)),
-    }
+/// plain [`FileCloud`], whose first `open` then reports why. `Send`, so that one thread can read
+/// the metadata and another fit the points.
+pub fn replay_for(path: &Path, options: &ReadOptions) -> Box<dyn Replay + Send> {
+    replay_as(path, options, SpillCloud::new)
 }
 
 /// Like [`replay_for`], for a file that is usually read once by a pass that keeps little of
 /// it: a LAZ, E57 or text file is spilled only if a second pass comes
 /// ([`SpillCloud::read_once`]).
 pub fn replay_once_for(path: &Path, options: &ReadOptions) -> Box<dyn Replay> {
+    replay_as(path, options, SpillCloud::read_once)
+}
+
+fn replay_as(
+    path: &Path,
+    options: &ReadOptions,
+    spill: fn(&Path, ReadOptions, Option<&Path>) -> SpillCloud,
+) -> Box<dyn Replay + Send> {
     match super::detect(path) {
         Ok(Format::Las) | Err(_) => Box::new(FileCloud::new(path, options.clone())),
-        Ok(_) => Box::new(SpillCloud::read_once(path, options.clone(), None)),
+        Ok(_) => Box::new(spill(path, options.clone(), None)),
     }
 }
 

@@ -25,7 +25,7 @@ use crate::alert::rules::{
 };
 use crate::alert::smtp::Smtp;
 use crate::cloud::ReadOptions;
-use crate::cloud::spill::{FileCloud, Replay, SpillCloud, replay_once_for};
+use crate::cloud::spill::{replay_for, replay_once_for};
 use crate::config::{OnDone, StructureConfig};
 use crate::ingest::{self, IngestOutcome, Prepared};
 use crate::store::alerts::NewOutbox;
@@ -257,7 +257,7 @@ impl Pipeline {
         let p = path.to_path_buf();
         let r = read.clone();
         let (points, meta) = match tokio::task::spawn_blocking(move || {
-            let points = send_replay(&p, &r);
+            let points = replay_for(&p, &r);
             ingest::epoch_meta(&p, points.as_ref()).map(|m| (points, m))
         })
         .await
@@ -486,15 +486,6 @@ impl Pipeline {
                 warn!(path = %path.display(), error = %err, "cannot write the error note");
             }
         }
-    }
-}
-
-/// [`replay_for`], but `Send`: the points are opened on one blocking thread (for the metadata)
-/// and fitted on another, and a spilled LAZ/E57/text epoch must not be decoded twice.
-fn send_replay(path: &Path, read: &ReadOptions) -> Box<dyn Replay + Send> {
-    match crate::cloud::detect(path) {
-        Ok(crate::cloud::Format::Las) | Err(_) => Box::new(FileCloud::new(path, read.clone())),
-        Ok(_) => Box::new(SpillCloud::new(path, read.clone(), None)),
     }
 }
 

@@ -279,6 +279,26 @@ fn an_epoch_that_changes_between_passes_is_an_error_not_a_wrong_fit() {
     assert!(e.contains("parts instead of"), "{e}");
 }
 
+/// Every field's points as the grouped fit places them (a counting pass, then one buffer sized
+/// by it: code apart from the one-pass block chains), with a limit of exactly the epoch's points
+/// in fields, so that one group holds them all and keeps them. The one-pass placement cannot
+/// keep to that limit: its slabs always hold more than the points, and it is not even tried
+/// when the file declares more points than the fields hold.
+fn placed_in_one_group(
+    replay: &dyn Replay,
+    frame: &damwatch::cluster::Frame,
+    grid: &Grid,
+    in_fields: u64,
+) -> damwatch::cluster::fit::FieldPoints {
+    let params = FitParams {
+        max_points_in_memory: in_fields,
+        ..FitParams::default()
+    };
+    let (_, kept) =
+        damwatch::cluster::fit::fit_epoch_with_points(replay, frame, grid, &params, None).unwrap();
+    kept.expect("one group of every field keeps its points")
+}
+
 #[test]
 fn fits_in_groups_of_fields_are_identical_to_one_buffer() {
     let dir = tempfile::tempdir().unwrap();
@@ -299,6 +319,10 @@ fn fits_in_groups_of_fields_are_identical_to_one_buffer() {
     assert!(collected.iter().filter(|p| p.len() > 10_000).count() >= 20);
     for (i, pts) in collected.iter().enumerate() {
         assert!(kept.field(i) == *pts, "field {i}");
+    }
+    let one_group = placed_in_one_group(replay.as_ref(), &frame, &grid, a.points_in_fields);
+    for i in 0..grid.fields.len() {
+        assert!(kept.field(i) == one_group.field(i), "field {i}");
     }
     assert!(kept.field(grid.fields.len()).is_empty());
     // About 20 000 points a field: a limit of 50 000 makes groups of two fields, and a limit
@@ -382,6 +406,10 @@ fn one_pass_and_groups_agree_with_named_rectangles_exclusions_and_crop() {
         damwatch::cluster::fit::collect_fields(replay.as_ref(), &frame, &grid, &all).unwrap();
     for (i, pts) in collected.iter().enumerate() {
         assert!(kept.field(i) == *pts, "field {i}");
+    }
+    let one_group = placed_in_one_group(replay.as_ref(), &frame, &grid, a.points_in_fields);
+    for i in 0..grid.fields.len() {
+        assert!(kept.field(i) == one_group.field(i), "field {i}");
     }
 }
 

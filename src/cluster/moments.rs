@@ -74,7 +74,8 @@ impl Moments {
 
     /// Moments of a slice of f32 points, two-pass: the exact mean first, then co-moments
     /// about it (the reference the one-pass [`Moments::of_f32_shifted`] is checked against).
-    pub fn of_f32(points: &[[f32; 3]]) -> Self {
+    #[cfg(test)]
+    pub(crate) fn of_f32(points: &[[f32; 3]]) -> Self {
         let mut s = [0.0f64; 3];
         for p in points {
             s[0] += f64::from(p[0]);

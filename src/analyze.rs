@@ -331,24 +331,84 @@ enum Wanted<'a> {
 
 /// The current epoch's points for C2C: already in memory, or to be read again.
 pub enum CurrentPoints<'a> {
-    /// Kept from the fit. When a few fields changed, their points are copied out and the rest
-    /// freed before the reference is read again; when most changed, they are gathered from
-    /// these in place (both epochs' points are then held, see [`C2cBudget`]).
-    Kept(FieldPoints),
+    /// Kept from the fit, with the epoch to read them from again when holding them would take
+    /// C2C over its memory limit (see [`c2c_plan`]).
+    Kept(FieldPoints, &'a dyn Replay),
     /// Read again from the epoch.
     Read(&'a dyn Replay),
 }
 
 /// What bounds the memory of [`detail_changed_fields`]: the fits of both epochs (their
-/// per-field point counts) and the most points to read for C2C at a time.
+/// per-field point counts) and the most points C2C holds at a time.
 pub struct C2cBudget<'a> {
     /// The reference epoch's fit (its per-field counts are what reading its fields takes).
     pub reference: &'a EpochFit,
     /// The current epoch's fit.
     pub current: &'a EpochFit,
-    /// Points read for C2C at a time, at most (the fit's `max_points_in_memory`); a single
-    /// field over it is still read whole.
+    /// Points C2C holds at a time, at most (the fit's `max_points_in_memory`): the current
+    /// epoch's it keeps plus one group of fields read again. A single field over it is still
+    /// read whole.
     pub limit: u64,
+}
+
+/// Where C2C takes the current epoch's points from (see [`c2c_plan`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum C2cSource {
+    /// All the fit's points stay and each changed field is gathered from them.
+    Kept,
+    /// The changed fields are copied out of the fit's points, which are then freed.
+    Copied,
+    /// The fit's points are freed; each group of fields is read again from both epochs.
+    Read,
+}
+
+/// How C2C runs within `limit` points: where the current points come from, the groups of
+/// `wanted` fields (in order) read together, and how many current points stay held throughout.
+///
+/// `n_fields`: fields in the grid; `reference`, `current`: points per field of each epoch's
+/// fit; `kept`: the points the fit kept in memory (`None` when it fitted in groups and kept
+/// none).
+///
+/// Keeping the fit's points saves reading the current epoch again, but what is kept leaves
+/// less room for the groups of reference points. So the plan with fewer readings of a file
+/// wins: the kept points (or the changed fields copied out of them) with the reference read in
+/// groups that fit the rest of the limit, or both epochs read again in groups that fit the
+/// whole limit. Copying out holds the copies and the fit's points together for a moment, so
+/// that too must fit. In every plan, what is held plus one group stays within `limit`, except
+/// a group of a single field whose own points exceed it (read whole).
+pub fn c2c_plan(
+    n_fields: usize,
+    wanted: &[usize],
+    reference: impl Fn(usize) -> u64,
+    current: impl Fn(usize) -> u64,
+    kept: Option<u64>,
+    limit: u64,
+) -> (C2cSource, Vec<&[usize]>, u64) {
+    let read = c2c_groups(wanted, |i| reference(i) + current(i), limit);
+    let keep = match kept {
+        None => None,
+        // Most fields changed: gathering from the kept points avoids a second copy of them.
+        Some(k) if 2 * wanted.len() > n_fields => Some((C2cSource::Kept, k, k)),
+        Some(k) => {
+            let copied: u64 = wanted.iter().map(|&i| current(i)).sum();
+            Some((C2cSource::Copied, copied, k.saturating_add(copied)))
+        }
+    };
+    if let Some((source, held, peak)) = keep
+        && peak <= limit
+    {
+        let room = limit - held;
+        // Every field's reference points must fit the room left (a field over it would be
+        // read whole on top of what is held).
+        if wanted.iter().all(|&i| reference(i) <= room) {
+            let groups = c2c_groups(wanted, &reference, room);
+            // One reading of the reference per group, against two readings per group.
+            if groups.len() <= 2 * read.len() {
+                return (source, groups, held);
+            }
+        }
+    }
+    (C2cSource::Read, read, 0)
 }
 
 /// Splits `wanted` (in order) into runs whose `points` sum to at most `limit` each; a field over
@@ -371,8 +431,9 @@ pub fn c2c_groups(wanted: &[usize], points: impl Fn(usize) -> u64, limit: u64) -
 }
 
 /// Runs C2C for the fields of `comparison` selected by `changed`, reading the reference points
-/// of those fields again: in groups of fields whose points fit `budget.limit`, one reading of
-/// the reference per group (usually one; more when most fields of a large epoch changed).
+/// of those fields again: in groups of fields that keep what C2C holds within `budget.limit`
+/// ([`c2c_plan`]), one reading of the reference per group (usually one; more when most fields
+/// of a large epoch changed).
 pub fn detail_changed_fields(
     reference: &dyn Replay,
     current: CurrentPoints<'_>,
@@ -393,30 +454,31 @@ pub fn detail_changed_fields(
         return Ok(());
     }
     let t = std::time::Instant::now();
-    // The kept current points: the changed fields copied out, the rest freed before the
-    // reference is read (usually a few fields, so the two epochs are not both in memory). With
-    // most fields changed, copying them out would hold them twice for a while: they are
-    // gathered one by one from what the fit kept. Points read for C2C stay in their blocks, and
-    // each field is gathered only while its C2C runs.
-    let cur = match current {
-        CurrentPoints::Kept(p) if 2 * wanted.len() > comparison.fields.len() => Wanted::Kept(p),
-        CurrentPoints::Kept(p) => Wanted::Copied(wanted.iter().map(|&i| p.field(i)).collect()),
-        CurrentPoints::Read(r) => Wanted::Read(r),
-    };
-    let reads_current = matches!(cur, Wanted::Read(_));
     let count = |fit: &EpochFit, i: usize| fit.fields.get(i).map_or(0, |f| f.points);
-    let groups = c2c_groups(
+    let kept = match &current {
+        CurrentPoints::Kept(..) => Some(budget.current.fields.iter().map(|f| f.points).sum()),
+        CurrentPoints::Read(_) => None,
+    };
+    let (source, groups, held) = c2c_plan(
+        comparison.fields.len(),
         &wanted,
-        |i| {
-            count(budget.reference, i)
-                + if reads_current {
-                    count(budget.current, i)
-                } else {
-                    0
-                }
-        },
+        |i| count(budget.reference, i),
+        |i| count(budget.current, i),
+        kept,
         budget.limit,
     );
+    // The kept current points: with a few fields changed, these are copied out and the rest
+    // freed before the reference is read (so the two epochs are not both in memory); with most
+    // changed, copying them out would hold them twice for a while, so they are gathered one by
+    // one from what the fit kept. Points read for C2C stay in their blocks, and each field is
+    // gathered only while its C2C runs.
+    let cur = match (current, source) {
+        (CurrentPoints::Kept(p, _), C2cSource::Kept) => Wanted::Kept(p),
+        (CurrentPoints::Kept(p, _), C2cSource::Copied) => {
+            Wanted::Copied(wanted.iter().map(|&i| p.field(i)).collect())
+        }
+        (CurrentPoints::Kept(_, r) | CurrentPoints::Read(r), _) => Wanted::Read(r),
+    };
     let n_groups = groups.len();
     let mut first = 0usize;
     for group in groups {
@@ -447,6 +509,8 @@ pub fn detail_changed_fields(
     tracing::debug!(
         fields = wanted.len(),
         groups = n_groups,
+        source = ?source,
+        held_points = held,
         s = t.elapsed().as_secs_f64(),
         "C2C timing"
     );
@@ -480,7 +544,7 @@ pub fn analyze(
         detail_changed_fields(
             reference,
             match cur_points {
-                Some(kept) => CurrentPoints::Kept(kept),
+                Some(kept) => CurrentPoints::Kept(kept, current),
                 None => CurrentPoints::Read(current),
             },
             &frame,
@@ -746,7 +810,8 @@ pub fn run(args: &AnalyzeArgs) -> anyhow::Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use super::c2c_groups;
+    use super::{C2cSource, c2c_groups, c2c_plan};
+    use proptest::prelude::*;
 
     #[test]
     fn c2c_groups_keep_each_under_the_limit_and_every_field_once_in_order() {
@@ -760,5 +825,75 @@ mod tests {
         // A limit no group reaches: one group; nothing wanted: none.
         assert_eq!(c2c_groups(&wanted, points, u64::MAX), vec![&wanted[..]]);
         assert!(c2c_groups(&[], points, 100).is_empty());
+    }
+
+    #[test]
+    fn c2c_plan_keeps_the_fit_points_while_they_leave_room_and_reads_again_otherwise() {
+        // 10 fields of 100 points in each epoch; the fit kept all 1 000 current points.
+        let (r, c) = (|_: usize| 100u64, |_: usize| 100u64);
+        let all: Vec<usize> = (0..10).collect();
+        // Limit 5 000: the kept 1 000 leave 4 000, the whole reference in one group.
+        let (src, groups, held) = c2c_plan(10, &all, r, c, Some(1_000), 5_000);
+        assert_eq!((src, groups.len(), held), (C2cSource::Kept, 1, 1_000));
+        // Limit 1 500: 500 left, two groups of five reference fields, against three groups of
+        // ref + cur (six readings): keeping wins.
+        let (src, groups, held) = c2c_plan(10, &all, r, c, Some(1_000), 1_500);
+        assert_eq!((src, groups.len(), held), (C2cSource::Kept, 2, 1_000));
+        // Limit 1 050: 50 left, less than one field: both epochs are read again, five fields a
+        // group (1 000 points).
+        let (src, groups, held) = c2c_plan(10, &all, r, c, Some(1_000), 1_050);
+        assert_eq!((src, groups.len(), held), (C2cSource::Read, 2, 0));
+        // Two fields changed: copied out (200 held; 1 200 for a moment).
+        let two = [3usize, 7];
+        let (src, groups, held) = c2c_plan(10, &two, r, c, Some(1_000), 1_500);
+        assert_eq!((src, groups.len(), held), (C2cSource::Copied, 1, 200));
+        // The copy and the fit's points together would be over the limit: read again.
+        let (src, _, held) = c2c_plan(10, &two, r, c, Some(1_000), 1_150);
+        assert_eq!((src, held), (C2cSource::Read, 0));
+        // Nothing kept: read again.
+        let (src, _, _) = c2c_plan(10, &two, r, c, None, u64::MAX);
+        assert_eq!(src, C2cSource::Read);
+    }
+
+    proptest! {
+        /// Whatever the counts and the limit: every wanted field is in exactly one group, in
+        /// order, and what C2C holds (the kept or copied current points, plus one group's points
+        /// read) stays within the limit, except a group of one field that exceeds it alone.
+        #[test]
+        fn c2c_plan_holds_at_most_the_limit(
+            counts in proptest::collection::vec((0u64..5_000, 0u64..5_000), 1..40),
+            pick in proptest::collection::vec(any::<bool>(), 40),
+            fit_kept in any::<bool>(),
+            limit in 1u64..60_000,
+        ) {
+            let n = counts.len();
+            let wanted: Vec<usize> = (0..n).filter(|&i| pick[i]).collect();
+            let r = |i: usize| counts[i].0;
+            let c = |i: usize| counts[i].1;
+            let total_current: u64 = (0..n).map(c).sum();
+            // The fit keeps its points only when they are within the limit.
+            let kept = (fit_kept && total_current <= limit).then_some(total_current);
+            let (src, groups, held) = c2c_plan(n, &wanted, r, c, kept, limit);
+            prop_assert_eq!(groups.concat(), wanted.clone());
+            let copied: u64 = wanted.iter().map(|&i| c(i)).sum();
+            match src {
+                C2cSource::Kept => prop_assert_eq!(Some(held), kept),
+                C2cSource::Copied => {
+                    prop_assert_eq!(held, copied);
+                    prop_assert!(kept.unwrap_or(u64::MAX).saturating_add(copied) <= limit);
+                }
+                C2cSource::Read => prop_assert_eq!(held, 0),
+            }
+            for g in &groups {
+                let read: u64 = g
+                    .iter()
+                    .map(|&i| r(i) + if src == C2cSource::Read { c(i) } else { 0 })
+                    .sum();
+                prop_assert!(
+                    held + read <= limit || (g.len() == 1 && held == 0),
+                    "{src:?}: held {held} + group {read} over {limit}"
+                );
+            }
+        }
     }
 }

@@ -852,7 +852,7 @@ fn prepare_points(
         Some(rp) if opts.c2c => detail_changed_fields(
             rp,
             match kept {
-                Some(kept) => CurrentPoints::Kept(kept),
+                Some(kept) => CurrentPoints::Kept(kept, points),
                 None => CurrentPoints::Read(points),
             },
             &frame,

@@ -414,11 +414,17 @@ fn one_pass_and_groups_agree_with_named_rectangles_exclusions_and_crop() {
 }
 
 /// `analyze` of the test wall against a second epoch with the fields `moved` offset by 10 mm,
-/// twice: with the current epoch's points kept from the fit, and fitted in groups (limit 50 000
-/// points), which reads the current epoch again for C2C.
-fn analyze_kept_and_in_groups(
+/// three times: with the current epoch's points kept from the fit (default limit); with a limit
+/// of 1.25 times the current points in fields, which the fit keeps but which leaves C2C too
+/// little room to read the reference in one group; and fitted in groups (limit 50 000 points),
+/// which reads the current epoch again for C2C.
+fn analyze_kept_tight_and_in_groups(
     moved: &[String],
-) -> (damwatch::analyze::Analysis, damwatch::analyze::Analysis) {
+) -> (
+    damwatch::analyze::Analysis,
+    damwatch::analyze::Analysis,
+    damwatch::analyze::Analysis,
+) {
     use damwatch::analyze::{AnalysisOptions, analyze};
     use damwatch::simulate::FieldDeformation;
     let dir = tempfile::tempdir().unwrap();
@@ -450,14 +456,16 @@ fn analyze_kept_and_in_groups(
         c2c: true,
     };
     let kept = analyze(r.as_ref(), c.as_ref(), &opts).unwrap();
+    opts.fit.max_points_in_memory = kept.current.points_in_fields * 5 / 4;
+    let tight = analyze(r.as_ref(), c.as_ref(), &opts).unwrap();
     opts.fit.max_points_in_memory = 50_000;
     let grouped = analyze(r.as_ref(), c.as_ref(), &opts).unwrap();
-    (kept, grouped)
+    (kept, tight, grouped)
 }
 
 #[test]
 fn analyze_in_groups_reads_the_current_epoch_again_for_c2c_and_agrees() {
-    let (whole, grouped) = analyze_kept_and_in_groups(&["001_002".to_string()]);
+    let (whole, _, grouped) = analyze_kept_tight_and_in_groups(&["001_002".to_string()]);
     let with_c2c = whole
         .comparison
         .fields
@@ -473,11 +481,28 @@ fn c2c_of_a_wall_that_moved_as_a_whole_agrees_kept_and_read_again() {
     // Every field moved 10 mm: all of them are changed, and C2C takes the fit's kept points
     // field by field (more than half the fields wanted) instead of copying them out. With the
     // 50 000 point limit the current epoch is read again into blocks, and C2C reads both epochs
-    // in groups of about ten fields (2 × 2 500 points each). Both give the same details.
+    // in groups of about ten fields (2 × 2 500 points each). With a limit of 1.25 × the points
+    // the fit keeps them, which leaves a quarter of them as room for the reference: C2C reads
+    // it in groups (or reads both again). All three give the same details.
     let all: Vec<String> = (0..4)
         .flat_map(|row| (0..8).map(move |col| format!("{row:03}_{col:03}")))
         .collect();
-    let (whole, grouped) = analyze_kept_and_in_groups(&all);
+    let (whole, tight, grouped) = analyze_kept_tight_and_in_groups(&all);
+    // The tight limit does make C2C split the reference (the plan the analysis followed).
+    let limit = whole.current.points_in_fields * 5 / 4;
+    let wanted: Vec<usize> = (0..whole.comparison.fields.len()).collect();
+    let count = |fit: &damwatch::cluster::fit::EpochFit, i: usize| fit.fields[i].points;
+    let (_, groups, held) = damwatch::analyze::c2c_plan(
+        wanted.len(),
+        &wanted,
+        |i| count(&whole.reference, i),
+        |i| count(&whole.current, i),
+        Some(whole.current.fields.iter().map(|f| f.points).sum()),
+        limit,
+    );
+    assert!(groups.len() > 1, "the tight limit splits C2C into groups");
+    assert!(held <= limit);
+    assert_eq!(whole.comparison, tight.comparison);
     let fields = &whole.comparison.fields;
     assert_eq!(fields.len(), 32);
     let with_c2c = fields.iter().filter(|f| f.c2c.is_some()).count();

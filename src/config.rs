@@ -145,6 +145,7 @@ struct RawStructure {
     registration_gon: Option<f64>,
     registration_m: Option<f64>,
     expect_every: Option<String>,
+    heartbeat_every: Option<String>,
     #[serde(default)]
     control_fields: Vec<String>,
     recipients: Option<Recipients>,
@@ -259,6 +260,9 @@ pub struct StructureConfig {
     pub registration_m: f64,
     /// An epoch is overdue after this long without one.
     pub expect_every: Option<Duration>,
+    /// A heartbeat email ("monitoring running") to every recipient at this interval, so that
+    /// its absence shows a dead email path (see `alert::heartbeat`). `None`: none.
+    pub heartbeat_every: Option<Duration>,
     /// Fields known to be stable (misregistration check).
     pub control_fields: Vec<String>,
     /// Who gets which emails, as written.
@@ -295,6 +299,7 @@ impl StructureConfig {
             registration_gon: 0.0,
             registration_m: 0.0,
             expect_every: None,
+            heartbeat_every: None,
             control_fields: Vec::new(),
             recipients: Recipients::default(),
             recipient_lists: None,
@@ -686,6 +691,19 @@ fn validate_structure(
         }
         st.recipients = r;
     }
+    if let Some(e) = &s.heartbeat_every {
+        let every = ck.duration(&key("heartbeat_every"), e)?;
+        if every.is_zero() {
+            return Err(ck.err(key("heartbeat_every"), "must be longer than 0 s"));
+        }
+        if st.recipient_lists.is_none() {
+            return Err(ck.err(
+                key("heartbeat_every"),
+                "a heartbeat needs recipients: add structure.recipients",
+            ));
+        }
+        st.heartbeat_every = Some(every);
+    }
     st.alert_rules = crate::alert::rules::validate_rules(&s.rule, &format!("structure[{name}]"))
         .map_err(|e| ck.alert(e))?;
     st.rules = s.rule;
@@ -772,6 +790,9 @@ impl Config {
             );
             if let Some(e) = st.expect_every {
                 let _ = writeln!(s, "  overdue after {e:?} without an epoch");
+            }
+            if let Some(e) = st.heartbeat_every {
+                let _ = writeln!(s, "  heartbeat email every {e:?}");
             }
             if !st.control_fields.is_empty() {
                 let _ = writeln!(s, "  control fields: {}", st.control_fields.join(", "));
@@ -912,6 +933,43 @@ control_fields = ["000_000"]
         assert_eq!(s.alert_rules[0].persistence, 2);
         assert_eq!(s.recipients.alarm.len(), 2);
         assert!(c.smtp.is_some());
+    }
+
+    #[test]
+    fn heartbeat_every_needs_recipients_and_a_positive_interval() {
+        let base =
+            "version = 1\n[[structure]]\nname = \"a\"\nsurface = \"concrete\"\nfield_size = 2\n";
+        let recipients = "[structure.recipients]\nwarning = [\"eng@dam.example.org\"]\n";
+        let ok = load(&format!("{base}heartbeat_every = \"7d\"\n{recipients}")).unwrap();
+        assert_eq!(
+            ok.structures[0].heartbeat_every,
+            Some(Duration::from_secs(7 * 86_400))
+        );
+        assert!(
+            ok.summary().contains("heartbeat email every"),
+            "{}",
+            ok.summary()
+        );
+        // Absent: none.
+        assert_eq!(load(base).unwrap().structures[0].heartbeat_every, None);
+        for (value, why) in [
+            ("0s", "longer than 0"),
+            ("soon", "structure[a].heartbeat_every"),
+        ] {
+            let e = load(&format!(
+                "{base}heartbeat_every = \"{value}\"\n{recipients}"
+            ))
+            .unwrap_err()
+            .to_string();
+            assert!(
+                e.contains(why) && e.contains("heartbeat_every"),
+                "{value}: {e}"
+            );
+        }
+        let e = load(&format!("{base}heartbeat_every = \"7d\"\n"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("needs recipients"), "{e}");
     }
 
     #[test]

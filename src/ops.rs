@@ -617,6 +617,10 @@ struct StructureStatus {
     oldest_pending_email_age_s: Option<i64>,
     last_epoch_error: Option<Value>,
     last_email_error: Option<String>,
+    /// `heartbeat_every`, seconds.
+    heartbeat_every_s: Option<u64>,
+    /// The last heartbeat email: when it was queued and its outbox status.
+    last_heartbeat: Option<Value>,
 }
 
 async fn last_epoch(
@@ -661,11 +665,26 @@ async fn structure_status(
         oldest_pending_email_age_s: None,
         last_epoch_error: None,
         last_email_error: None,
+        heartbeat_every_s: st.heartbeat_every.map(|d| d.as_secs()),
+        last_heartbeat: None,
     };
     let mut c = store.conn().await?;
     let Some(srow) = structures::by_name(&mut c, &st.name).await? else {
         return Ok(s);
     };
+    let heartbeat: Option<(String, String)> = sqlx::query_as(
+        "SELECT created_at, status FROM outbox WHERE structure_id = ? AND message_id LIKE ? \
+         ORDER BY id DESC LIMIT 1",
+    )
+    .bind(srow.id)
+    .bind("<damwatch.%.heartbeat.%")
+    .fetch_optional(&mut *c)
+    .await
+    .context("reading the last heartbeat email")?;
+    if let Some((at, status)) = heartbeat {
+        let age = (now - parse_ts(&at)?).num_seconds();
+        s.last_heartbeat = Some(json!({"queued_at": at, "age_s": age, "status": status}));
+    }
     if let Some(e) = last_epoch(&mut c, srow.id, false).await? {
         let acquired = parse_ts(&e.acquired_at)?;
         s.last_epoch = Some(json!({
@@ -813,6 +832,24 @@ pub async fn status(
                     }
                     (Some(e), None, Some(_)) => {
                         writeln!(out, "  expected      every {e}: on time")?
+                    }
+                }
+                if let Some(every) = s.heartbeat_every_s {
+                    let every =
+                        fmt_age(TimeDelta::seconds(i64::try_from(every).unwrap_or(i64::MAX)));
+                    match &s.last_heartbeat {
+                        None => writeln!(out, "  heartbeat     every {every}: none sent yet")?,
+                        Some(h) => writeln!(
+                            out,
+                            "  heartbeat     every {every}: last queued {} ({} ago), {}",
+                            fmt_stored(h["queued_at"].as_str().unwrap_or("")),
+                            fmt_age(TimeDelta::seconds(h["age_s"].as_i64().unwrap_or(0))),
+                            match h["status"].as_str() {
+                                Some("sent") => "delivered",
+                                Some("failed") => "REFUSED by the mail server",
+                                _ => "NOT YET DELIVERED",
+                            }
+                        )?,
                     }
                 }
                 writeln!(

@@ -5,6 +5,8 @@
 //!   daemon stores what comes out in the epoch's transaction.
 //! - [`mail`]: one email per structure and epoch, listing every transition (text and HTML parts,
 //!   two inline PNGs), with a stable Message-ID.
+//! - [`heartbeat`]: the regular "monitoring is running" email of a structure
+//!   (`heartbeat_every`), whose absence tells the operators that alarms cannot reach them.
 //! - [`smtp`]: delivery of a built message over SMTP (STARTTLS, implicit TLS or plain to
 //!   localhost) or to `.eml` files, with the server's exact reply and a transient/permanent
 //!   classification for the notifier's retries.
@@ -13,6 +15,7 @@
 //! are raw serde structs meant to be embedded in the daemon's configuration file; each has a
 //! `validate` that turns it into the typed value and names the offending key on error.
 
+pub mod heartbeat;
 pub mod mail;
 pub mod rules;
 pub mod smtp;

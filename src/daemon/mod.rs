@@ -76,9 +76,10 @@ fn order_key(p: &Path) -> (chrono::DateTime<chrono::Utc>, PathBuf) {
     (t, p.to_path_buf())
 }
 
-/// How often the time-driven alert checks run: a tenth of the shortest `expect_every` or
-/// `repeat_every` (an overdue alert or a reminder is then at most 10 % late), at most hourly (a
-/// check is a few reads), at least every 100 ms (short test configurations).
+/// How often the time-driven checks run: a tenth of the shortest `expect_every`,
+/// `repeat_every` or `heartbeat_every` (an overdue alert, a reminder or a heartbeat is then at
+/// most 10 % late), at most hourly (a check is a few reads), at least every 100 ms (short test
+/// configurations).
 pub fn tick_interval(config: &Config) -> Duration {
     let hour = Duration::from_secs(3600);
     config
@@ -86,7 +87,7 @@ pub fn tick_interval(config: &Config) -> Duration {
         .iter()
         .filter(|s| s.drop.is_some())
         .flat_map(|s| {
-            s.expect_every.into_iter().chain(
+            s.expect_every.into_iter().chain(s.heartbeat_every).chain(
                 s.alert_rules
                     .iter()
                     .filter_map(|r| r.repeat_every.and_then(|d| d.to_std().ok())),
@@ -386,7 +387,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                     match f.pipeline.tick(now).await {
                         Ok(n) => {
                             if n > 0 {
-                                info!(structure = %f.pipeline.structure.name, emails = n, "time-driven alert");
+                                info!(structure = %f.pipeline.structure.name, emails = n, "time-driven emails queued");
                                 wake.notify_one();
                             }
                             if f.checks_interruption.succeeded() {

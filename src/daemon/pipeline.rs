@@ -367,10 +367,156 @@ impl Pipeline {
         Some((smtp, lists))
     }
 
-    /// The time-driven checks of [`rules::tick`] (the overdue alert, reminders between
-    /// epochs): states, transitions and at most one email in one transaction. Returns the
-    /// number of emails queued. Only database problems are errors.
+    /// The time-driven work between epochs: the checks of [`rules::tick`] (the overdue alert,
+    /// reminders; states, transitions and at most one email in one transaction), then the
+    /// heartbeat email when it is due (in a transaction of its own). Returns the number of
+    /// emails queued. Only database problems are errors.
     pub async fn tick(&self, now: DateTime<Utc>) -> anyhow::Result<usize> {
+        let alerts = self.alert_tick(now).await?;
+        let heartbeat = self.heartbeat(now).await?;
+        Ok(alerts + heartbeat)
+    }
+
+    /// Whether the heartbeat is due: the structure's row id and the previous heartbeat; `None`
+    /// when not due (or no row yet).
+    async fn heartbeat_due(
+        &self,
+        conn: &mut SqliteConnection,
+        every: std::time::Duration,
+        now: DateTime<Utc>,
+    ) -> anyhow::Result<Option<(i64, String, Option<DateTime<Utc>>)>> {
+        let row: Option<(i64, String, Option<String>)> =
+            sqlx::query_as("SELECT id, created_at, heartbeat_at FROM structures WHERE name = ?")
+                .bind(&self.structure.name)
+                .fetch_optional(&mut *conn)
+                .await
+                .context("reading the last heartbeat")?;
+        let Some((id, created_at, last)) = row else {
+            return Ok(None);
+        };
+        let last = last.as_deref().map(store::parse_ts).transpose()?;
+        let every = chrono::TimeDelta::from_std(every).unwrap_or(chrono::TimeDelta::MAX);
+        let due = last.is_none_or(|t| now.signed_duration_since(t) >= every);
+        Ok(due.then_some((id, created_at, last)))
+    }
+
+    /// Queues the heartbeat email ([`crate::alert::heartbeat`]) when `heartbeat_every` has
+    /// passed since the last one (at once, the first time), with what the store says of the
+    /// structure now, and records it with the structure. Returns 1 when queued.
+    async fn heartbeat(&self, now: DateTime<Utc>) -> anyhow::Result<usize> {
+        let st = &self.structure;
+        let (Some(every), Some(smtp), Some(lists)) =
+            (st.heartbeat_every, &self.smtp, &st.recipient_lists)
+        else {
+            return Ok(0);
+        };
+        // Most ticks: not due, decided on a read connection.
+        {
+            let mut conn = self.store.conn().await?;
+            if self.heartbeat_due(&mut conn, every, now).await?.is_none() {
+                return Ok(0);
+            }
+        }
+        let mut tx = self.store.begin(store::FailAt::never()).await?;
+        let Some((id, created_at, previous)) = self.heartbeat_due(tx.conn()?, every, now).await?
+        else {
+            tx.rollback().await?;
+            return Ok(0);
+        };
+        let conn = tx.conn()?;
+        let last: Option<(String, String)> = sqlx::query_as(
+            "SELECT acquired_at, processed_at FROM epochs \
+             WHERE structure_id = ? AND status = 'accepted' \
+             ORDER BY processed_at DESC, id DESC LIMIT 1",
+        )
+        .bind(id)
+        .fetch_optional(&mut *conn)
+        .await
+        .context("reading the last accepted epoch")?;
+        let last_epoch = match last {
+            Some((a, p)) => Some((store::parse_ts(&a)?, store::parse_ts(&p)?)),
+            None => None,
+        };
+        let since = previous.map_or(created_at, store::ts);
+        let counts: Vec<(String, i64)> = sqlx::query_as(
+            "SELECT status, COUNT(*) FROM epochs WHERE structure_id = ? AND processed_at > ? \
+             GROUP BY status",
+        )
+        .bind(id)
+        .bind(&since)
+        .fetch_all(&mut *conn)
+        .await
+        .context("counting the epochs since the last heartbeat")?;
+        let count = |accepted: bool| -> u64 {
+            counts
+                .iter()
+                .filter(|(s, _)| (s == "accepted") == accepted)
+                .map(|(_, n)| u64::try_from(*n).unwrap_or(0))
+                .sum()
+        };
+        let firing = load_states_in(conn, id)
+            .await?
+            .into_iter()
+            .filter(|s| s.phase == Phase::Firing)
+            .map(|s| crate::alert::heartbeat::FiringAlert {
+                alert: s.alert,
+                field: s.field,
+                level: s.level,
+                since: s.since,
+                acknowledged: s.acknowledged.is_some(),
+            })
+            .collect();
+        let (undelivered, oldest): (i64, Option<String>) =
+            sqlx::query_as("SELECT COUNT(*), MIN(created_at) FROM outbox WHERE status = 'pending'")
+                .fetch_one(&mut *conn)
+                .await
+                .context("counting the emails not yet delivered")?;
+        let failed_emails: i64 =
+            sqlx::query_scalar("SELECT COUNT(*) FROM outbox WHERE status = 'failed'")
+                .fetch_one(&mut *conn)
+                .await
+                .context("counting the emails refused")?;
+        let sequence: i64 = sqlx::query_scalar(
+            "SELECT COUNT(*) FROM outbox WHERE structure_id = ? AND message_id LIKE ?",
+        )
+        .bind(id)
+        .bind("<damwatch.%.heartbeat.%")
+        .fetch_one(&mut *conn)
+        .await
+        .context("counting earlier heartbeats")?;
+        let composed =
+            crate::alert::heartbeat::compose_heartbeat(&crate::alert::heartbeat::HeartbeatInput {
+                structure: &st.name,
+                sequence: u32::try_from(sequence).unwrap_or(u32::MAX),
+                every,
+                previous,
+                last_epoch,
+                expect_every: st.expect_every,
+                accepted_since: count(true),
+                failed_since: count(false),
+                firing,
+                undelivered: u64::try_from(undelivered).unwrap_or(0),
+                oldest_undelivered: oldest.as_deref().map(store::parse_ts).transpose()?,
+                failed_emails: u64::try_from(failed_emails).unwrap_or(0),
+                from: &smtp.from,
+                recipients: lists,
+                date: now,
+            })?;
+        queue(&mut tx, id, None, &composed, now).await?;
+        sqlx::query("UPDATE structures SET heartbeat_at = ? WHERE id = ?")
+            .bind(store::ts(now))
+            .bind(id)
+            .execute(tx.conn()?)
+            .await
+            .context("recording the heartbeat")?;
+        tx.commit().await?;
+        info!(structure = %st.name, "heartbeat email queued");
+        Ok(1)
+    }
+
+    /// The checks of [`rules::tick`]: states, transitions and at most one email in one
+    /// transaction. Returns the number of emails queued.
+    async fn alert_tick(&self, now: DateTime<Utc>) -> anyhow::Result<usize> {
         // Most ticks change nothing: decide on a read connection, and take the write lock only
         // when there is something to store (then evaluate again inside the transaction, so a
         // concurrent writer cannot make it store stale states).

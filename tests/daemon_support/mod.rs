@@ -301,6 +301,16 @@ impl Db {
         })
     }
 
+    /// Runs one writing statement (the daemon must not be running); panics on error.
+    pub fn exec(&self, sql: &'static str) {
+        self.rt.block_on(async {
+            let url = format!("sqlite://{}", self.path.display());
+            let pool = sqlx::SqlitePool::connect(&url).await.unwrap();
+            sqlx::query(sql).execute(&pool).await.unwrap();
+            pool.close().await;
+        });
+    }
+
     /// A single integer (`COUNT(*)`), 0 while there is no database.
     pub fn count(&self, sql: &'static str) -> i64 {
         self.rows(sql)

@@ -563,6 +563,12 @@ impl Config {
                     "the name is used by two structures",
                 ));
             }
+            if st.heartbeat_every.is_some() && smtp.is_none() {
+                return Err(ck.err(
+                    format!("structure[{}].heartbeat_every", st.name),
+                    "a heartbeat is an email: add an [smtp] section",
+                ));
+            }
             structures.push(st);
         }
         Ok(Config {
@@ -936,10 +942,12 @@ control_fields = ["000_000"]
     }
 
     #[test]
-    fn heartbeat_every_needs_recipients_and_a_positive_interval() {
-        let base =
-            "version = 1\n[[structure]]\nname = \"a\"\nsurface = \"concrete\"\nfield_size = 2\n";
+    fn heartbeat_every_needs_smtp_recipients_and_a_positive_interval() {
         let recipients = "[structure.recipients]\nwarning = [\"eng@dam.example.org\"]\n";
+        let smtp = "[smtp]\nfrom = \"damwatch@dam.example.org\"\ntransport = \"file\"\noutbox_dir = \"outbox\"\n";
+        let base = format!(
+            "version = 1\n{smtp}[[structure]]\nname = \"a\"\nsurface = \"concrete\"\nfield_size = 2\n"
+        );
         let ok = load(&format!("{base}heartbeat_every = \"7d\"\n{recipients}")).unwrap();
         assert_eq!(
             ok.structures[0].heartbeat_every,
@@ -951,7 +959,7 @@ control_fields = ["000_000"]
             ok.summary()
         );
         // Absent: none.
-        assert_eq!(load(base).unwrap().structures[0].heartbeat_every, None);
+        assert_eq!(load(&base).unwrap().structures[0].heartbeat_every, None);
         for (value, why) in [
             ("0s", "longer than 0"),
             ("soon", "structure[a].heartbeat_every"),
@@ -970,6 +978,16 @@ control_fields = ["000_000"]
             .unwrap_err()
             .to_string();
         assert!(e.contains("needs recipients"), "{e}");
+        // Without [smtp] it could never be sent.
+        let e = load(&format!(
+            "version = 1\n[[structure]]\nname = \"a\"\nsurface = \"concrete\"\nfield_size = 2\nheartbeat_every = \"7d\"\n{recipients}"
+        ))
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("structure[a].heartbeat_every") && e.contains("[smtp]"),
+            "{e}"
+        );
     }
 
     #[test]

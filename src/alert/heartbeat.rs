@@ -10,14 +10,11 @@
 //! message (text and HTML parts) with a stable Message-ID, queued and delivered like any alert
 //! email. Pure: no I/O.
 
-use std::fmt::Write as _;
-use std::time::SystemTime;
-
 use chrono::{DateTime, Utc};
-use lettre::Message;
 use lettre::message::{Mailbox, MultiPart};
+use std::fmt::Write as _;
 
-use super::mail::{Composed, MailError, RecipientLists, escape_html, token};
+use super::mail::{Composed, MailError, RecipientLists, escape_html, message_builder, token};
 use super::rules::Level;
 
 /// A firing alert as the heartbeat lists it.
@@ -257,16 +254,7 @@ pub fn compose_heartbeat(input: &HeartbeatInput<'_>) -> Result<Composed, MailErr
         }
     }
     let message_id = heartbeat_message_id(input.structure, input.sequence, input.from);
-    let mut builder = Message::builder()
-        .from(input.from.clone())
-        .subject(subject.clone())
-        .message_id(Some(message_id.clone()))
-        .date(SystemTime::from(input.date))
-        .user_agent(format!("damwatch {}", env!("CARGO_PKG_VERSION")));
-    for m in &to {
-        builder = builder.to(m.clone());
-    }
-    let message = builder
+    let message = message_builder(input.from, &subject, &message_id, input.date, &to)
         .multipart(MultiPart::alternative_plain_html(
             text.clone(),
             html.clone(),

@@ -566,16 +566,7 @@ fn compose_about(
             .multipart(related)
     };
 
-    let mut builder = Message::builder()
-        .from(input.from.clone())
-        .subject(subject.clone())
-        .message_id(Some(message_id.clone()))
-        .date(SystemTime::from(input.date))
-        .user_agent(format!("damwatch {}", env!("CARGO_PKG_VERSION")));
-    for m in &to {
-        builder = builder.to(m.clone());
-    }
-    let message = builder
+    let message = message_builder(input.from, &subject, &message_id, input.date, &to)
         .multipart(html_part)
         .map_err(|source| MailError::Build {
             structure: input.structure.to_string(),
@@ -591,6 +582,27 @@ fn compose_about(
         text,
         html,
     })
+}
+
+/// The headers every damwatch email has: sender, subject, Message-ID, date, user agent and the
+/// recipients.
+pub(crate) fn message_builder(
+    from: &Mailbox,
+    subject: &str,
+    message_id: &str,
+    date: DateTime<Utc>,
+    to: &[Mailbox],
+) -> lettre::message::MessageBuilder {
+    let mut builder = Message::builder()
+        .from(from.clone())
+        .subject(subject)
+        .message_id(Some(message_id.to_string()))
+        .date(SystemTime::from(date))
+        .user_agent(format!("damwatch {}", env!("CARGO_PKG_VERSION")));
+    for m in to {
+        builder = builder.to(m.clone());
+    }
+    builder
 }
 
 fn png_type() -> ContentType {

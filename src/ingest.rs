@@ -107,6 +107,13 @@ pub enum IngestError {
     /// rebaseline without a reason, ...).
     #[error("{0}")]
     Refused(String),
+    /// The machine failed, not the file (see [`crate::cloud::CloudError::is_system`]: a full
+    /// or missing temporary directory): nothing was stored, and the file is not failed but
+    /// processed again later.
+    #[error(
+        "{0}; nothing was stored and the file was not failed: the machine is at fault, not the file"
+    )]
+    System(crate::cluster::ClusterError),
 }
 
 /// What is known about an epoch's file besides its points.
@@ -799,6 +806,7 @@ fn prepare_points(
     let Some((frame, grid)) = frozen else {
         prepared.work = match fit_reference(points, &opts) {
             Ok((frame, grid, fit)) => Work::Reference { frame, grid, fit },
+            Err(e) if e.is_system() => return Err(IngestError::System(e)),
             Err(e) => Work::Failed {
                 error: e.to_string(),
             },
@@ -838,6 +846,7 @@ fn prepare_points(
     let density = reference.density_per_m2;
     let (fit, kept) = match fit_epoch_with_points(points, &frame, &grid, &opts.fit, density) {
         Ok(f) => f,
+        Err(e) if e.is_system() => return Err(IngestError::System(e)),
         Err(e) => {
             prepared.work = Work::Failed {
                 error: e.to_string(),

@@ -141,6 +141,16 @@ pub enum CloudError {
         /// The underlying error.
         source: std::io::Error,
     },
+    /// The temporary copy of a decoded file (the spill, in `TMPDIR`) could not be written or
+    /// read back: a problem of the machine (a full or missing temporary directory), not of the
+    /// file, which is to be read again later rather than failed.
+    #[error("cannot use the temporary copy of {} (in TMPDIR, {}): {source}", path.display(), std::env::temp_dir().display())]
+    Spill {
+        /// The point-cloud file being copied.
+        path: PathBuf,
+        /// The underlying error.
+        source: std::io::Error,
+    },
     /// Neither the content nor the extension identifies a supported format.
     #[error("{}: not a supported point-cloud file: {reason}", path.display())]
     UnknownFormat {
@@ -191,6 +201,20 @@ impl CloudError {
             path: path.to_path_buf(),
             source,
         }
+    }
+
+    /// A [`CloudError::Spill`] while copying `path`.
+    pub fn spill(path: &Path, source: std::io::Error) -> Self {
+        CloudError::Spill {
+            path: path.to_path_buf(),
+            source,
+        }
+    }
+
+    /// True when the error is the machine's (see [`CloudError::Spill`]), not the file's: the
+    /// file should be read again later, not failed.
+    pub fn is_system(&self) -> bool {
+        matches!(self, CloudError::Spill { .. })
     }
 }
 

@@ -327,8 +327,8 @@ impl Replay for SpillCloud {
                 .prefix("damwatch-spill-")
                 .tempfile(),
         }
-        .map_err(|e| CloudError::io(&self.path, e))?;
-        let writer = tmp.reopen().map_err(|e| CloudError::io(&self.path, e))?;
+        .map_err(|e| CloudError::spill(&self.path, e))?;
+        let writer = tmp.reopen().map_err(|e| CloudError::spill(&self.path, e))?;
         Ok(Box::new(SpillWriter {
             inner,
             writer: Some(std::io::BufWriter::with_capacity(1 << 20, writer)),
@@ -410,10 +410,10 @@ impl SpillCloud {
     ) -> Result<Box<dyn PointSource>, CloudError> {
         use std::io::Seek;
         let mut f =
-            std::fs::File::open(s.file.path()).map_err(|e| CloudError::io(&self.path, e))?;
+            std::fs::File::open(s.file.path()).map_err(|e| CloudError::spill(&self.path, e))?;
         if let Some(&(at, _)) = s.index.get(from) {
             f.seek(std::io::SeekFrom::Start(at))
-                .map_err(|e| CloudError::io(&self.path, e))?;
+                .map_err(|e| CloudError::spill(&self.path, e))?;
         }
         Ok(Box::new(SpillReader {
             // Small: every part of a pass holds one from the start, and chunk reads bypass it.
@@ -466,13 +466,13 @@ impl PointSource for SpillWriter {
                     }
                 }
                 w.write_all(&self.bytes)
-                    .map_err(|e| CloudError::io(path, e))?;
+                    .map_err(|e| CloudError::spill(path, e))?;
                 self.index.push((self.written, chunk.xyz.len() as u32));
                 self.written += self.bytes.len() as u64;
             }
         } else if let (Some(mut w), Some(tmp)) = (self.writer.take(), self.tmp.take()) {
             use std::io::Write;
-            w.flush().map_err(|e| CloudError::io(path, e))?;
+            w.flush().map_err(|e| CloudError::spill(path, e))?;
             let mut guard = self
                 .state
                 .lock()
@@ -517,7 +517,7 @@ impl PointSource for SpillReader {
         match self.reader.read_exact(&mut head) {
             Ok(()) => {}
             Err(e) if e.kind() == std::io::ErrorKind::UnexpectedEof => return Ok(false),
-            Err(e) => return Err(CloudError::io(&self.path, e)),
+            Err(e) => return Err(CloudError::spill(&self.path, e)),
         }
         let scan = u32::from_le_bytes([head[0], head[1], head[2], head[3]]) as usize;
         let n = u32::from_le_bytes([head[4], head[5], head[6], head[7]]) as usize;
@@ -525,7 +525,7 @@ impl PointSource for SpillReader {
         self.buf.resize(n * 24, 0);
         self.reader
             .read_exact(&mut self.buf)
-            .map_err(|e| CloudError::io(&self.path, e))?;
+            .map_err(|e| CloudError::spill(&self.path, e))?;
         chunk.scan = scan;
         chunk.xyz.reserve(n);
         for p in self.buf.chunks_exact(24) {

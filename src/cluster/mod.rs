@@ -39,3 +39,10 @@ pub enum ClusterError {
     #[error("invalid parameters: {0}")]
     Params(String),
 }
+
+impl ClusterError {
+    /// True when the machine failed, not the epoch (see [`crate::cloud::CloudError::is_system`]).
+    pub fn is_system(&self) -> bool {
+        matches!(self, ClusterError::Cloud(e) if e.is_system())
+    }
+}

@@ -251,7 +251,9 @@ impl Pipeline {
     /// database access happens on a blocking thread and no numerical work on the executor.
     ///
     /// A file that changed while it was read (a scanner program rewriting it in place, say)
-    /// gives [`Changed`] (see [`ingest::prepare_with`]).
+    /// gives [`Changed`] (see [`ingest::prepare_with`]). A temporary copy that cannot be
+    /// written ([`ingest::IngestError::System`]) is an error, like a database error: the file
+    /// stays and is retried.
     async fn prepare(&self, path: &Path) -> anyhow::Result<Result<Prep, Changed>> {
         let read = ReadOptions::default();
         let p = path.to_path_buf();
@@ -286,6 +288,9 @@ impl Pipeline {
                 Ok(p) => Ok(Ok(Prep::Ready(Box::new(p)))),
                 Err(ingest::IngestError::Store(e)) => Err(e.into()),
                 Err(ingest::IngestError::Changed { reason, .. }) => Ok(Err(Changed(reason))),
+                // The machine's fault (no room for the temporary copy): not the file's, so it
+                // is not failed but stays and is retried, as after a database error.
+                Err(e @ ingest::IngestError::System(_)) => Err(e.into()),
                 Err(e) => Ok(Ok(unreadable(&owned, e.to_string()))),
             }
         })

@@ -70,6 +70,9 @@ const STRUCTURES_TOML: &str = r#"
 [[structure]]
 name = "concrete-wall"
 drop = "drop/concrete-wall"
+# A "monitoring running" email every week (the first at the start): when it stops coming,
+# alarms cannot reach anybody either.
+heartbeat_every = "7d"
 surface = "concrete"
 field_size = 2.0
   [structure.recipients]
@@ -98,6 +101,7 @@ field_size = 2.0
 [[structure]]
 name = "earth-slope"
 drop = "drop/earth-slope"
+heartbeat_every = "7d"
 surface = "earth"
 field_size = 2.0
   [structure.recipients]

@@ -52,16 +52,26 @@ async fn the_demo_runs_the_daemon_over_a_year_and_leaves_alerts_and_a_quarantine
 
     // Alert emails for the wall: at least one, and each about the tilting field (the seasonal
     // swing of ±1.5 mm is under every limit, so no other wall field may fire).
+    // One heartbeat per structure (the first goes out at the start; the next is a week away).
     let mut wall_mails = Vec::new();
+    let mut heartbeats = Vec::new();
     for e in std::fs::read_dir(root.join("outbox")).unwrap() {
         let p = e.unwrap().path();
         if p.extension().is_some_and(|x| x == "eml") {
             let (subject, body) = mail_text(&std::fs::read(&p).unwrap());
-            if subject.contains(WALL) {
+            if subject.starts_with("[HEARTBEAT]") {
+                heartbeats.push(subject);
+            } else if subject.contains(WALL) {
                 wall_mails.push((subject, body));
             }
         }
     }
+    heartbeats.sort();
+    assert_eq!(heartbeats.len(), 2, "{heartbeats:?}");
+    assert!(
+        heartbeats[0].contains(WALL) && heartbeats[1].contains(SLOPE),
+        "{heartbeats:?}"
+    );
     assert!(!wall_mails.is_empty(), "no wall email\n{stdout}");
     for (subject, body) in &wall_mails {
         assert!(body.contains(WALL_TILT_FIELD), "{subject}\n{body}");

@@ -64,30 +64,38 @@ fn a_heartbeat_at_start_then_one_every_interval_with_what_the_store_holds() {
     assert!(plain(first).contains(&format!("comes every {EVERY_S}s")));
     assert_eq!(header(first, "To"), "eng@dam.example.org");
 
-    // Queued at least the interval apart: one per interval, not one per check (the checks run
-    // every 200 ms). Times from the outbox rows, in seconds.
-    let gaps = db.rows(
-        "SELECT (julianday(b.created_at) - julianday(a.created_at)) * 86400.0 \
-         FROM outbox a JOIN outbox b ON b.id = (SELECT MIN(id) FROM outbox c \
-           WHERE c.id > a.id AND c.message_id LIKE '<damwatch.wall.heartbeat.%') \
-         WHERE a.message_id LIKE '<damwatch.wall.heartbeat.%'",
+    // One per interval, not one per check (the checks run every 200 ms), on a fixed schedule:
+    // heartbeat i fills slot k_i (it is queued at first + k_i × interval or later), each slot at
+    // most once, and the structure records the last slot exactly, not the time it happened to
+    // be queued. (A slow machine may skip a slot; it never fills one twice.)
+    let times: Vec<chrono::DateTime<chrono::Utc>> = db
+        .rows(
+            "SELECT created_at FROM outbox WHERE message_id LIKE '<damwatch.wall.heartbeat.%' \
+             ORDER BY id",
+        )
+        .iter()
+        .map(|r| r[0].parse().unwrap())
+        .collect();
+    assert_eq!(times.len(), mails.len());
+    let every = chrono::TimeDelta::seconds(EVERY_S as i64);
+    let slots: Vec<i64> = times
+        .iter()
+        .map(|t| (*t - times[0]).num_milliseconds() / every.num_milliseconds())
+        .collect();
+    assert!(
+        slots.windows(2).all(|w| w[1] > w[0]),
+        "slots {slots:?} of {times:?}"
     );
-    assert_eq!(gaps.len(), mails.len() - 1, "{gaps:?}");
-    for g in &gaps {
-        let s: f64 = g[0].parse().unwrap();
-        // Millisecond timestamps: 1 ms of rounding.
-        assert!(
-            s >= EVERY_S as f64 - 0.001,
-            "heartbeats {s} s apart: {gaps:?}"
-        );
-    }
-    // The structure records the last one.
-    let last = db.rows("SELECT heartbeat_at FROM structures WHERE name = 'wall'");
-    let newest = db.rows(
-        "SELECT created_at FROM outbox WHERE message_id LIKE '<damwatch.wall.heartbeat.%' \
-         ORDER BY id DESC LIMIT 1",
+    let last: chrono::DateTime<chrono::Utc> = db
+        .rows("SELECT heartbeat_at FROM structures WHERE name = 'wall'")[0][0]
+        .parse()
+        .unwrap();
+    let last_slot = slots[slots.len() - 1];
+    assert_eq!(
+        last,
+        times[0] + every * i32::try_from(last_slot).unwrap(),
+        "{times:?}"
     );
-    assert_eq!(last, newest);
 
     // `status` shows it, delivered (the file transport wrote it).
     let out = std::process::Command::new(daemon_support::bin())

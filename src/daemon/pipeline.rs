@@ -406,8 +406,8 @@ impl Pipeline {
     }
 
     /// Queues the heartbeat email ([`crate::alert::heartbeat`]) when `heartbeat_every` has
-    /// passed since the last one (at once, the first time), with what the store says of the
-    /// structure now, and records it with the structure. Returns 1 when queued.
+    /// passed since the last one's slot (at once, the first time), with what the store says of
+    /// the structure now, and records its slot with the structure. Returns 1 when queued.
     async fn heartbeat(&self, now: DateTime<Utc>) -> anyhow::Result<usize> {
         let st = &self.structure;
         let (Some(every), Some(smtp), Some(lists)) =
@@ -508,8 +508,21 @@ impl Pipeline {
                 date: now,
             })?;
         queue(&mut tx, id, None, &composed, now).await?;
+        // The slot this heartbeat fills: the previous one's plus whole intervals, so that the
+        // heartbeats keep their weekday and hour instead of drifting by each tick's lateness
+        // (a daemon that was down skips the slots it missed; the first slot is now).
+        let slot = previous
+            .and_then(|p| {
+                let every = chrono::TimeDelta::from_std(every).ok()?;
+                let n = now
+                    .signed_duration_since(p)
+                    .num_milliseconds()
+                    .checked_div(every.num_milliseconds())?;
+                p.checked_add_signed(every.checked_mul(i32::try_from(n).ok()?)?)
+            })
+            .unwrap_or(now);
         sqlx::query("UPDATE structures SET heartbeat_at = ? WHERE id = ?")
-            .bind(store::ts(now))
+            .bind(store::ts(slot))
             .bind(id)
             .execute(tx.conn()?)
             .await

@@ -102,7 +102,7 @@ pub struct SilenceArgs {
     #[arg(long)]
     pub field: Option<String>,
     /// Only this rule metric as written in the rules: change_n, angle, offset, tilt_u, tilt_v,
-    /// step:<metric> or trend:<metric> (default: every metric, and system alerts).
+    /// `step:METRIC` or `trend:METRIC` (default: every metric, and system alerts).
     #[arg(long)]
     pub metric: Option<RuleMetric>,
     /// How long, from now: e.g. 2d, 36h, 1w.

@@ -1456,7 +1456,7 @@ fn time_ticks(
 }
 
 /// Draws trend series (value over time, with Sen lines and bands); PNG bytes.
-/// `unit` labels the value axis (e.g. "change N [m]").
+/// `unit` labels the value axis (e.g. `"change N [m]"`).
 pub fn trend_plot(series: &[PlotSeries], title: &str, unit: &str) -> anyhow::Result<Vec<u8>> {
     register_fonts()?;
     const W: u32 = 1200;

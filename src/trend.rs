@@ -198,7 +198,7 @@ pub struct TrendWorkspace {
 pub const PAIR_LOOP_MAX_PAIRS: u64 = 4 << 20;
 
 /// Longest series for which the direct loop over the `n(n−1)/2` pairs is used; longer series
-/// use the `O(n log n)` algorithms of [`pairs`] (same results, bit for bit). The crossover
+/// use the `O(n log n)` algorithms of the `pairs` module (same results, bit for bit). The crossover
 /// measured by `cargo bench --bench trend` is about here.
 pub const DIRECT_PAIRS_MAX_N: usize = 100;
 

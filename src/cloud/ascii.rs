@@ -858,7 +858,7 @@ impl WriteError {
     }
 }
 
-/// The separator [`write`] puts between x, y and z.
+/// The separator [`write()`] puts between x, y and z.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Separator {
     /// One space (`.xyz`).

@@ -6,7 +6,7 @@
 //! invalid points; its [`SourceInfo`] lists every scan with its record count and its scanner
 //! position, and the acquisition time of the first scan that has one.
 //!
-//! The writer ([`write`]) produces files this reader (and other E57 software) reads: one
+//! The writer ([`write()`]) produces files this reader (and other E57 software) reads: one
 //! `data3D` entry per [`WriterScan`], double-precision Cartesian coordinates, an optional pose
 //! and acquisition time per scan.
 //!
@@ -204,7 +204,7 @@ fn apply(r: &[[f64; 3]; 3], t: &[f64; 3], p: [f64; 3]) -> [f64; 3] {
     ]
 }
 
-/// One scan for [`write`] (and for the PTX writer, which shares it).
+/// One scan for [`write()`] (and for the PTX writer, which shares it).
 #[derive(Debug, Clone)]
 pub struct WriterScan<P> {
     /// The points, metres, in the scanner's local frame when `pose` is set (readers apply the

@@ -12,8 +12,8 @@ use chrono::{DateTime, TimeDelta, Utc};
 use damwatch::alert::rules::{
     Ack, AlertState, DiskSpace, EpochInput, EpochOutcome, Evaluation, FieldInput, Level, Metric,
     Phase, RuleConfig, RuleMetric, SYSTEM_CONTROL_MOVED, SYSTEM_DISK_LOW, SYSTEM_EPOCH_FAILED,
-    SYSTEM_FIELD_UNUSABLE, SYSTEM_OVERDUE, Silence, StructureRules, Transition, TransitionKind,
-    acknowledge, evaluate, tick, tick_with, validate_rules,
+    SYSTEM_FIELD_UNUSABLE, SYSTEM_OVERDUE, SYSTEM_TMP_LOW, Silence, StructureRules, Transition,
+    TransitionKind, acknowledge, evaluate, tick, tick_checks, tick_with, validate_rules,
 };
 use damwatch::cluster::{FieldComparison, FieldStatus};
 use damwatch::trend::{TrendStats, TrendStatus};
@@ -324,6 +324,63 @@ fn disk_low_fires_below_the_need_and_resolves_only_at_half_as_much_again() {
     assert!(ev.transitions.is_empty());
     let ev = tick_with(&r, &[], Some(day(0)), &[], at(6), disk(2.0));
     assert!(ev.transitions.is_empty());
+}
+
+#[test]
+fn tmp_low_fires_and_resolves_on_its_own_beside_disk_low() {
+    let r = rules(&[]);
+    let gib: u64 = 1 << 30;
+    let space = |free_gib: f64| DiskSpace {
+        free_bytes: (free_gib * gib as f64) as u64,
+        needed_bytes: 2 * gib,
+    };
+    let dir = std::path::Path::new("/var/tmp");
+    let at = |h: i64| day(0) + TimeDelta::hours(h);
+    // The database's disk is fine, the temporary directory is not: only tmp_low, naming it.
+    let ev = tick_checks(
+        &r,
+        &[],
+        Some(day(0)),
+        &[],
+        at(1),
+        Some(space(10.0)),
+        Some((dir, space(1.0))),
+    );
+    assert_eq!(kinds(&ev), [(None, SYSTEM_TMP_LOW, TransitionKind::Firing)]);
+    let m = &ev.transitions[0].message;
+    assert!(
+        m.contains("temporary directory /var/tmp has 1024 MiB free") && m.contains("2048 MiB"),
+        "{m}"
+    );
+    // Then the database's disk runs low too: its own alert, tmp_low unchanged.
+    let ev = tick_checks(
+        &r,
+        &ev.states,
+        Some(day(0)),
+        &[],
+        at(2),
+        Some(space(1.0)),
+        Some((dir, space(1.0))),
+    );
+    assert_eq!(
+        kinds(&ev),
+        [(None, SYSTEM_DISK_LOW, TransitionKind::Firing)]
+    );
+    // Room again in the temporary directory (1.5 × the need): tmp_low resolves, disk_low stays.
+    let ev = tick_checks(
+        &r,
+        &ev.states,
+        Some(day(0)),
+        &[],
+        at(3),
+        Some(space(1.0)),
+        Some((dir, space(3.0))),
+    );
+    assert_eq!(
+        kinds(&ev),
+        [(None, SYSTEM_TMP_LOW, TransitionKind::Resolved)]
+    );
+    assert_eq!(state(&ev, None, SYSTEM_DISK_LOW).phase, Phase::Firing);
 }
 
 #[test]

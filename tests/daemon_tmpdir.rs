@@ -77,3 +77,84 @@ fn a_scan_whose_temporary_copy_cannot_be_written_stays_and_is_taken_later() {
         0
     );
 }
+
+/// The time-driven checks (the first runs at start) warn before a scan finds no room: when the
+/// temporary directory has less free space than the largest decoded scan so far needs for its
+/// copy (24 bytes a point), `system:tmp_low` fires and is emailed; LAS scans, read in place,
+/// do not count. The scans' point counts are raised in the database (the daemon stopped) to
+/// need more than any disk here has: 10¹⁵ points, 24 PB.
+#[test]
+fn too_little_temporary_space_for_the_largest_decoded_scan_is_an_alert() {
+    let test = "too_little_temporary_space_for_the_largest_decoded_scan_is_an_alert";
+    let Some(site) = Site::new(test, &wall(0, &[])) else {
+        return;
+    };
+    let laz = site.drop.join("2026-01-08T08-00.laz");
+    let part = site.drop.join(".2026-01-08T08-00.laz.part");
+    write_epoch(&wall(1, &[]), &part, SimFormat::Laz).unwrap();
+    std::fs::rename(&part, &laz).unwrap();
+    let cfg = site.write_config(&SiteConfig::default());
+    let log = site.dir.path().join("daemon.log");
+    let tmp = site.dir.path().join("tmp");
+    std::fs::create_dir_all(&tmp).unwrap();
+    let env = [("TMPDIR", tmp.to_str().unwrap())];
+    let alerts = || {
+        site.db.rows(
+            "SELECT json_extract(transition_json, '$.kind'), \
+             json_extract(transition_json, '$.message') FROM alert_transitions \
+             WHERE json_extract(transition_json, '$.alert') = 'system:tmp_low' ORDER BY id",
+        )
+    };
+    // Runs the daemon until its checks ran once after start, then a second more.
+    let run_once = || {
+        let mut d = Daemon::start_with_env(&cfg, &log, &env);
+        let starts = d.log_text().matches("damwatch running").count();
+        d.wait_for(Duration::from_secs(60), "the daemon did not start", || {
+            d.log_text().matches("damwatch running").count() > starts
+        });
+        std::thread::sleep(Duration::from_secs(1));
+        d.stop_ok();
+    };
+    let mut d = Daemon::start_with_env(&cfg, &log, &env);
+    d.wait_for(
+        Duration::from_secs(60),
+        "both epochs were not accepted",
+        || site.accepted() == 2,
+    );
+    d.stop_ok();
+    assert!(alerts().is_empty(), "{:?}", alerts());
+
+    // A huge LAS scan needs no temporary copy: nothing fires.
+    site.db
+        .exec("UPDATE epochs SET point_count = 1000000000000000 WHERE file_path LIKE '%.las'");
+    run_once();
+    assert!(alerts().is_empty(), "{:?}", alerts());
+
+    // A huge LAZ scan does.
+    site.db
+        .exec("UPDATE epochs SET point_count = 1000000000000000 WHERE file_path LIKE '%.laz'");
+    run_once();
+    let a = alerts();
+    assert_eq!(a.len(), 1, "{a:?}");
+    assert_eq!(a[0][0], "firing");
+    assert!(
+        a[0][1].contains(&format!("the temporary directory {}", tmp.display())),
+        "{a:?}"
+    );
+    let subjects: Vec<String> = daemon_support::eml_files(&site.outbox)
+        .iter()
+        .map(|m| daemon_support::header(m, "Subject"))
+        .collect();
+    assert!(
+        subjects.iter().any(|s| s.contains("temporary space low")),
+        "{subjects:?}"
+    );
+
+    // Back to the scan's real size (about 24 000 points): resolved.
+    site.db
+        .exec("UPDATE epochs SET point_count = 24000 WHERE point_count = 1000000000000000");
+    run_once();
+    let a = alerts();
+    assert_eq!(a.len(), 2, "{a:?}");
+    assert_eq!(a[1][0], "resolved");
+}

@@ -665,7 +665,7 @@ fn subject(
     };
     use super::rules::{
         SYSTEM_CONTROL_MOVED, SYSTEM_DISK_LOW, SYSTEM_EPOCH_FAILED, SYSTEM_FIELD_UNUSABLE,
-        SYSTEM_OVERDUE,
+        SYSTEM_OVERDUE, SYSTEM_TMP_LOW,
     };
     if sys(SYSTEM_EPOCH_FAILED) > 0 {
         parts.push("epoch failed".to_string());
@@ -675,6 +675,9 @@ fn subject(
     }
     if sys(SYSTEM_DISK_LOW) > 0 {
         parts.push("disk low".to_string());
+    }
+    if sys(SYSTEM_TMP_LOW) > 0 {
+        parts.push("temporary space low".to_string());
     }
     if sys(SYSTEM_CONTROL_MOVED) > 0 {
         parts.push("control fields moved".to_string());

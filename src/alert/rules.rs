@@ -46,6 +46,9 @@
 //! - [`SYSTEM_DISK_LOW`]: the database's filesystem has less free space than it needs (raised
 //!   by [`tick_with`]); resolved when it has half as much again, so that a filesystem hovering
 //!   at the limit does not fire and resolve at every check.
+//! - [`SYSTEM_TMP_LOW`]: the temporary directory has less free space than the temporary copy
+//!   of the structure's largest spilled scan so far needs (raised by [`tick_checks`]); resolved
+//!   like the disk-low alert. A scan that finds no room waits, unprocessed, until there is.
 //! - [`SYSTEM_CONTROL_MOVED`]: a configured stable control field moved (over the limit of a
 //!   reference rule; significance alone is not enough): the epoch is probably misregistered, so its deformation
 //!   transitions are held back (not emitted, states not advanced) and this one data-quality
@@ -72,6 +75,9 @@ pub const SYSTEM_OVERDUE: &str = "system:overdue";
 pub const SYSTEM_CONTROL_MOVED: &str = "system:control_moved";
 /// Alert id of too little free space for the database.
 pub const SYSTEM_DISK_LOW: &str = "system:disk_low";
+
+/// Alert id of too little free space in the temporary directory for a scan's temporary copy.
+pub const SYSTEM_TMP_LOW: &str = "system:tmp_low";
 
 /// Free space on the database's filesystem, as measured for [`tick_with`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -1326,40 +1332,77 @@ pub fn tick_with(
     now: DateTime<Utc>,
     disk: Option<DiskSpace>,
 ) -> Evaluation {
+    tick_checks(rules, previous, last_accepted_at, silences, now, disk, None)
+}
+
+/// Fires `alert` when `d` has less free space than it needs, resolves it at 1.5 × that (so a
+/// filesystem hovering at the limit does not fire and resolve at every check). `what` names
+/// the space ("the database's disk", ...), `why` says what happens when it runs out.
+fn space_alert(m: &mut Machine<'_>, alert: &'static str, d: DiskSpace, what: &str, why: &str) {
+    let phase = m.phase(None, alert);
+    let mib = |b: u64| b / (1 << 20);
+    if d.free_bytes < d.needed_bytes && phase != Phase::Firing {
+        m.system(
+            None,
+            alert,
+            TransitionKind::Firing,
+            Phase::Firing,
+            None,
+            format!(
+                "{what} has {} MiB free, less than the {} MiB it needs: {why}",
+                mib(d.free_bytes),
+                mib(d.needed_bytes)
+            ),
+        );
+    } else if phase == Phase::Firing
+        && u128::from(d.free_bytes) * 2 >= u128::from(d.needed_bytes) * 3
+    {
+        m.system(
+            None,
+            alert,
+            TransitionKind::Resolved,
+            Phase::Resolved,
+            None,
+            format!(
+                "{what} has {} MiB free again (needs {} MiB)",
+                mib(d.free_bytes),
+                mib(d.needed_bytes)
+            ),
+        );
+    }
+}
+
+/// [`tick_with`], also with the free space of the temporary directory (`tmp`: the directory
+/// and its space) against what the structure's largest spilled scan so far needs for its
+/// temporary copy: [`SYSTEM_TMP_LOW`], fired and resolved as [`SYSTEM_DISK_LOW`] is.
+pub fn tick_checks(
+    rules: &StructureRules,
+    previous: &[AlertState],
+    last_accepted_at: Option<DateTime<Utc>>,
+    silences: &[Silence],
+    now: DateTime<Utc>,
+    disk: Option<DiskSpace>,
+    tmp: Option<(&std::path::Path, DiskSpace)>,
+) -> Evaluation {
     let mut m = Machine::new(rules, previous, now);
     if let Some(d) = disk {
-        let phase = m.phase(None, SYSTEM_DISK_LOW);
-        let mib = |b: u64| b / (1 << 20);
-        if d.free_bytes < d.needed_bytes && phase != Phase::Firing {
-            m.system(
-                None,
-                SYSTEM_DISK_LOW,
-                TransitionKind::Firing,
-                Phase::Firing,
-                None,
-                format!(
-                    "the database's disk has {} MiB free, less than the {} MiB it needs: when it \
-                     is full no epoch can be stored and no alarm raised",
-                    mib(d.free_bytes),
-                    mib(d.needed_bytes)
-                ),
-            );
-        } else if phase == Phase::Firing
-            && u128::from(d.free_bytes) * 2 >= u128::from(d.needed_bytes) * 3
-        {
-            m.system(
-                None,
-                SYSTEM_DISK_LOW,
-                TransitionKind::Resolved,
-                Phase::Resolved,
-                None,
-                format!(
-                    "the database's disk has {} MiB free again (needs {} MiB)",
-                    mib(d.free_bytes),
-                    mib(d.needed_bytes)
-                ),
-            );
-        }
+        space_alert(
+            &mut m,
+            SYSTEM_DISK_LOW,
+            d,
+            "the database's disk",
+            "when it is full no epoch can be stored and no alarm raised",
+        );
+    }
+    if let Some((dir, d)) = tmp {
+        space_alert(
+            &mut m,
+            SYSTEM_TMP_LOW,
+            d,
+            &format!("the temporary directory {}", dir.display()),
+            "a scan as large as the largest so far (LAZ, E57 or text, decoded into a temporary \
+             copy there) would wait, unprocessed, until there is room",
+        );
     }
     if let (Some(every), Some(last)) = (rules.expect_every, last_accepted_at)
         && now - last > every

@@ -44,7 +44,7 @@ pub struct Pipeline {
     /// Keep or archive processed files.
     pub on_done: OnDone,
     /// The database file and `[store] min_free_mb`, for the disk-low check of the time-driven
-    /// ticks (`None`: not checked).
+    /// ticks, which then checks the temporary directory's space too (`None`: neither checked).
     pub disk: Option<(PathBuf, u64)>,
     /// The reference's file as last checked against its stored hash (for C2C).
     pub checked_reference: Arc<ingest::CheckedReference>,
@@ -90,6 +90,52 @@ async fn disk_space(
         free_bytes,
         needed_bytes,
     }))
+}
+
+/// Bytes the temporary copy of a scan takes per point: x, y, z as f64 (the chunk headers add
+/// 8 bytes per 65 536 points).
+pub const SPILL_BYTES_PER_POINT: u64 = 24;
+
+/// The bytes the temporary copy of a scan of `points` points needs, with 5 % to spare.
+pub fn spill_needed_bytes(points: u64) -> u64 {
+    let b = points.saturating_mul(SPILL_BYTES_PER_POINT);
+    b.saturating_add(b / 20)
+}
+
+/// Free space of the filesystem holding `tmp` (the temporary directory scans are decoded into),
+/// against what the largest accepted scan of the structure that was decoded there needs again
+/// (every format but LAS, judged by the file's name). `None` when no such scan was accepted
+/// yet, or the filesystem cannot be asked (said so in the log).
+async fn tmp_space(
+    conn: &mut SqliteConnection,
+    structure_id: i64,
+    tmp: &Path,
+) -> anyhow::Result<Option<(PathBuf, rules::DiskSpace)>> {
+    let largest: Option<i64> = sqlx::query_scalar(
+        "SELECT MAX(point_count) FROM epochs WHERE structure_id = ? AND status = 'accepted' \
+         AND LOWER(file_path) NOT LIKE '%.las'",
+    )
+    .bind(structure_id)
+    .fetch_one(&mut *conn)
+    .await
+    .context("reading the largest decoded scan")?;
+    let Some(points) = largest.and_then(|n| u64::try_from(n).ok()) else {
+        return Ok(None);
+    };
+    let st = match rustix::fs::statvfs(tmp) {
+        Ok(st) => st,
+        Err(e) => {
+            warn!(path = %tmp.display(), error = %e, "cannot read the free space of the temporary directory; its check is skipped");
+            return Ok(None);
+        }
+    };
+    Ok(Some((
+        tmp.to_path_buf(),
+        rules::DiskSpace {
+            free_bytes: st.f_bavail.saturating_mul(st.f_frsize),
+            needed_bytes: spill_needed_bytes(points),
+        },
+    )))
 }
 
 /// How a file ended.
@@ -607,11 +653,22 @@ impl Pipeline {
         };
         let previous = load_states_in(conn, srow.id).await?;
         let silences = store::silences::active(conn, &st.name, now).await?;
-        let disk = match &self.disk {
-            Some((db, min_free_mb)) => disk_space(conn, db, *min_free_mb).await?,
-            None => None,
+        let (disk, tmp) = match &self.disk {
+            Some((db, min_free_mb)) => (
+                disk_space(conn, db, *min_free_mb).await?,
+                tmp_space(conn, srow.id, &std::env::temp_dir()).await?,
+            ),
+            None => (None, None),
         };
-        let ev = rules::tick_with(&st.structure_rules(), &previous, last, &silences, now, disk);
+        let ev = rules::tick_checks(
+            &st.structure_rules(),
+            &previous,
+            last,
+            &silences,
+            now,
+            disk,
+            tmp.as_ref().map(|(d, s)| (d.as_path(), *s)),
+        );
         if ev.transitions.is_empty() {
             return Ok(None);
         }

@@ -7,24 +7,32 @@
 
 mod daemon_support;
 
+use std::path::PathBuf;
 use std::time::Duration;
 
 use daemon_support::{Daemon, Site, SiteConfig, wall};
 use damwatch::simulate::{SimFormat, write_epoch};
 
-#[test]
-fn a_scan_whose_temporary_copy_cannot_be_written_stays_and_is_taken_later() {
-    let test = "a_scan_whose_temporary_copy_cannot_be_written_stays_and_is_taken_later";
-    let Some(site) = Site::new(test, &wall(0, &[])) else {
-        return;
-    };
-    // The second epoch as LAZ, through a hidden name and a rename (complete at once).
+/// A site with the LAS reference and a second epoch as LAZ (through a hidden name and a
+/// rename: complete at once), and its configuration: the site, the LAZ file, the configuration
+/// and the daemon's log. `None` when the LAS reader cannot run here (said so).
+fn site_with_laz(test: &str) -> Option<(Site, PathBuf, PathBuf, PathBuf)> {
+    let site = Site::new(test, &wall(0, &[]))?;
     let laz = site.drop.join("2026-01-08T08-00.laz");
     let part = site.drop.join(".2026-01-08T08-00.laz.part");
     write_epoch(&wall(1, &[]), &part, SimFormat::Laz).unwrap();
     std::fs::rename(&part, &laz).unwrap();
     let cfg = site.write_config(&SiteConfig::default());
     let log = site.dir.path().join("daemon.log");
+    Some((site, laz, cfg, log))
+}
+
+#[test]
+fn a_scan_whose_temporary_copy_cannot_be_written_stays_and_is_taken_later() {
+    let test = "a_scan_whose_temporary_copy_cannot_be_written_stays_and_is_taken_later";
+    let Some((site, laz, cfg, log)) = site_with_laz(test) else {
+        return;
+    };
     let missing = site.dir.path().join("no-such-tmp");
     let mut d = Daemon::start_with_env(&cfg, &log, &[("TMPDIR", missing.to_str().unwrap())]);
     d.wait_for(
@@ -86,15 +94,9 @@ fn a_scan_whose_temporary_copy_cannot_be_written_stays_and_is_taken_later() {
 #[test]
 fn too_little_temporary_space_for_the_largest_decoded_scan_is_an_alert() {
     let test = "too_little_temporary_space_for_the_largest_decoded_scan_is_an_alert";
-    let Some(site) = Site::new(test, &wall(0, &[])) else {
+    let Some((site, _laz, cfg, log)) = site_with_laz(test) else {
         return;
     };
-    let laz = site.drop.join("2026-01-08T08-00.laz");
-    let part = site.drop.join(".2026-01-08T08-00.laz.part");
-    write_epoch(&wall(1, &[]), &part, SimFormat::Laz).unwrap();
-    std::fs::rename(&part, &laz).unwrap();
-    let cfg = site.write_config(&SiteConfig::default());
-    let log = site.dir.path().join("daemon.log");
     let tmp = site.dir.path().join("tmp");
     std::fs::create_dir_all(&tmp).unwrap();
     let env = [("TMPDIR", tmp.to_str().unwrap())];

@@ -11,6 +11,8 @@ use std::io::Write;
 use std::path::Path;
 
 use anyhow::Context as _;
+
+use crate::store::alerts::OutboxScope;
 use chrono::{DateTime, TimeDelta, Utc};
 use lettre::message::Mailbox;
 use serde_json::{Value, json};
@@ -677,7 +679,7 @@ async fn structure_status(
          ORDER BY id DESC LIMIT 1",
     )
     .bind(srow.id)
-    .bind("<damwatch.%.heartbeat.%")
+    .bind(crate::alert::heartbeat::HEARTBEAT_MESSAGE_ID_LIKE)
     .fetch_optional(&mut *c)
     .await
     .context("reading the last heartbeat email")?;
@@ -735,19 +737,11 @@ async fn structure_status(
             Phase::Inactive | Phase::Resolved => {}
         }
     }
-    let (pending, failed, oldest): (i64, i64, Option<String>) = sqlx::query_as(
-        "SELECT COALESCE(SUM(CASE WHEN status = 'pending' THEN 1 ELSE 0 END), 0), \
-         COALESCE(SUM(CASE WHEN status = 'failed' THEN 1 ELSE 0 END), 0), \
-         MIN(CASE WHEN status = 'pending' THEN created_at END) \
-         FROM outbox WHERE structure_id = ?",
-    )
-    .bind(srow.id)
-    .fetch_one(&mut *c)
-    .await
-    .context("counting the outbox")?;
-    s.outbox_pending = pending;
-    s.outbox_failed = failed;
-    if let Some(o) = oldest {
+    let backlog =
+        crate::store::alerts::outbox_backlog(&mut c, OutboxScope::Structure(srow.id)).await?;
+    s.outbox_pending = backlog.pending;
+    s.outbox_failed = backlog.failed;
+    if let Some(o) = backlog.oldest_pending {
         s.oldest_pending_email_age_s = Some((now - parse_ts(&o)?).num_seconds());
         s.oldest_pending_email_at = Some(o);
     }
@@ -776,14 +770,10 @@ pub async fn status(
         all.push(structure_status(store, st, now).await?);
     }
     // Emails not tied to a structure (none today, but the column allows it).
-    let (other_pending, other_failed): (i64, i64) = sqlx::query_as(
-        "SELECT COALESCE(SUM(CASE WHEN status = 'pending' THEN 1 ELSE 0 END), 0), \
-         COALESCE(SUM(CASE WHEN status = 'failed' THEN 1 ELSE 0 END), 0) \
-         FROM outbox WHERE structure_id IS NULL",
-    )
-    .fetch_one(store.pool())
-    .await
-    .context("counting the outbox")?;
+    let other =
+        crate::store::alerts::outbox_backlog(&mut *store.conn().await?, OutboxScope::NoStructure)
+            .await?;
+    let (other_pending, other_failed) = (other.pending, other.failed);
     match format {
         OpsFormat::Json => {
             let v = json!({

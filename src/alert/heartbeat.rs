@@ -68,6 +68,9 @@ pub struct HeartbeatInput<'a> {
     pub date: DateTime<Utc>,
 }
 
+/// A SQL `LIKE` pattern that matches the Message-ID of every heartbeat (and of no other email).
+pub const HEARTBEAT_MESSAGE_ID_LIKE: &str = "<damwatch.%.heartbeat.%";
+
 /// The Message-ID of heartbeat `sequence` of `structure`.
 pub fn heartbeat_message_id(structure: &str, sequence: u32, from: &Mailbox) -> String {
     format!(

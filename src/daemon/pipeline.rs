@@ -517,21 +517,12 @@ impl Pipeline {
                 acknowledged: s.acknowledged.is_some(),
             })
             .collect();
-        let (undelivered, oldest): (i64, Option<String>) =
-            sqlx::query_as("SELECT COUNT(*), MIN(created_at) FROM outbox WHERE status = 'pending'")
-                .fetch_one(&mut *conn)
-                .await
-                .context("counting the emails not yet delivered")?;
-        let failed_emails: i64 =
-            sqlx::query_scalar("SELECT COUNT(*) FROM outbox WHERE status = 'failed'")
-                .fetch_one(&mut *conn)
-                .await
-                .context("counting the emails refused")?;
+        let backlog = store::alerts::outbox_backlog(conn, store::alerts::OutboxScope::All).await?;
         let sequence: i64 = sqlx::query_scalar(
             "SELECT COUNT(*) FROM outbox WHERE structure_id = ? AND message_id LIKE ?",
         )
         .bind(id)
-        .bind("<damwatch.%.heartbeat.%")
+        .bind(crate::alert::heartbeat::HEARTBEAT_MESSAGE_ID_LIKE)
         .fetch_one(&mut *conn)
         .await
         .context("counting earlier heartbeats")?;
@@ -546,9 +537,13 @@ impl Pipeline {
                 accepted_since: count(true),
                 failed_since: count(false),
                 firing,
-                undelivered: u64::try_from(undelivered).unwrap_or(0),
-                oldest_undelivered: oldest.as_deref().map(store::parse_ts).transpose()?,
-                failed_emails: u64::try_from(failed_emails).unwrap_or(0),
+                undelivered: u64::try_from(backlog.pending).unwrap_or(0),
+                oldest_undelivered: backlog
+                    .oldest_pending
+                    .as_deref()
+                    .map(store::parse_ts)
+                    .transpose()?,
+                failed_emails: u64::try_from(backlog.failed).unwrap_or(0),
                 from: &smtp.from,
                 recipients: lists,
                 date: now,

@@ -156,3 +156,57 @@ impl StoreTx {
         Ok(())
     }
 }
+
+/// Which outbox rows [`outbox_backlog`] counts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum OutboxScope {
+    /// Every email (the mail path is shared by all structures).
+    All,
+    /// The emails of one structure (its row id).
+    Structure(i64),
+    /// The emails tied to no structure.
+    NoStructure,
+}
+
+/// The emails not yet delivered and those the server refused for good.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct OutboxBacklog {
+    /// Emails waiting to be sent (`pending`).
+    pub pending: i64,
+    /// Emails refused for good (`failed`).
+    pub failed: i64,
+    /// When the oldest pending one was queued (RFC 3339 UTC).
+    pub oldest_pending: Option<String>,
+}
+
+/// Counts the outbox backlog of `scope` (`damwatch status`, the heartbeat email).
+pub async fn outbox_backlog(
+    conn: &mut sqlx::SqliteConnection,
+    scope: OutboxScope,
+) -> Result<OutboxBacklog, StoreError> {
+    macro_rules! backlog_sql {
+        ($filter:literal) => {
+            concat!(
+                "SELECT COALESCE(SUM(CASE WHEN status = 'pending' THEN 1 ELSE 0 END), 0), ",
+                "COALESCE(SUM(CASE WHEN status = 'failed' THEN 1 ELSE 0 END), 0), ",
+                "MIN(CASE WHEN status = 'pending' THEN created_at END) FROM outbox",
+                $filter
+            )
+        };
+    }
+    let sql = match scope {
+        OutboxScope::All => backlog_sql!(""),
+        OutboxScope::Structure(_) => backlog_sql!(" WHERE structure_id = ?"),
+        OutboxScope::NoStructure => backlog_sql!(" WHERE structure_id IS NULL"),
+    };
+    let mut q = sqlx::query_as::<_, (i64, i64, Option<String>)>(sql);
+    if let OutboxScope::Structure(id) = scope {
+        q = q.bind(id);
+    }
+    let (pending, failed, oldest_pending) = q.fetch_one(conn).await.ctx("counting the outbox")?;
+    Ok(OutboxBacklog {
+        pending,
+        failed,
+        oldest_pending,
+    })
+}

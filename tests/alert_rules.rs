@@ -13,7 +13,7 @@ use damwatch::alert::rules::{
     Ack, AlertState, DiskSpace, EpochInput, EpochOutcome, Evaluation, FieldInput, Level, Metric,
     Phase, RuleConfig, RuleMetric, SYSTEM_CONTROL_MOVED, SYSTEM_DISK_LOW, SYSTEM_EPOCH_FAILED,
     SYSTEM_FIELD_UNUSABLE, SYSTEM_OVERDUE, SYSTEM_TMP_LOW, Silence, StructureRules, Transition,
-    TransitionKind, acknowledge, evaluate, tick, tick_checks, tick_with, validate_rules,
+    TransitionKind, acknowledge, evaluate, tick, tick_with, validate_rules,
 };
 use damwatch::cluster::{FieldComparison, FieldStatus};
 use damwatch::trend::{TrendStats, TrendStatus};
@@ -297,7 +297,7 @@ fn disk_low_fires_below_the_need_and_resolves_only_at_half_as_much_again() {
         })
     };
     let at = |h: i64| day(0) + TimeDelta::hours(h);
-    let ev = tick_with(&r, &[], Some(day(0)), &[], at(1), disk(1.9));
+    let ev = tick_with(&r, &[], Some(day(0)), &[], at(1), disk(1.9), None);
     assert_eq!(
         kinds(&ev),
         [(None, SYSTEM_DISK_LOW, TransitionKind::Firing)]
@@ -309,20 +309,20 @@ fn disk_low_fires_below_the_need_and_resolves_only_at_half_as_much_again() {
         ev.transitions[0].message
     );
     // Still low, or back above the need but below 1.5 × it: no new transition.
-    let ev = tick_with(&r, &ev.states, Some(day(0)), &[], at(2), disk(1.0));
+    let ev = tick_with(&r, &ev.states, Some(day(0)), &[], at(2), disk(1.0), None);
     assert!(ev.transitions.is_empty());
-    let ev = tick_with(&r, &ev.states, Some(day(0)), &[], at(3), disk(2.9));
+    let ev = tick_with(&r, &ev.states, Some(day(0)), &[], at(3), disk(2.9), None);
     assert!(ev.transitions.is_empty());
     assert_eq!(state(&ev, None, SYSTEM_DISK_LOW).phase, Phase::Firing);
-    let ev = tick_with(&r, &ev.states, Some(day(0)), &[], at(4), disk(3.0));
+    let ev = tick_with(&r, &ev.states, Some(day(0)), &[], at(4), disk(3.0), None);
     assert_eq!(
         kinds(&ev),
         [(None, SYSTEM_DISK_LOW, TransitionKind::Resolved)]
     );
     // Without a measurement nothing changes, and enough space never fires.
-    let ev = tick_with(&r, &ev.states, Some(day(0)), &[], at(5), None);
+    let ev = tick_with(&r, &ev.states, Some(day(0)), &[], at(5), None, None);
     assert!(ev.transitions.is_empty());
-    let ev = tick_with(&r, &[], Some(day(0)), &[], at(6), disk(2.0));
+    let ev = tick_with(&r, &[], Some(day(0)), &[], at(6), disk(2.0), None);
     assert!(ev.transitions.is_empty());
 }
 
@@ -337,7 +337,7 @@ fn tmp_low_fires_and_resolves_on_its_own_beside_disk_low() {
     let dir = std::path::Path::new("/var/tmp");
     let at = |h: i64| day(0) + TimeDelta::hours(h);
     // The database's disk is fine, the temporary directory is not: only tmp_low, naming it.
-    let ev = tick_checks(
+    let ev = tick_with(
         &r,
         &[],
         Some(day(0)),
@@ -353,7 +353,7 @@ fn tmp_low_fires_and_resolves_on_its_own_beside_disk_low() {
         "{m}"
     );
     // Then the database's disk runs low too: its own alert, tmp_low unchanged.
-    let ev = tick_checks(
+    let ev = tick_with(
         &r,
         &ev.states,
         Some(day(0)),
@@ -367,7 +367,7 @@ fn tmp_low_fires_and_resolves_on_its_own_beside_disk_low() {
         [(None, SYSTEM_DISK_LOW, TransitionKind::Firing)]
     );
     // Room again in the temporary directory (1.5 × the need): tmp_low resolves, disk_low stays.
-    let ev = tick_checks(
+    let ev = tick_with(
         &r,
         &ev.states,
         Some(day(0)),

@@ -47,7 +47,7 @@
 //!   by [`tick_with`]); resolved when it has half as much again, so that a filesystem hovering
 //!   at the limit does not fire and resolve at every check.
 //! - [`SYSTEM_TMP_LOW`]: the temporary directory has less free space than the temporary copy
-//!   of the structure's largest spilled scan so far needs (raised by [`tick_checks`]); resolved
+//!   of the structure's largest spilled scan so far needs (raised by [`tick_with`]); resolved
 //!   like the disk-low alert. A scan that finds no room waits, unprocessed, until there is.
 //! - [`SYSTEM_CONTROL_MOVED`]: a configured stable control field moved (over the limit of a
 //!   reference rule; significance alone is not enough): the epoch is probably misregistered, so its deformation
@@ -1319,20 +1319,7 @@ pub fn tick(
     silences: &[Silence],
     now: DateTime<Utc>,
 ) -> Evaluation {
-    tick_with(rules, previous, last_accepted_at, silences, now, None)
-}
-
-/// [`tick`], with the free space of the database's filesystem when it was measured:
-/// [`SYSTEM_DISK_LOW`] fires below `needed_bytes` and resolves at 1.5 × that.
-pub fn tick_with(
-    rules: &StructureRules,
-    previous: &[AlertState],
-    last_accepted_at: Option<DateTime<Utc>>,
-    silences: &[Silence],
-    now: DateTime<Utc>,
-    disk: Option<DiskSpace>,
-) -> Evaluation {
-    tick_checks(rules, previous, last_accepted_at, silences, now, disk, None)
+    tick_with(rules, previous, last_accepted_at, silences, now, None, None)
 }
 
 /// Fires `alert` when `d` has less free space than it needs, resolves it at 1.5 × that (so a
@@ -1372,10 +1359,11 @@ fn space_alert(m: &mut Machine<'_>, alert: &'static str, d: DiskSpace, what: &st
     }
 }
 
-/// [`tick_with`], also with the free space of the temporary directory (`tmp`: the directory
-/// and its space) against what the structure's largest spilled scan so far needs for its
-/// temporary copy: [`SYSTEM_TMP_LOW`], fired and resolved as [`SYSTEM_DISK_LOW`] is.
-pub fn tick_checks(
+/// [`tick`], with the free space of the database's filesystem (`disk`) and of the temporary
+/// directory (`tmp`: the directory and its space, against what the structure's largest spilled
+/// scan so far needs for its temporary copy) when they were measured: [`SYSTEM_DISK_LOW`] and
+/// [`SYSTEM_TMP_LOW`] fire below `needed_bytes` and resolve at 1.5 × that.
+pub fn tick_with(
     rules: &StructureRules,
     previous: &[AlertState],
     last_accepted_at: Option<DateTime<Utc>>,

@@ -66,14 +66,9 @@ async fn disk_space(
         .parent()
         .filter(|d| !d.as_os_str().is_empty())
         .unwrap_or(Path::new("."));
-    let st = match rustix::fs::statvfs(dir) {
-        Ok(st) => st,
-        Err(e) => {
-            warn!(path = %dir.display(), error = %e, "cannot read the free disk space; the disk-low check is skipped");
-            return Ok(None);
-        }
+    let Some(free_bytes) = free_bytes(dir, "the disk-low check") else {
+        return Ok(None);
     };
-    let free_bytes = st.f_bavail.saturating_mul(st.f_frsize);
     let size = |p: &Path| std::fs::metadata(p).map_or(0, |m| m.len());
     let mut wal = db.as_os_str().to_owned();
     wal.push("-wal");
@@ -122,20 +117,28 @@ async fn tmp_space(
     let Some(points) = largest.and_then(|n| u64::try_from(n).ok()) else {
         return Ok(None);
     };
-    let st = match rustix::fs::statvfs(tmp) {
-        Ok(st) => st,
-        Err(e) => {
-            warn!(path = %tmp.display(), error = %e, "cannot read the free space of the temporary directory; its check is skipped");
-            return Ok(None);
-        }
+    let Some(free_bytes) = free_bytes(tmp, "the temporary-space check") else {
+        return Ok(None);
     };
     Ok(Some((
         tmp.to_path_buf(),
         rules::DiskSpace {
-            free_bytes: st.f_bavail.saturating_mul(st.f_frsize),
+            free_bytes,
             needed_bytes: spill_needed_bytes(points),
         },
     )))
+}
+
+/// Bytes available to the daemon on the filesystem of `dir`; `None`, said in the log with the
+/// `check` that is then skipped, when the filesystem cannot be asked.
+fn free_bytes(dir: &Path, check: &str) -> Option<u64> {
+    match rustix::fs::statvfs(dir) {
+        Ok(st) => Some(st.f_bavail.saturating_mul(st.f_frsize)),
+        Err(e) => {
+            warn!(path = %dir.display(), error = %e, "cannot read the free space; {check} is skipped");
+            None
+        }
+    }
 }
 
 /// How a file ended.
@@ -655,7 +658,7 @@ impl Pipeline {
             ),
             None => (None, None),
         };
-        let ev = rules::tick_checks(
+        let ev = rules::tick_with(
             &st.structure_rules(),
             &previous,
             last,

@@ -399,14 +399,18 @@ fn place_blocks(
             part.read += chunk.xyz.len() as u64;
             let mut full = false;
             for &p in &chunk.xyz {
-                asg.each(p, |f, q| {
-                    if let Some(k) = list(f)
-                        && !full
-                    {
-                        part.cover[k] |= 1 << asg.sub(f, q);
-                        full = !part.push(k, asg.offsets(f, q), &used, limit);
-                    }
-                });
+                asg.each(
+                    p,
+                    #[inline(always)]
+                    |f, q| {
+                        if let Some(k) = list(f)
+                            && !full
+                        {
+                            part.cover[k] |= 1 << asg.sub(f, q);
+                            full = !part.push(k, asg.offsets(f, q), &used, limit);
+                        }
+                    },
+                );
                 if full {
                     return Err(over_limit());
                 }
@@ -435,21 +439,32 @@ struct Assigner<'a> {
     hi: [f64; 2],
     /// The layout crops or excludes anything at all.
     excludes: bool,
-    /// (u, v) of each field's centre, and 4 / (width, height) for the sub-cells.
-    centre: Vec<[f64; 2]>,
-    sub_scale: Vec<[f64; 2]>,
-    origin_uv: Vec<[f64; 2]>,
+    /// Each field's placing geometry, one cache line's worth per field.
+    geo: Vec<FieldGeo>,
+}
+
+/// What placing a point in a field needs of the field, side by side (read for every point).
+#[derive(Clone, Copy)]
+struct FieldGeo {
+    /// (u, v) of the field's centre.
+    centre: [f64; 2],
+    /// (u, v) of its low corner.
+    origin: [f64; 2],
+    /// 4 / (width, height): sub-cells per metre.
+    sub_scale: [f64; 2],
 }
 
 impl<'a> Assigner<'a> {
     fn new(frame: &'a Frame, grid: &'a Grid) -> Self {
-        let centre = grid.fields.iter().map(|f| f.centre()).collect();
-        let sub_scale = grid
+        let geo = grid
             .fields
             .iter()
-            .map(|f| [4.0 / (f.rect.u1 - f.rect.u0), 4.0 / (f.rect.v1 - f.rect.v0)])
+            .map(|f| FieldGeo {
+                centre: f.centre(),
+                origin: [f.rect.u0, f.rect.v0],
+                sub_scale: [4.0 / (f.rect.u1 - f.rect.u0), 4.0 / (f.rect.v1 - f.rect.v0)],
+            })
             .collect();
-        let origin_uv = grid.fields.iter().map(|f| [f.rect.u0, f.rect.v0]).collect();
         let (cols, rows) = (grid.cols(), grid.rows());
         let (lo, hi) = if cols == 0 || rows == 0 {
             ([1.0; 2], [0.0; 2])
@@ -469,24 +484,22 @@ impl<'a> Assigner<'a> {
             lo,
             hi,
             excludes: grid.layout.max_offset.is_some() || !grid.layout.exclusions.is_empty(),
-            centre,
-            sub_scale,
-            origin_uv,
+            geo,
         }
     }
 
     /// Offsets of frame point `q` from the centre of field `f` (u, v) and w, as stored.
     #[inline]
     fn offsets(&self, f: usize, q: [f64; 3]) -> [f32; 3] {
-        let c = self.centre[f];
+        let c = self.geo[f].centre;
         [(q[0] - c[0]) as f32, (q[1] - c[1]) as f32, q[2] as f32]
     }
 
     /// The 4 × 4 sub-cell (0..16) of field `f` that holds frame point `q`.
     #[inline]
     fn sub(&self, f: usize, q: [f64; 3]) -> u8 {
-        let o = self.origin_uv[f];
-        let k = self.sub_scale[f];
+        let g = &self.geo[f];
+        let (o, k) = (g.origin, g.sub_scale);
         // `as i64` saturates (cheaper than to usize); a negative product (round-off at the
         // edge) gives sub-cell 0.
         let su = (((q[0] - o[0]) * k[0]) as i64).clamp(0, 3);
@@ -495,12 +508,12 @@ impl<'a> Assigner<'a> {
     }
 
     /// The grid cell of a frame point (see [`Grid::cell`]: same rule, no divisions).
-    #[inline]
+    #[inline(always)]
     fn cell(&self, q: [f64; 3]) -> u32 {
         if !(q[0] >= self.lo[0] && q[0] <= self.hi[0] && q[1] >= self.lo[1] && q[1] <= self.hi[1]) {
             return NONE;
         }
-        if self.excludes && self.grid.excluded(q) {
+        if self.excludes && excluded_fast(self.grid, q) {
             return NONE;
         }
         // `as i64` saturates: a point within the tolerance below 0 is in cell 0.
@@ -527,6 +540,21 @@ impl<'a> Assigner<'a> {
             }
         }
     }
+}
+
+/// [`Grid::excluded`] with the rectangle loop out of line, so that the per-point path stays
+/// small enough to inline.
+#[inline(always)]
+fn excluded_fast(grid: &Grid, q: [f64; 3]) -> bool {
+    #[inline(never)]
+    fn in_rectangles(grid: &Grid, q: [f64; 3]) -> bool {
+        grid.layout
+            .exclusions
+            .iter()
+            .any(|r| r.contains(q[0], q[1]))
+    }
+    grid.layout.max_offset.is_some_and(|m| q[2].abs() > m)
+        || (!grid.layout.exclusions.is_empty() && in_rectangles(grid, q))
 }
 
 fn census(epoch: &dyn Replay, frame: &Frame, grid: &Grid) -> Result<Census, ClusterError> {

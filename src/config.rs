@@ -708,6 +708,12 @@ fn validate_structure(
                 "a heartbeat needs recipients: add structure.recipients",
             ));
         }
+        if st.drop.is_none() {
+            return Err(ck.err(
+                key("heartbeat_every"),
+                "the daemon sends heartbeats only for the structures it watches: add structure.drop",
+            ));
+        }
         st.heartbeat_every = Some(every);
     }
     st.alert_rules = crate::alert::rules::validate_rules(&s.rule, &format!("structure[{name}]"))
@@ -795,7 +801,15 @@ impl Config {
                 )
             );
             if let Some(e) = st.expect_every {
-                let _ = writeln!(s, "  overdue after {e:?} without an epoch");
+                let _ = writeln!(
+                    s,
+                    "  overdue after {e:?} without an epoch{}",
+                    if st.drop.is_some() {
+                        ""
+                    } else {
+                        " (not checked: the daemon watches only structures with a drop folder)"
+                    }
+                );
             }
             if let Some(e) = st.heartbeat_every {
                 let _ = writeln!(s, "  heartbeat email every {e:?}");
@@ -946,7 +960,7 @@ control_fields = ["000_000"]
         let recipients = "[structure.recipients]\nwarning = [\"eng@dam.example.org\"]\n";
         let smtp = "[smtp]\nfrom = \"damwatch@dam.example.org\"\ntransport = \"file\"\noutbox_dir = \"outbox\"\n";
         let base = format!(
-            "version = 1\n{smtp}[[structure]]\nname = \"a\"\nsurface = \"concrete\"\nfield_size = 2\n"
+            "version = 1\n{smtp}[[structure]]\nname = \"a\"\nsurface = \"concrete\"\nfield_size = 2\ndrop = \"drop/a\"\n"
         );
         let ok = load(&format!("{base}heartbeat_every = \"7d\"\n{recipients}")).unwrap();
         assert_eq!(
@@ -978,9 +992,20 @@ control_fields = ["000_000"]
             .unwrap_err()
             .to_string();
         assert!(e.contains("needs recipients"), "{e}");
+        // Without a drop folder the daemon does not watch the structure: it would never be sent.
+        let e = load(&format!(
+            "{}heartbeat_every = \"7d\"\n{recipients}",
+            base.replace("drop = \"drop/a\"\n", "")
+        ))
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("structure[a].heartbeat_every") && e.contains("add structure.drop"),
+            "{e}"
+        );
         // Without [smtp] it could never be sent.
         let e = load(&format!(
-            "version = 1\n[[structure]]\nname = \"a\"\nsurface = \"concrete\"\nfield_size = 2\nheartbeat_every = \"7d\"\n{recipients}"
+            "version = 1\n[[structure]]\nname = \"a\"\nsurface = \"concrete\"\nfield_size = 2\ndrop = \"drop/a\"\nheartbeat_every = \"7d\"\n{recipients}"
         ))
         .unwrap_err()
         .to_string();

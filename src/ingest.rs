@@ -114,6 +114,24 @@ pub enum IngestError {
         "{0}; nothing was stored and the file was not failed: the machine is at fault, not the file"
     )]
     System(crate::cluster::ClusterError),
+    /// The operating system failed a read of the file (see
+    /// [`crate::cloud::CloudError::os_error`]): nothing was stored; the same read may work
+    /// later.
+    #[error("{0}; nothing was stored")]
+    Read(crate::cluster::ClusterError),
+}
+
+impl IngestError {
+    /// The operating system's error when reading the epoch's file (or its sidecar) failed in
+    /// the operating system, not because of its content (see
+    /// [`crate::cloud::CloudError::os_error`]).
+    pub fn os_error(&self) -> Option<&std::io::Error> {
+        match self {
+            IngestError::Io { source, .. } if source.raw_os_error().is_some() => Some(source),
+            IngestError::Read(e) => e.os_error(),
+            _ => None,
+        }
+    }
 }
 
 /// What is known about an epoch's file besides its points.
@@ -807,6 +825,7 @@ fn prepare_points(
         prepared.work = match fit_reference(points, &opts) {
             Ok((frame, grid, fit)) => Work::Reference { frame, grid, fit },
             Err(e) if e.is_system() => return Err(IngestError::System(e)),
+            Err(e) if e.os_error().is_some() => return Err(IngestError::Read(e)),
             Err(e) => Work::Failed {
                 error: e.to_string(),
             },
@@ -847,6 +866,7 @@ fn prepare_points(
     let (fit, kept) = match fit_epoch_with_points(points, &frame, &grid, &opts.fit, density) {
         Ok(f) => f,
         Err(e) if e.is_system() => return Err(IngestError::System(e)),
+        Err(e) if e.os_error().is_some() => return Err(IngestError::Read(e)),
         Err(e) => {
             prepared.work = Work::Failed {
                 error: e.to_string(),

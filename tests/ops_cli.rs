@@ -110,6 +110,7 @@ field_size = 2.0
             on_done: damwatch::config::OnDone::Keep,
             disk: None,
             checked_reference: Default::default(),
+            read_failures: Default::default(),
         }
     }
 

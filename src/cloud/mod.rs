@@ -216,6 +216,18 @@ impl CloudError {
     pub fn is_system(&self) -> bool {
         matches!(self, CloudError::Spill { .. })
     }
+
+    /// The operating system's error when a read of the file itself failed in the operating
+    /// system (a permission, a network file system that went away, a disk that failed a read):
+    /// that says nothing about the scan, and the same read may work later. `None` for what the
+    /// content is to blame for (a file that ends early, a decoder's complaint): those errors
+    /// carry no OS error number.
+    pub fn os_error(&self) -> Option<&std::io::Error> {
+        match self {
+            CloudError::Io { source, .. } if source.raw_os_error().is_some() => Some(source),
+            _ => None,
+        }
+    }
 }
 
 /// Options that change how a file is read (only ASCII needs any today).

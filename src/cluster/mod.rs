@@ -45,4 +45,12 @@ impl ClusterError {
     pub fn is_system(&self) -> bool {
         matches!(self, ClusterError::Cloud(e) if e.is_system())
     }
+
+    /// See [`crate::cloud::CloudError::os_error`].
+    pub fn os_error(&self) -> Option<&std::io::Error> {
+        match self {
+            ClusterError::Cloud(e) => e.os_error(),
+            _ => None,
+        }
+    }
 }

@@ -45,7 +45,7 @@ use crate::alert::smtp::Mailer;
 use crate::config::Config;
 use crate::progress;
 use crate::store::Store;
-use pipeline::{FileOutcome, Pipeline};
+use pipeline::{FileOutcome, Pipeline, READ_ATTEMPTS};
 use watcher::Settler;
 
 struct Folder {
@@ -267,6 +267,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                 on_done: d.on_done,
                 disk: Some((config.store.path.clone(), config.store.min_free_mb)),
                 checked_reference: Arc::default(),
+                read_failures: Arc::default(),
             },
             interruption: interrupted::Interruption::default(),
             checks_interruption: interrupted::Interruption::default(),
@@ -335,6 +336,10 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                 "structure {}: the configured reference {} changed while it was being read ({reason}); nothing was stored, damwatch reads it again when it starts next",
                 st.name,
                 r.display()
+            ),
+            Some(FileOutcome::Unread { reason, .. }) => anyhow::bail!(
+                "structure {}: the configured reference cannot be read now: {reason}; damwatch reads it again when it starts next",
+                st.name
             ),
             Some(o) => {
                 info!(structure = %st.name, reference = %r.display(), outcome = ?o, "configured reference processed")
@@ -453,6 +458,12 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                                 warn!(path = %p.display(), reason = %reason, "the file changed while it was being read; nothing stored, it is read again once it is stable");
                                 f.settler.forget(&p);
                             }
+                            Ok(FileOutcome::Unread { reason, attempt }) => {
+                                // Not the scan's fault either: forgotten, the next rescan
+                                // offers it again; the last attempt fails it.
+                                warn!(path = %p.display(), reason = %reason, attempt, of = READ_ATTEMPTS, "the file could not be read; nothing stored, it is read again at the next rescan");
+                                f.settler.forget(&p);
+                            }
                             Ok(o) => {
                                 if f.interruption.succeeded() {
                                     tell_resumed(f, mailer.as_ref(), Some(&p));
@@ -462,7 +473,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                                     FileOutcome::Accepted { epoch_id, emails } => info!(path = %p.display(), epoch = epoch_id, emails, "epoch accepted"),
                                     FileOutcome::Duplicate { epoch_id } => info!(path = %p.display(), epoch = epoch_id, "already processed (same content)"),
                                     FileOutcome::Failed { epoch_id, reason } => warn!(path = %p.display(), epoch = epoch_id, reason = %reason, "epoch failed, file quarantined"),
-                                    FileOutcome::Changed { .. } => {}
+                                    FileOutcome::Changed { .. } | FileOutcome::Unread { .. } => {}
                                 }
                                 if !p.exists() {
                                     f.settler.forget(&p);

@@ -48,6 +48,41 @@ pub struct Pipeline {
     pub disk: Option<(PathBuf, u64)>,
     /// The reference's file as last checked against its stored hash (for C2C).
     pub checked_reference: Arc<ingest::CheckedReference>,
+    /// Files whose reading the operating system failed, with the attempts so far.
+    pub read_failures: Arc<ReadFailures>,
+}
+
+/// How many times a file is read when the operating system fails the read (a permission the
+/// uploader sets after copying, a network file system that went away, a disk's read error)
+/// before it is failed and quarantined: once when it is offered, and again at each of the next
+/// rescans (`rescan_every` apart). Such a read says nothing about the scan; a brief fault then
+/// costs no false "epoch failed" alert, and a lasting one is still reported.
+pub const READ_ATTEMPTS: u32 = 3;
+
+/// The attempts of files whose reading the operating system failed (see [`READ_ATTEMPTS`]), in
+/// memory: a restart starts counting again.
+#[derive(Debug, Default)]
+pub struct ReadFailures(std::sync::Mutex<std::collections::HashMap<PathBuf, u32>>);
+
+impl ReadFailures {
+    /// Counts a failed read of `path`; returns the attempt number (1 for the first).
+    fn count(&self, path: &Path) -> u32 {
+        let mut m = self
+            .0
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        let n = m.entry(path.to_path_buf()).or_insert(0);
+        *n += 1;
+        *n
+    }
+
+    /// Forgets `path` (it was read, or it was failed).
+    fn clear(&self, path: &Path) {
+        self.0
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .remove(path);
+    }
 }
 
 /// Epochs of headroom the disk-low check asks for, at the database's mean growth per epoch.
@@ -162,6 +197,15 @@ pub enum FileOutcome {
         /// What changed.
         reason: String,
     },
+    /// The operating system failed a read of the file (attempt `attempt` of
+    /// [`READ_ATTEMPTS`]): nothing was stored and the file stays, to be read again at the next
+    /// rescan. The last attempt gives [`FileOutcome::Failed`] instead.
+    Unread {
+        /// The error, naming the file.
+        reason: String,
+        /// This attempt's number, from 1.
+        attempt: u32,
+    },
     /// Failed: recorded, quarantined, a system alert raised.
     Failed {
         /// The failed epoch.
@@ -180,8 +224,18 @@ enum Prep {
     },
 }
 
-/// The file changed while it was read (see [`ingest::changed_since`]): why.
-struct Changed(String);
+/// Why a file is not processed now but offered again later, with nothing stored.
+enum Later {
+    /// It changed while it was read (see [`ingest::changed_since`]): why.
+    Changed(String),
+    /// The operating system failed a read of it (see [`READ_ATTEMPTS`]).
+    Unread {
+        /// The error, naming the file.
+        reason: String,
+        /// The attempt's number, from 1.
+        attempt: u32,
+    },
+}
 
 impl Pipeline {
     /// Processes one complete file; only database problems are errors (the file stays where
@@ -215,7 +269,10 @@ impl Pipeline {
         info!(structure = %self.structure.name, path = %path.display(), "processing");
         let prep = match self.prepare(path).await? {
             Ok(prep) => prep,
-            Err(Changed(reason)) => return Ok(FileOutcome::Changed { reason }),
+            Err(Later::Changed(reason)) => return Ok(FileOutcome::Changed { reason }),
+            Err(Later::Unread { reason, attempt }) => {
+                return Ok(FileOutcome::Unread { reason, attempt });
+            }
         };
         let mut tx = self.store.begin(store::FailAt::never()).await?;
         // The rules below evaluate the transaction's copy of what it stores.
@@ -300,10 +357,36 @@ impl Pipeline {
     /// database access happens on a blocking thread and no numerical work on the executor.
     ///
     /// A file that changed while it was read (a scanner program rewriting it in place, say)
-    /// gives [`Changed`] (see [`ingest::prepare_with`]). A temporary copy that cannot be
-    /// written ([`ingest::IngestError::System`]) is an error, like a database error: the file
-    /// stays and is retried.
-    async fn prepare(&self, path: &Path) -> anyhow::Result<Result<Prep, Changed>> {
+    /// gives [`Later::Changed`] (see [`ingest::prepare_with`]); a read the operating system
+    /// failed gives [`Later::Unread`] until the last of [`READ_ATTEMPTS`]. A temporary copy
+    /// that cannot be written ([`ingest::IngestError::System`]) is an error, like a database
+    /// error: the file stays and is retried.
+    async fn prepare(&self, path: &Path) -> anyhow::Result<Result<Prep, Later>> {
+        let prep = self.prepare_once(path).await?;
+        if !matches!(prep, Err(Later::Unread { .. })) {
+            self.read_failures.clear(path);
+        }
+        Ok(prep)
+    }
+
+    /// A file that cannot be processed: [`Later::Unread`] while the operating system failed
+    /// the read and attempts remain, otherwise the failed epoch to record.
+    fn not_processed(&self, path: &Path, e: &ingest::IngestError) -> Result<Prep, Later> {
+        let reason = e.to_string();
+        if e.os_error().is_none() {
+            return Ok(unreadable(path, reason));
+        }
+        let attempt = self.read_failures.count(path);
+        if attempt < READ_ATTEMPTS {
+            return Err(Later::Unread { reason, attempt });
+        }
+        Ok(unreadable(
+            path,
+            format!("{reason} (read {attempt} times, one rescan apart)"),
+        ))
+    }
+
+    async fn prepare_once(&self, path: &Path) -> anyhow::Result<Result<Prep, Later>> {
         let read = ReadOptions::default();
         let p = path.to_path_buf();
         let r = read.clone();
@@ -314,18 +397,17 @@ impl Pipeline {
         .await
         {
             Ok(Ok(v)) => v,
-            Ok(Err(e)) => return Ok(Ok(unreadable(path, e.to_string()))),
+            Ok(Err(e)) => return Ok(self.not_processed(path, &e)),
             Err(e) => return Ok(Ok(unreadable(path, worker_failed("reading", e)?))),
         };
         let reads = match ingest::prepare_reads(&self.store, &self.structure, &meta.sha256).await {
             Ok(r) => r,
             Err(ingest::IngestError::Store(e)) => return Err(e.into()),
-            Err(e) => return Ok(Ok(unreadable(path, e.to_string()))),
+            Err(e) => return Ok(self.not_processed(path, &e)),
         };
         let cfg = self.structure.clone();
-        let owned = path.to_path_buf();
         let checked = self.checked_reference.clone();
-        match tokio::task::spawn_blocking(move || -> anyhow::Result<Result<Prep, Changed>> {
+        let done = tokio::task::spawn_blocking(move || {
             // The reference's file, kept for the C2C detail of changed fields, if it is still
             // the file the reference was read from.
             let ref_cloud = reads
@@ -333,19 +415,17 @@ impl Pipeline {
                 .as_ref()
                 .and_then(|(e, _)| checked.file(e))
                 .map(|p| replay_once_for(&p, &read));
-            match ingest::prepare_with(&cfg, reads, points.as_ref(), &meta, ref_cloud.as_deref()) {
-                Ok(p) => Ok(Ok(Prep::Ready(Box::new(p)))),
-                Err(ingest::IngestError::Store(e)) => Err(e.into()),
-                Err(ingest::IngestError::Changed { reason, .. }) => Ok(Err(Changed(reason))),
-                // The machine's fault (no room for the temporary copy): not the file's, so it
-                // is not failed but stays and is retried, as after a database error.
-                Err(e @ ingest::IngestError::System(_)) => Err(e.into()),
-                Err(e) => Ok(Ok(unreadable(&owned, e.to_string()))),
-            }
+            ingest::prepare_with(&cfg, reads, points.as_ref(), &meta, ref_cloud.as_deref())
         })
-        .await
-        {
-            Ok(r) => r,
+        .await;
+        match done {
+            Ok(Ok(p)) => Ok(Ok(Prep::Ready(Box::new(p)))),
+            Ok(Err(ingest::IngestError::Store(e))) => Err(e.into()),
+            Ok(Err(ingest::IngestError::Changed { reason, .. })) => Ok(Err(Later::Changed(reason))),
+            // The machine's fault (no room for the temporary copy): not the file's, so it is
+            // not failed but stays and is retried, as after a database error.
+            Ok(Err(e @ ingest::IngestError::System(_))) => Err(e.into()),
+            Ok(Err(e)) => Ok(self.not_processed(path, &e)),
             Err(e) => Ok(Ok(unreadable(path, worker_failed("processing", e)?))),
         }
     }

@@ -61,6 +61,37 @@ impl Daemon {
         }
     }
 
+    /// As [`Daemon::start`], with `program` (a copy of the binary) run through `wrapper`
+    /// (`setpriv --reuid=...`: another user); an empty `wrapper` runs `program` itself.
+    pub fn start_wrapped(config: &Path, log: &Path, wrapper: &[&str], program: &Path) -> Daemon {
+        let err = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(log)
+            .unwrap();
+        let mut cmd = match wrapper.split_first() {
+            Some((first, rest)) => {
+                let mut c = Command::new(first);
+                c.args(rest).arg(program);
+                c
+            }
+            None => Command::new(program),
+        };
+        let child = cmd
+            .args(["run", "--config"])
+            .arg(config)
+            .env("RUST_LOG", "info")
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(err)
+            .spawn()
+            .unwrap();
+        Daemon {
+            child,
+            log: log.to_path_buf(),
+        }
+    }
+
     /// The process id.
     pub fn pid(&self) -> u32 {
         self.child.id()

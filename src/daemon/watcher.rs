@@ -8,6 +8,7 @@
 //! Symlinks are not followed (a link could lead out of the drop folder).
 
 use std::collections::HashMap;
+use std::os::unix::ffi::OsStrExt;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant, SystemTime};
 
@@ -37,8 +38,9 @@ pub fn scan(dir: &Path) -> std::io::Result<Vec<PathBuf>> {
         if !ft.is_file() {
             continue;
         }
-        let name = entry.file_name();
-        if name.to_str().is_some_and(is_candidate_name) {
+        // A name that is not UTF-8 (a scan named in a legacy code page on a network share) is
+        // judged by its readable part: skipped silently, it would never become an epoch.
+        if is_candidate_name(&entry.file_name().to_string_lossy()) {
             out.push(entry.path());
         }
     }
@@ -91,13 +93,16 @@ impl Settler {
 
     /// Notes a file seen by a scan or an event; `renamed` when it appeared by a rename.
     pub fn saw(&mut self, path: &Path, renamed: bool, now: Instant) {
-        let Some(name) = path.file_name().and_then(|n| n.to_str()) else {
+        let Some(name) = path.file_name().map(|n| n.to_string_lossy()) else {
             return;
         };
-        if !is_candidate_name(name) {
+        if !is_candidate_name(&name) {
             // `NAME.done` makes NAME ready: look at NAME again.
-            if let Some(base) = name.strip_suffix(".done") {
-                let target = path.with_file_name(base);
+            if let Some(base) = path
+                .file_name()
+                .and_then(|n| n.as_bytes().strip_suffix(b".done"))
+            {
+                let target = path.with_file_name(std::ffi::OsStr::from_bytes(base));
                 self.saw(&target, false, now);
             }
             return;
@@ -196,6 +201,34 @@ mod tests {
         for good in ["a.las", "2026-12-12T08-00.laz", "scan.xyz"] {
             assert!(is_candidate_name(good), "{good}");
         }
+    }
+
+    #[test]
+    fn a_name_that_is_not_utf8_is_still_an_epoch() {
+        use std::os::unix::ffi::OsStrExt;
+        let dir = tempfile::tempdir().unwrap();
+        // "zapora_p\xf3\xb3noc.las": ó and ł in ISO 8859-2, invalid as UTF-8.
+        let name = std::ffi::OsStr::from_bytes(b"zapora_p\xf3\xb3noc.las");
+        let p = dir.path().join(name);
+        std::fs::write(&p, b"1 2 3\n").unwrap();
+        // The same bytes ending in a partial suffix stay ignored.
+        let part = dir
+            .path()
+            .join(std::ffi::OsStr::from_bytes(b"zapora_p\xf3\xb3noc.las.part"));
+        std::fs::write(&part, b"1 2 3\n").unwrap();
+        assert_eq!(scan(dir.path()).unwrap(), vec![p.clone()]);
+        // Its `.done` marker (same bytes plus `.done`) makes it ready at once.
+        let mut s = Settler::new(Duration::from_secs(3600));
+        let t0 = Instant::now();
+        s.saw(&p, false, t0);
+        s.saw(&part, true, t0);
+        assert!(s.ready(t0).is_empty());
+        let done = dir
+            .path()
+            .join(std::ffi::OsStr::from_bytes(b"zapora_p\xf3\xb3noc.las.done"));
+        std::fs::write(&done, b"").unwrap();
+        s.saw(&done, false, t0);
+        assert_eq!(s.ready(t0), vec![p]);
     }
 
     #[test]

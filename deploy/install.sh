@@ -1,6 +1,7 @@
 #!/bin/sh
-# Installs damwatch: the binary, the systemd unit, the sysusers.d and tmpfiles.d snippets, the
-# example configuration, the guides, and the directories.
+# Installs damwatch: the binary, the systemd units (the daemon, and the daily database backup
+# with its timer), the sysusers.d and tmpfiles.d snippets, the example configuration, the
+# guides, and the directories.
 #
 # Usage: deploy/install.sh [--binary PATH] [--help]
 #
@@ -73,6 +74,8 @@ esac
 PREFIX=${PREFIX%/}
 
 unit_src=$here/damwatch.service
+backup_src=$here/damwatch-backup.service
+timer_src=$here/damwatch-backup.timer
 sysusers_src=$here/damwatch.sysusers
 tmpfiles_src=$here/damwatch.tmpfiles
 example_src=$root/config/damwatch.example.toml
@@ -80,7 +83,7 @@ example_src=$root/config/damwatch.example.toml
 # Check every source before changing anything, so a failed run leaves no half-installed tree.
 [ -f "$binary" ] || die "binary not found: $binary (build it with 'cargo build --release', or pass --binary PATH)"
 [ -x "$binary" ] || die "binary is not executable: $binary"
-for f in "$unit_src" "$sysusers_src" "$tmpfiles_src"; do
+for f in "$unit_src" "$backup_src" "$timer_src" "$sysusers_src" "$tmpfiles_src"; do
     [ -f "$f" ] || die "missing $f: run this script from a complete damwatch source tree"
 done
 [ -f "$example_src" ] || die "missing $example_src: the example configuration (config/damwatch.example.toml of the source tree) is needed for /etc/damwatch/damwatch.toml and its copy in the docs; nothing was installed"
@@ -112,15 +115,20 @@ install_file() {
     mv -f -- "$tmp" "$dest"
 }
 
-# The unit names /usr/bin/damwatch and /usr/share/doc/damwatch; follow PREFIX.
+# The units name /usr/bin/damwatch and /usr/share/doc/damwatch; follow PREFIX.
 unit_tmp=$(mktemp "${TMPDIR:-/tmp}/damwatch-unit.XXXXXX")
-trap 'rm -f -- "$unit_tmp"' EXIT
+backup_tmp=$(mktemp "${TMPDIR:-/tmp}/damwatch-backup.XXXXXX")
+trap 'rm -f -- "$unit_tmp" "$backup_tmp"' EXIT
 sed -e "s|/usr/bin/damwatch|$bindir/damwatch|g" \
     -e "s|/usr/share/doc/damwatch|$docdir|g" "$unit_src" >"$unit_tmp"
+sed -e "s|/usr/bin/damwatch|$bindir/damwatch|g" \
+    -e "s|/usr/share/doc/damwatch|$docdir|g" "$backup_src" >"$backup_tmp"
 
 say "installing into ${DESTDIR:-/} (PREFIX=${PREFIX:-/})"
 install_file "$binary" "$bindir/damwatch" 0755
 install_file "$unit_tmp" "$unitdir/damwatch.service" 0644
+install_file "$backup_tmp" "$unitdir/damwatch-backup.service" 0644
+install_file "$timer_src" "$unitdir/damwatch-backup.timer" 0644
 install_file "$sysusers_src" "$sysusersdir/damwatch.conf" 0644
 install_file "$tmpfiles_src" "$tmpfilesdir/damwatch.conf" 0644
 install_file "$example_src" "$docdir/damwatch.example.toml" 0644
@@ -132,6 +140,7 @@ done
 # Directories with the modes of deploy/damwatch.tmpfiles (ownership follows below, live only).
 mkdir_mode "$confdir" 0750
 mkdir_mode /var/lib/damwatch 0750
+mkdir_mode /var/backups/damwatch 0750
 mkdir_mode /srv/damwatch 2770
 
 # The configuration: only if there is none. It holds no secret (the SMTP password is a separate
@@ -164,7 +173,7 @@ if command -v systemd-tmpfiles >/dev/null 2>&1 && getent group damwatch >/dev/nu
     systemd-tmpfiles --create "$tmpfilesdir/damwatch.conf"
     say "directories set up (systemd-tmpfiles)"
 elif getent group damwatch >/dev/null 2>&1; then
-    chown damwatch:damwatch /var/lib/damwatch /srv/damwatch
+    chown damwatch:damwatch /var/lib/damwatch /var/backups/damwatch /srv/damwatch
     chmod 2770 /srv/damwatch
     chown root:damwatch "$confdir"
     if [ ! -e "$confdir/smtp-password" ]; then
@@ -188,4 +197,6 @@ $prog: done. Next steps:
   2. put the SMTP password into $confdir/smtp-password (if the server needs AUTH)
   3. add the scanner's upload account to the damwatch group: usermod -aG damwatch UPLOADER
   4. systemctl enable --now damwatch.service
+  5. systemctl enable --now damwatch-backup.timer   (a daily checked copy in /var/backups/damwatch;
+     copy that folder off the machine too)
 EOF

@@ -90,6 +90,11 @@ enum Command {
         after_help = "Examples:\n  damwatch test-email                            to every configured recipient\n  damwatch test-email --to engineer@dam.example.org"
     )]
     TestEmail(damwatch::ops::TestEmailArgs),
+    /// Write a consistent, checked copy of the database (safe while the daemon runs).
+    #[command(
+        after_help = "Examples:\n  damwatch backup --to /var/backups/damwatch --keep 14    dated copies, the newest 14 kept\n  damwatch backup --to /mnt/usb/damwatch-before-upgrade.db"
+    )]
+    Backup(damwatch::store::backup::BackupArgs),
 }
 
 fn main() -> ExitCode {
@@ -144,6 +149,7 @@ fn main() -> ExitCode {
         Command::Alerts(a) => damwatch::ops::run_alerts(&config, a),
         Command::Status(a) => damwatch::ops::run_status(&config, a),
         Command::TestEmail(a) => damwatch::ops::run_test_email(&config, a),
+        Command::Backup(a) => damwatch::store::backup::run_backup(&config, a),
         Command::PrintConfig => {
             print!("{}", damwatch::config::EXAMPLE);
             Ok(())

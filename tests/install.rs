@@ -211,6 +211,16 @@ fn install_twice_gives_the_same_tree_with_the_expected_files_and_modes() {
         &fs::read(src.join("deploy/damwatch.service")).unwrap(),
     );
     file(
+        "lib/systemd/system/damwatch-backup.service",
+        0o644,
+        &fs::read(src.join("deploy/damwatch-backup.service")).unwrap(),
+    );
+    file(
+        "lib/systemd/system/damwatch-backup.timer",
+        0o644,
+        &fs::read(src.join("deploy/damwatch-backup.timer")).unwrap(),
+    );
+    file(
         "usr/lib/sysusers.d/damwatch.conf",
         0o644,
         &fs::read(src.join("deploy/damwatch.sysusers")).unwrap(),
@@ -242,7 +252,12 @@ fn install_twice_gives_the_same_tree_with_the_expected_files_and_modes() {
     let dirs = tmpfiles_dirs(&snippet);
     assert_eq!(
         dirs.keys().map(String::as_str).collect::<Vec<_>>(),
-        ["/etc/damwatch", "/srv/damwatch", "/var/lib/damwatch"]
+        [
+            "/etc/damwatch",
+            "/srv/damwatch",
+            "/var/backups/damwatch",
+            "/var/lib/damwatch"
+        ]
     );
     for (path, mode) in &dirs {
         let p = dest.join(path.trim_start_matches('/'));
@@ -338,6 +353,15 @@ fn prefix_moves_the_binary_and_the_units_execstart() {
         "ExecStart= does not follow PREFIX:\n{unit}"
     );
     assert!(!unit.contains("/usr/bin/damwatch"));
+    let backup =
+        fs::read_to_string(dest.join("lib/systemd/system/damwatch-backup.service")).unwrap();
+    assert!(
+        backup
+            .lines()
+            .any(|l| l.starts_with("ExecStart=/opt/damwatch/bin/damwatch backup ")),
+        "the backup's ExecStart= does not follow PREFIX:\n{backup}"
+    );
+    assert!(!backup.contains("/usr/bin/damwatch"));
     assert!(
         dest.join("opt/damwatch/share/doc/damwatch/damwatch.example.toml")
             .is_file()
@@ -345,10 +369,12 @@ fn prefix_moves_the_binary_and_the_units_execstart() {
 }
 
 /// `systemd-analyze verify` refuses a unit whose ExecStart= binary does not exist, and
-/// `--root` would need a whole systemd tree; so the check runs on a copy whose ExecStart= names
-/// the dummy binary by its absolute path. Everything else is the installed unit, byte for byte.
+/// `--root` would need a whole systemd tree; so the check runs on copies whose ExecStart= names
+/// the dummy binary by its absolute path. Everything else is the installed units, byte for byte:
+/// the daemon, the backup service and its timer (verified together: the timer names the
+/// service).
 #[test]
-fn systemd_analyze_verify_accepts_the_unit() {
+fn systemd_analyze_verify_accepts_the_units() {
     if !on_path("systemd-analyze") {
         println!("skipped: systemd-analyze is not on PATH (apt-get install systemd provides it)");
         return;
@@ -357,15 +383,30 @@ fn systemd_analyze_verify_accepts_the_unit() {
     let bin = dummy_binary(tmp.path());
     let unit = fs::read_to_string(repo().join("deploy/damwatch.service")).unwrap();
     assert!(unit.contains("ExecStart=/usr/bin/damwatch run --config /etc/damwatch/damwatch.toml"));
-    let copy = tmp.path().join("damwatch.service");
-    fs::write(
-        &copy,
-        unit.replace("/usr/bin/damwatch", &bin.display().to_string()),
-    )
-    .unwrap();
+    let backup = fs::read_to_string(repo().join("deploy/damwatch-backup.service")).unwrap();
+    assert!(backup.contains(
+        "ExecStart=/usr/bin/damwatch backup --config /etc/damwatch/damwatch.toml --to /var/backups/damwatch --keep 14"
+    ));
+    let mut copies = Vec::new();
+    for (name, text) in [
+        ("damwatch.service", unit),
+        ("damwatch-backup.service", backup),
+        (
+            "damwatch-backup.timer",
+            fs::read_to_string(repo().join("deploy/damwatch-backup.timer")).unwrap(),
+        ),
+    ] {
+        let copy = tmp.path().join(name);
+        fs::write(
+            &copy,
+            text.replace("/usr/bin/damwatch", &bin.display().to_string()),
+        )
+        .unwrap();
+        copies.push(copy);
+    }
     let o = Command::new("systemd-analyze")
         .arg("verify")
-        .arg(&copy)
+        .args(&copies)
         .output()
         .unwrap();
     let text = format!(
@@ -374,7 +415,7 @@ fn systemd_analyze_verify_accepts_the_unit() {
         String::from_utf8_lossy(&o.stderr)
     );
     // verify exits 0 even for unknown keys and unparsable values, which it only prints; so any
-    // line about the unit is a failure too.
+    // line about the units is a failure too.
     let about_unit: Vec<&str> = text.lines().filter(|l| l.contains("damwatch")).collect();
     assert!(
         o.status.success() && about_unit.is_empty(),
@@ -477,6 +518,7 @@ fn sysusers_and_tmpfiles_apply_to_the_staged_tree() {
         (m.uid(), m.gid())
     };
     assert_eq!(owner("var/lib/damwatch"), (uid, gid));
+    assert_eq!(owner("var/backups/damwatch"), (uid, gid));
     assert_eq!(owner("srv/damwatch"), (uid, gid));
     assert_eq!(owner("etc/damwatch"), (0, gid));
     assert_eq!(owner("etc/damwatch/smtp-password"), (0, gid));

@@ -1,0 +1,425 @@
+//! `damwatch backup`: a consistent copy of the database, taken while the daemon runs.
+//!
+//! In: the open store and a target (a file, or a folder for dated copies). Out: the copy,
+//! checked, and a summary of what it holds.
+//!
+//! Copying `damwatch.db` with `cp` while the daemon writes can give a torn copy: the database
+//! file and its write-ahead log change between the two reads, and a copy without the WAL lacks
+//! the last commits. SQLite's `VACUUM INTO` instead writes the database as one read
+//! transaction sees it: every epoch is in the copy whole (its field results, comparisons,
+//! trends, alerts and emails) or not at all, and the daemon keeps writing meanwhile (WAL
+//! readers do not block the writer). The copy is compacted and needs no WAL beside it.
+//!
+//! The copy is written under a hidden temporary name in the target's folder, then checked
+//! (`PRAGMA integrity_check` and `foreign_key_check`, opened read-only), flushed to disk, and
+//! only then renamed to its name; a failed or interrupted backup never leaves a file under the
+//! backup's name. With a folder as target, the copy is named `damwatch-YYYYMMDDTHHMMSSZ.db`
+//! (UTC, so that names sort by time) and `--keep N` removes the oldest such files beyond the
+//! newest N, after the new one is in place. Nothing else in the folder is touched, and nothing
+//! is ever removed from the database itself.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use chrono::{DateTime, Utc};
+use sqlx::sqlite::SqliteConnectOptions;
+use sqlx::{ConnectOptions, Connection, Row};
+
+use super::Store;
+
+/// `damwatch backup` options.
+#[derive(Debug, Clone, clap::Args)]
+pub struct BackupArgs {
+    /// Where to write the copy: a file name (which must not exist), or an existing folder, in
+    /// which the copy is named damwatch-YYYYMMDDTHHMMSSZ.db.
+    #[arg(long, value_name = "PATH")]
+    pub to: PathBuf,
+    /// With a folder as --to: keep only the newest N dated copies there (older
+    /// damwatch-*.db files are removed after the new copy is in place).
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(1..))]
+    pub keep: Option<u32>,
+}
+
+/// What a finished backup holds.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BackupSummary {
+    /// The copy.
+    pub path: PathBuf,
+    /// Its size, bytes.
+    pub size_bytes: u64,
+    /// Structures in it.
+    pub structures: i64,
+    /// Epochs in it (accepted, failed and quarantined).
+    pub epochs: i64,
+    /// Per-field results in it.
+    pub field_results: i64,
+    /// When the newest epoch in it was processed (`None`: no epoch yet).
+    pub last_processed_at: Option<String>,
+    /// Older dated copies removed by `--keep`.
+    pub removed: Vec<PathBuf>,
+}
+
+/// Why a backup failed; the message names the file.
+#[derive(Debug, thiserror::Error)]
+pub enum BackupError {
+    /// The target cannot be used as asked.
+    #[error("{}: {reason}", path.display())]
+    Target {
+        /// The target.
+        path: PathBuf,
+        /// Why not.
+        reason: String,
+    },
+    /// SQLite failed writing or checking the copy.
+    #[error("backup to {}: {what}: {source}", path.display())]
+    Sqlite {
+        /// The copy being written.
+        path: PathBuf,
+        /// The step.
+        what: &'static str,
+        /// SQLite's error.
+        source: sqlx::Error,
+    },
+    /// The copy was written but is not sound (it was removed).
+    #[error("backup to {}: the copy failed its check ({reason}); it was removed", path.display())]
+    Check {
+        /// The copy.
+        path: PathBuf,
+        /// What the check reported.
+        reason: String,
+    },
+    /// A file operation on the copy failed.
+    #[error("backup to {}: {what}: {source}", path.display())]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The step.
+        what: &'static str,
+        /// The error.
+        source: std::io::Error,
+    },
+}
+
+/// The name of a dated copy taken at `at`.
+pub fn dated_name(at: DateTime<Utc>) -> String {
+    format!("damwatch-{}.db", at.format("%Y%m%dT%H%M%SZ"))
+}
+
+/// True for a name [`dated_name`] makes (the only files `--keep` removes).
+fn is_dated_name(name: &str) -> bool {
+    let Some(stamp) = name
+        .strip_prefix("damwatch-")
+        .and_then(|s| s.strip_suffix(".db"))
+    else {
+        return false;
+    };
+    stamp.len() == 16
+        && stamp.bytes().enumerate().all(|(i, b)| match i {
+            8 => b == b'T',
+            15 => b == b'Z',
+            _ => b.is_ascii_digit(),
+        })
+}
+
+/// Writes a checked copy of `store`'s database to `args.to` (taken at `now`, which names a
+/// dated copy), then applies `--keep`.
+pub async fn backup(
+    store: &Store,
+    args: &BackupArgs,
+    now: DateTime<Utc>,
+) -> Result<BackupSummary, BackupError> {
+    let folder_mode = args.to.is_dir();
+    let target = if folder_mode {
+        args.to.join(dated_name(now))
+    } else {
+        if args.keep.is_some() {
+            return Err(BackupError::Target {
+                path: args.to.clone(),
+                reason: "--keep needs a folder as --to (it keeps the newest dated copies there)"
+                    .into(),
+            });
+        }
+        args.to.clone()
+    };
+    if target.exists() {
+        return Err(BackupError::Target {
+            path: target,
+            reason: "exists already: a backup never overwrites a file (name another file, or give a folder)".into(),
+        });
+    }
+    let dir = match target.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    if !dir.is_dir() {
+        return Err(BackupError::Target {
+            path: target,
+            reason: format!("the folder {} does not exist", dir.display()),
+        });
+    }
+    let same = |a: &Path, b: &Path| matches!((a.canonicalize(), b.canonicalize()), (Ok(x), Ok(y)) if x == y);
+    if same(&dir, store.path().parent().unwrap_or(Path::new("."))) {
+        tracing::warn!(
+            folder = %dir.display(),
+            "the backup is written beside the database: a failed disk takes both; prefer another disk or machine"
+        );
+    }
+    let name = target
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "damwatch.db".into());
+    let tmp = dir.join(format!(".{name}.partial"));
+    let result = write_checked(store, &tmp).await;
+    let summary = match result {
+        Ok(s) => s,
+        Err(e) => {
+            let _ = std::fs::remove_file(&tmp);
+            return Err(e);
+        }
+    };
+    std::fs::rename(&tmp, &target).map_err(|source| {
+        let _ = std::fs::remove_file(&tmp);
+        BackupError::Io {
+            path: target.clone(),
+            what: "renaming the checked copy into place",
+            source,
+        }
+    })?;
+    // The rename is durable only once the folder is flushed.
+    if let Ok(d) = std::fs::File::open(&dir) {
+        let _ = d.sync_all();
+    }
+    let mut summary = BackupSummary {
+        path: target,
+        ..summary
+    };
+    if folder_mode && let Some(keep) = args.keep {
+        summary.removed = prune(&dir, keep as usize)?;
+    }
+    Ok(summary)
+}
+
+/// `VACUUM INTO tmp`, then the check of the copy and its flush to disk.
+async fn write_checked(store: &Store, tmp: &Path) -> Result<BackupSummary, BackupError> {
+    let sql_err = |what: &'static str| {
+        let path = tmp.to_path_buf();
+        move |source| BackupError::Sqlite {
+            path: path.clone(),
+            what,
+            source,
+        }
+    };
+    let Some(tmp_str) = tmp.to_str() else {
+        return Err(BackupError::Target {
+            path: tmp.to_path_buf(),
+            reason: "the path is not UTF-8, which SQLite needs".into(),
+        });
+    };
+    if tmp.exists() {
+        // Left by an interrupted backup: never a backup under its real name.
+        std::fs::remove_file(tmp).map_err(|source| BackupError::Io {
+            path: tmp.to_path_buf(),
+            what: "removing an interrupted earlier copy",
+            source,
+        })?;
+    }
+    {
+        let mut conn = store.conn().await.map_err(|e| BackupError::Target {
+            path: store.path().to_path_buf(),
+            reason: format!("cannot use the database: {e}"),
+        })?;
+        sqlx::query("VACUUM INTO ?")
+            .bind(tmp_str)
+            .execute(&mut *conn)
+            .await
+            .map_err(sql_err("writing the copy (VACUUM INTO)"))?;
+    }
+    let summary = check_copy(tmp).await?;
+    let f = std::fs::File::open(tmp).map_err(|source| BackupError::Io {
+        path: tmp.to_path_buf(),
+        what: "opening the copy to flush it",
+        source,
+    })?;
+    f.sync_all().map_err(|source| BackupError::Io {
+        path: tmp.to_path_buf(),
+        what: "flushing the copy to disk",
+        source,
+    })?;
+    let size_bytes = f.metadata().map(|m| m.len()).unwrap_or(0);
+    Ok(BackupSummary {
+        size_bytes,
+        ..summary
+    })
+}
+
+/// Opens `path` read-only and checks it: SQLite's integrity check and foreign-key check, then
+/// what it holds. A copy that fails is reported as [`BackupError::Check`].
+pub async fn check_copy(path: &Path) -> Result<BackupSummary, BackupError> {
+    let sql_err = |what: &'static str| {
+        let path = path.to_path_buf();
+        move |source| BackupError::Sqlite {
+            path: path.clone(),
+            what,
+            source,
+        }
+    };
+    let mut conn = SqliteConnectOptions::new()
+        .filename(path)
+        .read_only(true)
+        .connect()
+        .await
+        .map_err(sql_err("opening the copy"))?;
+    let integrity: Vec<String> = sqlx::query_scalar("PRAGMA integrity_check")
+        .fetch_all(&mut conn)
+        .await
+        .map_err(sql_err("checking the copy (integrity_check)"))?;
+    if integrity != ["ok"] {
+        let _ = conn.close().await;
+        return Err(BackupError::Check {
+            path: path.to_path_buf(),
+            reason: integrity.into_iter().take(5).collect::<Vec<_>>().join("; "),
+        });
+    }
+    let broken = sqlx::query("PRAGMA foreign_key_check")
+        .fetch_all(&mut conn)
+        .await
+        .map_err(sql_err("checking the copy (foreign_key_check)"))?;
+    if !broken.is_empty() {
+        let _ = conn.close().await;
+        return Err(BackupError::Check {
+            path: path.to_path_buf(),
+            reason: format!("{} rows refer to rows that are missing", broken.len()),
+        });
+    }
+    let structures: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM structures")
+        .fetch_one(&mut conn)
+        .await
+        .map_err(sql_err("reading the copy"))?;
+    let row = sqlx::query("SELECT COUNT(*), MAX(processed_at) FROM epochs")
+        .fetch_one(&mut conn)
+        .await
+        .map_err(sql_err("reading the copy"))?;
+    let field_results: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM field_results")
+        .fetch_one(&mut conn)
+        .await
+        .map_err(sql_err("reading the copy"))?;
+    let _ = conn.close().await;
+    Ok(BackupSummary {
+        path: path.to_path_buf(),
+        size_bytes: std::fs::metadata(path).map(|m| m.len()).unwrap_or(0),
+        structures,
+        epochs: row.get(0),
+        field_results,
+        last_processed_at: row.get(1),
+        removed: Vec::new(),
+    })
+}
+
+/// Removes the oldest dated copies in `dir` beyond the newest `keep`; returns what it removed.
+fn prune(dir: &Path, keep: usize) -> Result<Vec<PathBuf>, BackupError> {
+    let io = |what: &'static str| {
+        let path = dir.to_path_buf();
+        move |source| BackupError::Io {
+            path: path.clone(),
+            what,
+            source,
+        }
+    };
+    let mut dated: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(io("listing the backup folder"))?
+        .filter_map(Result::ok)
+        .filter(|e| e.file_type().is_ok_and(|t| t.is_file()))
+        .filter(|e| e.file_name().to_str().is_some_and(is_dated_name))
+        .map(|e| e.path())
+        .collect();
+    // The names sort by time (fixed-width UTC stamps): newest last.
+    dated.sort();
+    let excess = dated.len().saturating_sub(keep);
+    let mut removed = Vec::new();
+    for old in dated.into_iter().take(excess) {
+        std::fs::remove_file(&old).map_err(io("removing an old copy"))?;
+        removed.push(old);
+    }
+    Ok(removed)
+}
+
+/// Runs `damwatch backup`.
+pub fn run_backup(config: &Path, args: &BackupArgs) -> anyhow::Result<()> {
+    super::report::block_on(async {
+        let (_, store) = super::report::open_configured(config, false).await?;
+        let started = Instant::now();
+        let s = backup(&store, args, Utc::now()).await?;
+        store.close().await;
+        println!(
+            "backup written: {} ({:.1} MB; structures {}, epochs {}, field results {}{}); integrity ok; {:.1} s",
+            s.path.display(),
+            s.size_bytes as f64 / 1e6,
+            s.structures,
+            s.epochs,
+            s.field_results,
+            s.last_processed_at
+                .as_deref()
+                .map(|t| format!(", last epoch processed at {t}"))
+                .unwrap_or_default(),
+            started.elapsed().as_secs_f64()
+        );
+        for r in &s.removed {
+            println!("removed the older copy {}", r.display());
+        }
+        Ok(())
+    })?
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use chrono::TimeZone;
+
+    #[test]
+    fn dated_names_sort_by_time_and_only_they_are_pruned() {
+        let a = dated_name(Utc.with_ymd_and_hms(2026, 1, 2, 3, 4, 5).unwrap());
+        assert_eq!(a, "damwatch-20260102T030405Z.db");
+        let b = dated_name(Utc.with_ymd_and_hms(2026, 11, 2, 3, 4, 5).unwrap());
+        assert!(a < b);
+        assert!(is_dated_name(&a) && is_dated_name(&b));
+        for other in [
+            "damwatch.db",
+            "damwatch-20260102T030405Z.db-wal",
+            "damwatch-2026010XT030405Z.db",
+            "damwatch-20260102T030405.db",
+            ".damwatch-20260102T030405Z.db.partial",
+            "notes.txt",
+        ] {
+            assert!(!is_dated_name(other), "{other}");
+        }
+        let dir = tempfile::tempdir().unwrap();
+        for n in [
+            "damwatch-20260101T000000Z.db",
+            "damwatch-20260103T000000Z.db",
+            "damwatch-20260102T000000Z.db",
+            "damwatch.db",
+            "notes.txt",
+        ] {
+            std::fs::write(dir.path().join(n), b"x").unwrap();
+        }
+        let removed = prune(dir.path(), 2).unwrap();
+        assert_eq!(
+            removed,
+            vec![dir.path().join("damwatch-20260101T000000Z.db")]
+        );
+        let mut left: Vec<String> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        left.sort();
+        assert_eq!(
+            left,
+            [
+                "damwatch-20260102T000000Z.db",
+                "damwatch-20260103T000000Z.db",
+                "damwatch.db",
+                "notes.txt"
+            ]
+        );
+    }
+}

@@ -329,4 +329,21 @@ async fn main() {
         len("bench.db"),
         len("bench.db-wal")
     );
+    // `damwatch backup` of that database (the WAL not yet checkpointed, as on a running site).
+    let args = damwatch::store::backup::BackupArgs {
+        to: dir.path().join("backup.db"),
+        keep: None,
+    };
+    let t = Instant::now();
+    let b = damwatch::store::backup::backup(&store, &args, Utc::now())
+        .await
+        .unwrap();
+    let backup_s = t.elapsed().as_secs_f64();
+    println!(
+        "backup: {:.1} MB ({} epochs, {} field results) written and checked in {backup_s:.2} s, {:.0} MB/s",
+        b.size_bytes as f64 / 1e6,
+        b.epochs,
+        b.field_results,
+        b.size_bytes as f64 / 1e6 / backup_s
+    );
 }

@@ -774,11 +774,29 @@ pub async fn status(
         crate::store::alerts::outbox_backlog(&mut *store.conn().await?, OutboxScope::NoStructure)
             .await?;
     let (other_pending, other_failed) = (other.pending, other.failed);
+    let backup = crate::store::backup::last(&mut *store.conn().await?)
+        .await
+        .context("reading the last backup")?;
+    let backup_age = |b: &crate::store::backup::BackupRow| {
+        store::parse_ts(&b.finished_at).map(|t| (now - t).num_seconds())
+    };
     match format {
         OpsFormat::Json => {
+            let last_backup = match &backup {
+                None => Value::Null,
+                Some(b) => json!({
+                    "path": b.path,
+                    "size_bytes": b.size_bytes,
+                    "epochs": b.epochs,
+                    "last_processed_at": b.last_processed_at,
+                    "finished_at": b.finished_at,
+                    "age_s": backup_age(b)?,
+                }),
+            };
             let v = json!({
                 "now": store::ts(now),
                 "database": store.path().display().to_string(),
+                "last_backup": last_backup,
                 "structures": all,
                 "outbox_other": {"pending": other_pending, "failed": other_failed},
             });
@@ -792,6 +810,21 @@ pub async fn status(
                 fmt_time(now),
                 store.path().display()
             )?;
+            match &backup {
+                None => writeln!(
+                    out,
+                    "last backup     none recorded (`damwatch backup`, damwatch-backup.timer)"
+                )?,
+                Some(b) => writeln!(
+                    out,
+                    "last backup     {} ({} ago): {}, {:.1} MB, {} epochs",
+                    fmt_stored(&b.finished_at),
+                    fmt_age(TimeDelta::seconds(backup_age(b)?)),
+                    b.path,
+                    b.size_bytes as f64 / 1e6,
+                    b.epochs
+                )?,
+            }
             for s in &all {
                 writeln!(out)?;
                 writeln!(out, "{}", s.structure)?;

@@ -4,8 +4,8 @@
 //! accepted epoch with all its field results and its comparison with the reference), pass
 //! SQLite's checks, and, taken after the last epoch while the daemon still runs (the last
 //! commits then live in the write-ahead log, which a plain file copy would miss), hold every
-//! accepted epoch. `--keep` leaves the newest dated copies. A copy restored as the database
-//! serves `damwatch report`.
+//! accepted epoch. `--keep` leaves the newest dated copies. Every backup is recorded, and
+//! `damwatch status` shows the last. A copy restored as the database serves `damwatch report`.
 
 mod daemon_support;
 
@@ -147,6 +147,35 @@ fn backups_taken_while_the_daemon_writes_hold_whole_epochs_and_restore() {
     assert_eq!(
         copy.count("SELECT COUNT(*) FROM outbox"),
         site.db.count("SELECT COUNT(*) FROM outbox")
+    );
+    // Recorded: `status` shows the last backup, in its table and its JSON.
+    let status = |format: &str| {
+        let o = Command::new(bin())
+            .args(["status", "--format", format, "--config"])
+            .arg(&cfg)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8_lossy(&o.stdout).into_owned()
+    };
+    let table = status("table");
+    // Recorded with its absolute path.
+    let last_abs = last.canonicalize().unwrap();
+    assert!(
+        table.lines().any(|l| l.starts_with("last backup")
+            && l.contains(last_abs.to_str().unwrap())
+            && l.contains(&format!("{} epochs", epochs + 1))),
+        "{table}"
+    );
+    let json: serde_json::Value = serde_json::from_str(&status("json")).unwrap();
+    assert_eq!(
+        json["last_backup"]["path"].as_str(),
+        last_abs.to_str(),
+        "{json}"
+    );
+    assert_eq!(
+        site.db.count("SELECT COUNT(*) FROM backups"),
+        i64::try_from(taken).unwrap() + 1
     );
     d.stop_ok();
 

@@ -60,6 +60,9 @@ pub struct HeartbeatInput<'a> {
     pub oldest_undelivered: Option<DateTime<Utc>>,
     /// Emails that failed for good (the server refused them).
     pub failed_emails: u64,
+    /// The last database backup recorded (`damwatch backup`): when its copy was in place, and
+    /// where.
+    pub last_backup: Option<(DateTime<Utc>, String)>,
     /// Sender.
     pub from: &'a Mailbox,
     /// Recipient lists: the heartbeat goes to both.
@@ -166,6 +169,16 @@ fn lines(input: &HeartbeatInput<'_>) -> (String, Vec<String>, Vec<String>) {
     } else {
         facts.push("Emails: every earlier email was delivered.".to_string());
     }
+    facts.push(match &input.last_backup {
+        Some((at, path)) => format!(
+            "Database backup: the last was written {} ({} ago) to {path}.",
+            ts(*at),
+            age(*at, now)
+        ),
+        None => "Database backup: none recorded. Enable damwatch-backup.timer or run \
+                 `damwatch backup` (operator guide: Backups of the database)."
+            .to_string(),
+    });
     let alerts = input
         .firing
         .iter()
@@ -305,6 +318,12 @@ mod tests {
             undelivered: 2,
             oldest_undelivered: t("2026-12-07T10:00:00Z").ok(),
             failed_emails: 0,
+            last_backup: t("2026-12-08T03:15:00Z").ok().map(|at| {
+                (
+                    at,
+                    "/var/backups/damwatch/damwatch-20261208T031500Z.db".into(),
+                )
+            }),
             from,
             recipients: lists,
             date: t("2026-12-08T08:00:00Z").unwrap_or_default(),
@@ -336,6 +355,8 @@ mod tests {
             "since the last heartbeat (2026-12-01 08:00 UTC): 4 accepted, 1 failed",
             "2 not yet delivered, 0 refused",
             "ALARM tilt-trend-alarm on field 001_002, firing since 2026-12-03 09:00 UTC, acknowledged",
+            // 03:15 to 08:00: 4 h 45 min.
+            "Database backup: the last was written 2026-12-08 03:15 UTC (4.8 hours ago) to /var/backups/damwatch/damwatch-20261208T031500Z.db.",
         ] {
             assert!(c.text.contains(want), "{want:?} not in:\n{}", c.text);
         }
@@ -356,6 +377,7 @@ mod tests {
         i.firing.clear();
         i.undelivered = 0;
         i.oldest_undelivered = None;
+        i.last_backup = None;
         let c = compose_heartbeat(&i).unwrap();
         assert_eq!(
             c.subject,
@@ -367,6 +389,7 @@ mod tests {
             "since the structure was first watched",
             "every earlier email was delivered",
             "Alerts firing: none.",
+            "Database backup: none recorded.",
         ] {
             assert!(c.text.contains(want), "{want:?} not in:\n{}", c.text);
         }

@@ -463,6 +463,12 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                                 // offers it again; the last attempt fails it.
                                 warn!(path = %p.display(), reason = %reason, attempt, of = READ_ATTEMPTS, "the file could not be read; nothing stored, it is read again at the next rescan");
                                 f.settler.forget(&p);
+                                if std::fs::symlink_metadata(&p)
+                                    .is_err_and(|e| e.kind() == std::io::ErrorKind::NotFound)
+                                {
+                                    // Moved away meanwhile: nothing to count any more.
+                                    f.pipeline.read_failures.clear(&p);
+                                }
                             }
                             Ok(o) => {
                                 if f.interruption.succeeded() {

@@ -76,8 +76,8 @@ impl ReadFailures {
         *n
     }
 
-    /// Forgets `path` (it was read, or it was failed).
-    fn clear(&self, path: &Path) {
+    /// Forgets `path` (it was read, or it was failed, or it is gone).
+    pub fn clear(&self, path: &Path) {
         self.0
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner)
@@ -601,6 +601,13 @@ impl Pipeline {
             })
             .collect();
         let backlog = store::alerts::outbox_backlog(conn, store::alerts::OutboxScope::All).await?;
+        let last_backup = match store::backup::last(&mut *conn)
+            .await
+            .context("reading the last backup")?
+        {
+            Some(b) => Some((store::parse_ts(&b.finished_at)?, b.path)),
+            None => None,
+        };
         let sequence: i64 = sqlx::query_scalar(
             "SELECT COUNT(*) FROM outbox WHERE structure_id = ? AND message_id LIKE ?",
         )
@@ -627,6 +634,7 @@ impl Pipeline {
                     .map(store::parse_ts)
                     .transpose()?,
                 failed_emails: u64::try_from(backlog.failed).unwrap_or(0),
+                last_backup,
                 from: &smtp.from,
                 recipients: lists,
                 date: now,

@@ -27,6 +27,33 @@ use sqlx::{ConnectOptions, Connection, Row};
 
 use super::Store;
 
+/// A backup as recorded in the database (the `backups` table).
+#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
+pub struct BackupRow {
+    /// The copy.
+    pub path: String,
+    /// Its size, bytes.
+    pub size_bytes: i64,
+    /// Epochs in it.
+    pub epochs: i64,
+    /// The newest epoch's processed_at in it.
+    pub last_processed_at: Option<String>,
+    /// When the backup started (RFC 3339 UTC).
+    pub started_at: String,
+    /// When its copy was in place (RFC 3339 UTC).
+    pub finished_at: String,
+}
+
+/// The last backup recorded, if any.
+pub async fn last(conn: &mut sqlx::SqliteConnection) -> Result<Option<BackupRow>, sqlx::Error> {
+    sqlx::query_as(
+        "SELECT path, size_bytes, epochs, last_processed_at, started_at, finished_at \
+         FROM backups ORDER BY finished_at DESC, id DESC LIMIT 1",
+    )
+    .fetch_optional(conn)
+    .await
+}
+
 /// `damwatch backup` options.
 #[derive(Debug, Clone, clap::Args)]
 pub struct BackupArgs {
@@ -164,10 +191,16 @@ pub async fn backup(
             "the backup is written beside the database: a failed disk takes both; prefer another disk or machine"
         );
     }
-    let name = target
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "damwatch.db".into());
+    let Some(file_name) = target.file_name().map(std::ffi::OsStr::to_os_string) else {
+        return Err(BackupError::Target {
+            path: target,
+            reason: "names no file".into(),
+        });
+    };
+    // Recorded and printed with its absolute path: `status` may run from anywhere.
+    let dir = dir.canonicalize().unwrap_or(dir);
+    let target = dir.join(&file_name);
+    let name = file_name.to_string_lossy();
     let tmp = dir.join(format!(".{name}.partial"));
     let result = write_checked(store, &tmp).await;
     let summary = match result {
@@ -193,10 +226,38 @@ pub async fn backup(
         path: target,
         ..summary
     };
+    record(store, &summary, now).await;
     if folder_mode && let Some(keep) = args.keep {
         summary.removed = prune(&dir, keep as usize)?;
     }
     Ok(summary)
+}
+
+/// Records a finished backup in the database, for `status` and the heartbeat email. A copy
+/// that was written and checked but not recorded (the database busy for longer than its
+/// timeout) is still a good copy: that is a warning, not a failed backup.
+async fn record(store: &Store, s: &BackupSummary, started: DateTime<Utc>) {
+    let result = async {
+        let mut conn = store.conn().await.map_err(|e| e.to_string())?;
+        sqlx::query(
+            "INSERT INTO backups (path, size_bytes, epochs, last_processed_at, started_at, \
+             finished_at) VALUES (?, ?, ?, ?, ?, ?)",
+        )
+        .bind(s.path.display().to_string())
+        .bind(i64::try_from(s.size_bytes).unwrap_or(i64::MAX))
+        .bind(s.epochs)
+        .bind(&s.last_processed_at)
+        .bind(super::ts(started))
+        .bind(super::now())
+        .execute(&mut *conn)
+        .await
+        .map(|_| ())
+        .map_err(|e| e.to_string())
+    }
+    .await;
+    if let Err(e) = result {
+        tracing::warn!(backup = %s.path.display(), error = %e, "the backup was written and checked but could not be recorded in the database (damwatch status will not show it)");
+    }
 }
 
 /// `VACUUM INTO tmp`, then the check of the copy and its flush to disk.

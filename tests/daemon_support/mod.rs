@@ -40,36 +40,13 @@ impl Daemon {
 
     /// As [`Daemon::start`], with more environment variables (systemd's `NOTIFY_SOCKET`, ...).
     pub fn start_with_env(config: &Path, log: &Path, env: &[(&str, &str)]) -> Daemon {
-        let err = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(log)
-            .unwrap();
-        let child = Command::new(bin())
-            .args(["run", "--config"])
-            .arg(config)
-            .env("RUST_LOG", "info")
-            .envs(env.iter().copied())
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(err)
-            .spawn()
-            .unwrap();
-        Daemon {
-            child,
-            log: log.to_path_buf(),
-        }
+        Self::spawn(Command::new(bin()), config, log, env)
     }
 
     /// As [`Daemon::start`], with `program` (a copy of the binary) run through `wrapper`
     /// (`setpriv --reuid=...`: another user); an empty `wrapper` runs `program` itself.
     pub fn start_wrapped(config: &Path, log: &Path, wrapper: &[&str], program: &Path) -> Daemon {
-        let err = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(log)
-            .unwrap();
-        let mut cmd = match wrapper.split_first() {
+        let cmd = match wrapper.split_first() {
             Some((first, rest)) => {
                 let mut c = Command::new(first);
                 c.args(rest).arg(program);
@@ -77,10 +54,22 @@ impl Daemon {
             }
             None => Command::new(program),
         };
+        Self::spawn(cmd, config, log, &[])
+    }
+
+    /// Runs `cmd run --config CONFIG` with `RUST_LOG=info` and then `env`, its stderr appended
+    /// to `log`.
+    fn spawn(mut cmd: Command, config: &Path, log: &Path, env: &[(&str, &str)]) -> Daemon {
+        let err = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(log)
+            .unwrap();
         let child = cmd
             .args(["run", "--config"])
             .arg(config)
             .env("RUST_LOG", "info")
+            .envs(env.iter().copied())
             .stdin(Stdio::null())
             .stdout(Stdio::null())
             .stderr(err)

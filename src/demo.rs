@@ -537,6 +537,7 @@ async fn summary(root: &Path, db: &Path, out: &mut dyn Write) -> anyhow::Result<
          \x20  damwatch --config {cfg} trend --structure {WALL} --metric angle --field {WALL_TILT_FIELD}\n\
          \x20  damwatch --config {cfg} trend --structure {SLOPE} --metric offset --plot slope.png\n\
          \x20  damwatch --config {cfg} export --structure {SLOPE}\n\
+         \x20  damwatch --config {cfg} backup --to demo-backup.db      (a checked copy of the database)\n\
          \x20  damwatch --config {cfg} run     (the daemon itself: drop more scans into drop/<name>/)"
     )?;
     Ok(())

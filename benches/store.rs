@@ -331,8 +331,9 @@ async fn main() {
     );
     // `damwatch backup` of that database (the WAL not yet checkpointed, as on a running site).
     let args = damwatch::store::backup::BackupArgs {
-        to: dir.path().join("backup.db"),
+        to: Some(dir.path().join("backup.db")),
         keep: None,
+        check: None,
     };
     let t = Instant::now();
     let b = damwatch::store::backup::backup(&store, &args, Utc::now())

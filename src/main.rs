@@ -92,7 +92,7 @@ enum Command {
     TestEmail(damwatch::ops::TestEmailArgs),
     /// Write a consistent, checked copy of the database (safe while the daemon runs).
     #[command(
-        after_help = "Examples:\n  damwatch backup --to /var/backups/damwatch --keep 14    dated copies, the newest 14 kept\n  damwatch backup --to /mnt/usb/damwatch-before-upgrade.db"
+        after_help = "Examples:\n  damwatch backup --to /var/backups/damwatch --keep 14    dated copies, the newest 14 kept\n  damwatch backup --to /mnt/usb/damwatch-before-upgrade.db\n  damwatch backup --check /var/backups/damwatch/damwatch-20261213T031500Z.db    before restoring it"
     )]
     Backup(damwatch::store::backup::BackupArgs),
 }
@@ -122,7 +122,8 @@ fn main() -> ExitCode {
             | Command::Info(_)
             | Command::PrintConfig
             | Command::Demo(_)
-    ) && !config.exists()
+    ) && !matches!(&cli.command, Command::Backup(a) if a.check.is_some())
+        && !config.exists()
     {
         eprintln!(
             "damwatch: {}",

@@ -211,6 +211,40 @@ fn backups_taken_while_the_daemon_writes_hold_whole_epochs_and_restore() {
         "{report}"
     );
 
+    // --check of a copy (no configuration needed), and of a damaged one.
+    let o = Command::new(bin())
+        .args(["backup", "--check"])
+        .arg(&last)
+        .output()
+        .unwrap();
+    let said = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success()
+            && said.contains("integrity ok")
+            && said.contains(&format!("epochs {}", epochs + 1)),
+        "{said}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let damaged = site.dir.path().join("damaged.db");
+    let mut bytes = std::fs::read(&last).unwrap();
+    // Overwrite the second page whole (a table's root: the schema on page 1 stays valid, so
+    // the file opens and only the check can tell). Pages are 16 KiB (see Store::open).
+    let page = 16384;
+    assert!(bytes.len() > 2 * page);
+    bytes[page..2 * page].fill(0x5a);
+    std::fs::write(&damaged, &bytes).unwrap();
+    let o = Command::new(bin())
+        .args(["backup", "--check"])
+        .arg(&damaged)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("damaged.db"),
+        "a damaged copy passed: {}{err}",
+        String::from_utf8_lossy(&o.stdout)
+    );
+
     // A backup never overwrites, and --keep needs a folder.
     for args in [
         vec!["--to", last.to_str().unwrap()],

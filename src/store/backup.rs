@@ -21,6 +21,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use anyhow::Context as _;
 use chrono::{DateTime, Utc};
 use sqlx::sqlite::SqliteConnectOptions;
 use sqlx::{ConnectOptions, Connection, Row};
@@ -56,15 +57,21 @@ pub async fn last(conn: &mut sqlx::SqliteConnection) -> Result<Option<BackupRow>
 
 /// `damwatch backup` options.
 #[derive(Debug, Clone, clap::Args)]
+#[command(group = clap::ArgGroup::new("what").required(true).args(["to", "check"]))]
 pub struct BackupArgs {
     /// Where to write the copy: a file name (which must not exist), or an existing folder, in
     /// which the copy is named damwatch-YYYYMMDDTHHMMSSZ.db.
     #[arg(long, value_name = "PATH")]
-    pub to: PathBuf,
+    pub to: Option<PathBuf>,
     /// With a folder as --to: keep only the newest N dated copies there (older
     /// damwatch-*.db files are removed after the new copy is in place).
-    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(1..))]
+    #[arg(long, value_name = "N", requires = "to", value_parser = clap::value_parser!(u32).range(1..))]
     pub keep: Option<u32>,
+    /// Instead of writing a copy, check an existing one (before restoring it): SQLite's
+    /// integrity and foreign-key checks, and what it holds. The configured database is not
+    /// opened.
+    #[arg(long, value_name = "FILE", conflicts_with = "to")]
+    pub check: Option<PathBuf>,
 }
 
 /// What a finished backup holds.
@@ -98,17 +105,17 @@ pub enum BackupError {
         reason: String,
     },
     /// SQLite failed writing or checking the copy.
-    #[error("backup to {}: {what}: {source}", path.display())]
+    #[error("{}: {what}: {error}", path.display())]
     Sqlite {
-        /// The copy being written.
+        /// The copy being written or checked.
         path: PathBuf,
         /// The step.
         what: &'static str,
-        /// SQLite's error.
-        source: sqlx::Error,
+        /// SQLite's error (in the message, not as a source: it would be printed twice).
+        error: sqlx::Error,
     },
     /// The copy was written but is not sound (it was removed).
-    #[error("backup to {}: the copy failed its check ({reason}); it was removed", path.display())]
+    #[error("{}: the copy failed its check ({reason})", path.display())]
     Check {
         /// The copy.
         path: PathBuf,
@@ -116,14 +123,14 @@ pub enum BackupError {
         reason: String,
     },
     /// A file operation on the copy failed.
-    #[error("backup to {}: {what}: {source}", path.display())]
+    #[error("{}: {what}: {error}", path.display())]
     Io {
         /// The file.
         path: PathBuf,
         /// The step.
         what: &'static str,
-        /// The error.
-        source: std::io::Error,
+        /// The error (in the message, not as a source: it would be printed twice).
+        error: std::io::Error,
     },
 }
 
@@ -155,18 +162,24 @@ pub async fn backup(
     args: &BackupArgs,
     now: DateTime<Utc>,
 ) -> Result<BackupSummary, BackupError> {
-    let folder_mode = args.to.is_dir();
+    let Some(to) = &args.to else {
+        return Err(BackupError::Target {
+            path: PathBuf::new(),
+            reason: "no --to given".into(),
+        });
+    };
+    let folder_mode = to.is_dir();
     let target = if folder_mode {
-        args.to.join(dated_name(now))
+        to.join(dated_name(now))
     } else {
         if args.keep.is_some() {
             return Err(BackupError::Target {
-                path: args.to.clone(),
+                path: to.clone(),
                 reason: "--keep needs a folder as --to (it keeps the newest dated copies there)"
                     .into(),
             });
         }
-        args.to.clone()
+        to.clone()
     };
     if target.exists() {
         return Err(BackupError::Target {
@@ -210,12 +223,12 @@ pub async fn backup(
             return Err(e);
         }
     };
-    std::fs::rename(&tmp, &target).map_err(|source| {
+    std::fs::rename(&tmp, &target).map_err(|error| {
         let _ = std::fs::remove_file(&tmp);
         BackupError::Io {
             path: target.clone(),
             what: "renaming the checked copy into place",
-            source,
+            error,
         }
     })?;
     // The rename is durable only once the folder is flushed.
@@ -264,10 +277,10 @@ async fn record(store: &Store, s: &BackupSummary, started: DateTime<Utc>) {
 async fn write_checked(store: &Store, tmp: &Path) -> Result<BackupSummary, BackupError> {
     let sql_err = |what: &'static str| {
         let path = tmp.to_path_buf();
-        move |source| BackupError::Sqlite {
+        move |error| BackupError::Sqlite {
             path: path.clone(),
             what,
-            source,
+            error,
         }
     };
     let Some(tmp_str) = tmp.to_str() else {
@@ -278,10 +291,10 @@ async fn write_checked(store: &Store, tmp: &Path) -> Result<BackupSummary, Backu
     };
     if tmp.exists() {
         // Left by an interrupted backup: never a backup under its real name.
-        std::fs::remove_file(tmp).map_err(|source| BackupError::Io {
+        std::fs::remove_file(tmp).map_err(|error| BackupError::Io {
             path: tmp.to_path_buf(),
             what: "removing an interrupted earlier copy",
-            source,
+            error,
         })?;
     }
     {
@@ -296,15 +309,15 @@ async fn write_checked(store: &Store, tmp: &Path) -> Result<BackupSummary, Backu
             .map_err(sql_err("writing the copy (VACUUM INTO)"))?;
     }
     let summary = check_copy(tmp).await?;
-    let f = std::fs::File::open(tmp).map_err(|source| BackupError::Io {
+    let f = std::fs::File::open(tmp).map_err(|error| BackupError::Io {
         path: tmp.to_path_buf(),
         what: "opening the copy to flush it",
-        source,
+        error,
     })?;
-    f.sync_all().map_err(|source| BackupError::Io {
+    f.sync_all().map_err(|error| BackupError::Io {
         path: tmp.to_path_buf(),
         what: "flushing the copy to disk",
-        source,
+        error,
     })?;
     let size_bytes = f.metadata().map(|m| m.len()).unwrap_or(0);
     Ok(BackupSummary {
@@ -318,10 +331,10 @@ async fn write_checked(store: &Store, tmp: &Path) -> Result<BackupSummary, Backu
 pub async fn check_copy(path: &Path) -> Result<BackupSummary, BackupError> {
     let sql_err = |what: &'static str| {
         let path = path.to_path_buf();
-        move |source| BackupError::Sqlite {
+        move |error| BackupError::Sqlite {
             path: path.clone(),
             what,
-            source,
+            error,
         }
     };
     let mut conn = SqliteConnectOptions::new()
@@ -380,10 +393,10 @@ pub async fn check_copy(path: &Path) -> Result<BackupSummary, BackupError> {
 fn prune(dir: &Path, keep: usize) -> Result<Vec<PathBuf>, BackupError> {
     let io = |what: &'static str| {
         let path = dir.to_path_buf();
-        move |source| BackupError::Io {
+        move |error| BackupError::Io {
             path: path.clone(),
             what,
-            source,
+            error,
         }
     };
     let mut dated: Vec<PathBuf> = std::fs::read_dir(dir)
@@ -407,9 +420,33 @@ fn prune(dir: &Path, keep: usize) -> Result<Vec<PathBuf>, BackupError> {
 /// Runs `damwatch backup`.
 pub fn run_backup(config: &Path, args: &BackupArgs) -> anyhow::Result<()> {
     super::report::block_on(async {
+        if let Some(copy) = &args.check {
+            if !copy.is_file() {
+                anyhow::bail!("{}: no such file", copy.display());
+            }
+            let s = check_copy(copy).await?;
+            println!(
+                "{}: integrity ok ({:.1} MB; structures {}, epochs {}, field results {}{})",
+                copy.display(),
+                s.size_bytes as f64 / 1e6,
+                s.structures,
+                s.epochs,
+                s.field_results,
+                s.last_processed_at
+                    .as_deref()
+                    .map(|t| format!(", last epoch processed at {t}"))
+                    .unwrap_or_default()
+            );
+            return Ok(());
+        }
         let (_, store) = super::report::open_configured(config, false).await?;
         let started = Instant::now();
-        let s = backup(&store, args, Utc::now()).await?;
+        let s = backup(&store, args, Utc::now()).await.with_context(|| {
+            format!(
+                "backup to {} failed",
+                args.to.as_deref().unwrap_or(Path::new("")).display()
+            )
+        })?;
         store.close().await;
         println!(
             "backup written: {} ({:.1} MB; structures {}, epochs {}, field results {}{}); integrity ok; {:.1} s",

@@ -444,29 +444,32 @@ fn systemd_analyze_security_exposure_is_at_most_2() {
         println!("skipped: systemd-analyze {version:?} has no --offline (needs systemd >= 250)");
         return;
     }
-    let o = Command::new("systemd-analyze")
-        .args(["security", "--offline=true", "--no-pager"])
-        .arg(repo().join("deploy/damwatch.service"))
-        .output()
-        .unwrap();
-    let text = String::from_utf8_lossy(&o.stdout);
-    let line = text
-        .lines()
-        .find(|l| l.contains("Overall exposure level"))
-        .unwrap_or_else(|| {
-            panic!(
-                "no exposure line:\n{text}\n{}",
-                String::from_utf8_lossy(&o.stderr)
-            )
-        });
-    let score: f64 = line
-        .rsplit(':')
-        .next()
-        .and_then(|s| s.split_whitespace().next())
-        .and_then(|s| s.parse().ok())
-        .unwrap_or_else(|| panic!("cannot read the score in {line:?}"));
-    println!("{}", line.trim());
-    assert!(score <= 2.0, "exposure {score} > 2.0: {line}");
+    // The daemon, and the backup service that reads its database at night.
+    for unit in ["damwatch.service", "damwatch-backup.service"] {
+        let o = Command::new("systemd-analyze")
+            .args(["security", "--offline=true", "--no-pager"])
+            .arg(repo().join("deploy").join(unit))
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&o.stdout);
+        let line = text
+            .lines()
+            .find(|l| l.contains("Overall exposure level"))
+            .unwrap_or_else(|| {
+                panic!(
+                    "{unit}: no exposure line:\n{text}\n{}",
+                    String::from_utf8_lossy(&o.stderr)
+                )
+            });
+        let score: f64 = line
+            .rsplit(':')
+            .next()
+            .and_then(|s| s.split_whitespace().next())
+            .and_then(|s| s.parse().ok())
+            .unwrap_or_else(|| panic!("{unit}: cannot read the score in {line:?}"));
+        println!("{}", line.trim());
+        assert!(score <= 2.0, "{unit}: exposure {score} > 2.0: {line}");
+    }
 }
 
 /// systemd-sysusers and systemd-tmpfiles applied to the installed snippets inside the DESTDIR

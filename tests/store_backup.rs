@@ -245,6 +245,20 @@ fn backups_taken_while_the_daemon_writes_hold_whole_epochs_and_restore() {
         String::from_utf8_lossy(&o.stdout)
     );
 
+    // An empty file is a valid, empty SQLite database, but no damwatch database.
+    let empty = site.dir.path().join("empty.db");
+    std::fs::write(&empty, b"").unwrap();
+    let o = Command::new(bin())
+        .args(["backup", "--check"])
+        .arg(&empty)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("not a damwatch database"),
+        "{err}"
+    );
+
     // A backup never overwrites, and --keep needs a folder.
     for args in [
         vec!["--to", last.to_str().unwrap()],

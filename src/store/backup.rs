@@ -365,6 +365,22 @@ pub async fn check_copy(path: &Path) -> Result<BackupSummary, BackupError> {
             reason: format!("{} rows refer to rows that are missing", broken.len()),
         });
     }
+    let tables: Vec<String> = sqlx::query_scalar(
+        "SELECT name FROM sqlite_master WHERE type = 'table' \
+         AND name IN ('structures', 'epochs', 'field_results')",
+    )
+    .fetch_all(&mut conn)
+    .await
+    .map_err(sql_err("reading the copy"))?;
+    if tables.len() != 3 {
+        let _ = conn.close().await;
+        return Err(BackupError::Check {
+            path: path.to_path_buf(),
+            reason:
+                "not a damwatch database: it has no structures, epochs and field_results tables"
+                    .into(),
+        });
+    }
     let structures: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM structures")
         .fetch_one(&mut conn)
         .await

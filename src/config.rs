@@ -113,6 +113,7 @@ struct RawConfig {
 struct RawStore {
     path: Option<PathBuf>,
     min_free_mb: Option<u64>,
+    backup_every: Option<String>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -180,6 +181,10 @@ pub struct StoreConfig {
     /// more when 30 epochs at the database's mean growth need more). Default
     /// [`DEFAULT_MIN_FREE_MB`].
     pub min_free_mb: u64,
+    /// How often a database backup (`damwatch backup`) is expected: the daemon raises
+    /// `system:backup_stale` when the last one recorded is older than 1.5 × this. `None`: not
+    /// checked.
+    pub backup_every: Option<std::time::Duration>,
 }
 
 /// Default of `[store] min_free_mb`: 1 GiB.
@@ -505,6 +510,16 @@ impl Config {
             .as_ref()
             .and_then(|s| s.min_free_mb)
             .unwrap_or(DEFAULT_MIN_FREE_MB);
+        let backup_every = match raw.store.as_ref().and_then(|s| s.backup_every.as_deref()) {
+            None => None,
+            Some(e) => {
+                let every = ck.duration("store.backup_every", e)?;
+                if every.is_zero() {
+                    return Err(ck.err("store.backup_every", "must be longer than 0 s"));
+                }
+                Some(every)
+            }
+        };
         let store = StoreConfig {
             path: raw
                 .store
@@ -512,6 +527,7 @@ impl Config {
                 .map(|p| ck.resolve(&p))
                 .unwrap_or_else(|| PathBuf::from(DEFAULT_STORE_PATH)),
             min_free_mb,
+            backup_every,
         };
         let daemon = match raw.daemon {
             None => DaemonConfig::default(),
@@ -752,7 +768,16 @@ impl Config {
         let mut s = String::new();
         let d = &self.daemon;
         let _ = writeln!(s, "{}: valid", self.source.display());
-        let _ = writeln!(s, "database: {}", self.store.path.display());
+        let _ = writeln!(
+            s,
+            "database: {}{}",
+            self.store.path.display(),
+            match self.store.backup_every {
+                Some(e) =>
+                    format!(", a backup expected every {e:?} (backup overdue after 1.5 times that)"),
+                None => ", backups not checked (no store.backup_every)".to_string(),
+            }
+        );
         let _ = writeln!(
             s,
             "daemon: settle {:?}, rescan every {:?}, processed files: {}, watcher: {}",
@@ -953,6 +978,38 @@ control_fields = ["000_000"]
         assert_eq!(s.alert_rules[0].persistence, 2);
         assert_eq!(s.recipients.alarm.len(), 2);
         assert!(c.smtp.is_some());
+    }
+
+    #[test]
+    fn store_backup_every_is_a_positive_duration() {
+        let text = |line: &str| {
+            format!(
+                "version = 1\n[store]\npath = \"d.db\"\n{line}[[structure]]\nname = \"a\"\nsurface = \"concrete\"\nfield_size = 2\n"
+            )
+        };
+        let none = load(&text("")).unwrap();
+        assert_eq!(none.store.backup_every, None);
+        assert!(
+            none.summary().contains("backups not checked"),
+            "{}",
+            none.summary()
+        );
+        let daily = load(&text("backup_every = \"1d\"\n")).unwrap();
+        assert_eq!(daily.store.backup_every, Some(Duration::from_secs(86_400)));
+        assert!(
+            daily.summary().contains("a backup expected every"),
+            "{}",
+            daily.summary()
+        );
+        for (value, why) in [("0s", "longer than 0"), ("daily", "store.backup_every")] {
+            let e = load(&text(&format!("backup_every = \"{value}\"\n")))
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.contains(why) && e.contains("backup_every"),
+                "{value}: {e}"
+            );
+        }
     }
 
     #[test]

@@ -10,10 +10,11 @@ use std::collections::BTreeMap;
 
 use chrono::{DateTime, TimeDelta, Utc};
 use damwatch::alert::rules::{
-    Ack, AlertState, DiskSpace, EpochInput, EpochOutcome, Evaluation, FieldInput, Level, Metric,
-    Phase, RuleConfig, RuleMetric, SYSTEM_CONTROL_MOVED, SYSTEM_DISK_LOW, SYSTEM_EPOCH_FAILED,
-    SYSTEM_FIELD_UNUSABLE, SYSTEM_OVERDUE, SYSTEM_TMP_LOW, Silence, StructureRules, Transition,
-    TransitionKind, acknowledge, evaluate, tick, tick_with, validate_rules,
+    Ack, AlertState, BackupAge, DiskSpace, EpochInput, EpochOutcome, Evaluation, FieldInput, Level,
+    Metric, Phase, RuleConfig, RuleMetric, SYSTEM_BACKUP_STALE, SYSTEM_CONTROL_MOVED,
+    SYSTEM_DISK_LOW, SYSTEM_EPOCH_FAILED, SYSTEM_FIELD_UNUSABLE, SYSTEM_OVERDUE, SYSTEM_TMP_LOW,
+    Silence, StructureRules, TickMeasures, Transition, TransitionKind, acknowledge, evaluate, tick,
+    tick_measured, tick_with, validate_rules,
 };
 use damwatch::cluster::{FieldComparison, FieldStatus};
 use damwatch::trend::{TrendStats, TrendStatus};
@@ -284,6 +285,80 @@ fn reminders_come_every_repeat_every_while_firing() {
     assert_eq!(kinds(&esc), [(Some("f"), A, TransitionKind::Escalated)]);
     let ev = tick(&r, &esc.states, Some(h(50)), &[], h(50 + 24));
     assert_eq!(kinds(&ev), [(Some("f"), A, TransitionKind::Reminder)]);
+}
+
+#[test]
+fn backup_stale_fires_after_one_and_a_half_intervals_and_the_next_backup_resolves_it() {
+    let r = rules(&[]);
+    let at = |h: i64| day(0) + TimeDelta::hours(h);
+    let every = TimeDelta::days(1);
+    let check = |states: &[AlertState], now_h: i64, last_h: Option<i64>| {
+        tick_measured(
+            &r,
+            states,
+            Some(at(now_h)),
+            &[],
+            at(now_h),
+            &TickMeasures {
+                backup: Some(BackupAge {
+                    last: last_h.map(at),
+                    since: at(0),
+                    every,
+                }),
+                ..TickMeasures::default()
+            },
+        )
+    };
+    // No backup yet: quiet for 1.5 days from when the structure was first watched, then fired.
+    assert!(check(&[], 36, None).transitions.is_empty());
+    let ev = check(&[], 37, None);
+    assert_eq!(
+        kinds(&ev),
+        [(None, SYSTEM_BACKUP_STALE, TransitionKind::Firing)]
+    );
+    assert!(ev.transitions[0].notify);
+    assert!(
+        ev.transitions[0]
+            .message
+            .contains("no database backup is recorded"),
+        "{}",
+        ev.transitions[0].message
+    );
+    // Still none: no new transition (reminders only with a rule's repeat_every).
+    let ev = check(&ev.states, 40, None);
+    assert!(ev.transitions.is_empty());
+    assert_eq!(state(&ev, None, SYSTEM_BACKUP_STALE).phase, Phase::Firing);
+    // A backup at 41 h: resolved.
+    let ev = check(&ev.states, 42, Some(41));
+    assert_eq!(
+        kinds(&ev),
+        [(None, SYSTEM_BACKUP_STALE, TransitionKind::Resolved)]
+    );
+    // Daily backups keep it quiet; one that stops fires 36 h after the last, naming it.
+    let ev = check(&ev.states, 41 + 36, Some(41));
+    assert!(ev.transitions.is_empty());
+    let ev = check(&ev.states, 41 + 37, Some(41));
+    assert_eq!(
+        kinds(&ev),
+        [(None, SYSTEM_BACKUP_STALE, TransitionKind::Firing)]
+    );
+    assert!(
+        ev.transitions[0]
+            .message
+            .contains("the last database backup was written"),
+        "{}",
+        ev.transitions[0].message
+    );
+    // Without the check (no backup_every), nothing.
+    let ev = tick_measured(
+        &r,
+        &[],
+        Some(at(100)),
+        &[],
+        at(100),
+        &TickMeasures::default(),
+    );
+    assert!(ev.transitions.is_empty());
 }
 
 #[test]

@@ -111,6 +111,7 @@ field_size = 2.0
             disk: None,
             checked_reference: Default::default(),
             read_failures: Default::default(),
+            backup_every: None,
         }
     }
 

@@ -664,8 +664,8 @@ fn subject(
             .count()
     };
     use super::rules::{
-        SYSTEM_CONTROL_MOVED, SYSTEM_DISK_LOW, SYSTEM_EPOCH_FAILED, SYSTEM_FIELD_UNUSABLE,
-        SYSTEM_OVERDUE, SYSTEM_TMP_LOW,
+        SYSTEM_BACKUP_STALE, SYSTEM_CONTROL_MOVED, SYSTEM_DISK_LOW, SYSTEM_EPOCH_FAILED,
+        SYSTEM_FIELD_UNUSABLE, SYSTEM_OVERDUE, SYSTEM_TMP_LOW,
     };
     if sys(SYSTEM_EPOCH_FAILED) > 0 {
         parts.push("epoch failed".to_string());
@@ -678,6 +678,9 @@ fn subject(
     }
     if sys(SYSTEM_TMP_LOW) > 0 {
         parts.push("temporary space low".to_string());
+    }
+    if sys(SYSTEM_BACKUP_STALE) > 0 {
+        parts.push("backup overdue".to_string());
     }
     if sys(SYSTEM_CONTROL_MOVED) > 0 {
         parts.push("control fields moved".to_string());

@@ -49,6 +49,10 @@
 //! - [`SYSTEM_TMP_LOW`]: the temporary directory has less free space than the temporary copy
 //!   of the structure's largest spilled scan so far needs (raised by [`tick_with`]); resolved
 //!   like the disk-low alert. A scan that finds no room waits, unprocessed, until there is.
+//! - [`SYSTEM_BACKUP_STALE`]: with `[store] backup_every`, the last recorded database backup
+//!   is older than 1.5 × that, or none was recorded that long after the structure was first
+//!   watched (raised by [`tick_measured`]); resolved when a newer backup is recorded. The half
+//!   interval of slack lets a daily timer with its random delay and a slow copy pass.
 //! - [`SYSTEM_CONTROL_MOVED`]: a configured stable control field moved (over the limit of a
 //!   reference rule; significance alone is not enough): the epoch is probably misregistered, so its deformation
 //!   transitions are held back (not emitted, states not advanced) and this one data-quality
@@ -78,6 +82,31 @@ pub const SYSTEM_DISK_LOW: &str = "system:disk_low";
 
 /// Alert id of too little free space in the temporary directory for a scan's temporary copy.
 pub const SYSTEM_TMP_LOW: &str = "system:tmp_low";
+
+/// Alert id of a database backup that is overdue (`[store] backup_every`).
+pub const SYSTEM_BACKUP_STALE: &str = "system:backup_stale";
+
+/// The database backups as the time-driven checks see them (`[store] backup_every`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct BackupAge {
+    /// When the last recorded backup's copy was in place (`None`: none recorded).
+    pub last: Option<DateTime<Utc>>,
+    /// Where the count starts without a backup: when the daemon first watched the structure.
+    pub since: DateTime<Utc>,
+    /// `backup_every`.
+    pub every: TimeDelta,
+}
+
+/// What the time-driven checks measured besides the time (each `None` when not measured).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct TickMeasures<'a> {
+    /// The database's filesystem ([`SYSTEM_DISK_LOW`]).
+    pub disk: Option<DiskSpace>,
+    /// The temporary directory and its space ([`SYSTEM_TMP_LOW`]).
+    pub tmp: Option<(&'a std::path::Path, DiskSpace)>,
+    /// The database backups ([`SYSTEM_BACKUP_STALE`]).
+    pub backup: Option<BackupAge>,
+}
 
 /// Free space on the database's filesystem, as measured for [`tick_with`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -1359,6 +1388,48 @@ fn space_alert(m: &mut Machine<'_>, alert: &'static str, d: DiskSpace, what: &st
     }
 }
 
+/// Fires [`SYSTEM_BACKUP_STALE`] when the last backup (or, without one, the start of the
+/// count) is older than 1.5 × `every`; resolves it when a backup at most that old is recorded.
+fn backup_alert(m: &mut Machine<'_>, b: BackupAge, now: DateTime<Utc>) {
+    let phase = m.phase(None, SYSTEM_BACKUP_STALE);
+    let limit = b.every + b.every / 2;
+    let age = now - b.last.unwrap_or(b.since);
+    if age > limit && phase != Phase::Firing {
+        let message = match b.last {
+            Some(t) => format!(
+                "the last database backup was written {} ({} ago); one is expected every {}                  (`damwatch backup`, damwatch-backup.timer): without it a failed disk loses the                  history",
+                fmt_time(t),
+                fmt_span(age),
+                fmt_span(b.every)
+            ),
+            None => format!(
+                "no database backup is recorded; one is expected every {} (`damwatch backup`,                  damwatch-backup.timer): without it a failed disk loses the history",
+                fmt_span(b.every)
+            ),
+        };
+        m.system(
+            None,
+            SYSTEM_BACKUP_STALE,
+            TransitionKind::Firing,
+            Phase::Firing,
+            None,
+            message,
+        );
+    } else if phase == Phase::Firing
+        && let Some(t) = b.last
+        && age <= limit
+    {
+        m.system(
+            None,
+            SYSTEM_BACKUP_STALE,
+            TransitionKind::Resolved,
+            Phase::Resolved,
+            None,
+            format!("a database backup was written {}", fmt_time(t)),
+        );
+    }
+}
+
 /// [`tick`], with the free space of the database's filesystem (`disk`) and of the temporary
 /// directory (`tmp`: the directory and its space, against what the structure's largest spilled
 /// scan so far needs for its temporary copy) when they were measured: [`SYSTEM_DISK_LOW`] and
@@ -1372,7 +1443,34 @@ pub fn tick_with(
     disk: Option<DiskSpace>,
     tmp: Option<(&std::path::Path, DiskSpace)>,
 ) -> Evaluation {
+    tick_measured(
+        rules,
+        previous,
+        last_accepted_at,
+        silences,
+        now,
+        &TickMeasures {
+            disk,
+            tmp,
+            backup: None,
+        },
+    )
+}
+
+/// [`tick_with`], with the database backups too ([`SYSTEM_BACKUP_STALE`]).
+pub fn tick_measured(
+    rules: &StructureRules,
+    previous: &[AlertState],
+    last_accepted_at: Option<DateTime<Utc>>,
+    silences: &[Silence],
+    now: DateTime<Utc>,
+    measured: &TickMeasures<'_>,
+) -> Evaluation {
+    let (disk, tmp) = (measured.disk, measured.tmp);
     let mut m = Machine::new(rules, previous, now);
+    if let Some(b) = measured.backup {
+        backup_alert(&mut m, b, now);
+    }
     if let Some(d) = disk {
         space_alert(
             &mut m,

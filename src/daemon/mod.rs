@@ -77,9 +77,9 @@ fn order_key(p: &Path) -> (chrono::DateTime<chrono::Utc>, PathBuf) {
 }
 
 /// How often the time-driven checks run: a tenth of the shortest `expect_every`,
-/// `repeat_every` or `heartbeat_every` (an overdue alert, a reminder or a heartbeat is then at
-/// most 10 % late), at most hourly (a check is a few reads), at least every 100 ms (short test
-/// configurations).
+/// `repeat_every`, `heartbeat_every` or `[store] backup_every` (an overdue alert, a reminder or
+/// a heartbeat is then at most 10 % late), at most hourly (a check is a few reads), at least
+/// every 100 ms (short test configurations).
 pub fn tick_interval(config: &Config) -> Duration {
     let hour = Duration::from_secs(3600);
     config
@@ -93,6 +93,7 @@ pub fn tick_interval(config: &Config) -> Duration {
                     .filter_map(|r| r.repeat_every.and_then(|d| d.to_std().ok())),
             )
         })
+        .chain(config.store.backup_every)
         .map(|d| d / 10)
         .min()
         .unwrap_or(hour)
@@ -268,6 +269,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                 disk: Some((config.store.path.clone(), config.store.min_free_mb)),
                 checked_reference: Arc::default(),
                 read_failures: Arc::default(),
+                backup_every: config.store.backup_every,
             },
             interruption: interrupted::Interruption::default(),
             checks_interruption: interrupted::Interruption::default(),

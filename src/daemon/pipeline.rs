@@ -50,6 +50,9 @@ pub struct Pipeline {
     pub checked_reference: Arc<ingest::CheckedReference>,
     /// Files whose reading the operating system failed, with the attempts so far.
     pub read_failures: Arc<ReadFailures>,
+    /// `[store] backup_every`: the time-driven checks raise `system:backup_stale` when the
+    /// last recorded backup is older than 1.5 × this (`None`: not checked).
+    pub backup_every: Option<std::time::Duration>,
 }
 
 /// How many times a file is read when the operating system fails the read (a permission the
@@ -746,14 +749,33 @@ impl Pipeline {
             ),
             None => (None, None),
         };
-        let ev = rules::tick_with(
+        let backup = match self
+            .backup_every
+            .and_then(|e| chrono::TimeDelta::from_std(e).ok())
+        {
+            None => None,
+            Some(every) => {
+                let last = store::backup::last(&mut *conn)
+                    .await
+                    .context("reading the last backup")?;
+                Some(rules::BackupAge {
+                    last: last.map(|b| store::parse_ts(&b.finished_at)).transpose()?,
+                    since: store::parse_ts(&srow.created_at)?,
+                    every,
+                })
+            }
+        };
+        let ev = rules::tick_measured(
             &st.structure_rules(),
             &previous,
             last,
             &silences,
             now,
-            disk,
-            tmp.as_ref().map(|(d, s)| (d.as_path(), *s)),
+            &rules::TickMeasures {
+                disk,
+                tmp: tmp.as_ref().map(|(d, s)| (d.as_path(), *s)),
+                backup,
+            },
         );
         if ev.transitions.is_empty() {
             return Ok(None);

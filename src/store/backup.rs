@@ -93,6 +93,23 @@ pub struct BackupSummary {
     pub removed: Vec<PathBuf>,
 }
 
+impl BackupSummary {
+    /// What the copy holds, for people: size, counts and the last epoch's processing time.
+    pub fn holds(&self) -> String {
+        format!(
+            "{:.1} MB; structures {}, epochs {}, field results {}{}",
+            self.size_bytes as f64 / 1e6,
+            self.structures,
+            self.epochs,
+            self.field_results,
+            self.last_processed_at
+                .as_deref()
+                .map(|t| format!(", last epoch processed at {t}"))
+                .unwrap_or_default()
+        )
+    }
+}
+
 /// Why a backup failed; the message names the file.
 #[derive(Debug, thiserror::Error)]
 pub enum BackupError {
@@ -441,18 +458,7 @@ pub fn run_backup(config: &Path, args: &BackupArgs) -> anyhow::Result<()> {
                 anyhow::bail!("{}: no such file", copy.display());
             }
             let s = check_copy(copy).await?;
-            println!(
-                "{}: integrity ok ({:.1} MB; structures {}, epochs {}, field results {}{})",
-                copy.display(),
-                s.size_bytes as f64 / 1e6,
-                s.structures,
-                s.epochs,
-                s.field_results,
-                s.last_processed_at
-                    .as_deref()
-                    .map(|t| format!(", last epoch processed at {t}"))
-                    .unwrap_or_default()
-            );
+            println!("{}: integrity ok ({})", copy.display(), s.holds());
             return Ok(());
         }
         let (_, store) = super::report::open_configured(config, false).await?;
@@ -465,16 +471,9 @@ pub fn run_backup(config: &Path, args: &BackupArgs) -> anyhow::Result<()> {
         })?;
         store.close().await;
         println!(
-            "backup written: {} ({:.1} MB; structures {}, epochs {}, field results {}{}); integrity ok; {:.1} s",
+            "backup written: {} ({}); integrity ok; {:.1} s",
             s.path.display(),
-            s.size_bytes as f64 / 1e6,
-            s.structures,
-            s.epochs,
-            s.field_results,
-            s.last_processed_at
-                .as_deref()
-                .map(|t| format!(", last epoch processed at {t}"))
-                .unwrap_or_default(),
+            s.holds(),
             started.elapsed().as_secs_f64()
         );
         for r in &s.removed {

@@ -513,7 +513,7 @@ impl<'a> Assigner<'a> {
         if !(q[0] >= self.lo[0] && q[0] <= self.hi[0] && q[1] >= self.lo[1] && q[1] <= self.hi[1]) {
             return NONE;
         }
-        if self.excludes && excluded_fast(self.grid, q) {
+        if self.excludes && self.grid.excluded(q) {
             return NONE;
         }
         // `as i64` saturates: a point within the tolerance below 0 is in cell 0.
@@ -540,21 +540,6 @@ impl<'a> Assigner<'a> {
             }
         }
     }
-}
-
-/// [`Grid::excluded`] with the rectangle loop out of line, so that the per-point path stays
-/// small enough to inline.
-#[inline(always)]
-fn excluded_fast(grid: &Grid, q: [f64; 3]) -> bool {
-    #[inline(never)]
-    fn in_rectangles(grid: &Grid, q: [f64; 3]) -> bool {
-        grid.layout
-            .exclusions
-            .iter()
-            .any(|r| r.contains(q[0], q[1]))
-    }
-    grid.layout.max_offset.is_some_and(|m| q[2].abs() > m)
-        || (!grid.layout.exclusions.is_empty() && in_rectangles(grid, q))
 }
 
 fn census(epoch: &dyn Replay, frame: &Frame, grid: &Grid) -> Result<Census, ClusterError> {

@@ -225,16 +225,20 @@ impl Grid {
         self.v_edges.len().saturating_sub(1)
     }
 
-    /// True when a frame point is removed by the crop or an exclusion.
-    #[inline]
+    /// True when a frame point is removed by the crop or an exclusion. Called for every point
+    /// placed: the crop test is inlined, the rectangle loop (most layouts have none) is not, so
+    /// that callers stay small enough to inline.
+    #[inline(always)]
     pub fn excluded(&self, q: [f64; 3]) -> bool {
-        if self.layout.max_offset.is_some_and(|m| q[2].abs() > m) {
-            return true;
+        #[inline(never)]
+        fn in_rectangles(grid: &Grid, q: [f64; 3]) -> bool {
+            grid.layout
+                .exclusions
+                .iter()
+                .any(|r| r.contains(q[0], q[1]))
         }
-        self.layout
-            .exclusions
-            .iter()
-            .any(|r| r.contains(q[0], q[1]))
+        self.layout.max_offset.is_some_and(|m| q[2].abs() > m)
+            || (!self.layout.exclusions.is_empty() && in_rectangles(self, q))
     }
 
     /// The grid cell holding (u, v), if any. Points within a round-off tolerance outside the

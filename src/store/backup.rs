@@ -336,11 +336,8 @@ async fn write_checked(store: &Store, tmp: &Path) -> Result<BackupSummary, Backu
         what: "flushing the copy to disk",
         error,
     })?;
-    let size_bytes = f.metadata().map(|m| m.len()).unwrap_or(0);
-    Ok(BackupSummary {
-        size_bytes,
-        ..summary
-    })
+    // (Its size is the checked file's, read by `check_copy`.)
+    Ok(summary)
 }
 
 /// Opens `path` read-only and checks it: SQLite's integrity check and foreign-key check, then

@@ -9,18 +9,11 @@ mod daemon_support;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use daemon_support::{Site, SiteConfig, bin, eml_files, header, plain, wall};
+use daemon_support::{Site, SiteConfig, bin, header, mail_with, plain, wall};
 
 /// `backup_every` of the test, seconds: the alert is due 1.5 × this after the start, and due
 /// again 1.5 × this after the backup, long after the test has stopped the daemon.
 const EVERY_S: u64 = 3;
-
-/// The email in `outbox` whose subject contains `part`, if any.
-fn mail_with(outbox: &std::path::Path, part: &str) -> Option<Vec<u8>> {
-    eml_files(outbox)
-        .into_iter()
-        .find(|m| header(m, "Subject").contains(part))
-}
 
 #[test]
 fn an_overdue_backup_is_emailed_and_the_next_backup_resolves_it() {

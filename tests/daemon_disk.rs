@@ -9,14 +9,7 @@ mod daemon_support;
 
 use std::time::Duration;
 
-use daemon_support::{Site, SiteConfig, eml_files, header, plain, wall};
-
-/// The email in `outbox` whose subject contains `part`, if any.
-fn mail_with(outbox: &std::path::Path, part: &str) -> Option<Vec<u8>> {
-    eml_files(outbox)
-        .into_iter()
-        .find(|m| header(m, "Subject").contains(part))
-}
+use daemon_support::{Site, SiteConfig, header, mail_with, plain, wall};
 
 #[test]
 fn too_little_free_space_for_the_database_is_emailed_and_resolves() {

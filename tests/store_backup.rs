@@ -260,20 +260,10 @@ fn backups_taken_while_the_daemon_writes_hold_whole_epochs_and_restore() {
     );
 
     // A backup never overwrites, and --keep needs a folder.
+    let new_file = site.dir.path().join("x.db");
     for args in [
         vec!["--to", last.to_str().unwrap()],
-        vec![
-            "--to",
-            site.dir
-                .path()
-                .join("x.db")
-                .to_str()
-                .unwrap()
-                .to_owned()
-                .leak(),
-            "--keep",
-            "2",
-        ],
+        vec!["--to", new_file.to_str().unwrap(), "--keep", "2"],
     ] {
         let o = Command::new(bin())
             .args(["backup", "--config"])

@@ -181,6 +181,13 @@ pub fn header(raw: &[u8], name: &str) -> String {
         .unwrap_or_default()
 }
 
+/// The email in `outbox` whose subject contains `part`, if any.
+pub fn mail_with(outbox: &Path, part: &str) -> Option<Vec<u8>> {
+    eml_files(outbox)
+        .into_iter()
+        .find(|m| header(m, "Subject").contains(part))
+}
+
 /// Every text part of a raw email, joined.
 pub fn text(raw: &[u8]) -> String {
     fn walk(p: &mailparse::ParsedMail<'_>, out: &mut Vec<String>) {

@@ -299,6 +299,14 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
         .await?;
         tx.commit().await?;
     }
+    // Files on which an earlier run died (see store::attempts): said at every start until the
+    // file is processed or set aside.
+    for f in &folders {
+        let mut conn = store.conn().await?;
+        for s in crate::store::attempts::left_over(&mut conn, &f.pipeline.structure.name).await? {
+            warn!(structure = %f.pipeline.structure.name, path = %s.path, started_at = %s.started_at, run = %s.run, "an earlier run of the daemon stopped while processing this file (a crash, a kill, a power cut); after {} such runs the file is set aside", crate::store::attempts::STOPS_BEFORE_SET_ASIDE);
+        }
+    }
     // A configured reference goes first, before any dropped scan can become the reference.
     for f in &folders {
         let st = &f.pipeline.structure;
@@ -521,6 +529,15 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
             );
             abort.abort();
         }
+    }
+    // A clean stop is not a death on the file in hand (see store::attempts).
+    let ended = async {
+        let mut conn = store.conn().await?;
+        crate::store::attempts::end_run(&mut conn).await
+    }
+    .await;
+    if let Err(e) = ended {
+        warn!(error = %e, "the stop could not be recorded against the file in hand; it counts as one stop on that file");
     }
     store.close().await;
     Ok(())

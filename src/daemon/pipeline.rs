@@ -29,6 +29,7 @@ use crate::cloud::spill::{replay_for, replay_once_for};
 use crate::config::{OnDone, StructureConfig};
 use crate::ingest::{self, IngestOutcome, Prepared};
 use crate::store::alerts::NewOutbox;
+use crate::store::attempts::{self, FileIdentity, STOPS_BEFORE_SET_ASIDE, Stop};
 use crate::store::results::{self, Against};
 use crate::store::{self, EpochStatus, NewEpoch, Store, StoreTx, report, trends};
 
@@ -243,8 +244,35 @@ enum Later {
 impl Pipeline {
     /// Processes one complete file; only database problems are errors (the file stays where
     /// it is and is tried again later).
+    ///
+    /// The attempt is recorded first ([`store::attempts`]): a file on which earlier runs of
+    /// the daemon died [`STOPS_BEFORE_SET_ASIDE`] times is recorded as a failed epoch and
+    /// quarantined without being read again.
     pub async fn process(&self, path: &Path) -> anyhow::Result<FileOutcome> {
-        self.process_at(path, true).await
+        let Some(file) = FileIdentity::of(&self.structure.name, path) else {
+            // Gone or unreadable metadata: processing says which, nothing to guard.
+            return self.process_at(path, true, None).await;
+        };
+        let (attempt, stops) = {
+            let mut conn = self.store.conn().await?;
+            attempts::begin(&mut conn, &file, &store::now()).await?
+        };
+        let set_aside = (stops.len() >= STOPS_BEFORE_SET_ASIDE).then_some(stops.as_slice());
+        if let Some(stops) = set_aside {
+            warn!(path = %path.display(), stops = stops.len(), "earlier runs of the daemon died while processing this file: it is failed and quarantined without being read again");
+        }
+        let outcome = self.process_at(path, true, set_aside).await;
+        let ended = async {
+            let mut conn = self.store.conn().await?;
+            attempts::end(&mut conn, attempt).await
+        }
+        .await;
+        if let Err(e) = ended {
+            // Not counted against the file: rows of this run never are, and a clean stop
+            // deletes them.
+            warn!(path = %path.display(), error = %e, "the end of this file's processing could not be recorded");
+        }
+        outcome
     }
 
     /// The configured `reference` file of a structure that has no reference yet: processed
@@ -257,7 +285,7 @@ impl Pipeline {
         if self.has_reference().await? {
             return Ok(None);
         }
-        Ok(Some(self.process_at(&path, false).await?))
+        Ok(Some(self.process_at(&path, false, None).await?))
     }
 
     /// True when the structure's stored row has a reference epoch.
@@ -268,14 +296,24 @@ impl Pipeline {
             .is_some_and(|s| s.reference_epoch_id.is_some()))
     }
 
-    async fn process_at(&self, path: &Path, file_away: bool) -> anyhow::Result<FileOutcome> {
+    /// Processes `path`; with `set_aside` (the earlier runs that died on it), records it as a
+    /// failed epoch without reading it.
+    async fn process_at(
+        &self,
+        path: &Path,
+        file_away: bool,
+        set_aside: Option<&[Stop]>,
+    ) -> anyhow::Result<FileOutcome> {
         info!(structure = %self.structure.name, path = %path.display(), "processing");
-        let prep = match self.prepare(path).await? {
-            Ok(prep) => prep,
-            Err(Later::Changed(reason)) => return Ok(FileOutcome::Changed { reason }),
-            Err(Later::Unread { reason, attempt }) => {
-                return Ok(FileOutcome::Unread { reason, attempt });
-            }
+        let prep = match set_aside {
+            Some(stops) => set_aside_prep(path, stops),
+            None => match self.prepare(path).await? {
+                Ok(prep) => prep,
+                Err(Later::Changed(reason)) => return Ok(FileOutcome::Changed { reason }),
+                Err(Later::Unread { reason, attempt }) => {
+                    return Ok(FileOutcome::Unread { reason, attempt });
+                }
+            },
         };
         let mut tx = self.store.begin(store::FailAt::never()).await?;
         // The rules below evaluate the transaction's copy of what it stores.
@@ -320,6 +358,9 @@ impl Pipeline {
                         processed_at: store::ts(now),
                     })
                     .await?;
+                if let Some(stops) = set_aside {
+                    attempts::set_aside(tx.conn()?, stops, e.id).await?;
+                }
                 (e.id, failed_input(e.id, now, reason))
             }
             Prep::Ready(p) => match ingest::write(&mut tx, p, store::DEFAULT_BATCH_ROWS).await? {
@@ -840,27 +881,41 @@ fn worker_failed(what: &str, e: tokio::task::JoinError) -> anyhow::Result<String
     ))
 }
 
+/// A file set aside after `stops` (see [`store::attempts`]): hashed (a plain read of its
+/// bytes) but not decoded. The hash is stored as `set-aside:` and the content hash, so that the
+/// same file dropped again after a fix is processed rather than taken for this epoch.
+fn set_aside_prep(path: &Path, stops: &[Stop]) -> Prep {
+    let (sha256, size) = hash_or_key(path);
+    Prep::Unreadable {
+        sha256: format!("set-aside:{sha256}"),
+        size,
+        reason: attempts::reason(stops),
+    }
+}
+
 fn unreadable(path: &Path, reason: String) -> Prep {
-    let (sha256, size) = ingest::hash_file(path).unwrap_or_else(|e| {
-        // Unreadable even for hashing: key the failure by path and time so it is recorded once
-        // per attempt rather than lost.
+    let (sha256, size) = hash_or_key(path);
+    Prep::Unreadable {
+        sha256,
+        size,
+        reason,
+    }
+}
+
+/// The content hash and size of a file to be recorded as failed; a file unreadable even for
+/// hashing is keyed by path and time instead, so that it is recorded once per attempt rather
+/// than lost.
+fn hash_or_key(path: &Path) -> (String, u64) {
+    ingest::hash_file(path).unwrap_or_else(|_| {
         (
             format!(
                 "unreadable:{}:{}",
                 path.display(),
                 Utc::now().timestamp_millis()
             ),
-            {
-                let _ = e;
-                0
-            },
+            0,
         )
-    });
-    Prep::Unreadable {
-        sha256,
-        size,
-        reason,
-    }
+    })
 }
 
 fn failed_input(epoch_id: i64, now: DateTime<Utc>, reason: &str) -> EpochInput {

@@ -36,6 +36,7 @@ use sqlx::sqlite::{
 
 pub mod alert_states;
 pub mod alerts;
+pub mod attempts;
 pub mod backup;
 pub mod epochs;
 pub mod memo;

@@ -75,6 +75,7 @@ PREFIX=${PREFIX%/}
 
 unit_src=$here/damwatch.service
 backup_src=$here/damwatch-backup.service
+down_src=$here/damwatch-down.service
 timer_src=$here/damwatch-backup.timer
 sysusers_src=$here/damwatch.sysusers
 tmpfiles_src=$here/damwatch.tmpfiles
@@ -83,7 +84,7 @@ example_src=$root/config/damwatch.example.toml
 # Check every source before changing anything, so a failed run leaves no half-installed tree.
 [ -f "$binary" ] || die "binary not found: $binary (build it with 'cargo build --release', or pass --binary PATH)"
 [ -x "$binary" ] || die "binary is not executable: $binary"
-for f in "$unit_src" "$backup_src" "$timer_src" "$sysusers_src" "$tmpfiles_src"; do
+for f in "$unit_src" "$backup_src" "$down_src" "$timer_src" "$sysusers_src" "$tmpfiles_src"; do
     [ -f "$f" ] || die "missing $f: run this script from a complete damwatch source tree"
 done
 [ -f "$example_src" ] || die "missing $example_src: the example configuration (config/damwatch.example.toml of the source tree) is needed for /etc/damwatch/damwatch.toml and its copy in the docs; nothing was installed"
@@ -118,16 +119,20 @@ install_file() {
 # The units name /usr/bin/damwatch and /usr/share/doc/damwatch; follow PREFIX.
 unit_tmp=$(mktemp "${TMPDIR:-/tmp}/damwatch-unit.XXXXXX")
 backup_tmp=$(mktemp "${TMPDIR:-/tmp}/damwatch-backup.XXXXXX")
-trap 'rm -f -- "$unit_tmp" "$backup_tmp"' EXIT
+down_tmp=$(mktemp "${TMPDIR:-/tmp}/damwatch-down.XXXXXX")
+trap 'rm -f -- "$unit_tmp" "$backup_tmp" "$down_tmp"' EXIT
 sed -e "s|/usr/bin/damwatch|$bindir/damwatch|g" \
     -e "s|/usr/share/doc/damwatch|$docdir|g" "$unit_src" >"$unit_tmp"
 sed -e "s|/usr/bin/damwatch|$bindir/damwatch|g" \
     -e "s|/usr/share/doc/damwatch|$docdir|g" "$backup_src" >"$backup_tmp"
+sed -e "s|/usr/bin/damwatch|$bindir/damwatch|g" \
+    -e "s|/usr/share/doc/damwatch|$docdir|g" "$down_src" >"$down_tmp"
 
 say "installing into ${DESTDIR:-/} (PREFIX=${PREFIX:-/})"
 install_file "$binary" "$bindir/damwatch" 0755
 install_file "$unit_tmp" "$unitdir/damwatch.service" 0644
 install_file "$backup_tmp" "$unitdir/damwatch-backup.service" 0644
+install_file "$down_tmp" "$unitdir/damwatch-down.service" 0644
 install_file "$timer_src" "$unitdir/damwatch-backup.timer" 0644
 install_file "$sysusers_src" "$sysusersdir/damwatch.conf" 0644
 install_file "$tmpfiles_src" "$tmpfilesdir/damwatch.conf" 0644

@@ -17,6 +17,7 @@ pub mod cluster;
 pub mod config;
 pub mod daemon;
 pub mod demo;
+pub mod down;
 pub mod info;
 pub mod ingest;
 pub mod ops;

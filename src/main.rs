@@ -95,6 +95,12 @@ enum Command {
         after_help = "Examples:\n  damwatch backup --to /var/backups/damwatch --keep 14    dated copies, the newest 14 kept\n  damwatch backup --to /mnt/usb/damwatch-before-upgrade.db\n  damwatch backup --check /var/backups/damwatch/damwatch-20261213T031500Z.db    before restoring it"
     )]
     Backup(damwatch::store::backup::BackupArgs),
+    /// Email every recipient that the daemon stopped (run by damwatch-down.service, systemd's
+    /// OnFailure= of damwatch.service).
+    #[command(
+        after_help = "Examples:\n  damwatch notify-down                           as damwatch-down.service runs it\n  damwatch notify-down --print                   show the email without sending it"
+    )]
+    NotifyDown(damwatch::down::NotifyDownArgs),
 }
 
 fn main() -> ExitCode {
@@ -151,6 +157,7 @@ fn main() -> ExitCode {
         Command::Status(a) => damwatch::ops::run_status(&config, a),
         Command::TestEmail(a) => damwatch::ops::run_test_email(&config, a),
         Command::Backup(a) => damwatch::store::backup::run_backup(&config, a),
+        Command::NotifyDown(a) => damwatch::down::run_notify_down(&config, a),
         Command::PrintConfig => {
             print!("{}", damwatch::config::EXAMPLE);
             Ok(())

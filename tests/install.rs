@@ -216,6 +216,11 @@ fn install_twice_gives_the_same_tree_with_the_expected_files_and_modes() {
         &fs::read(src.join("deploy/damwatch-backup.service")).unwrap(),
     );
     file(
+        "lib/systemd/system/damwatch-down.service",
+        0o644,
+        &fs::read(src.join("deploy/damwatch-down.service")).unwrap(),
+    );
+    file(
         "lib/systemd/system/damwatch-backup.timer",
         0o644,
         &fs::read(src.join("deploy/damwatch-backup.timer")).unwrap(),
@@ -362,6 +367,13 @@ fn prefix_moves_the_binary_and_the_units_execstart() {
         "the backup's ExecStart= does not follow PREFIX:\n{backup}"
     );
     assert!(!backup.contains("/usr/bin/damwatch"));
+    let down = fs::read_to_string(dest.join("lib/systemd/system/damwatch-down.service")).unwrap();
+    assert!(
+        down.lines().any(|l| l
+            == "ExecStart=/opt/damwatch/bin/damwatch notify-down --config /etc/damwatch/damwatch.toml"),
+        "the down email's ExecStart= does not follow PREFIX:\n{down}"
+    );
+    assert!(!down.contains("/usr/bin/damwatch"));
     assert!(
         dest.join("opt/damwatch/share/doc/damwatch/damwatch.example.toml")
             .is_file()
@@ -387,10 +399,19 @@ fn systemd_analyze_verify_accepts_the_units() {
     assert!(backup.contains(
         "ExecStart=/usr/bin/damwatch backup --config /etc/damwatch/damwatch.toml --to /var/backups/damwatch --keep 14"
     ));
+    // The daemon's failures start the down email.
+    assert!(unit.lines().any(|l| l == "OnFailure=damwatch-down.service"));
+    let down = fs::read_to_string(repo().join("deploy/damwatch-down.service")).unwrap();
+    assert!(
+        down.contains(
+            "ExecStart=/usr/bin/damwatch notify-down --config /etc/damwatch/damwatch.toml"
+        )
+    );
     let mut copies = Vec::new();
     for (name, text) in [
         ("damwatch.service", unit),
         ("damwatch-backup.service", backup),
+        ("damwatch-down.service", down),
         (
             "damwatch-backup.timer",
             fs::read_to_string(repo().join("deploy/damwatch-backup.timer")).unwrap(),
@@ -445,7 +466,11 @@ fn systemd_analyze_security_exposure_is_at_most_2() {
         return;
     }
     // The daemon, and the backup service that reads its database at night.
-    for unit in ["damwatch.service", "damwatch-backup.service"] {
+    for unit in [
+        "damwatch.service",
+        "damwatch-backup.service",
+        "damwatch-down.service",
+    ] {
         let o = Command::new("systemd-analyze")
             .args(["security", "--offline=true", "--no-pager"])
             .arg(repo().join("deploy").join(unit))

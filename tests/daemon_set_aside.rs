@@ -6,7 +6,8 @@
 //! is monitored any more. The test plays that death with SIGKILL while the daemon processes a
 //! dense scan: after the second such death, the next start records the scan as a failed epoch,
 //! quarantines it without reading it, emails the "epoch failed" alert and goes on with the
-//! next scan. A clean stop (SIGTERM) in the middle of a scan does not count as a death.
+//! next scan. A clean stop (SIGTERM) in the middle of a scan does not count as a death, and a
+//! single death is forgotten once the file goes through.
 
 mod daemon_support;
 
@@ -170,6 +171,17 @@ fn a_file_the_daemon_dies_on_is_set_aside_and_a_clean_stop_does_not_count() {
             .count("SELECT COUNT(*) FROM file_attempts WHERE failed_epoch_id IS NULL"),
         0
     );
+    // One death on it (a power cut, say), then a run that gets through: that death is over
+    // and leaves nothing behind.
+    let mut d = site.start(&cfg);
+    wait_began(&d, &fatal, STOPS_BEFORE_SET_ASIDE + 3);
+    d.signal("KILL");
+    d.wait_for_exit(Duration::from_secs(10)).unwrap();
+    assert_eq!(
+        site.db
+            .count("SELECT COUNT(*) FROM file_attempts WHERE failed_epoch_id IS NULL"),
+        1
+    );
     let mut d = site.start(&cfg);
     d.wait_for(
         Duration::from_secs(120),
@@ -177,6 +189,12 @@ fn a_file_the_daemon_dies_on_is_set_aside_and_a_clean_stop_does_not_count() {
         || site.accepted() == 3,
     );
     d.stop_ok();
+    assert_eq!(
+        site.db
+            .count("SELECT COUNT(*) FROM file_attempts WHERE failed_epoch_id IS NULL"),
+        0,
+        "the death before the file went through is cleared"
+    );
     assert_eq!(
         site.db
             .count("SELECT COUNT(*) FROM epochs WHERE status <> 'accepted'"),

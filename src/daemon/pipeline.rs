@@ -249,22 +249,38 @@ impl Pipeline {
     /// the daemon died [`STOPS_BEFORE_SET_ASIDE`] times is recorded as a failed epoch and
     /// quarantined without being read again.
     pub async fn process(&self, path: &Path) -> anyhow::Result<FileOutcome> {
+        self.guarded(path, true).await
+    }
+
+    /// [`Self::process_at`] with its attempt recorded (see [`store::attempts`]). A dropped
+    /// file (`dropped`) on which the daemon died too often is set aside; a configured
+    /// reference never is (the start fails instead, and the email of damwatch-down.service
+    /// names the file from its attempt).
+    async fn guarded(&self, path: &Path, dropped: bool) -> anyhow::Result<FileOutcome> {
         let Some(file) = FileIdentity::of(&self.structure.name, path) else {
             // Gone or unreadable metadata: processing says which, nothing to guard.
-            return self.process_at(path, true, None).await;
+            return self.process_at(path, dropped, None).await;
         };
         let (attempt, stops) = {
             let mut conn = self.store.conn().await?;
             attempts::begin(&mut conn, &file, &store::now()).await?
         };
-        let set_aside = (stops.len() >= STOPS_BEFORE_SET_ASIDE).then_some(stops.as_slice());
+        let set_aside =
+            (dropped && stops.len() >= STOPS_BEFORE_SET_ASIDE).then_some(stops.as_slice());
         if let Some(stops) = set_aside {
             warn!(path = %path.display(), stops = stops.len(), "earlier runs of the daemon died while processing this file: it is failed and quarantined without being read again");
         }
-        let outcome = self.process_at(path, true, set_aside).await;
+        let outcome = self.process_at(path, dropped, set_aside).await;
+        let done = matches!(
+            outcome,
+            Ok(FileOutcome::Accepted { .. }
+                | FileOutcome::Duplicate { .. }
+                | FileOutcome::Failed { .. })
+        )
+        .then_some(&file);
         let ended = async {
             let mut conn = self.store.conn().await?;
-            attempts::end(&mut conn, attempt).await
+            attempts::end(&mut conn, attempt, done).await
         }
         .await;
         if let Err(e) = ended {
@@ -285,7 +301,7 @@ impl Pipeline {
         if self.has_reference().await? {
             return Ok(None);
         }
-        Ok(Some(self.process_at(&path, false, None).await?))
+        Ok(Some(self.guarded(&path, false).await?))
     }
 
     /// True when the structure's stored row has a reference epoch.

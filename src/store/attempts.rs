@@ -7,9 +7,10 @@
 //! first again and die again; after five such failures in ten minutes systemd stops restarting
 //! it, and then no structure is monitored any more.
 //!
-//! So a row is committed before a dropped file is read ([`begin`]) and deleted when its
-//! processing ends, whatever the outcome ([`end`]), or when the daemon stops cleanly in the
-//! middle of it. A row left by another run marks a run that died on that file. Once the file
+//! So a row is committed before a file is read ([`begin`]) and deleted when its processing
+//! ends, whatever the outcome ([`end`]), or when the daemon stops cleanly in the middle of it;
+//! a final outcome (stored, failed, duplicate) removes the rows of earlier deaths on the file
+//! as well. A row left by another run marks a run that died on that file. Once the file
 //! (same path, size and modification time) has [`STOPS_BEFORE_SET_ASIDE`] such rows, the
 //! daemon records it as a failed epoch and quarantines it without reading it (the "epoch
 //! failed" alert names the reason), and the rows are kept with that epoch ([`set_aside`]).
@@ -122,13 +123,33 @@ pub async fn begin(
     Ok((id, stops))
 }
 
-/// The attempt `id` ended (the file was stored, failed, found unchanged or left for later).
-pub async fn end(conn: &mut SqliteConnection, id: i64) -> Result<(), StoreError> {
+/// The attempt `id` ended. With `done` (the file reached a final outcome: stored, failed or
+/// found to be a duplicate), the deaths of earlier runs on that same file are removed too: they
+/// are over. Without it (the file changed, was unreadable for now, or the database failed),
+/// they still count at the next attempt.
+pub async fn end(
+    conn: &mut SqliteConnection,
+    id: i64,
+    done: Option<&FileIdentity>,
+) -> Result<(), StoreError> {
     sqlx::query("DELETE FROM file_attempts WHERE id = ? AND failed_epoch_id IS NULL")
         .bind(id)
         .execute(&mut *conn)
         .await
         .ctx("ending the attempt of a file")?;
+    if let Some(file) = done {
+        sqlx::query(
+            "DELETE FROM file_attempts WHERE structure = ? AND file_path = ? AND size_bytes = ? \
+             AND mtime = ? AND failed_epoch_id IS NULL",
+        )
+        .bind(&file.structure)
+        .bind(&file.path)
+        .bind(i64::try_from(file.size_bytes).unwrap_or(i64::MAX))
+        .bind(&file.mtime)
+        .execute(&mut *conn)
+        .await
+        .ctx("ending the earlier attempts of a file")?;
+    }
     Ok(())
 }
 

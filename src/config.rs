@@ -124,6 +124,7 @@ struct RawDaemon {
     on_done: Option<String>,
     poll: Option<bool>,
     poll_every: Option<String>,
+    stable_after: Option<String>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -214,6 +215,10 @@ pub struct DaemonConfig {
     pub poll: bool,
     /// How often the poll watcher looks (only with `poll = true`).
     pub poll_every: Duration,
+    /// How long a start must keep running before the daemon emails that it runs again after
+    /// earlier runs stopped uncleanly (see `store::runs`): a crash loop sends that email once,
+    /// when it is over, not at every restart.
+    pub stable_after: Duration,
 }
 
 impl Default for DaemonConfig {
@@ -224,6 +229,7 @@ impl Default for DaemonConfig {
             on_done: OnDone::Keep,
             poll: false,
             poll_every: Duration::from_secs(10),
+            stable_after: Duration::from_secs(120),
         }
     }
 }
@@ -546,6 +552,10 @@ impl Config {
                     poll_every: match d.poll_every {
                         Some(s) => ck.duration("daemon.poll_every", &s)?,
                         None => def.poll_every,
+                    },
+                    stable_after: match d.stable_after {
+                        Some(s) => ck.duration("daemon.stable_after", &s)?,
+                        None => def.stable_after,
                     },
                     on_done: match d.on_done.as_deref() {
                         None | Some("keep") => OnDone::Keep,

@@ -756,6 +756,27 @@ async fn structure_status(
     Ok(s)
 }
 
+/// The state of the daemon's latest run, as `status` says it, and the age of its last sign of
+/// life in seconds: `stopped` (a clean stop), `running` (seen within two time-driven check
+/// intervals and a minute), `not_seen` (older than that without a clean stop: it died, or it
+/// is stuck).
+fn daemon_state(
+    cfg: &Config,
+    r: &crate::store::runs::RunRow,
+    now: DateTime<Utc>,
+) -> anyhow::Result<(&'static str, i64)> {
+    let age = (now - store::parse_ts(&r.last_seen_at)?).num_seconds();
+    let limit = 2 * crate::daemon::tick_interval(cfg).as_secs() + 60;
+    let state = if r.stopped_at.is_some() {
+        "stopped"
+    } else if age <= i64::try_from(limit).unwrap_or(i64::MAX) {
+        "running"
+    } else {
+        "not_seen"
+    };
+    Ok((state, age))
+}
+
 /// `status`: per configured structure, the last epoch, whether it is overdue, the alerts, the
 /// outbox backlog and the last errors.
 pub async fn status(
@@ -780,6 +801,14 @@ pub async fn status(
     let backup_age = |b: &crate::store::backup::BackupRow| {
         store::parse_ts(&b.finished_at).map(|t| (now - t).num_seconds())
     };
+    let run = crate::store::runs::latest(&mut *store.conn().await?, 1)
+        .await
+        .context("reading the daemon's runs")?
+        .pop();
+    let daemon = run
+        .as_ref()
+        .map(|r| daemon_state(cfg, r, now).map(|(state, age)| (r, state, age)))
+        .transpose()?;
     match format {
         OpsFormat::Json => {
             let last_backup = match &backup {
@@ -797,6 +826,17 @@ pub async fn status(
                 "now": store::ts(now),
                 "database": store.path().display().to_string(),
                 "last_backup": last_backup,
+                "daemon": daemon.as_ref().map(|(r, state, age)| {
+                    json!({
+                        "state": state,
+                        "host": r.host,
+                        "damwatch_version": r.damwatch_version,
+                        "started_at": r.started_at,
+                        "last_seen_at": r.last_seen_at,
+                        "last_seen_age_s": age,
+                        "stopped_at": r.stopped_at,
+                    })
+                }),
                 "structures": all,
                 "outbox_other": {"pending": other_pending, "failed": other_failed},
             });
@@ -810,6 +850,35 @@ pub async fn status(
                 fmt_time(now),
                 store.path().display()
             )?;
+            match &daemon {
+                Some((r, state, age)) => {
+                    let seen = fmt_age(TimeDelta::seconds(*age));
+                    match *state {
+                        "stopped" => writeln!(
+                            out,
+                            "daemon          stopped cleanly at {} (started {} on {}, version {})",
+                            fmt_stored(r.stopped_at.as_deref().unwrap_or("")),
+                            fmt_stored(&r.started_at),
+                            r.host,
+                            r.damwatch_version
+                        )?,
+                        "running" => writeln!(
+                            out,
+                            "daemon          running since {} on {} (version {}), seen {seen} ago",
+                            fmt_stored(&r.started_at),
+                            r.host,
+                            r.damwatch_version
+                        )?,
+                        _ => writeln!(
+                            out,
+                            "daemon          NOT SEEN for {seen}: started {} on {} and not stopped cleanly; it may have died (`systemctl status damwatch`)",
+                            fmt_stored(&r.started_at),
+                            r.host
+                        )?,
+                    }
+                }
+                None => writeln!(out, "daemon          never started on this database")?,
+            }
             match &backup {
                 None => writeln!(
                     out,

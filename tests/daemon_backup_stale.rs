@@ -27,12 +27,7 @@ fn an_overdue_backup_is_emailed_and_the_next_backup_resolves_it() {
         ..SiteConfig::default()
     });
     let started = Instant::now();
-    let mut d = site.start(&cfg);
-    d.wait_for(
-        Duration::from_secs(60),
-        "the reference was not accepted",
-        || site.accepted() == 1,
-    );
+    let mut d = site.start_with_reference(&cfg);
     let outbox = &site.outbox;
     d.wait_for(Duration::from_secs(60), "no backup-overdue email", || {
         mail_with(outbox, "backup overdue").is_some()

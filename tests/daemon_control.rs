@@ -36,10 +36,7 @@ fn a_moved_control_field_holds_back_deformation_alerts_with_one_data_quality_ema
         ..SiteConfig::default()
     });
     let (drop, outbox, db) = (&site.drop, &site.outbox, &site.db);
-    let mut d = site.start(&cfg);
-    d.wait_for(Duration::from_secs(60), "reference not accepted", || {
-        site.accepted() == 1
-    });
+    let mut d = site.start_with_reference(&cfg);
 
     // Epoch 1: the control field moved with the deforming one.
     drop_epoch(drop, &wall(1, &[("000_000", MOVE_M), ("001_002", MOVE_M)]));

@@ -39,10 +39,7 @@ fn a_database_that_refuses_epochs_is_reported_directly_and_its_recovery_too() {
     let cfg = site.write_config(&SiteConfig::default());
     let outbox = &site.outbox;
     let db_path = site.dir.path().join("damwatch.db");
-    let mut d = site.start(&cfg);
-    d.wait_for(Duration::from_secs(60), "reference not accepted", || {
-        site.accepted() == 1
-    });
+    let mut d = site.start_with_reference(&cfg);
 
     execute(
         &db_path,
@@ -104,10 +101,7 @@ fn failing_periodic_checks_are_reported_directly_and_their_recovery_too() {
     });
     let outbox = &site.outbox;
     let db_path = site.dir.path().join("damwatch.db");
-    let mut d = site.start(&cfg);
-    d.wait_for(Duration::from_secs(60), "reference not accepted", || {
-        site.accepted() == 1
-    });
+    let mut d = site.start_with_reference(&cfg);
     let with = |part: &str| {
         eml_files(outbox)
             .into_iter()

@@ -46,12 +46,7 @@ fn a_file_rewritten_while_it_is_read_is_taken_again_once_complete_not_quarantine
         settle: "300ms",
         ..SiteConfig::default()
     });
-    let mut d = site.start(&config);
-    d.wait_for(
-        Duration::from_secs(60),
-        "the reference was not accepted",
-        || site.accepted() == 1,
-    );
+    let mut d = site.start_with_reference(&config);
 
     let epochs = || {
         site.db

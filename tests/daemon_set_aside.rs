@@ -76,12 +76,7 @@ fn a_file_the_daemon_dies_on_is_set_aside_and_a_clean_stop_does_not_count() {
         return;
     };
     let cfg = site.write_config(&SiteConfig::default());
-    let mut d = site.start(&cfg);
-    d.wait_for(
-        Duration::from_secs(60),
-        "the reference was not accepted",
-        || site.accepted() == 1,
-    );
+    let mut d = site.start_with_reference(&cfg);
     d.stop_ok();
 
     // Dense, so that its processing lasts long enough to be interrupted: the test checks below

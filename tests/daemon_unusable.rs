@@ -23,10 +23,7 @@ fn a_field_that_loses_its_data_raises_a_system_alert_and_resolves_when_it_is_bac
     };
     let cfg = site.write_config(&SiteConfig::default());
     let (drop, outbox, db) = (&site.drop, &site.outbox, &site.db);
-    let mut d = site.start(&cfg);
-    d.wait_for(Duration::from_secs(60), "reference not accepted", || {
-        site.accepted() == 1
-    });
+    let mut d = site.start_with_reference(&cfg);
     drop_epoch(drop, &wall(1, &[]));
     d.wait_for(Duration::from_secs(60), "epoch 1 not accepted", || {
         site.accepted() == 2

@@ -44,12 +44,7 @@ fn the_daemon_stopping_is_emailed_to_every_recipient_with_its_cause_and_the_file
         alarm_recipients: true,
         ..SiteConfig::default()
     });
-    let mut d = site.start(&cfg);
-    d.wait_for(
-        Duration::from_secs(60),
-        "the reference was not accepted",
-        || site.accepted() == 1,
-    );
+    let mut d = site.start_with_reference(&cfg);
     // A dense scan (about 6.7 M points as LAZ: seconds of decoding), and the daemon killed
     // while it processes it, as the watchdog would kill a hung one.
     let mut dense = wall(1, &[]);

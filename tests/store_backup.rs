@@ -79,12 +79,7 @@ fn backups_taken_while_the_daemon_writes_hold_whole_epochs_and_restore() {
         return;
     };
     let cfg = site.write_config(&SiteConfig::default());
-    let mut d = site.start(&cfg);
-    d.wait_for(
-        Duration::from_secs(60),
-        "the reference was not accepted",
-        || site.accepted() == 1,
-    );
+    let mut d = site.start_with_reference(&cfg);
     let fields = site
         .db
         .count("SELECT COUNT(*) FROM field_results WHERE epoch_id = 1");

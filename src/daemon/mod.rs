@@ -198,11 +198,93 @@ fn tell_resumed(f: &Folder, mailer: Option<&Arc<Mailer>>, file: Option<&Path>) {
     send_direct(mailer, message, st, "resumed", None);
 }
 
+/// Notes the run alive (see [`crate::store::runs`]); a failure is only logged (the run then
+/// looks older than it is).
+async fn seen(store: &Store, now: chrono::DateTime<chrono::Utc>) {
+    let r = async {
+        let mut conn = store.conn().await?;
+        crate::store::runs::seen(&mut conn, &crate::store::ts(now)).await
+    }
+    .await;
+    if let Err(e) = r {
+        warn!(error = %e, "cannot note the daemon alive in the database");
+    }
+}
+
+/// Once the run has kept going for `[daemon] stable_after`: earlier runs that died and were not
+/// reported yet are emailed to every recipient of every structure (through the outbox, like
+/// alerts) and marked reported, in one transaction.
+async fn runs_again(
+    store: &Store,
+    config: &Config,
+    started: chrono::DateTime<chrono::Utc>,
+) -> anyhow::Result<()> {
+    use crate::store::runs;
+    let mut tx = store.begin(crate::store::FailAt::never()).await?;
+    let deaths = runs::unreported_deaths(tx.conn()?).await?;
+    if deaths.is_empty() {
+        tx.rollback().await?;
+        return Ok(());
+    }
+    let now = crate::store::now();
+    let to = crate::down::everyone(config);
+    match &config.smtp {
+        Some(smtp) if !to.is_empty() => {
+            let (subject, body) = runs::runs_again_text(
+                &crate::down::host_name(),
+                started,
+                &crate::alert::rules::fmt_span(
+                    chrono::TimeDelta::from_std(config.daemon.stable_after)
+                        .unwrap_or(chrono::TimeDelta::MAX),
+                ),
+                &deaths,
+            );
+            tx.insert_outbox(&crate::store::alerts::NewOutbox {
+                structure_id: None,
+                epoch_id: None,
+                message_id: format!(
+                    "<damwatch.runs-again.{}.{}@{}>",
+                    std::process::id(),
+                    started.timestamp_millis(),
+                    smtp.from.email.domain()
+                ),
+                recipients: to.iter().map(|m| m.to_string()).collect(),
+                subject,
+                body_text: body,
+                body_html: None,
+                at: now.clone(),
+            })
+            .await?;
+            info!(
+                runs = deaths.len(),
+                "earlier runs stopped uncleanly: emailing that damwatch runs again"
+            );
+        }
+        _ => warn!(
+            runs = deaths.len(),
+            "earlier runs stopped uncleanly, and no [smtp] or no recipients to tell"
+        ),
+    }
+    runs::reported(tx.conn()?, &deaths, &now).await?;
+    tx.commit().await?;
+    Ok(())
+}
+
 /// Runs the daemon until `shutdown` completes.
 pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::Result<()> {
     let store = Store::open(&config.store.path)
         .await
         .with_context(|| format!("opening the database {}", config.store.path.display()))?;
+    let started = chrono::Utc::now();
+    {
+        let mut conn = store.conn().await?;
+        crate::store::runs::begin(
+            &mut conn,
+            &crate::down::host_name(),
+            &crate::store::ts(started),
+        )
+        .await?;
+    }
     let (stop_tx, stop_rx) = watch::channel(false);
     let wake = Arc::new(Notify::new());
     let smtp = config.smtp.clone().map(Arc::new);
@@ -381,10 +463,20 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
     alert_tick.set_missed_tick_behavior(MissedTickBehavior::Delay);
     let mut processed: u64 = 0;
     let mut stopping = false;
+    let stable = tokio::time::sleep(d.stable_after);
+    tokio::pin!(stable);
+    let mut stable_seen = false;
     tokio::pin!(shutdown);
     while !stopping {
         tokio::select! {
             () = &mut shutdown => break,
+            () = &mut stable, if !stable_seen => {
+                stable_seen = true;
+                if let Err(e) = runs_again(&store, &config, started).await {
+                    error!(error = %format!("{e:#}"), "cannot report the earlier runs that stopped uncleanly");
+                }
+                wake.notify_one();
+            }
             Some(ev) = ev_rx.recv() => {
                 let renamed = matches!(ev.kind, EventKind::Modify(ModifyKind::Name(_)));
                 let now = Instant::now();
@@ -398,6 +490,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
             _ = watchdog.tick(), if watchdog_every.is_some() => service::watchdog(),
             _ = alert_tick.tick() => {
                 let now = chrono::Utc::now();
+                seen(&store, now).await;
                 for f in folders.iter_mut() {
                     match f.pipeline.tick(now).await {
                         Ok(n) => {
@@ -495,6 +588,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                                     f.settler.forget(&p);
                                 }
                                 wake.notify_one();
+                                seen(&store, chrono::Utc::now()).await;
                                 service::status(&format!("{processed} files processed; last {}", p.display()));
                             }
                             Err(e) => {
@@ -530,10 +624,11 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
             abort.abort();
         }
     }
-    // A clean stop is not a death on the file in hand (see store::attempts).
+    // A clean stop is not a death on the file in hand (see store::attempts), nor of the run.
     let ended = async {
         let mut conn = store.conn().await?;
-        crate::store::attempts::end_run(&mut conn).await
+        crate::store::attempts::end_run(&mut conn).await?;
+        crate::store::runs::end(&mut conn, &crate::store::now()).await
     }
     .await;
     if let Err(e) = ended {

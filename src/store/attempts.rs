@@ -65,11 +65,12 @@ impl FileIdentity {
 }
 
 /// An earlier run that died on a file.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, sqlx::FromRow)]
 pub struct Stop {
     /// The attempt's row.
     pub id: i64,
     /// The file.
+    #[sqlx(rename = "file_path")]
     pub path: String,
     /// When that run began processing the file.
     pub started_at: String,
@@ -85,7 +86,7 @@ pub async fn begin(
     file: &FileIdentity,
     now: &str,
 ) -> Result<(i64, Vec<Stop>), StoreError> {
-    let earlier: Vec<(i64, String, String, String)> = sqlx::query_as(
+    let stops: Vec<Stop> = sqlx::query_as(
         "SELECT id, file_path, started_at, run FROM file_attempts \
          WHERE structure = ? AND file_path = ? AND size_bytes = ? AND mtime = ? \
          AND run <> ? AND failed_epoch_id IS NULL ORDER BY id",
@@ -111,15 +112,6 @@ pub async fn begin(
     .fetch_one(&mut *conn)
     .await
     .ctx("recording the attempt of a file")?;
-    let stops = earlier
-        .into_iter()
-        .map(|(id, path, started_at, run)| Stop {
-            id,
-            path,
-            started_at,
-            run,
-        })
-        .collect();
     Ok((id, stops))
 }
 
@@ -187,7 +179,7 @@ pub async fn left_over(
     conn: &mut SqliteConnection,
     structure: &str,
 ) -> Result<Vec<Stop>, StoreError> {
-    let rows: Vec<(i64, String, String, String)> = sqlx::query_as(
+    sqlx::query_as(
         "SELECT id, file_path, started_at, run FROM file_attempts \
          WHERE structure = ? AND run <> ? AND failed_epoch_id IS NULL ORDER BY id",
     )
@@ -195,16 +187,7 @@ pub async fn left_over(
     .bind(run_id())
     .fetch_all(&mut *conn)
     .await
-    .ctx("reading attempts left by earlier runs")?;
-    Ok(rows
-        .into_iter()
-        .map(|(id, path, started_at, run)| Stop {
-            id,
-            path,
-            started_at,
-            run,
-        })
-        .collect())
+    .ctx("reading attempts left by earlier runs")
 }
 
 /// The reason recorded for a file set aside after `stops`.

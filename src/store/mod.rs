@@ -42,6 +42,7 @@ pub mod epochs;
 pub mod memo;
 pub mod report;
 pub mod results;
+pub mod runs;
 pub mod silences;
 pub mod structures;
 pub mod trends;

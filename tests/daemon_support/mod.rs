@@ -415,6 +415,17 @@ impl Site {
         Daemon::start(config, &self.dir.path().join("daemon.log"))
     }
 
+    /// [`Site::start`], then waits (up to 60 s) until the reference epoch is accepted.
+    pub fn start_with_reference(&self, config: &Path) -> Daemon {
+        let d = self.start(config);
+        d.wait_for(
+            Duration::from_secs(60),
+            "the reference was not accepted",
+            || self.accepted() == 1,
+        );
+        d
+    }
+
     /// Accepted epochs so far.
     pub fn accepted(&self) -> i64 {
         self.db
@@ -469,6 +480,8 @@ pub struct SiteConfig<'a> {
     pub rules: String,
     /// More keys of `[store]` (`min_free_mb = ...`), one a line.
     pub store: &'a str,
+    /// More keys of `[daemon]` (`stable_after = ...`), one a line.
+    pub daemon: &'a str,
 }
 
 impl Default for SiteConfig<'_> {
@@ -484,6 +497,7 @@ impl Default for SiteConfig<'_> {
             alarm_recipients: false,
             rules: String::new(),
             store: "",
+            daemon: "",
         }
     }
 }
@@ -498,6 +512,7 @@ impl SiteConfig<'_> {
         if let Some(r) = self.rescan_every {
             t.push_str(&format!("rescan_every = \"{r}\"\n"));
         }
+        t.push_str(self.daemon);
         if let Some(smtp) = &self.smtp {
             // `from` first: the caller's lines may end in the [smtp.retry] table.
             t.push_str("[smtp]\nfrom = \"damwatch <damwatch@dam.example.org>\"\n");

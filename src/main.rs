@@ -131,6 +131,19 @@ fn main() -> ExitCode {
     ) && !matches!(&cli.command, Command::Backup(a) if a.check.is_some())
         && !config.exists()
     {
+        if matches!(&cli.command, Command::Status(a) if a.check) {
+            // The monitoring-plugin convention: UNKNOWN, on standard output.
+            println!(
+                "DAMWATCH UNKNOWN - {}",
+                damwatch::config::not_found_message(
+                    &config,
+                    cli.config.is_some(),
+                    env.is_some_and(|e| !e.is_empty())
+                )
+                .replace('\n', " ")
+            );
+            return ExitCode::from(3);
+        }
         eprintln!(
             "damwatch: {}",
             damwatch::config::not_found_message(
@@ -154,6 +167,9 @@ fn main() -> ExitCode {
         Command::CheckConfig => damwatch::config::check_config(&config),
         Command::Demo(a) => damwatch::demo::run(a),
         Command::Alerts(a) => damwatch::ops::run_alerts(&config, a),
+        Command::Status(a) if a.check => {
+            return ExitCode::from(damwatch::ops::run_status_check(&config));
+        }
         Command::Status(a) => damwatch::ops::run_status(&config, a),
         Command::TestEmail(a) => damwatch::ops::run_test_email(&config, a),
         Command::Backup(a) => damwatch::store::backup::run_backup(&config, a),

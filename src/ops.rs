@@ -137,6 +137,10 @@ pub struct StatusArgs {
     /// Output format.
     #[arg(long, value_enum, default_value = "table")]
     pub format: OpsFormat,
+    /// One line for a monitoring system (Nagios, Icinga, Zabbix, Checkmk), and the exit status
+    /// by the monitoring-plugin convention: 0 OK, 1 WARNING, 2 CRITICAL, 3 UNKNOWN.
+    #[arg(long, conflicts_with = "format")]
+    pub check: bool,
 }
 
 /// `damwatch test-email` options.
@@ -164,6 +168,183 @@ pub fn run_alerts(config: &Path, args: &AlertsArgs) -> anyhow::Result<()> {
         store.close().await;
         r
     })?
+}
+
+/// How long an email may wait in the outbox before `status --check` calls the mail path
+/// broken: the notifier retries with growing waits, and a relay that is down for an hour has
+/// kept every alarm of that hour from the operators.
+pub const CHECK_EMAIL_LATE: TimeDelta = TimeDelta::hours(1);
+
+/// `status --check`: the monitoring-plugin exit status (0 OK, 1 WARNING, 2 CRITICAL) and the
+/// text, one summary line (`DAMWATCH CRITICAL - ...` with performance data after `|`) and one
+/// line per problem. CRITICAL: the daemon not running (stopped, never started, not seen for two
+/// check intervals), an alarm-level alert firing, an email given up on or waiting longer than
+/// [`CHECK_EMAIL_LATE`]. WARNING: a warning-level alert firing, a structure overdue, its last
+/// epoch failed, the last backup older than 1.5 × `[store] backup_every`.
+pub async fn check(
+    cfg: &Config,
+    store: &Store,
+    now: DateTime<Utc>,
+) -> anyhow::Result<(u8, String)> {
+    let mut problems: Vec<(u8, String)> = Vec::new();
+    let run = crate::store::runs::latest(&mut *store.conn().await?, 1)
+        .await
+        .context("reading the daemon's runs")?
+        .pop();
+    match &run {
+        None => problems.push((2, "daemon never started on this database".into())),
+        Some(r) => match daemon_state(cfg, r, now)? {
+            ("running", _) => {}
+            ("stopped", _) => problems.push((
+                2,
+                format!(
+                    "daemon stopped (cleanly at {})",
+                    fmt_stored(r.stopped_at.as_deref().unwrap_or(""))
+                ),
+            )),
+            (_, age) => problems.push((
+                2,
+                format!(
+                    "daemon not seen for {} (died or hangs)",
+                    fmt_age(TimeDelta::seconds(age))
+                ),
+            )),
+        },
+    }
+    let (mut alarms, mut warnings, mut pending, mut failed, mut overdue) = (0, 0, 0, 0, 0);
+    for st in &cfg.structures {
+        let s = structure_status(store, st, now).await?;
+        let name = &s.structure;
+        alarms += s.firing_alarm;
+        warnings += s.firing - s.firing_alarm;
+        pending += s.outbox_pending;
+        failed += s.outbox_failed;
+        if s.firing_alarm > 0 {
+            problems.push((
+                2,
+                format!(
+                    "{name}: {} alarm{} firing",
+                    s.firing_alarm,
+                    plural(s.firing_alarm)
+                ),
+            ));
+        }
+        if s.firing > s.firing_alarm {
+            let n = s.firing - s.firing_alarm;
+            problems.push((1, format!("{name}: {n} warning{} firing", plural(n))));
+        }
+        if s.outbox_failed > 0 {
+            problems.push((
+                2,
+                format!(
+                    "{name}: {} email{} given up on (the mail server refused them)",
+                    s.outbox_failed,
+                    plural(usize::try_from(s.outbox_failed).unwrap_or(2))
+                ),
+            ));
+        }
+        if let Some(age) = s.oldest_pending_email_age_s
+            && age > CHECK_EMAIL_LATE.num_seconds()
+        {
+            problems.push((
+                2,
+                format!(
+                    "{name}: an email waits for {} (the mail path is broken)",
+                    fmt_age(TimeDelta::seconds(age))
+                ),
+            ));
+        }
+        if let Some(by) = s.overdue_by_s {
+            overdue += 1;
+            problems.push((
+                1,
+                format!(
+                    "{name}: scan overdue by {}",
+                    fmt_age(TimeDelta::seconds(by))
+                ),
+            ));
+        }
+        if let (Some(e), Some(err)) = (&s.last_epoch, &s.last_epoch_error)
+            && e["id"] == err["epoch_id"]
+        {
+            problems.push((1, format!("{name}: the last epoch failed")));
+        }
+    }
+    if let Some(every) = cfg
+        .store
+        .backup_every
+        .and_then(|d| TimeDelta::from_std(d).ok())
+    {
+        let last = crate::store::backup::last(&mut *store.conn().await?)
+            .await
+            .context("reading the last backup")?;
+        let age = match &last {
+            Some(b) => Some(now - parse_ts(&b.finished_at)?),
+            None => None,
+        };
+        if age.is_none_or(|a| a > every * 3 / 2) {
+            problems.push((
+                1,
+                match age {
+                    Some(a) => format!("last database backup {} ago", fmt_age(a)),
+                    None => "no database backup recorded".into(),
+                },
+            ));
+        }
+    }
+    problems.sort_by_key(|p| std::cmp::Reverse(p.0));
+    let code = problems.first().map_or(0, |p| p.0);
+    let word = ["OK", "WARNING", "CRITICAL"][usize::from(code)];
+    let summary = if problems.is_empty() {
+        format!(
+            "daemon running, {} structure{}, no alert firing",
+            cfg.structures.len(),
+            plural(cfg.structures.len())
+        )
+    } else {
+        problems
+            .iter()
+            .map(|p| p.1.as_str())
+            .collect::<Vec<_>>()
+            .join("; ")
+    };
+    let mut text = format!(
+        "DAMWATCH {word} - {summary} | alarms_firing={alarms} warnings_firing={warnings} \
+         emails_pending={pending} emails_failed={failed} structures_overdue={overdue}\n"
+    );
+    for p in &problems {
+        text.push_str(&format!(
+            "{}: {}\n",
+            ["OK", "WARNING", "CRITICAL"][usize::from(p.0)],
+            p.1
+        ));
+    }
+    Ok((code, text))
+}
+
+fn plural(n: usize) -> &'static str {
+    if n == 1 { "" } else { "s" }
+}
+
+/// Runs `damwatch status --check`; returns the process's exit status (3, UNKNOWN, when the
+/// configuration or the database cannot be read).
+pub fn run_status_check(config: &Path) -> u8 {
+    let r = block_on(async {
+        let (cfg, store) = open_configured(config, false).await?;
+        let r = check(&cfg, &store, Utc::now()).await;
+        store.close().await;
+        r
+    });
+    match r.and_then(|r| r) {
+        Ok((code, text)) => {
+            print!("{text}");
+            code
+        }
+        Err(e) => {
+            println!("DAMWATCH UNKNOWN - {}", format!("{e:#}").replace('\n', " "));
+            3
+        }
+    }
 }
 
 /// Runs `damwatch status`.
@@ -612,6 +793,8 @@ struct StructureStatus {
     overdue_by_s: Option<i64>,
     firing: usize,
     firing_acknowledged: usize,
+    /// Firing at level alarm (of `firing`).
+    firing_alarm: usize,
     pending: usize,
     outbox_pending: i64,
     outbox_failed: i64,
@@ -660,6 +843,7 @@ async fn structure_status(
         overdue_by_s: None,
         firing: 0,
         firing_acknowledged: 0,
+        firing_alarm: 0,
         pending: 0,
         outbox_pending: 0,
         outbox_failed: 0,
@@ -731,6 +915,9 @@ async fn structure_status(
                 s.firing += 1;
                 if st.state.acknowledged.is_some() {
                     s.firing_acknowledged += 1;
+                }
+                if st.state.level == crate::alert::rules::Level::Alarm {
+                    s.firing_alarm += 1;
                 }
             }
             Phase::Pending => s.pending += 1,

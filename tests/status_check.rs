@@ -1,0 +1,97 @@
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+//! `damwatch status --check`, the line and exit status a monitoring system (Nagios, Icinga,
+//! Zabbix, Checkmk) polls, so that the site's own monitoring sees damwatch's alarms and a dead
+//! daemon even when email does not get through. The real binary on a real daemon's database.
+
+mod daemon_support;
+
+use std::path::Path;
+use std::process::Command;
+use std::time::Duration;
+
+use daemon_support::{Site, SiteConfig, bin, drop_epoch, moved_rule, wall};
+
+/// (exit status, standard output) of `damwatch --config CONFIG status --check`.
+fn check(config: &Path) -> (i32, String) {
+    let o = Command::new(bin())
+        .arg("--config")
+        .arg(config)
+        .args(["status", "--check"])
+        .output()
+        .unwrap();
+    (
+        o.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&o.stdout).into_owned(),
+    )
+}
+
+#[test]
+fn the_check_says_ok_warning_critical_and_unknown_with_the_plugin_exit_statuses() {
+    let test = "the_check_says_ok_warning_critical_and_unknown_with_the_plugin_exit_statuses";
+    let Some(site) = Site::new(test, &wall(0, &[])) else {
+        return;
+    };
+    // A warning above 1 cm (the tests' `moved`) and an alarm above 3 cm, of the offset.
+    let rules = format!(
+        "{}[[structure.rule]]\nname = \"moved-far\"\nmetric = \"offset\"\nlevel = \"alarm\"\n\
+         above = 0.03\n",
+        moved_rule(None)
+    );
+    let cfg = site.write_config(&SiteConfig {
+        alarm_recipients: true,
+        rules,
+        ..SiteConfig::default()
+    });
+
+    let (code, out) = check(&cfg);
+    assert_eq!(code, 3, "no database yet: {out}");
+    assert!(out.starts_with("DAMWATCH UNKNOWN - "), "{out}");
+    let (code, out) = check(&site.dir.path().join("missing.toml"));
+    assert_eq!(code, 3, "{out}");
+    assert!(out.starts_with("DAMWATCH UNKNOWN - "), "{out}");
+
+    let mut d = site.start_with_reference(&cfg);
+    let (code, out) = check(&cfg);
+    assert_eq!(code, 0, "{out}");
+    assert!(
+        out.starts_with("DAMWATCH OK - daemon running, 1 structure, no alert firing | "),
+        "{out}"
+    );
+    assert!(out.contains("alarms_firing=0 warnings_firing=0"), "{out}");
+
+    // 2 cm: the warning fires.
+    drop_epoch(&site.drop, &wall(1, &[("001_002", 0.02)]));
+    d.wait_for(Duration::from_secs(60), "epoch 1 not accepted", || {
+        site.accepted() == 2
+    });
+    let (code, out) = check(&cfg);
+    assert_eq!(code, 1, "{out}");
+    assert!(
+        out.starts_with("DAMWATCH WARNING - wall: 1 warning firing | "),
+        "{out}"
+    );
+
+    // 4 cm: the alarm fires too, and CRITICAL comes first.
+    drop_epoch(&site.drop, &wall(2, &[("001_002", 0.04)]));
+    d.wait_for(Duration::from_secs(60), "epoch 2 not accepted", || {
+        site.accepted() == 3
+    });
+    let (code, out) = check(&cfg);
+    assert_eq!(code, 2, "{out}");
+    assert!(
+        out.starts_with("DAMWATCH CRITICAL - wall: 1 alarm firing; wall: 1 warning firing | "),
+        "{out}"
+    );
+    assert!(out.contains("alarms_firing=1 warnings_firing=1"), "{out}");
+    assert!(out.contains("\nCRITICAL: wall: 1 alarm firing\n"), "{out}");
+    println!("{out}");
+
+    // The daemon stopped: nothing is monitored, whatever else holds.
+    d.stop_ok();
+    let (code, out) = check(&cfg);
+    assert_eq!(code, 2, "{out}");
+    assert!(
+        out.starts_with("DAMWATCH CRITICAL - daemon stopped (cleanly at "),
+        "{out}"
+    );
+}

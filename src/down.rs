@@ -208,9 +208,9 @@ pub fn down_text(
     } else {
         body.push_str(
             "systemd restarts it by itself (Restart=on-failure) unless it fails too often in a \
-             short time; then it gives up, and another email like this one says so. damwatch \
-             sends no email when it runs again: `systemctl status damwatch` shows whether it \
-             does.\n\n",
+             short time; then it gives up, and another email like this one says so. Once a \
+             start has kept running for a while ([daemon] stable_after, 2 minutes by default), \
+             the daemon emails \"damwatch runs again\".\n\n",
         );
     }
     match db {
@@ -218,7 +218,10 @@ pub fn down_text(
             if !ctx.in_hand.is_empty() {
                 body.push_str("It was processing:\n");
                 for (s, f, t) in &ctx.in_hand {
-                    body.push_str(&format!("  {s}: {f} (since {t})\n"));
+                    body.push_str(&format!(
+                        "  {s}: {f} (since {})\n",
+                        crate::store::readable_ts(t)
+                    ));
                 }
                 body.push_str(
                     "A file on which damwatch stops twice is set aside at the next start (an \
@@ -229,9 +232,11 @@ pub fn down_text(
                 body.push_str("Last accepted scan per structure:\n");
                 for (s, acquired, processed) in &ctx.last_epochs {
                     match (acquired, processed) {
-                        (Some(a), Some(p)) => {
-                            body.push_str(&format!("  {s}: acquired {a}, processed {p}\n"))
-                        }
+                        (Some(a), Some(p)) => body.push_str(&format!(
+                            "  {s}: acquired {}, processed {}\n",
+                            crate::store::readable_ts(a),
+                            crate::store::readable_ts(p)
+                        )),
                         _ => body.push_str(&format!("  {s}: none yet\n")),
                     }
                 }

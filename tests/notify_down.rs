@@ -112,7 +112,7 @@ fn the_daemon_stopping_is_emailed_to_every_recipient_with_its_cause_and_the_file
         "It was processing:",
         "2026-01-08T08-00.laz",
         // The last accepted scan, from the database.
-        "wall: acquired 2026-01-01T08:00:00",
+        "wall: acquired 2026-01-01 08:00 UTC",
         "journalctl _SYSTEMD_INVOCATION_ID=5e1f0c2a9b",
     ] {
         assert!(body.contains(want), "{want:?} missing from:\n{body}");

@@ -339,6 +339,15 @@ pub fn now() -> String {
     ts(Utc::now())
 }
 
+/// A stored time (RFC 3339 UTC) as the emails show times (`2026-12-13 08:00 UTC`); as stored
+/// when it does not parse.
+pub fn readable_ts(stored: &str) -> String {
+    parse_ts(stored).map_or_else(
+        |_| stored.to_string(),
+        |t| t.format("%Y-%m-%d %H:%M UTC").to_string(),
+    )
+}
+
 /// Parses a stored timestamp.
 pub fn parse_ts(s: &str) -> Result<DateTime<Utc>, StoreError> {
     DateTime::parse_from_rfc3339(s)

@@ -138,7 +138,10 @@ pub fn runs_again_text(
     for d in deaths {
         body.push_str(&format!(
             "  started {}, last seen alive {}, version {}, on {}\n",
-            d.started_at, d.last_seen_at, d.damwatch_version, d.host
+            super::readable_ts(&d.started_at),
+            super::readable_ts(&d.last_seen_at),
+            d.damwatch_version,
+            d.host
         ));
     }
     if let Some(last) = deaths.last() {

@@ -4,8 +4,9 @@
 //! crash, systemd's watchdog killing a hung process, the out-of-memory killer, a start that
 //! fails because the database or the configuration is broken), nobody would hear of it until
 //! someone missed the weekly heartbeat. So `damwatch.service` names `damwatch-down.service` in
-//! `OnFailure=`: systemd starts it each time the daemon fails, including the last time, when it
-//! gives up restarting (`start-limit-hit`). It runs this command, which reads the
+//! `OnFailure=`: systemd starts it when the daemon fails, at every failure from systemd 254 on
+//! (a unit then passes through the failed state before each automatic restart), and with
+//! older versions only when it gives up restarting (`start-limit-hit`). It runs this command, which reads the
 //! configuration, sends one plain-text email directly through `[smtp]` to every recipient of
 //! every structure (alarm lists first), and exits non-zero when the server did not accept it.
 //!
@@ -259,7 +260,7 @@ pub fn down_text(
          `systemctl reset-failed {unit}; systemctl start {unit}`.\n\
          3. `damwatch status` shows that scans are processed again.\n\n\
          This email is sent by damwatch-down.service (OnFailure= of {unit}), directly and not \
-         through the database, each time the daemon fails.\n",
+         through the database, when the daemon fails.\n",
         unit = stopped.unit,
     ));
     (subject, body)

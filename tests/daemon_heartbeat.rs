@@ -62,6 +62,13 @@ fn a_heartbeat_at_start_then_one_every_interval_with_what_the_store_holds() {
     );
     assert!(plain(first).contains("first heartbeat"), "{}", plain(first));
     assert!(plain(first).contains(&format!("comes every {EVERY_S}s")));
+    // The daemon's own state, from its recorded run.
+    assert!(
+        plain(first).contains("Daemon: running since ")
+            && plain(first).contains("No run stopped uncleanly since the last heartbeat."),
+        "{}",
+        plain(first)
+    );
     assert_eq!(header(first, "To"), "eng@dam.example.org");
 
     // One per interval, not one per check (the checks run every 200 ms), on a fixed schedule:

@@ -63,6 +63,12 @@ pub struct HeartbeatInput<'a> {
     /// The last database backup recorded (`damwatch backup`): when its copy was in place, and
     /// where.
     pub last_backup: Option<(DateTime<Utc>, String)>,
+    /// When the running daemon started (`None`: not recorded, e.g. a heartbeat composed
+    /// outside the daemon).
+    pub daemon_since: Option<DateTime<Utc>>,
+    /// Runs of the daemon started since the previous heartbeat (or since the structure was
+    /// first watched) that stopped without a clean stop: crashes, kills, power cuts.
+    pub unclean_stops: u64,
     /// Sender.
     pub from: &'a Mailbox,
     /// Recipient lists: the heartbeat goes to both.
@@ -168,6 +174,21 @@ fn lines(input: &HeartbeatInput<'_>) -> (String, Vec<String>, Vec<String>) {
         facts.push(l);
     } else {
         facts.push("Emails: every earlier email was delivered.".to_string());
+    }
+    if let Some(t) = input.daemon_since {
+        let mut l = format!("Daemon: running since {} ({} ago).", ts(t), age(t, now));
+        match input.unclean_stops {
+            0 => l.push_str(" No run stopped uncleanly since the last heartbeat."),
+            n => {
+                let _ = write!(
+                    l,
+                    " {n} run{} since the last heartbeat stopped without a clean stop (a crash, \
+                     a kill, a power cut): see `journalctl -u damwatch`.",
+                    if n == 1 { "" } else { "s" }
+                );
+            }
+        }
+        facts.push(l);
     }
     facts.push(match &input.last_backup {
         Some((at, path)) => format!(
@@ -324,6 +345,8 @@ mod tests {
                     "/var/backups/damwatch/damwatch-20261208T031500Z.db".into(),
                 )
             }),
+            daemon_since: t("2026-12-02T06:00:00Z").ok(),
+            unclean_stops: 2,
             from,
             recipients: lists,
             date: t("2026-12-08T08:00:00Z").unwrap_or_default(),
@@ -357,6 +380,7 @@ mod tests {
             "ALARM tilt-trend-alarm on field 001_002, firing since 2026-12-03 09:00 UTC, acknowledged",
             // 03:15 to 08:00: 4 h 45 min.
             "Database backup: the last was written 2026-12-08 03:15 UTC (4.8 hours ago) to /var/backups/damwatch/damwatch-20261208T031500Z.db.",
+            "Daemon: running since 2026-12-02 06:00 UTC (6.1 days ago). 2 runs since the last heartbeat stopped without a clean stop",
         ] {
             assert!(c.text.contains(want), "{want:?} not in:\n{}", c.text);
         }
@@ -378,6 +402,7 @@ mod tests {
         i.undelivered = 0;
         i.oldest_undelivered = None;
         i.last_backup = None;
+        i.unclean_stops = 0;
         let c = compose_heartbeat(&i).unwrap();
         assert_eq!(
             c.subject,
@@ -390,6 +415,7 @@ mod tests {
             "every earlier email was delivered",
             "Alerts firing: none.",
             "Database backup: none recorded.",
+            "No run stopped uncleanly since the last heartbeat.",
         ] {
             assert!(c.text.contains(want), "{want:?} not in:\n{}", c.text);
         }

@@ -150,11 +150,34 @@ fn a_file_the_daemon_dies_on_is_set_aside_and_a_clean_stop_does_not_count() {
     let mail = mail_with(&site.outbox, "epoch failed").expect("an epoch-failed email");
     assert!(plain(&mail).contains("set aside"), "{}", plain(&mail));
 
-    // After a fix, the set-aside file is moved back (operator.md): it is processed as a new
-    // file. A clean stop in the middle of it removes its attempt, so that never adds up.
+    // Moved back without a real fix, the file kills the daemon twice again and is set aside
+    // again, with a failed epoch of its own: not taken for the first one.
+    std::fs::rename(&quarantined, &fatal).unwrap();
+    for death in 1..=STOPS_BEFORE_SET_ASIDE {
+        let d = site.start(&cfg);
+        wait_began(&d, &fatal, STOPS_BEFORE_SET_ASIDE + 1 + death);
+        d.signal("KILL");
+        drop(d);
+    }
+    let mut d = site.start(&cfg);
+    d.wait_for(
+        Duration::from_secs(60),
+        "the file was not set aside again",
+        || {
+            site.db
+                .count("SELECT COUNT(*) FROM epochs WHERE status <> 'accepted'")
+                == 2
+        },
+    );
+    d.stop_ok();
+    assert!(quarantined.is_file(), "quarantined again");
+
+    // After a fix, it is moved back (operator.md) and processed as a new file. A clean stop
+    // in the middle of it removes its attempt, so that never adds up.
+    let began_so_far = 2 * STOPS_BEFORE_SET_ASIDE + 2;
     std::fs::rename(&quarantined, &fatal).unwrap();
     let mut d = site.start(&cfg);
-    wait_began(&d, &fatal, STOPS_BEFORE_SET_ASIDE + 2);
+    wait_began(&d, &fatal, began_so_far + 1);
     d.stop_ok();
     assert!(
         d.log_text().contains("stopping during this file"),
@@ -169,7 +192,7 @@ fn a_file_the_daemon_dies_on_is_set_aside_and_a_clean_stop_does_not_count() {
     // One death on it (a power cut, say), then a run that gets through: that death is over
     // and leaves nothing behind.
     let mut d = site.start(&cfg);
-    wait_began(&d, &fatal, STOPS_BEFORE_SET_ASIDE + 3);
+    wait_began(&d, &fatal, began_so_far + 2);
     d.signal("KILL");
     d.wait_for_exit(Duration::from_secs(10)).unwrap();
     assert_eq!(
@@ -193,7 +216,7 @@ fn a_file_the_daemon_dies_on_is_set_aside_and_a_clean_stop_does_not_count() {
     assert_eq!(
         site.db
             .count("SELECT COUNT(*) FROM epochs WHERE status <> 'accepted'"),
-        1,
-        "set aside once only"
+        2,
+        "set aside twice, no more"
     );
 }

@@ -915,12 +915,15 @@ fn worker_failed(what: &str, e: tokio::task::JoinError) -> anyhow::Result<String
 }
 
 /// A file set aside after `stops` (see [`store::attempts`]): hashed (a plain read of its
-/// bytes) but not decoded. The hash is stored as `set-aside:` and the content hash, so that the
-/// same file dropped again after a fix is processed rather than taken for this epoch.
+/// bytes) but not decoded. The hash is stored as `set-aside:`, the content hash and the first
+/// death's row, so that the same file dropped again after a fix is processed rather than taken
+/// for this epoch, and set aside again (quarantined, with its own failed epoch) if it still
+/// kills the daemon.
 fn set_aside_prep(path: &Path, stops: &[Stop]) -> Prep {
     let (sha256, size) = hash_or_key(path);
+    let first = stops.first().map_or(0, |s| s.id);
     Prep::Unreadable {
-        sha256: format!("set-aside:{sha256}"),
+        sha256: format!("set-aside:{sha256}:{first}"),
         size,
         reason: attempts::reason(stops),
     }

@@ -270,6 +270,27 @@ pub async fn check(
             problems.push((1, format!("{name}: the last epoch failed")));
         }
     }
+    // Emails about no one structure (damwatch runs again).
+    let other =
+        crate::store::alerts::outbox_backlog(&mut *store.conn().await?, OutboxScope::NoStructure)
+            .await?;
+    pending += other.pending;
+    failed += other.failed;
+    if other.failed > 0 {
+        problems.push((2, format!("{} system email(s) given up on", other.failed)));
+    }
+    if let Some(o) = &other.oldest_pending {
+        let age = now - parse_ts(o)?;
+        if age > CHECK_EMAIL_LATE {
+            problems.push((
+                2,
+                format!(
+                    "a system email waits for {} (the mail path is broken)",
+                    fmt_age(age)
+                ),
+            ));
+        }
+    }
     if let Some(every) = cfg
         .store
         .backup_every

@@ -9,7 +9,7 @@ use std::path::Path;
 use std::process::Command;
 use std::time::Duration;
 
-use daemon_support::{Site, SiteConfig, bin, drop_epoch, moved_rule, wall};
+use daemon_support::{Site, SiteConfig, SmtpServer, bin, drop_epoch, moved_rule, plain_smtp, wall};
 
 /// (exit status, standard output) of `damwatch --config CONFIG status --check`.
 fn check(config: &Path) -> (i32, String) {
@@ -94,4 +94,44 @@ fn the_check_says_ok_warning_critical_and_unknown_with_the_plugin_exit_statuses(
         out.starts_with("DAMWATCH CRITICAL - daemon stopped (cleanly at "),
         "{out}"
     );
+}
+
+#[test]
+fn an_email_the_mail_server_refused_for_good_is_critical() {
+    let test = "an_email_the_mail_server_refused_for_good_is_critical";
+    let Some(site) = Site::new(test, &wall(0, &[])) else {
+        return;
+    };
+    let Some(server) = SmtpServer::start(test, "plain", None) else {
+        return;
+    };
+    // The test server answers 550 to recipients named `reject`: a permanent refusal.
+    let text = SiteConfig {
+        smtp: Some(plain_smtp(server.port, "5s", "100ms", "100ms")),
+        rules: moved_rule(None),
+        ..SiteConfig::default()
+    }
+    .toml()
+    .replace("eng@dam.example.org", "reject@dam.example.org");
+    let cfg = site.dir.path().join("damwatch.toml");
+    std::fs::write(&cfg, text).unwrap();
+    let mut d = site.start_with_reference(&cfg);
+    drop_epoch(&site.drop, &wall(1, &[("001_002", 0.02)]));
+    d.wait_for(
+        Duration::from_secs(60),
+        "the alert email was not refused",
+        || {
+            site.db
+                .count("SELECT COUNT(*) FROM outbox WHERE status = 'failed'")
+                == 1
+        },
+    );
+    let (code, out) = check(&cfg);
+    d.stop_ok();
+    assert_eq!(code, 2, "{out}");
+    assert!(
+        out.contains("CRITICAL: wall: 1 email given up on (the mail server refused them)"),
+        "{out}"
+    );
+    assert!(out.contains("emails_failed=1"), "{out}");
 }

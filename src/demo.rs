@@ -532,6 +532,7 @@ async fn summary(root: &Path, db: &Path, out: &mut dyn Write) -> anyhow::Result<
          \x20  {DIR_NAME}/simulated/<name>/ what each simulated epoch truly holds (*.truth.json)\n\
          \x20  {DIR_NAME}/outbox/*.eml     the alert emails\n\
          \x20  damwatch --config {cfg} status\n\
+         \x20  damwatch --config {cfg} status --check     (one line and exit 0/1/2/3 for a monitoring system)\n\
          \x20  damwatch --config {cfg} alerts list      (then: alerts ack ID --by NAME)\n\
          \x20  damwatch --config {cfg} report --structure {WALL}\n\
          \x20  damwatch --config {cfg} trend --structure {WALL} --metric angle --field {WALL_TILT_FIELD}\n\

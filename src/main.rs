@@ -81,9 +81,11 @@ enum Command {
         after_help = "Examples:\n  damwatch alerts list\n  damwatch alerts ack 12 --by \"J. Nowak\" --note \"checked on site\"\n  damwatch alerts silence --structure klimkowka-downstream --for 2d --by \"J. Nowak\" --reason \"scaffolding\"\n  damwatch alerts unsilence 3 --by \"J. Nowak\""
     )]
     Alerts(damwatch::ops::AlertsArgs),
-    /// Per structure: the last epoch, whether one is overdue, the alerts, the emails waiting and
-    /// the last errors.
-    #[command(after_help = "Examples:\n  damwatch status\n  damwatch status --format json")]
+    /// Whether the daemon runs, and per structure: the last epoch, whether one is overdue, the
+    /// alerts, the emails waiting and the last errors.
+    #[command(
+        after_help = "Examples:\n  damwatch status\n  damwatch status --format json\n  damwatch status --check                        for Nagios, Icinga, Zabbix, Checkmk: exit 0/1/2/3"
+    )]
     Status(damwatch::ops::StatusArgs),
     /// Send a test email with the configured [smtp] and print what the server said.
     #[command(

@@ -94,6 +94,33 @@ fn the_check_says_ok_warning_critical_and_unknown_with_the_plugin_exit_statuses(
         out.starts_with("DAMWATCH CRITICAL - daemon stopped (cleanly at "),
         "{out}"
     );
+
+    // Emails queued long ago and still pending (a relay down for hours): one of the structure
+    // and one about no structure, written as the outbox holds them.
+    site.db.exec(
+        "INSERT INTO outbox (structure_id, message_id, recipients_json, subject, body_text, \
+         status, next_attempt_at, created_at) VALUES ((SELECT id FROM structures), '<old.1@t>', \
+         '[\"eng@dam.example.org\"]', 's', 'b', 'pending', '2026-01-01T00:00:00.000Z', \
+         '2026-01-01T00:00:00.000Z')",
+    );
+    site.db.exec(
+        "INSERT INTO outbox (structure_id, message_id, recipients_json, subject, body_text, \
+         status, next_attempt_at, created_at) VALUES (NULL, '<old.2@t>', \
+         '[\"eng@dam.example.org\"]', 's', 'b', 'pending', '2026-01-01T00:00:00.000Z', \
+         '2026-01-01T00:00:00.000Z')",
+    );
+    let (code, out) = check(&cfg);
+    assert_eq!(code, 2, "{out}");
+    assert!(
+        out.contains("\nCRITICAL: wall: an email waits for "),
+        "{out}"
+    );
+    assert!(out.contains("(the mail path is broken)"), "{out}");
+    assert!(
+        out.contains("\nCRITICAL: a system email waits for "),
+        "{out}"
+    );
+    assert!(out.contains("emails_pending=2"), "{out}");
 }
 
 #[test]

@@ -1397,13 +1397,16 @@ fn backup_alert(m: &mut Machine<'_>, b: BackupAge, now: DateTime<Utc>) {
     if age > limit && phase != Phase::Firing {
         let message = match b.last {
             Some(t) => format!(
-                "the last database backup was written {} ({} ago); one is expected every {}                  (`damwatch backup`, damwatch-backup.timer): without it a failed disk loses the                  history",
+                "the last database backup was written {} ({} ago); one is expected every {} \
+                 (`damwatch backup`, damwatch-backup.timer): without it a failed disk loses the \
+                 history",
                 fmt_time(t),
                 fmt_span(age),
                 fmt_span(b.every)
             ),
             None => format!(
-                "no database backup is recorded; one is expected every {} (`damwatch backup`,                  damwatch-backup.timer): without it a failed disk loses the history",
+                "no database backup is recorded; one is expected every {} (`damwatch backup`, \
+                 damwatch-backup.timer): without it a failed disk loses the history",
                 fmt_span(b.every)
             ),
         };

@@ -14,7 +14,7 @@ use damwatch::alert::rules::{
     Metric, Phase, RuleConfig, RuleMetric, SYSTEM_BACKUP_STALE, SYSTEM_CONTROL_MOVED,
     SYSTEM_DISK_LOW, SYSTEM_EPOCH_FAILED, SYSTEM_FIELD_UNUSABLE, SYSTEM_OVERDUE, SYSTEM_TMP_LOW,
     Silence, StructureRules, TickMeasures, Transition, TransitionKind, acknowledge, evaluate, tick,
-    tick_measured, tick_with, validate_rules,
+    tick_measured, validate_rules,
 };
 use damwatch::cluster::{FieldComparison, FieldStatus};
 use damwatch::trend::{TrendStats, TrendStatus};
@@ -132,6 +132,30 @@ fn notified(ev: &Evaluation) -> Vec<&Transition> {
 
 const W: &str = "warning:change_n";
 const A: &str = "alarm:change_n";
+
+/// The time-driven checks with the disk and temporary-directory measurements only.
+fn tick_with(
+    rules: &StructureRules,
+    previous: &[AlertState],
+    last_accepted_at: Option<DateTime<Utc>>,
+    silences: &[Silence],
+    now: DateTime<Utc>,
+    disk: Option<DiskSpace>,
+    tmp: Option<(&std::path::Path, DiskSpace)>,
+) -> Evaluation {
+    tick_measured(
+        rules,
+        previous,
+        last_accepted_at,
+        silences,
+        now,
+        &TickMeasures {
+            disk,
+            tmp,
+            backup: None,
+        },
+    )
+}
 
 #[test]
 fn persistence_needs_consecutive_epochs_over_the_limit() {

@@ -44,10 +44,10 @@
 //! - [`SYSTEM_OVERDUE`]: no accepted epoch within `expect_every` (raised by [`tick`]). Staleness
 //!   never resolves anything, and only a new accepted epoch resolves the overdue alert itself.
 //! - [`SYSTEM_DISK_LOW`]: the database's filesystem has less free space than it needs (raised
-//!   by [`tick_with`]); resolved when it has half as much again, so that a filesystem hovering
+//!   by [`tick_measured`]); resolved when it has half as much again, so that a filesystem hovering
 //!   at the limit does not fire and resolve at every check.
 //! - [`SYSTEM_TMP_LOW`]: the temporary directory has less free space than the temporary copy
-//!   of the structure's largest spilled scan so far needs (raised by [`tick_with`]); resolved
+//!   of the structure's largest spilled scan so far needs (raised by [`tick_measured`]); resolved
 //!   like the disk-low alert. A scan that finds no room waits, unprocessed, until there is.
 //! - [`SYSTEM_BACKUP_STALE`]: with `[store] backup_every`, the last recorded database backup
 //!   is older than 1.5 × that, or none was recorded that long after the structure was first
@@ -108,7 +108,7 @@ pub struct TickMeasures<'a> {
     pub backup: Option<BackupAge>,
 }
 
-/// Free space on the database's filesystem, as measured for [`tick_with`].
+/// Free space on the database's filesystem, as measured for [`tick_measured`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct DiskSpace {
     /// Bytes available to the daemon.
@@ -1348,7 +1348,14 @@ pub fn tick(
     silences: &[Silence],
     now: DateTime<Utc>,
 ) -> Evaluation {
-    tick_with(rules, previous, last_accepted_at, silences, now, None, None)
+    tick_measured(
+        rules,
+        previous,
+        last_accepted_at,
+        silences,
+        now,
+        &TickMeasures::default(),
+    )
 }
 
 /// Fires `alert` when `d` has less free space than it needs, resolves it at 1.5 × that (so a
@@ -1433,34 +1440,11 @@ fn backup_alert(m: &mut Machine<'_>, b: BackupAge, now: DateTime<Utc>) {
     }
 }
 
-/// [`tick`], with the free space of the database's filesystem (`disk`) and of the temporary
-/// directory (`tmp`: the directory and its space, against what the structure's largest spilled
-/// scan so far needs for its temporary copy) when they were measured: [`SYSTEM_DISK_LOW`] and
-/// [`SYSTEM_TMP_LOW`] fire below `needed_bytes` and resolve at 1.5 × that.
-pub fn tick_with(
-    rules: &StructureRules,
-    previous: &[AlertState],
-    last_accepted_at: Option<DateTime<Utc>>,
-    silences: &[Silence],
-    now: DateTime<Utc>,
-    disk: Option<DiskSpace>,
-    tmp: Option<(&std::path::Path, DiskSpace)>,
-) -> Evaluation {
-    tick_measured(
-        rules,
-        previous,
-        last_accepted_at,
-        silences,
-        now,
-        &TickMeasures {
-            disk,
-            tmp,
-            backup: None,
-        },
-    )
-}
-
-/// [`tick_with`], with the database backups too ([`SYSTEM_BACKUP_STALE`]).
+/// [`tick`], with what was measured besides the time: the free space of the database's
+/// filesystem and of the temporary directory (the directory and its space, against what the
+/// structure's largest spilled scan so far needs for its temporary copy), for
+/// [`SYSTEM_DISK_LOW`] and [`SYSTEM_TMP_LOW`] (fire below `needed_bytes`, resolve at 1.5 × that),
+/// and the database backups, for [`SYSTEM_BACKUP_STALE`].
 pub fn tick_measured(
     rules: &StructureRules,
     previous: &[AlertState],

@@ -467,6 +467,24 @@ impl Checker<'_> {
 }
 
 impl Config {
+    /// Every recipient of every structure, each once, alarm lists first: the default of
+    /// `test-email`, and the emails about the whole daemon (it stopped, it runs again).
+    pub fn all_recipients(&self) -> Vec<lettre::message::Mailbox> {
+        let lists: Vec<&RecipientLists> = self
+            .structures
+            .iter()
+            .filter_map(|s| s.recipient_lists.as_ref())
+            .collect();
+        let mut seen = std::collections::BTreeSet::new();
+        lists
+            .iter()
+            .flat_map(|l| &l.alarm)
+            .chain(lists.iter().flat_map(|l| &l.warning))
+            .filter(|m| seen.insert(m.email.to_string()))
+            .cloned()
+            .collect()
+    }
+
     /// Reads and validates a configuration file.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|error| ConfigError::Read {

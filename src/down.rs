@@ -17,7 +17,6 @@
 //! accepted epoch and the files the dead run had in hand (`file_attempts`). A database that
 //! cannot be read is said in the email; the email is sent all the same.
 
-use std::collections::BTreeSet;
 use std::path::Path;
 use std::time::Duration;
 
@@ -158,27 +157,6 @@ pub fn host_name() -> String {
         .unwrap_or_else(|| "this server".to_string())
 }
 
-/// Every recipient of every structure, alarm lists first, each once.
-pub fn everyone(cfg: &Config) -> Vec<Mailbox> {
-    let lists: Vec<_> = cfg
-        .structures
-        .iter()
-        .filter_map(|s| s.recipient_lists.as_ref())
-        .collect();
-    let mut seen = BTreeSet::new();
-    let mut out = Vec::new();
-    for m in lists
-        .iter()
-        .flat_map(|l| &l.alarm)
-        .chain(lists.iter().flat_map(|l| &l.warning))
-    {
-        if seen.insert(m.email.to_string()) {
-            out.push(m.clone());
-        }
-    }
-    out
-}
-
 /// The email's subject and plain-text body.
 pub fn down_text(
     host: &str,
@@ -313,7 +291,7 @@ pub async fn notify_down(
             stopped.cause()
         );
     };
-    let to = everyone(cfg);
+    let to = cfg.all_recipients();
     if to.is_empty() {
         anyhow::bail!(
             "no structure in {} has recipients: nobody can be told that damwatch stopped",

@@ -6,7 +6,6 @@
 //! acknowledgement goes through [`crate::alert::rules::acknowledge`], and the daemon picks up
 //! acknowledgements and silences from the database at its next evaluation.
 
-use std::collections::BTreeSet;
 use std::io::Write;
 use std::path::Path;
 
@@ -1232,24 +1231,6 @@ fn setup_advice(e: &SetupError) -> String {
     }
 }
 
-/// The default recipients of `test-email`: every address of every structure, once.
-fn every_recipient(cfg: &Config) -> Vec<Mailbox> {
-    let mut seen = BTreeSet::new();
-    let mut out = Vec::new();
-    for l in cfg
-        .structures
-        .iter()
-        .filter_map(|s| s.recipient_lists.as_ref())
-    {
-        for m in l.warning.iter().chain(&l.alarm) {
-            if seen.insert(m.email.to_string()) {
-                out.push(m.clone());
-            }
-        }
-    }
-    out
-}
-
 /// Sends the test email with the configured `[smtp]`; returns what to print on success, or an
 /// error whose last line says what to do.
 pub async fn test_email(cfg: &Config, args: &TestEmailArgs) -> anyhow::Result<String> {
@@ -1260,7 +1241,7 @@ pub async fn test_email(cfg: &Config, args: &TestEmailArgs) -> anyhow::Result<St
         );
     };
     let to: Vec<Mailbox> = if args.to.is_empty() {
-        every_recipient(cfg)
+        cfg.all_recipients()
     } else {
         args.to
             .iter()

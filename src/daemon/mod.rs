@@ -227,7 +227,7 @@ async fn runs_again(
         return Ok(());
     }
     let now = crate::store::now();
-    let to = crate::down::everyone(config);
+    let to = config.all_recipients();
     match &config.smtp {
         Some(smtp) if !to.is_empty() => {
             let (subject, body) = runs::runs_again_text(

@@ -244,7 +244,7 @@ pub fn down_text(
     (subject, body)
 }
 
-/// The email to `to` from `from`.
+/// The email to `to` from `from`, dated `now`.
 pub fn down_message(
     from: &Mailbox,
     to: &[Mailbox],
@@ -252,21 +252,15 @@ pub fn down_message(
     body: &str,
     now: DateTime<Utc>,
 ) -> anyhow::Result<Message> {
-    let mut b = Message::builder()
-        .from(from.clone())
-        .subject(subject.to_string())
-        .message_id(Some(format!(
-            "<damwatch.down.{}@{}>",
-            now.timestamp_millis(),
-            from.email.domain()
-        )))
-        .date(now.into())
-        .user_agent(format!("damwatch {}", env!("CARGO_PKG_VERSION")));
-    for m in to {
-        b = b.to(m.clone());
-    }
-    b.body(body.to_string())
-        .map_err(|e| anyhow::anyhow!("notify-down: cannot build the message: {e}"))
+    crate::daemon::interrupted::direct_message(
+        from,
+        to,
+        subject.to_string(),
+        "down",
+        body.to_string(),
+        now.into(),
+    )
+    .map_err(|e| anyhow::anyhow!("notify-down: cannot build the message: {e}"))
 }
 
 /// Builds and sends (or with `--print`, prints) the email; returns what to print.

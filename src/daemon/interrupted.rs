@@ -110,7 +110,28 @@ fn build(
     tag: &str,
     body: String,
 ) -> Result<Message, lettre::error::Error> {
-    let stamp = SystemTime::now()
+    direct_message(
+        from,
+        &everyone(lists),
+        subject,
+        tag,
+        body,
+        SystemTime::now(),
+    )
+}
+
+/// A plain-text email sent directly, not through the outbox (this module's emails, and the
+/// one of `damwatch notify-down`): Message-ID `<damwatch.TAG.MILLISECONDS@FROM-DOMAIN>`,
+/// dated `at`.
+pub fn direct_message(
+    from: &Mailbox,
+    to: &[Mailbox],
+    subject: String,
+    tag: &str,
+    body: String,
+    at: SystemTime,
+) -> Result<Message, lettre::error::Error> {
+    let stamp = at
         .duration_since(SystemTime::UNIX_EPOCH)
         .map_or(0, |d| d.as_millis());
     let mut b = Message::builder()
@@ -120,10 +141,10 @@ fn build(
             "<damwatch.{tag}.{stamp}@{}>",
             from.email.domain()
         )))
-        .date(SystemTime::now())
+        .date(at)
         .user_agent(format!("damwatch {}", env!("CARGO_PKG_VERSION")));
-    for m in everyone(lists) {
-        b = b.to(m);
+    for m in to {
+        b = b.to(m.clone());
     }
     b.body(body)
 }

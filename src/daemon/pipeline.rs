@@ -668,21 +668,8 @@ impl Pipeline {
             Some(b) => Some((store::parse_ts(&b.finished_at)?, b.path)),
             None => None,
         };
-        let daemon_since: Option<String> =
-            sqlx::query_scalar("SELECT started_at FROM daemon_runs WHERE run = ?")
-                .bind(store::attempts::run_id())
-                .fetch_optional(&mut *conn)
-                .await
-                .context("reading the daemon's start")?;
-        let unclean_stops: i64 = sqlx::query_scalar(
-            "SELECT COUNT(*) FROM daemon_runs WHERE run <> ? AND stopped_at IS NULL \
-             AND started_at > ?",
-        )
-        .bind(store::attempts::run_id())
-        .bind(&since)
-        .fetch_one(&mut *conn)
-        .await
-        .context("counting the runs that stopped uncleanly")?;
+        let daemon_since = store::runs::started_at(conn).await?;
+        let unclean_stops = store::runs::unclean_since(conn, &since).await?;
         let sequence: i64 = sqlx::query_scalar(
             "SELECT COUNT(*) FROM outbox WHERE structure_id = ? AND message_id LIKE ?",
         )
@@ -711,7 +698,7 @@ impl Pipeline {
                 failed_emails: u64::try_from(backlog.failed).unwrap_or(0),
                 last_backup,
                 daemon_since: daemon_since.as_deref().map(store::parse_ts).transpose()?,
-                unclean_stops: u64::try_from(unclean_stops).unwrap_or(0),
+                unclean_stops,
                 from: &smtp.from,
                 recipients: lists,
                 date: now,

@@ -76,6 +76,29 @@ pub async fn end(conn: &mut SqliteConnection, now: &str) -> Result<(), StoreErro
     Ok(())
 }
 
+/// When this run started, as recorded by [`begin`].
+pub async fn started_at(conn: &mut SqliteConnection) -> Result<Option<String>, StoreError> {
+    sqlx::query_scalar("SELECT started_at FROM daemon_runs WHERE run = ?")
+        .bind(run_id())
+        .fetch_optional(conn)
+        .await
+        .ctx("reading the daemon's start")
+}
+
+/// Earlier runs started after `since` (RFC 3339 UTC) that stopped without a clean stop.
+pub async fn unclean_since(conn: &mut SqliteConnection, since: &str) -> Result<u64, StoreError> {
+    let n: i64 = sqlx::query_scalar(
+        "SELECT COUNT(*) FROM daemon_runs WHERE run <> ? AND stopped_at IS NULL \
+         AND started_at > ?",
+    )
+    .bind(run_id())
+    .bind(since)
+    .fetch_one(conn)
+    .await
+    .ctx("counting the runs that stopped uncleanly")?;
+    Ok(u64::try_from(n).unwrap_or(0))
+}
+
 /// Earlier runs that died and were not reported yet, oldest first.
 pub async fn unreported_deaths(conn: &mut SqliteConnection) -> Result<Vec<RunRow>, StoreError> {
     sqlx::query_as(

@@ -63,6 +63,12 @@ pub fn drop_folder_problem(st: &StructureConfig, config: &Path) -> Option<String
     ))
 }
 
+/// The exit status of `damwatch run` when its configuration cannot be used (`EX_CONFIG` of
+/// sysexits.h). `damwatch.service` names it in `RestartPreventExitStatus=`: restarting with
+/// the same file would fail the same way, so the unit fails at once and
+/// `damwatch-down.service` says why.
+pub const EXIT_CONFIG: u8 = 78;
+
 /// Why a configuration file is unusable.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {

@@ -26,6 +26,7 @@ use lettre::message::Mailbox;
 
 use crate::alert::smtp::Mailer;
 use crate::config::Config;
+use crate::last_good::LastGood;
 
 /// How long the database may take to answer before the email is sent without its part.
 pub const DB_LIMIT: Duration = Duration::from_secs(10);
@@ -78,11 +79,23 @@ impl Stopped {
         self.result.as_deref() == Some("start-limit-hit")
     }
 
+    /// True when the daemon exited because its configuration cannot be used
+    /// ([`crate::config::EXIT_CONFIG`]): systemd does not restart it then
+    /// (`RestartPreventExitStatus=`).
+    pub fn config_unusable(&self) -> bool {
+        self.result.as_deref() == Some("exit-code")
+            && self.exit_status.as_deref() == Some(&crate::config::EXIT_CONFIG.to_string())
+    }
+
     /// The cause in words.
     pub fn cause(&self) -> String {
         let status = self.exit_status.as_deref().unwrap_or("?");
         match self.result.as_deref() {
             None => "unknown (systemd did not say; see the journal)".to_string(),
+            Some("exit-code") if self.config_unusable() => format!(
+                "it exited with status {status}: its configuration cannot be used (systemd does \
+                 not restart it for this: the same file would fail again)"
+            ),
             Some("exit-code") => format!("it exited with status {status} (an error it reported)"),
             Some("signal") => format!("it was ended by signal {status}"),
             Some("core-dump") => format!("it crashed (signal {status}, core dumped)"),
@@ -157,16 +170,22 @@ pub fn host_name() -> String {
         .unwrap_or_else(|| "this server".to_string())
 }
 
-/// The email's subject and plain-text body.
+/// The configuration named on the command line could not be used: why, and the last good
+/// one the email was sent with instead (see [`crate::last_good`]).
+pub type ConfigProblem = (crate::config::ConfigError, LastGood);
+
+/// The email's subject and plain-text body; `problem` when `cfg` is the last good
+/// configuration because the configured one cannot be used.
 pub fn down_text(
     host: &str,
     cfg: &Config,
     stopped: &Stopped,
     db: &Result<DbContext, String>,
+    problem: Option<&ConfigProblem>,
     now: DateTime<Utc>,
 ) -> (String, String) {
     let names: Vec<&str> = cfg.structures.iter().map(|s| s.name.as_str()).collect();
-    let subject = if stopped.given_up() {
+    let subject = if stopped.given_up() || stopped.config_unusable() {
         format!("[SYSTEM] damwatch stopped on {host} and is not restarted: nothing is monitored")
     } else {
         format!("[SYSTEM] damwatch stopped on {host}: nothing is monitored until it runs again")
@@ -180,7 +199,23 @@ pub fn down_text(
         stopped.cause(),
         names.join(", "),
     );
-    if stopped.given_up() {
+    if let Some((error, lg)) = problem {
+        body.push_str(&format!(
+            "The configuration cannot be used: {error}\n\
+             The daemon cannot start with it, so that is probably why it stopped: correct the \
+             file (`damwatch check-config` says what is wrong) and start the daemon again. \
+             This email went to the recipients of the configuration the daemon last started \
+             with ({}, saved {}).\n\n",
+            lg.file.display(),
+            crate::store::readable_ts(&lg.saved_at),
+        ));
+    }
+    if stopped.config_unusable() {
+        body.push_str(
+            "systemd does not restart it for this: it stays stopped until the file is corrected \
+             and someone starts it.\n\n",
+        );
+    } else if stopped.given_up() {
         body.push_str(
             "systemd does not restart it any more: it stays stopped until someone starts it.\n\n",
         );
@@ -267,6 +302,7 @@ pub fn down_message(
 pub async fn notify_down(
     cfg: &Config,
     args: &NotifyDownArgs,
+    problem: Option<&ConfigProblem>,
     now: DateTime<Utc>,
 ) -> anyhow::Result<String> {
     let stopped = Stopped::from_env(args.unit.as_deref());
@@ -292,7 +328,7 @@ pub async fn notify_down(
             cfg.source.display()
         );
     }
-    let (subject, body) = down_text(&host_name(), cfg, &stopped, &db, now);
+    let (subject, body) = down_text(&host_name(), cfg, &stopped, &db, problem, now);
     let names: Vec<String> = to.iter().map(|m| m.email.to_string()).collect();
     if args.print {
         return Ok(format!(
@@ -319,13 +355,15 @@ pub async fn notify_down(
     }
 }
 
-/// Runs `damwatch notify-down`.
+/// Runs `damwatch notify-down`: with the configuration at `config`, or, when that cannot be
+/// used, with the one the daemon last started with ([`crate::last_good`]).
 pub fn run_notify_down(config: &Path, args: &NotifyDownArgs) -> anyhow::Result<()> {
-    let cfg = Config::load(config)?;
+    let (cfg, problem) = crate::last_good::config_or_last_good(config)
+        .map_err(|e| anyhow::anyhow!("{e}: nobody can be told that damwatch stopped"))?;
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
-    let text = rt.block_on(notify_down(&cfg, args, Utc::now()))?;
+    let text = rt.block_on(notify_down(&cfg, args, problem.as_ref(), Utc::now()))?;
     println!("{text}");
     Ok(())
 }

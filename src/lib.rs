@@ -20,6 +20,7 @@ pub mod demo;
 pub mod down;
 pub mod info;
 pub mod ingest;
+pub mod last_good;
 pub mod ops;
 pub mod progress;
 pub mod render;

@@ -105,6 +105,25 @@ enum Command {
     NotifyDown(damwatch::down::NotifyDownArgs),
 }
 
+/// Whether the command needs the configuration file to exist before it runs.
+fn needs_config_file(command: &Command) -> bool {
+    match command {
+        Command::Analyze(_)
+        | Command::Simulate(_)
+        | Command::Info(_)
+        | Command::PrintConfig
+        | Command::Demo(_) => false,
+        Command::Backup(a) => a.check.is_none(),
+        // These fall back to the configuration the daemon last started with.
+        Command::NotifyDown(_) => false,
+        Command::Status(a) if a.check => !matches!(
+            damwatch::last_good::load(&damwatch::last_good::read_dir()),
+            Ok(Some(_))
+        ),
+        _ => true,
+    }
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     tracing_subscriber::fmt()
@@ -123,16 +142,7 @@ fn main() -> ExitCode {
         .init();
     let env = std::env::var_os(damwatch::config::ENV_PATH);
     let config = damwatch::config::resolve_path(cli.config.as_deref(), env.as_deref());
-    if !matches!(
-        cli.command,
-        Command::Analyze(_)
-            | Command::Simulate(_)
-            | Command::Info(_)
-            | Command::PrintConfig
-            | Command::Demo(_)
-    ) && !matches!(&cli.command, Command::Backup(a) if a.check.is_some())
-        && !config.exists()
-    {
+    if needs_config_file(&cli.command) && !config.exists() {
         if matches!(&cli.command, Command::Status(a) if a.check) {
             // The monitoring-plugin convention: UNKNOWN, on standard output.
             println!(
@@ -154,7 +164,11 @@ fn main() -> ExitCode {
                 env.is_some_and(|e| !e.is_empty())
             )
         );
-        return ExitCode::FAILURE;
+        return if matches!(cli.command, Command::Run) {
+            ExitCode::from(damwatch::config::EXIT_CONFIG)
+        } else {
+            ExitCode::FAILURE
+        };
     }
     let result = match &cli.command {
         Command::Analyze(a) => damwatch::analyze::run(a),
@@ -185,7 +199,13 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("damwatch: {e:#}");
-            ExitCode::FAILURE
+            if matches!(cli.command, Command::Run)
+                && e.downcast_ref::<damwatch::config::ConfigError>().is_some()
+            {
+                ExitCode::from(damwatch::config::EXIT_CONFIG)
+            } else {
+                ExitCode::FAILURE
+            }
         }
     }
 }

@@ -184,8 +184,8 @@ pub async fn check(
     cfg: &Config,
     store: &Store,
     now: DateTime<Utc>,
+    mut problems: Vec<(u8, String)>,
 ) -> anyhow::Result<(u8, String)> {
-    let mut problems: Vec<(u8, String)> = Vec::new();
     let run = crate::store::runs::latest(&mut *store.conn().await?, 1)
         .await
         .context("reading the daemon's runs")?
@@ -346,12 +346,35 @@ fn plural(n: usize) -> &'static str {
     if n == 1 { "" } else { "s" }
 }
 
-/// Runs `damwatch status --check`; returns the process's exit status (3, UNKNOWN, when the
-/// configuration or the database cannot be read).
+/// Runs `damwatch status --check`; returns the process's exit status (3, UNKNOWN, when neither
+/// the configuration nor the one the daemon last started with can be used, or the database
+/// cannot be read).
 pub fn run_status_check(config: &Path) -> u8 {
     let r = block_on(async {
-        let (cfg, store) = open_configured(config, false).await?;
-        let r = check(&cfg, &store, Utc::now()).await;
+        // A configuration that cannot be used is checked with the one the daemon last started
+        // with (crate::last_good): the daemon may still run with it, and a restart would fail.
+        let (cfg, problem) =
+            crate::last_good::config_or_last_good(config).map_err(anyhow::Error::msg)?;
+        let problems = problem
+            .map(|(e, lg)| {
+                let e = e
+                    .to_string()
+                    .split_whitespace()
+                    .collect::<Vec<_>>()
+                    .join(" ");
+                (
+                    1,
+                    format!(
+                        "the configuration cannot be used: {e}; the daemon would not start \
+                         with it (checked with the one it last started with, saved {})",
+                        crate::store::readable_ts(&lg.saved_at)
+                    ),
+                )
+            })
+            .into_iter()
+            .collect();
+        let store = crate::store::report::open_store(&cfg, false).await?;
+        let r = check(&cfg, &store, Utc::now(), problems).await;
         store.close().await;
         r
     });

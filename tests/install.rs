@@ -407,6 +407,16 @@ fn systemd_analyze_verify_accepts_the_units() {
             "ExecStart=/usr/bin/damwatch notify-down --config /etc/damwatch/damwatch.toml"
         )
     );
+    // A configuration that cannot be used is not restarted (the same file would fail again),
+    // and both units share the state folder where the daemon keeps the configuration it last
+    // started with, which the down email then uses (damwatch::last_good).
+    assert!(
+        unit.lines()
+            .any(|l| l == format!("RestartPreventExitStatus={}", damwatch::config::EXIT_CONFIG))
+    );
+    for u in [&unit, &down] {
+        assert!(u.lines().any(|l| l == "StateDirectory=damwatch"));
+    }
     let mut copies = Vec::new();
     for (name, text) in [
         ("damwatch.service", unit),

@@ -451,6 +451,15 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
     rescan(&mut folders);
     service::ready();
     info!(folders = folders.len(), "damwatch running");
+    // The file it started with, for the emails and checks that need it once it cannot be
+    // used (see crate::last_good).
+    let dir = crate::last_good::save_dir(&config);
+    match crate::last_good::save(&dir, &config, chrono::Utc::now()) {
+        Ok(p) => info!(copy = %p.display(), "configuration saved as the last good one"),
+        Err(e) => {
+            warn!(error = %e, "the configuration was not saved as the last good one: if it cannot be used later, the email that damwatch stopped cannot be sent")
+        }
+    }
 
     let check_every = (d.settle / 4).clamp(Duration::from_millis(20), Duration::from_secs(5));
     let mut check = tokio::time::interval(check_every);

@@ -910,12 +910,18 @@ pub async fn open_configured(
     create: bool,
 ) -> anyhow::Result<(crate::config::Config, Store)> {
     let cfg = crate::config::Config::load(config)?;
+    let store = open_store(&cfg, create).await?;
+    Ok((cfg, store))
+}
+
+/// Opens `cfg`'s database; with `create` false, refuses to create one.
+pub async fn open_store(cfg: &crate::config::Config, create: bool) -> anyhow::Result<Store> {
     let db = &cfg.store.path;
     if !create && !db.is_file() {
         anyhow::bail!(
             "no database at {} (store.path in {}): nothing has been ingested yet",
             db.display(),
-            config.display()
+            cfg.source.display()
         );
     }
     if let Some(dir) = db.parent().filter(|d| !d.as_os_str().is_empty())
@@ -925,11 +931,10 @@ pub async fn open_configured(
             "cannot create the database {}: the folder {} does not exist (store.path in {})",
             db.display(),
             dir.display(),
-            config.display()
+            cfg.source.display()
         );
     }
-    let store = Store::open(db).await?;
-    Ok((cfg, store))
+    Ok(Store::open(db).await?)
 }
 
 /// Runs `damwatch report`.

@@ -144,7 +144,9 @@ fn meta(k: usize) -> EpochMeta {
         path: format!("/bench/epoch-{k}.las").into(),
         sha256: format!("{k:064x}"),
         size_bytes: 1,
-        acquired_at: Utc.with_ymd_and_hms(2026, 1, 1, 0, 0, 0).unwrap()
+        // Ten years back: a long series stays in the past (an epoch dated more than a day
+        // ahead is failed, see ingest::acquired_in_the_future).
+        acquired_at: Utc.with_ymd_and_hms(2016, 1, 1, 0, 0, 0).unwrap()
             + Duration::days(days_between() * k as i64),
         time_source: TimeSource::Name,
         water_level_m: None,

@@ -26,7 +26,7 @@ use std::collections::HashMap;
 use std::io::Read;
 use std::path::{Path, PathBuf};
 
-use chrono::{DateTime, NaiveDate, NaiveDateTime, NaiveTime, Utc};
+use chrono::{DateTime, NaiveDate, NaiveDateTime, NaiveTime, TimeDelta, Utc};
 use serde_json::json;
 use sha2::{Digest, Sha256};
 
@@ -469,6 +469,38 @@ pub fn epoch_meta(path: &Path, points: &dyn Replay) -> Result<EpochMeta, IngestE
     Ok(meta)
 }
 
+/// How far an epoch's acquisition time may lie after the present: one day. A time in a file
+/// name or a sidecar without a zone is read as UTC, so a site east of Greenwich writes local
+/// times up to 14 hours ahead of UTC; a day covers that and any drift of the scanner's clock.
+pub const MAX_AHEAD: TimeDelta = TimeDelta::days(1);
+
+/// Why `meta`'s acquisition time is not plausible at `now` (more than [`MAX_AHEAD`] in the
+/// future), or `None`. Such an epoch is failed, not stored as accepted: its place in time would
+/// bend every field's trend (a Theil–Sen or OLS slope over a point a year ahead), and, as the
+/// latest epoch, it would be the "previous" epoch of every later scan.
+pub fn acquired_in_the_future(meta: &EpochMeta, now: DateTime<Utc>) -> Option<String> {
+    let ahead = meta.acquired_at - now;
+    if ahead <= MAX_AHEAD {
+        return None;
+    }
+    let from = match meta.time_source {
+        TimeSource::Sidecar => "the sidecar's acquired_at",
+        TimeSource::File => "the file's own time stamp",
+        TimeSource::Name => "the file name",
+        TimeSource::Mtime => "the file's modification time",
+    };
+    Some(format!(
+        "the acquisition time {} (from {from}) is {} after now ({}): the scanner's clock, the \
+         time in the file name or the sidecar is wrong. A scan dated in the future would bend \
+         every field's trend and be the previous epoch of every later scan, so it is not \
+         stored. Correct the time (a sidecar NAME.json with \"acquired_at\" overrides all \
+         others) and drop the file again",
+        store::readable_ts(&store::ts(meta.acquired_at)),
+        crate::alert::rules::fmt_span(ahead),
+        store::readable_ts(&store::ts(now)),
+    ))
+}
+
 /// Options of one ingest.
 #[derive(Clone)]
 pub struct IngestOptions<'a> {
@@ -813,6 +845,14 @@ fn prepare_points(
     };
     if let Some(e) = reads.duplicate {
         prepared.work = Work::Duplicate(e);
+        return Ok(prepared);
+    }
+    if let Some(error) = acquired_in_the_future(meta, Utc::now()) {
+        // Stored under a hash of its own: the same file dropped again with its time corrected
+        // (a sidecar) is then a new epoch, not a duplicate of this failure, while the same file
+        // with the same wrong time is one.
+        prepared.meta.sha256 = format!("future:{}:{}", meta.sha256, store::ts(meta.acquired_at));
+        prepared.work = Work::Failed { error };
         return Ok(prepared);
     }
     let srow = reads.structure;
@@ -1439,6 +1479,44 @@ pub async fn rebaseline(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_acquisition_time_more_than_a_day_ahead_is_refused_and_says_where_it_came_from() {
+        let now = DateTime::parse_from_rfc3339("2026-12-13T08:00:00Z")
+            .unwrap()
+            .with_timezone(&Utc);
+        let meta = |ahead: TimeDelta, time_source: TimeSource| EpochMeta {
+            path: "/srv/damwatch/wall/x.las".into(),
+            sha256: String::new(),
+            size_bytes: 0,
+            acquired_at: now + ahead,
+            time_source,
+            water_level_m: None,
+            temperature_c: None,
+            notes: None,
+            stamp: None,
+        };
+        // A local time 14 h east of Greenwich read as UTC, and the day's tolerance itself.
+        for ahead in [TimeDelta::hours(-3000), TimeDelta::hours(14), MAX_AHEAD] {
+            assert_eq!(
+                acquired_in_the_future(&meta(ahead, TimeSource::Name), now),
+                None
+            );
+        }
+        let why = acquired_in_the_future(
+            &meta(MAX_AHEAD + TimeDelta::seconds(1), TimeSource::Name),
+            now,
+        )
+        .unwrap();
+        assert!(
+            why.contains("2026-12-14 08:00 UTC (from the file name)")
+                && why.contains("after now (2026-12-13 08:00 UTC)"),
+            "{why}"
+        );
+        let why =
+            acquired_in_the_future(&meta(TimeDelta::days(400), TimeSource::Sidecar), now).unwrap();
+        assert!(why.contains("from the sidecar's acquired_at"), "{why}");
+    }
 
     #[test]
     fn a_file_is_changed_when_rewritten_resized_replaced_or_removed() {

@@ -9,7 +9,10 @@ mod daemon_support;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use daemon_support::{FILE_SMTP, InProcess, SiteConfig, eml_files, header, query_rows, run_until};
+use daemon_support::{
+    FILE_SMTP, InProcess, SiteConfig, drop_epoch, eml_files, header, plain, query_rows, run_until,
+    wall,
+};
 use damwatch::config::Config;
 
 struct Site {
@@ -142,4 +145,70 @@ async fn files_dropped_while_stopped_are_taken_at_start_and_slow_copies_once_com
     let slow_rows: Vec<_> = rows.iter().filter(|r| r.0.ends_with("slow.xyz")).collect();
     assert_eq!(slow_rows.len(), 1, "taken once: {rows:?}");
     assert_eq!(slow_rows[0].2 as usize, total, "taken only when complete");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_scan_dated_in_the_future_is_failed_and_taken_once_its_time_is_corrected() {
+    let s = site();
+    // A scanner whose clock is decades ahead: the time in the file and in its name.
+    let mut spec = wall(0, &[]);
+    spec.acquired_at = "2099-01-01T08:00:00Z".parse().unwrap();
+    let path = drop_epoch(&s.drop, &spec);
+    let name = path.file_name().unwrap().to_string_lossy().into_owned();
+    let q = s.drop.join("quarantine");
+    let outbox = s.outbox.clone();
+    let held = run_until(&s.config, Duration::from_secs(30), || {
+        std::future::ready(count(&q, ".error.txt") == 1 && count(&outbox, ".eml") == 1)
+    })
+    .await;
+    assert!(held, "no quarantine + email within 30 s");
+    let note = std::fs::read_to_string(q.join(format!("{name}.error.txt"))).unwrap();
+    assert!(
+        note.contains("the acquisition time 2099-01-01 08:00 UTC (from the file's own time stamp)")
+            && note.contains("after now")
+            && note.contains("acquired_at"),
+        "{note}"
+    );
+    let db = s.root.join("damwatch.db");
+    let rows: Vec<(String, String)> =
+        query_rows(&db, "SELECT status, sha256 FROM epochs ORDER BY id").await;
+    assert_eq!(rows.len(), 1, "{rows:?}");
+    assert_eq!(rows[0].0, "failed");
+    assert!(rows[0].1.starts_with("future:"), "{rows:?}");
+    let mail = plain(&eml_files(&s.outbox)[0]);
+    assert!(mail.contains("after now"), "{mail}");
+
+    // Moved back with a sidecar that gives the right time: a new epoch, accepted (here the
+    // reference), with the sidecar's time; not a duplicate of the failure.
+    std::fs::write(
+        s.drop.join(format!("{name}.json")),
+        r#"{"acquired_at": "2026-01-02T08:00:00Z"}"#,
+    )
+    .unwrap();
+    std::fs::rename(q.join(&name), &path).unwrap();
+    let db2 = db.clone();
+    let held = run_until(&s.config, Duration::from_secs(30), || {
+        let db = db2.clone();
+        async move {
+            let r: Vec<(String,)> =
+                query_rows(&db, "SELECT status FROM epochs WHERE status = 'accepted'").await;
+            r.len() == 1
+        }
+    })
+    .await;
+    assert!(held, "the corrected scan was not accepted within 30 s");
+    let rows: Vec<(String, String, String)> = query_rows(
+        &db,
+        "SELECT status, acquired_at, acquired_at_source FROM epochs ORDER BY id",
+    )
+    .await;
+    assert_eq!(rows.len(), 2, "{rows:?}");
+    assert_eq!(
+        rows[1],
+        (
+            "accepted".to_string(),
+            "2026-01-02T08:00:00.000Z".to_string(),
+            "sidecar".to_string()
+        )
+    );
 }

@@ -152,7 +152,7 @@ fn tick_with(
         &TickMeasures {
             disk,
             tmp,
-            backup: None,
+            ..TickMeasures::default()
         },
     )
 }

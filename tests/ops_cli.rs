@@ -112,6 +112,7 @@ field_size = 2.0
             checked_reference: Default::default(),
             read_failures: Default::default(),
             backup_every: None,
+            drop_watch: None,
         }
     }
 

@@ -664,8 +664,8 @@ fn subject(
             .count()
     };
     use super::rules::{
-        SYSTEM_BACKUP_STALE, SYSTEM_CONTROL_MOVED, SYSTEM_DISK_LOW, SYSTEM_EPOCH_FAILED,
-        SYSTEM_FIELD_UNUSABLE, SYSTEM_OVERDUE, SYSTEM_TMP_LOW,
+        SYSTEM_BACKUP_STALE, SYSTEM_CONTROL_MOVED, SYSTEM_DISK_LOW, SYSTEM_DROP_UNREADABLE,
+        SYSTEM_EPOCH_FAILED, SYSTEM_FIELD_UNUSABLE, SYSTEM_OVERDUE, SYSTEM_TMP_LOW,
     };
     if sys(SYSTEM_EPOCH_FAILED) > 0 {
         parts.push("epoch failed".to_string());
@@ -681,6 +681,9 @@ fn subject(
     }
     if sys(SYSTEM_BACKUP_STALE) > 0 {
         parts.push("backup overdue".to_string());
+    }
+    if sys(SYSTEM_DROP_UNREADABLE) > 0 {
+        parts.push("drop folder unreadable".to_string());
     }
     if sys(SYSTEM_CONTROL_MOVED) > 0 {
         parts.push("control fields moved".to_string());

@@ -53,6 +53,10 @@
 //!   is older than 1.5 × that, or none was recorded that long after the structure was first
 //!   watched (raised by [`tick_measured`]); resolved when a newer backup is recorded. The half
 //!   interval of slack lets a daily timer with its random delay and a slow copy pass.
+//! - [`SYSTEM_DROP_UNREADABLE`]: the structure's drop folder cannot be read, does not answer,
+//!   or is on another file system than when the daemon started (a network mount lost or
+//!   replaced), at two time-driven checks in a row (raised by [`tick_measured`]); resolved when
+//!   it can be read again on its file system of the start.
 //! - [`SYSTEM_CONTROL_MOVED`]: a configured stable control field moved (over the limit of a
 //!   reference rule; significance alone is not enough): the epoch is probably misregistered, so its deformation
 //!   transitions are held back (not emitted, states not advanced) and this one data-quality
@@ -83,6 +87,9 @@ pub const SYSTEM_DISK_LOW: &str = "system:disk_low";
 /// Alert id of too little free space in the temporary directory for a scan's temporary copy.
 pub const SYSTEM_TMP_LOW: &str = "system:tmp_low";
 
+/// Alert id of a drop folder that cannot be read or is not the one watched at start.
+pub const SYSTEM_DROP_UNREADABLE: &str = "system:drop_unreadable";
+
 /// Alert id of a database backup that is overdue (`[store] backup_every`).
 pub const SYSTEM_BACKUP_STALE: &str = "system:backup_stale";
 
@@ -106,6 +113,9 @@ pub struct TickMeasures<'a> {
     pub tmp: Option<(&'a std::path::Path, DiskSpace)>,
     /// The database backups ([`SYSTEM_BACKUP_STALE`]).
     pub backup: Option<BackupAge>,
+    /// The drop folder and what is wrong with it (`None` inside: nothing), for
+    /// [`SYSTEM_DROP_UNREADABLE`].
+    pub drop: Option<(&'a std::path::Path, Option<&'a str>)>,
 }
 
 /// Free space on the database's filesystem, as measured for [`tick_measured`].
@@ -1455,6 +1465,32 @@ pub fn tick_measured(
 ) -> Evaluation {
     let (disk, tmp) = (measured.disk, measured.tmp);
     let mut m = Machine::new(rules, previous, now);
+    if let Some((dir, problem)) = measured.drop {
+        let phase = m.phase(None, SYSTEM_DROP_UNREADABLE);
+        match problem {
+            Some(why) if phase != Phase::Firing => m.system(
+                None,
+                SYSTEM_DROP_UNREADABLE,
+                TransitionKind::Firing,
+                Phase::Firing,
+                None,
+                format!(
+                    "the drop folder {} {why}: scans dropped there are not seen, and no alarm \
+                     can come from them",
+                    dir.display()
+                ),
+            ),
+            None if phase == Phase::Firing => m.system(
+                None,
+                SYSTEM_DROP_UNREADABLE,
+                TransitionKind::Resolved,
+                Phase::Resolved,
+                None,
+                format!("the drop folder {} can be read again", dir.display()),
+            ),
+            _ => {}
+        }
+    }
     if let Some(b) = measured.backup {
         backup_alert(&mut m, b, now);
     }

@@ -352,6 +352,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                 checked_reference: Arc::default(),
                 read_failures: Arc::default(),
                 backup_every: config.store.backup_every,
+                drop_watch: Some(Arc::new(pipeline::DropWatch::at_start(drop))),
             },
             interruption: interrupted::Interruption::default(),
             checks_interruption: interrupted::Interruption::default(),

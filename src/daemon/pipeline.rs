@@ -54,6 +54,95 @@ pub struct Pipeline {
     /// `[store] backup_every`: the time-driven checks raise `system:backup_stale` when the
     /// last recorded backup is older than 1.5 × this (`None`: not checked).
     pub backup_every: Option<std::time::Duration>,
+    /// The drop folder as the time-driven checks watch it (`None`: not checked).
+    pub drop_watch: Option<Arc<DropWatch>>,
+}
+
+/// How long the drop-folder check waits for the folder to answer.
+pub const DROP_CHECK_LIMIT: std::time::Duration = std::time::Duration::from_secs(10);
+
+/// The drop folder as the time-driven checks watch it, for `system:drop_unreadable`
+/// ([`rules::SYSTEM_DROP_UNREADABLE`]): the folder, the file system it was on when the daemon
+/// started, and how many checks in a row found it wrong (the alert fires at the second, so
+/// that a network mount's blip of a few seconds does not raise it).
+#[derive(Debug)]
+pub struct DropWatch {
+    /// The folder.
+    pub dir: PathBuf,
+    /// Its file system (`st_dev`) when the daemon started.
+    pub device: Option<u64>,
+    bad_checks: std::sync::atomic::AtomicU32,
+}
+
+impl DropWatch {
+    /// Watches `dir` from now on.
+    pub fn at_start(dir: &Path) -> Self {
+        use std::os::unix::fs::MetadataExt as _;
+        DropWatch {
+            dir: dir.to_path_buf(),
+            device: std::fs::metadata(dir).ok().map(|m| m.dev()),
+            bad_checks: Default::default(),
+        }
+    }
+
+    /// What is wrong with the folder now, said as the end of "the drop folder DIR ...", or
+    /// `None`. Asked on a blocking thread, and given up on after [`DROP_CHECK_LIMIT`]: a network
+    /// mount that hangs must not hang the daemon.
+    pub async fn problem(&self) -> Option<String> {
+        let (dir, device) = (self.dir.clone(), self.device);
+        let probe = tokio::task::spawn_blocking(move || {
+            use std::os::unix::fs::MetadataExt as _;
+            let m = match std::fs::metadata(&dir) {
+                Ok(m) => m,
+                Err(e) => return Some(format!("cannot be read: {e}")),
+            };
+            if !m.is_dir() {
+                return Some("is not a folder any more".to_string());
+            }
+            if let Err(e) = std::fs::read_dir(&dir) {
+                return Some(format!("cannot be read: {e}"));
+            }
+            let dev = |d: u64| format!("{}:{}", rustix::fs::major(d), rustix::fs::minor(d));
+            match device {
+                Some(was) if m.dev() != was => Some(format!(
+                    "is on another file system than when damwatch started (device {}, was {}): \
+                     a network mount was lost or replaced, and scans written to the mount are \
+                     not seen here. Mount it again, then restart damwatch",
+                    dev(m.dev()),
+                    dev(was)
+                )),
+                _ => None,
+            }
+        });
+        match tokio::time::timeout(DROP_CHECK_LIMIT, probe).await {
+            Ok(Ok(p)) => p,
+            Ok(Err(e)) => Some(format!("could not be checked: {e}")),
+            Err(_) => Some(format!(
+                "did not answer within {} s (a network mount that hangs?)",
+                DROP_CHECK_LIMIT.as_secs()
+            )),
+        }
+    }
+
+    /// [`DropWatch::problem`], counted: only a problem found at two checks in a row is
+    /// returned.
+    pub async fn lasting_problem(&self) -> Option<String> {
+        use std::sync::atomic::Ordering;
+        match self.problem().await {
+            Some(p) => {
+                let n = self.bad_checks.fetch_add(1, Ordering::Relaxed) + 1;
+                if n < 2 {
+                    warn!(folder = %self.dir.display(), problem = %p, "drop folder check failed; an alert follows if the next check fails too");
+                    return None;
+                }
+                Some(p)
+            }
+            None => {
+                self.bad_checks.store(0, Ordering::Relaxed);
+                None
+            }
+        }
+    }
 }
 
 /// How many times a file is read when the operating system fails the read (a permission the
@@ -826,6 +915,10 @@ impl Pipeline {
                 })
             }
         };
+        let drop_problem = match &self.drop_watch {
+            Some(w) => Some((w.dir.as_path(), w.lasting_problem().await)),
+            None => None,
+        };
         let ev = rules::tick_measured(
             &st.structure_rules(),
             &previous,
@@ -836,6 +929,7 @@ impl Pipeline {
                 disk,
                 tmp: tmp.as_ref().map(|(d, s)| (d.as_path(), *s)),
                 backup,
+                drop: drop_problem.as_ref().map(|(d, p)| (*d, p.as_deref())),
             },
         );
         if ev.transitions.is_empty() {
@@ -1286,5 +1380,54 @@ mod worker_tests {
         h.abort();
         let e = h.await.unwrap_err();
         assert!(worker_failed("processing", e).is_err());
+    }
+}
+
+#[cfg(test)]
+mod drop_watch_tests {
+    #![allow(clippy::unwrap_used, clippy::expect_used)]
+    use super::*;
+
+    #[tokio::test]
+    async fn a_drop_folder_problem_counts_only_at_the_second_check_in_a_row() {
+        let dir = tempfile::tempdir().unwrap();
+        let drop = dir.path().join("drop");
+        std::fs::create_dir(&drop).unwrap();
+        let w = DropWatch::at_start(&drop);
+        assert!(w.device.is_some());
+        assert_eq!(w.lasting_problem().await, None);
+        std::fs::remove_dir(&drop).unwrap();
+        assert_eq!(
+            w.lasting_problem().await,
+            None,
+            "one failed check is not enough"
+        );
+        let p = w.lasting_problem().await.unwrap();
+        assert!(p.starts_with("cannot be read: "), "{p}");
+        // Back for one check: the count starts again.
+        std::fs::create_dir(&drop).unwrap();
+        assert_eq!(w.lasting_problem().await, None);
+        std::fs::remove_dir(&drop).unwrap();
+        assert_eq!(w.lasting_problem().await, None);
+
+        // Another file system than at the start (here: a device number that is not its own).
+        std::fs::create_dir(&drop).unwrap();
+        let moved = DropWatch {
+            device: w.device.map(|d| d ^ 1),
+            ..DropWatch::at_start(&drop)
+        };
+        let p = moved.problem().await.unwrap();
+        assert!(
+            p.contains("is on another file system than when damwatch started")
+                && p.contains("restart damwatch"),
+            "{p}"
+        );
+        // A file where the folder was.
+        std::fs::remove_dir(&drop).unwrap();
+        std::fs::write(&drop, b"x").unwrap();
+        assert_eq!(
+            w.problem().await.as_deref(),
+            Some("is not a folder any more")
+        );
     }
 }

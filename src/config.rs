@@ -601,6 +601,10 @@ impl Config {
                 v.outbox_dir = v.outbox_dir.map(|d| ck.resolve(&d));
                 v.password_file = v.password_file.map(|d| ck.resolve(&d));
                 v.ca_file = v.ca_file.map(|d| ck.resolve(&d));
+                if let Some(fb) = v.fallback.as_deref_mut() {
+                    fb.password_file = fb.password_file.take().map(|d| ck.resolve(&d));
+                    fb.ca_file = fb.ca_file.take().map(|d| ck.resolve(&d));
+                }
                 Some(v)
             }
         };
@@ -1208,5 +1212,47 @@ control_fields = ["000_000"]
         assert!(s.recipient_lists.is_some());
         assert!(s.expect_every.is_some());
         assert!(!s.control_fields.is_empty());
+    }
+
+    #[test]
+    fn a_fallback_relay_is_validated_like_the_first_and_its_paths_resolve() {
+        let base = "version = 1\n[smtp]\nfrom = \"damwatch@dam.example.org\"\nhost = \"mail.example.org\"\n";
+        let c = load(&format!(
+            "{base}[smtp.fallback]\nhost = \"smtp.other.example\"\ntls = \"tls\"\n\
+             username = \"dam\"\npassword_file = \"fallback-password\"\n"
+        ))
+        .unwrap();
+        let fb = c.smtp.unwrap().fallback.unwrap();
+        assert_eq!((fb.host.as_str(), fb.port), ("smtp.other.example", 465));
+        assert_eq!(
+            fb.password_file.as_deref(),
+            Some(Path::new("/etc/damwatch/fallback-password"))
+        );
+        assert_eq!(fb.from.email.to_string(), "damwatch@dam.example.org");
+        for (fallback, want) in [
+            (
+                "host = \"smtp.other.example\"\nusername = \"dam\"\n",
+                "smtp.fallback.password_file",
+            ),
+            ("host = \"mail.example.org\"\n", "the first relay itself"),
+            ("port = 25\n", "smtp.fallback.host"),
+            ("host = \"x\"\nfrom = \"a@b\"\n", "unknown field"),
+            (
+                "host = \"smtp.other.example\"\ntls = \"none\"\n",
+                "smtp.fallback.tls",
+            ),
+        ] {
+            let e = load(&format!("{base}[smtp.fallback]\n{fallback}"))
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(want), "{fallback:?}: {e}");
+        }
+        let e = load(
+            "version = 1\n[smtp]\nfrom = \"a@b.example\"\ntransport = \"file\"\n\
+             outbox_dir = \"o\"\n[smtp.fallback]\nhost = \"x\"\n",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("transport = \"smtp\""), "{e}");
     }
 }

@@ -290,6 +290,28 @@ pub async fn check(
             ));
         }
     }
+    // The last email sent: through the fallback relay means the first relay is broken, and
+    // without a repair the next failure of the fallback stops every email.
+    let last_sent: Option<(Option<String>, Option<String>, Option<String>)> = sqlx::query_as(
+        "SELECT sent_via, sent_at, last_error FROM outbox WHERE status = 'sent' \
+         ORDER BY sent_at DESC, id DESC LIMIT 1",
+    )
+    .fetch_optional(&mut *store.conn().await?)
+    .await
+    .context("reading the last email sent")?;
+    if let Some((Some(via), at, why)) = last_sent
+        && via == "fallback"
+    {
+        problems.push((
+            1,
+            format!(
+                "the last email (sent {}) went through the fallback relay: the first relay \
+                 failed: {}",
+                fmt_stored(at.as_deref().unwrap_or("")),
+                why.unwrap_or_default()
+            ),
+        ));
+    }
     if let Some(every) = cfg
         .store
         .backup_every
@@ -1282,18 +1304,56 @@ pub async fn test_email(cfg: &Config, args: &TestEmailArgs) -> anyhow::Result<St
     })?;
     let message = smtp::test_message(smtp, &to, Utc::now())?;
     let names: Vec<String> = to.iter().map(|m| m.email.to_string()).collect();
-    match mailer.send(&message).await {
-        Ok(reply) => Ok(format!(
-            "test email to {} accepted\nthe server said: {} {}",
-            names.join(", "),
-            reply.code,
-            reply.text
-        )),
-        Err(e) => Err(anyhow::anyhow!(
-            "test email to {} not sent: {e}\nwhat to do: {}",
-            names.join(", "),
-            send_advice(&e, smtp)
-        )),
+    let Some(fallback) = mailer.fallback() else {
+        return match mailer.send(&message).await {
+            Ok(reply) => Ok(format!(
+                "test email to {} accepted\nthe server said: {} {}",
+                names.join(", "),
+                reply.code,
+                reply.text
+            )),
+            Err(e) => Err(anyhow::anyhow!(
+                "test email to {} not sent: {e}\nwhat to do: {}",
+                names.join(", "),
+                send_advice(&e, smtp)
+            )),
+        };
+    };
+    // With [smtp.fallback]: each relay on its own (the recipients get two test emails), so
+    // that a broken one shows before an alarm needs it.
+    let mut lines = Vec::new();
+    let mut ok = true;
+    for (which, m, conf) in [
+        ("the first relay", &mailer, smtp),
+        ("the fallback relay", fallback, fallback.config()),
+    ] {
+        // A message of its own (its own Message-ID: a mail system may drop a second email
+        // with the same one as a duplicate).
+        let message = smtp::test_message(smtp, &to, Utc::now())?;
+        match m.send_here(message.envelope(), &message.formatted()).await {
+            Ok(reply) => lines.push(format!(
+                "test email to {} through {which} ({}) accepted\nthe server said: {} {}",
+                names.join(", "),
+                m.server(),
+                reply.code,
+                reply.text
+            )),
+            Err(e) => {
+                ok = false;
+                lines.push(format!(
+                    "test email to {} through {which} ({}) not sent: {e}\nwhat to do: {}",
+                    names.join(", "),
+                    m.server(),
+                    send_advice(&e, conf)
+                ));
+            }
+        }
+    }
+    let text = lines.join("\n");
+    if ok {
+        Ok(text)
+    } else {
+        Err(anyhow::anyhow!("{text}"))
     }
 }
 

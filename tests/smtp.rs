@@ -44,6 +44,7 @@ fn config(port: u16, tls: TlsMode) -> SmtpConfig {
         // Loopback answers in milliseconds; 5 s per stage is slack for a busy CI machine.
         timeout: Some("5s".into()),
         retry: RetryConfig::default(),
+        fallback: None,
     }
 }
 

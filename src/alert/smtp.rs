@@ -118,6 +118,38 @@ pub struct SmtpConfig {
     /// Retry policy of the notifier.
     #[serde(default)]
     pub retry: RetryConfig,
+    /// `[smtp.fallback]`: a second relay, offered every email the first one did not accept.
+    #[serde(default)]
+    pub fallback: Option<FallbackConfig>,
+}
+
+/// `[smtp.fallback]` as written: the server keys of a second relay (another provider, the
+/// site's own mail server). It sends with the first relay's `from`, `timeout` and `retry`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct FallbackConfig {
+    /// Server name or address (required).
+    #[serde(default)]
+    pub host: Option<String>,
+    /// Port (default from `tls`, as for `[smtp]`).
+    #[serde(default)]
+    pub port: Option<u16>,
+    /// `starttls | tls | none`.
+    #[serde(default)]
+    pub tls: TlsMode,
+    /// Allow `tls = "none"` to a host other than localhost.
+    #[serde(default)]
+    pub allow_plain: bool,
+    /// PEM file of the CA that signed its certificate.
+    #[serde(default)]
+    pub ca_file: Option<PathBuf>,
+    /// AUTH user name (no AUTH without it).
+    #[serde(default)]
+    pub username: Option<String>,
+    /// File holding its password (required with `username`: the systemd credential is the
+    /// first relay's).
+    #[serde(default)]
+    pub password_file: Option<PathBuf>,
 }
 
 impl fmt::Debug for SmtpConfig {
@@ -136,6 +168,7 @@ impl fmt::Debug for SmtpConfig {
             .field("outbox_dir", &self.outbox_dir)
             .field("timeout", &self.timeout)
             .field("retry", &self.retry)
+            .field("fallback", &self.fallback)
             .finish()
     }
 }
@@ -197,6 +230,9 @@ pub struct Smtp {
     pub timeout: Duration,
     /// Notifier's backoff.
     pub retry: RetryPolicy,
+    /// The second relay (`[smtp.fallback]`), validated with this one's `from`, `timeout` and
+    /// `retry`; it has no fallback of its own.
+    pub fallback: Option<Box<Smtp>>,
 }
 
 /// True for `localhost`, 127.0.0.0/8 and ::1.
@@ -298,6 +334,50 @@ impl SmtpConfig {
                 (host, port)
             }
         };
+        let fallback = match &self.fallback {
+            None => None,
+            Some(fb) => {
+                let fk = key(at, "fallback");
+                if self.transport != TransportKind::Smtp {
+                    return Err(ConfigError::new(
+                        fk,
+                        "a fallback relay needs transport = \"smtp\"",
+                    ));
+                }
+                if fb.username.is_some() && fb.password_file.is_none() {
+                    return Err(ConfigError::new(
+                        key(&fk, "password_file"),
+                        "required with username (the systemd credential smtp-password is the \
+                         first relay's)",
+                    ));
+                }
+                let as_smtp = SmtpConfig {
+                    host: fb.host.clone(),
+                    port: fb.port,
+                    tls: fb.tls,
+                    allow_plain: fb.allow_plain,
+                    ca_file: fb.ca_file.clone(),
+                    username: fb.username.clone(),
+                    password_file: fb.password_file.clone(),
+                    from: self.from.clone(),
+                    transport: TransportKind::Smtp,
+                    outbox_dir: None,
+                    timeout: self.timeout.clone(),
+                    retry: self.retry.clone(),
+                    fallback: None,
+                };
+                let v = as_smtp.validate(&fk)?;
+                if v.host.eq_ignore_ascii_case(&host) && v.port == port {
+                    return Err(ConfigError::new(
+                        key(&fk, "host"),
+                        format!(
+                            "{host}:{port} is the first relay itself: a fallback must be another server"
+                        ),
+                    ));
+                }
+                Some(Box::new(v))
+            }
+        };
         Ok(Smtp {
             transport: self.transport,
             host,
@@ -314,6 +394,7 @@ impl SmtpConfig {
                 max,
                 factor,
             },
+            fallback,
         })
     }
 }
@@ -438,6 +519,9 @@ pub struct ServerReply {
     pub code: u16,
     /// Reply text, lines joined by newlines (for the file transport: the file written).
     pub text: String,
+    /// When the fallback relay delivered: why the first relay did not.
+    #[serde(default)]
+    pub fallback_after: Option<String>,
 }
 
 impl fmt::Display for ServerReply {
@@ -474,6 +558,8 @@ pub struct Mailer {
     smtp: Smtp,
     password: Option<Secret>,
     tls: Option<TlsParameters>,
+    /// The second relay's mailer (`[smtp.fallback]`).
+    fallback: Option<Box<Mailer>>,
 }
 
 impl fmt::Debug for Mailer {
@@ -482,6 +568,7 @@ impl fmt::Debug for Mailer {
             .field("smtp", &self.smtp)
             .field("password", &self.password)
             .field("tls", &self.tls.is_some())
+            .field("fallback", &self.fallback)
             .finish()
     }
 }
@@ -555,11 +642,23 @@ impl Mailer {
         } else {
             None
         };
+        // The fallback's password comes from its own file only (validated so).
+        let fallback = smtp
+            .fallback
+            .as_deref()
+            .map(|f| Self::with_credentials_directory(f, None).map(Box::new))
+            .transpose()?;
         Ok(Self {
             smtp: smtp.clone(),
             password,
             tls,
+            fallback,
         })
+    }
+
+    /// The second relay's mailer, if `[smtp.fallback]` is configured.
+    pub fn fallback(&self) -> Option<&Mailer> {
+        self.fallback.as_deref()
     }
 
     /// The configuration this mailer sends with.
@@ -567,7 +666,8 @@ impl Mailer {
         &self.smtp
     }
 
-    fn server(&self) -> String {
+    /// `host:port` (or the outbox folder) of this relay.
+    pub fn server(&self) -> String {
         match self.smtp.transport {
             TransportKind::File => self
                 .smtp
@@ -593,7 +693,51 @@ impl Mailer {
 
     /// Delivers an already formatted message (`bytes`, e.g. kept in the outbox so every retry
     /// sends exactly the same email) to `envelope`. Same guarantees as [`Mailer::send`].
+    ///
+    /// A message this relay does not accept (any failure: refused, unreachable, login, TLS) is
+    /// offered to the fallback relay at once, when there is one: the reply then says so in
+    /// [`ServerReply::fallback_after`]. When both fail, the error holds both failures and is
+    /// transient if either was (so that the notifier keeps retrying).
     pub async fn send_raw(
+        &self,
+        envelope: &lettre::address::Envelope,
+        bytes: &[u8],
+    ) -> Result<ServerReply, SendError> {
+        let first = self.send_here(envelope, bytes).await;
+        let (Err(e), Some(fb)) = (&first, &self.fallback) else {
+            return first;
+        };
+        match fb.send_here(envelope, bytes).await {
+            Ok(mut reply) => {
+                reply.fallback_after = Some(e.to_string());
+                Ok(reply)
+            }
+            Err(e2) => Err(SendError {
+                server: format!("{} and the fallback {}", e.server, e2.server),
+                stage: e2.stage,
+                class: if e.is_transient() || e2.is_transient() {
+                    FailureClass::Transient
+                } else {
+                    FailureClass::Permanent
+                },
+                code: e2.code,
+                // The fallback's failure is the stage and code above; the first relay's
+                // follows in words.
+                text: format!(
+                    "{} (the fallback); the first relay failed at {} ({}): {}{}",
+                    e2.text,
+                    e.stage,
+                    e.class,
+                    e.code.map_or_else(String::new, |c| format!("{c} ")),
+                    e.text
+                ),
+            }),
+        }
+    }
+
+    /// Delivers through this relay only (no fallback): what `damwatch test-email` checks each
+    /// relay with.
+    pub async fn send_here(
         &self,
         envelope: &lettre::address::Envelope,
         bytes: &[u8],
@@ -634,6 +778,7 @@ impl Mailer {
         Ok(ServerReply {
             code: 250,
             text: format!("written to {}", dir.join(format!("{id}.eml")).display()),
+            fallback_after: None,
         })
     }
 
@@ -745,6 +890,7 @@ fn reply(r: &Response) -> ServerReply {
     ServerReply {
         code: u16::from(r.code()),
         text: r.message().collect::<Vec<_>>().join("\n"),
+        fallback_after: None,
     }
 }
 
@@ -864,6 +1010,7 @@ mod tests {
             outbox_dir: None,
             timeout: None,
             retry: RetryConfig::default(),
+            fallback: None,
         }
     }
 

@@ -84,16 +84,32 @@ pub async fn deliver_due(store: &Store, mailer: &Mailer) -> anyhow::Result<usize
         };
         match result {
             Ok(reply) => {
+                // Through the fallback relay: the first relay's failure stays in last_error,
+                // for `status` and `status --check`, which say that the first relay is broken.
+                let via = if reply.fallback_after.is_some() {
+                    "fallback"
+                } else {
+                    "primary"
+                };
                 sqlx::query(
                     "UPDATE outbox SET status = 'sent', sent_at = ?, attempts = attempts + 1, \
-                     last_error = NULL WHERE id = ?",
+                     last_error = ?, sent_via = ? WHERE id = ?",
                 )
                 .bind(store::now())
+                .bind(reply.fallback_after.as_deref())
+                .bind(via)
                 .bind(row.id)
                 .execute(store.pool())
                 .await
                 .context("marking an email sent")?;
-                info!(outbox = row.id, message_id = %row.message_id, code = reply.code, "email sent");
+                match &reply.fallback_after {
+                    None => {
+                        info!(outbox = row.id, message_id = %row.message_id, code = reply.code, "email sent")
+                    }
+                    Some(why) => {
+                        warn!(outbox = row.id, message_id = %row.message_id, code = reply.code, first_relay = %why, what_to_do = "fix the first relay ([smtp]): `damwatch test-email` checks both", "email sent through the fallback relay: the first relay did not accept it")
+                    }
+                }
                 sent += 1;
             }
             Err(e) if e.is_transient() => {

@@ -61,9 +61,10 @@ pub fn structure(name: &str, field_m: f64) -> StructureConfig {
     s
 }
 
-/// The time origin of the tests' epochs.
+/// The time origin of the tests' epochs (in the past, with room: an epoch dated more than a
+/// day ahead of the present is failed, and the longest series spans a few years).
 pub fn t0() -> DateTime<Utc> {
-    Utc.with_ymd_and_hms(2026, 3, 1, 8, 0, 0).unwrap()
+    Utc.with_ymd_and_hms(2023, 3, 1, 8, 0, 0).unwrap()
 }
 
 /// Metadata of a synthetic epoch: a made-up content hash from `tag`, acquired `days` after t0.

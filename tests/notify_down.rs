@@ -29,21 +29,26 @@ fn notify_down(config: &std::path::Path, env: &[(&str, &str)]) -> Output {
         .unwrap()
 }
 
-#[test]
-fn the_daemon_stopping_is_emailed_to_every_recipient_with_its_cause_and_the_file_in_hand() {
-    let test =
-        "the_daemon_stopping_is_emailed_to_every_recipient_with_its_cause_and_the_file_in_hand";
-    let Some(site) = Site::new(test, &wall(0, &[])) else {
-        return;
-    };
-    let Some(server) = SmtpServer::start(test, "plain", None) else {
-        return;
-    };
+/// A site with its reference, the loopback SMTP server, and a configuration that sends there
+/// with both recipient lists; `None` (said) when the test skips.
+fn site_and_server(test: &str) -> Option<(Site, SmtpServer, std::path::PathBuf)> {
+    let site = Site::new(test, &wall(0, &[]))?;
+    let server = SmtpServer::start(test, "plain", None)?;
     let cfg = site.write_config(&SiteConfig {
         smtp: Some(plain_smtp(server.port, "5s", "1s", "1s")),
         alarm_recipients: true,
         ..SiteConfig::default()
     });
+    Some((site, server, cfg))
+}
+
+#[test]
+fn the_daemon_stopping_is_emailed_to_every_recipient_with_its_cause_and_the_file_in_hand() {
+    let test =
+        "the_daemon_stopping_is_emailed_to_every_recipient_with_its_cause_and_the_file_in_hand";
+    let Some((site, server, cfg)) = site_and_server(test) else {
+        return;
+    };
     let mut d = site.start_with_reference(&cfg);
     // A dense scan (about 6.7 M points as LAZ: seconds of decoding), and the daemon killed
     // while it processes it, as the watchdog would kill a hung one.
@@ -171,17 +176,9 @@ fn run_once(config: &std::path::Path) -> (Option<i32>, String) {
 fn a_configuration_that_cannot_be_used_fails_the_start_at_once_and_is_emailed_all_the_same() {
     let test =
         "a_configuration_that_cannot_be_used_fails_the_start_at_once_and_is_emailed_all_the_same";
-    let Some(site) = Site::new(test, &wall(0, &[])) else {
+    let Some((site, server, cfg)) = site_and_server(test) else {
         return;
     };
-    let Some(server) = SmtpServer::start(test, "plain", None) else {
-        return;
-    };
-    let cfg = site.write_config(&SiteConfig {
-        smtp: Some(plain_smtp(server.port, "5s", "1s", "1s")),
-        alarm_recipients: true,
-        ..SiteConfig::default()
-    });
     // systemd's StateDirectory=, where the daemon keeps the configuration it started with.
     let state = site.dir.path().join("state");
     std::fs::create_dir(&state).unwrap();

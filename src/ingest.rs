@@ -491,7 +491,8 @@ pub fn acquired_in_the_future(meta: &EpochMeta, now: DateTime<Utc>) -> Option<St
     };
     Some(format!(
         "the acquisition time {} (from {from}) is {} after now ({}): the scanner's clock, the \
-         time in the file name or the sidecar is wrong. A scan dated in the future would bend \
+         time in the file name or the sidecar is wrong (or, if every scan is refused so, this \
+         server's clock). A scan dated in the future would bend \
          every field's trend and be the previous epoch of every later scan, so it is not \
          stored. Correct the time (a sidecar NAME.json with \"acquired_at\" overrides all \
          others) and drop the file again",

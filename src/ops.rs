@@ -1240,6 +1240,11 @@ pub async fn status(
 
 /// What to do about a failed test email: one line naming the config keys to check.
 pub fn send_advice(e: &SendError, smtp: &Smtp) -> String {
+    send_advice_in(e, smtp, "smtp")
+}
+
+/// [`send_advice`] for the relay configured in `section` (`smtp` or `smtp.fallback`).
+pub fn send_advice_in(e: &SendError, smtp: &Smtp, section: &str) -> String {
     let password = smtp.password_file.as_ref().map_or_else(
         || {
             format!(
@@ -1247,18 +1252,18 @@ pub fn send_advice(e: &SendError, smtp: &Smtp) -> String {
                 smtp::CREDENTIAL_NAME
             )
         },
-        |p| format!("smtp.password_file ({})", p.display()),
+        |p| format!("{section}.password_file ({})", p.display()),
     );
     match (e.stage, e.code) {
         (Stage::Auth, _) => format!(
-            "the server refused the login: check smtp.username ({:?}) and the password in {password}",
+            "the server refused the login: check {section}.username ({:?}) and the password in {password}",
             smtp.username.as_deref().unwrap_or("")
         ),
-        (Stage::Message, Some(530)) => "the server requires a login: set smtp.username and smtp.password_file (or the systemd credential)".to_string(),
-        (Stage::Starttls, _) => "the encrypted connection failed: check smtp.tls (starttls on port 587, tls on 465) and smtp.ca_file if the server uses its own CA".to_string(),
-        (Stage::Connect, _) if e.class == FailureClass::Permanent => "the TLS handshake failed: check smtp.tls (tls on port 465, starttls on 587) and smtp.ca_file".to_string(),
+        (Stage::Message, Some(530)) => format!("the server requires a login: set {section}.username and {section}.password_file (or the systemd credential)"),
+        (Stage::Starttls, _) => format!("the encrypted connection failed: check {section}.tls (starttls on port 587, tls on 465) and {section}.ca_file if the server uses its own CA"),
+        (Stage::Connect, _) if e.class == FailureClass::Permanent => format!("the TLS handshake failed: check {section}.tls (tls on port 465, starttls on 587) and {section}.ca_file"),
         (Stage::Connect, _) => format!(
-            "the server {}:{} could not be reached: check smtp.host and smtp.port, the network and firewall, and that the mail server runs",
+            "the server {}:{} could not be reached: check {section}.host and {section}.port, the network and firewall, and that the mail server runs",
             smtp.host, smtp.port
         ),
         (Stage::Message, _) if e.class == FailureClass::Transient => "the server refused for now: try again later; if it persists, ask the mail server's administrator".to_string(),
@@ -1323,9 +1328,14 @@ pub async fn test_email(cfg: &Config, args: &TestEmailArgs) -> anyhow::Result<St
     // that a broken one shows before an alarm needs it.
     let mut lines = Vec::new();
     let mut ok = true;
-    for (which, m, conf) in [
-        ("the first relay", &mailer, smtp),
-        ("the fallback relay", fallback, fallback.config()),
+    for (which, m, conf, section) in [
+        ("the first relay", &mailer, smtp, "smtp"),
+        (
+            "the fallback relay",
+            fallback,
+            fallback.config(),
+            "smtp.fallback",
+        ),
     ] {
         // A message of its own (its own Message-ID: a mail system may drop a second email
         // with the same one as a duplicate).
@@ -1344,7 +1354,7 @@ pub async fn test_email(cfg: &Config, args: &TestEmailArgs) -> anyhow::Result<St
                     "test email to {} through {which} ({}) not sent: {e}\nwhat to do: {}",
                     names.join(", "),
                     m.server(),
-                    send_advice(&e, conf)
+                    send_advice_in(&e, conf, section)
                 ));
             }
         }

@@ -110,8 +110,25 @@ fn an_email_the_first_relay_does_not_take_goes_through_the_fallback_and_that_is_
     );
     assert!(wait_until(Duration::from_secs(10), || server.count() == 2));
 
-    // Both relays down: the email waits, with both failures, and is retried.
+    // Both relays down: test-email names each relay's own keys in its advice...
+    let port = server.port;
     drop(server);
+    let o = Command::new(bin())
+        .arg("--config")
+        .arg(&cfg)
+        .args(["test-email", "--to", "eng@dam.example.org"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains(&format!(
+            "127.0.0.1:{dead} could not be reached: check smtp.host and smtp.port"
+        )) && err.contains(&format!(
+            "127.0.0.1:{port} could not be reached: check smtp.fallback.host and smtp.fallback.port"
+        )),
+        "{err}"
+    );
+    // ...and an alert waits, with both failures, and is retried.
     let mut d = site.start(&cfg);
     // Another field moves too: a new transition, so a new email.
     drop_epoch(

@@ -24,6 +24,7 @@ fn notify_down(config: &std::path::Path, env: &[(&str, &str)]) -> Output {
         .env_remove("MONITOR_EXIT_STATUS")
         .env_remove("MONITOR_INVOCATION_ID")
         .env_remove("MONITOR_UNIT")
+        .env_remove("STATE_DIRECTORY")
         .envs(env.iter().copied())
         .output()
         .unwrap()

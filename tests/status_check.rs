@@ -17,6 +17,9 @@ fn check(config: &Path) -> (i32, String) {
         .arg("--config")
         .arg(config)
         .args(["status", "--check"])
+        // The site's own folder, where the daemon keeps the copy of the last good
+        // configuration: none from elsewhere (a real installation's) is ever read.
+        .env("STATE_DIRECTORY", config.parent().unwrap())
         .output()
         .unwrap();
     (

@@ -69,6 +69,9 @@ impl Daemon {
             .args(["run", "--config"])
             .arg(config)
             .env("RUST_LOG", "info")
+            // The copy of the last good configuration goes beside the test's database unless
+            // the test says otherwise (a runner under systemd may have it set).
+            .env_remove("STATE_DIRECTORY")
             .envs(env.iter().copied())
             .stdin(Stdio::null())
             .stdout(Stdio::null())

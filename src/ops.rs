@@ -292,23 +292,15 @@ pub async fn check(
     }
     // The last email sent: through the fallback relay means the first relay is broken, and
     // without a repair the next failure of the fallback stops every email.
-    let last_sent: Option<(Option<String>, Option<String>, Option<String>)> = sqlx::query_as(
-        "SELECT sent_via, sent_at, last_error FROM outbox WHERE status = 'sent' \
-         ORDER BY sent_at DESC, id DESC LIMIT 1",
-    )
-    .fetch_optional(&mut *store.conn().await?)
-    .await
-    .context("reading the last email sent")?;
-    if let Some((Some(via), at, why)) = last_sent
-        && via == "fallback"
+    if let Some(last) = crate::store::alerts::last_sent(&mut *store.conn().await?).await?
+        && let Some(why) = &last.first_relay_error
     {
         problems.push((
             1,
             format!(
                 "the last email (sent {}) went through the fallback relay: the first relay \
-                 failed: {}",
-                fmt_stored(at.as_deref().unwrap_or("")),
-                why.unwrap_or_default()
+                 failed: {why}",
+                fmt_stored(&last.sent_at)
             ),
         ));
     }
@@ -1061,6 +1053,7 @@ pub async fn status(
         .as_ref()
         .map(|r| daemon_state(cfg, r, now).map(|(state, age)| (r, state, age)))
         .transpose()?;
+    let last_email = crate::store::alerts::last_sent(&mut *store.conn().await?).await?;
     match format {
         OpsFormat::Json => {
             let last_backup = match &backup {
@@ -1091,6 +1084,7 @@ pub async fn status(
                 }),
                 "structures": all,
                 "outbox_other": {"pending": other_pending, "failed": other_failed},
+                "last_email": last_email,
             });
             serde_json::to_writer_pretty(&mut *out, &v)?;
             writeln!(out)?;
@@ -1145,6 +1139,26 @@ pub async fn status(
                     b.size_bytes as f64 / 1e6,
                     b.epochs
                 )?,
+            }
+            match &last_email {
+                None => writeln!(out, "last email      none sent yet")?,
+                Some(l) => {
+                    let when = format!(
+                        "{} ({} ago)",
+                        fmt_stored(&l.sent_at),
+                        fmt_age(now - parse_ts(&l.sent_at)?)
+                    );
+                    match &l.first_relay_error {
+                        Some(why) => writeln!(
+                            out,
+                            "last email      {when}, through the FALLBACK relay: the first relay failed: {why}"
+                        )?,
+                        None if cfg.smtp.as_ref().is_some_and(|s| s.fallback.is_some()) => {
+                            writeln!(out, "last email      {when}, through the first relay")?
+                        }
+                        None => writeln!(out, "last email      {when}")?,
+                    }
+                }
             }
             for s in &all {
                 writeln!(out)?;

@@ -87,6 +87,20 @@ fn an_email_the_first_relay_does_not_take_goes_through_the_fallback_and_that_is_
             && out.contains(&format!("127.0.0.1:{dead}")),
         "{out}"
     );
+    // And `damwatch status` says it on its own line.
+    let o = Command::new(bin())
+        .arg("--config")
+        .arg(&cfg)
+        .arg("status")
+        .output()
+        .unwrap();
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{out}");
+    assert!(
+        out.lines().any(|l| l.starts_with("last email ")
+            && l.contains("through the FALLBACK relay: the first relay failed: ")),
+        "{out}"
+    );
     d.stop_ok();
 
     // test-email tries each relay on its own: the fallback's is accepted, the first relay's

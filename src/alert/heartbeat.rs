@@ -69,6 +69,9 @@ pub struct HeartbeatInput<'a> {
     /// Runs of the daemon started since the previous heartbeat (or since the structure was
     /// first watched) that stopped without a clean stop: crashes, kills, power cuts.
     pub unclean_stops: u64,
+    /// When the last email sent went through the fallback relay (`[smtp.fallback]`): why the
+    /// first relay did not take it.
+    pub fallback_in_use: Option<String>,
     /// Sender.
     pub from: &'a Mailbox,
     /// Recipient lists: the heartbeat goes to both.
@@ -174,6 +177,13 @@ fn lines(input: &HeartbeatInput<'_>) -> (String, Vec<String>, Vec<String>) {
         facts.push(l);
     } else {
         facts.push("Emails: every earlier email was delivered.".to_string());
+    }
+    if let Some(why) = &input.fallback_in_use {
+        facts.push(format!(
+            "Mail relay: the last email went through the fallback relay, because the first \
+             relay failed: {why}. Repair the first relay ([smtp], `damwatch test-email`): until \
+             then the fallback is the only way out."
+        ));
     }
     if let Some(t) = input.daemon_since {
         let mut l = format!("Daemon: running since {} ({} ago).", ts(t), age(t, now));
@@ -347,6 +357,7 @@ mod tests {
             }),
             daemon_since: t("2026-12-02T06:00:00Z").ok(),
             unclean_stops: 2,
+            fallback_in_use: Some("sending to mail.example.org:587 failed at auth".into()),
             from,
             recipients: lists,
             date: t("2026-12-08T08:00:00Z").unwrap_or_default(),
@@ -381,6 +392,7 @@ mod tests {
             // 03:15 to 08:00: 4 h 45 min.
             "Database backup: the last was written 2026-12-08 03:15 UTC (4.8 hours ago) to /var/backups/damwatch/damwatch-20261208T031500Z.db.",
             "Daemon: running since 2026-12-02 06:00 UTC (6.1 days ago). 2 runs since the last heartbeat stopped without a clean stop",
+            "Mail relay: the last email went through the fallback relay, because the first relay failed: sending to mail.example.org:587 failed at auth.",
         ] {
             assert!(c.text.contains(want), "{want:?} not in:\n{}", c.text);
         }
@@ -403,6 +415,7 @@ mod tests {
         i.oldest_undelivered = None;
         i.last_backup = None;
         i.unclean_stops = 0;
+        i.fallback_in_use = None;
         let c = compose_heartbeat(&i).unwrap();
         assert_eq!(
             c.subject,
@@ -420,5 +433,6 @@ mod tests {
             assert!(c.text.contains(want), "{want:?} not in:\n{}", c.text);
         }
         assert!(c.html.contains("<li>No epoch has been accepted yet.</li>"));
+        assert!(!c.text.contains("Mail relay:"), "{}", c.text);
     }
 }

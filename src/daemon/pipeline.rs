@@ -788,6 +788,9 @@ impl Pipeline {
                 last_backup,
                 daemon_since: daemon_since.as_deref().map(store::parse_ts).transpose()?,
                 unclean_stops,
+                fallback_in_use: store::alerts::last_sent(conn)
+                    .await?
+                    .and_then(|l| l.first_relay_error),
                 from: &smtp.from,
                 recipients: lists,
                 date: now,

@@ -210,3 +210,31 @@ pub async fn outbox_backlog(
         oldest_pending,
     })
 }
+
+/// The last email sent, and through which relay ([`last_sent`]).
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct LastSent {
+    /// When the server accepted it (RFC 3339 UTC).
+    pub sent_at: String,
+    /// `primary` or `fallback` (`[smtp.fallback]`); `None` for emails sent before that was
+    /// recorded.
+    pub via: Option<String>,
+    /// Through the fallback: why the first relay did not take it.
+    pub first_relay_error: Option<String>,
+}
+
+/// The last email the mail server accepted, of any structure or none; `None` before the first.
+pub async fn last_sent(conn: &mut sqlx::SqliteConnection) -> Result<Option<LastSent>, StoreError> {
+    let row: Option<(Option<String>, Option<String>, Option<String>)> = sqlx::query_as(
+        "SELECT sent_at, sent_via, last_error FROM outbox WHERE status = 'sent' \
+         ORDER BY sent_at DESC, id DESC LIMIT 1",
+    )
+    .fetch_optional(conn)
+    .await
+    .ctx("reading the last email sent")?;
+    Ok(row.map(|(sent_at, via, error)| LastSent {
+        sent_at: sent_at.unwrap_or_default(),
+        first_relay_error: error.filter(|_| via.as_deref() == Some("fallback")),
+        via,
+    }))
+}

@@ -72,6 +72,10 @@ pub struct DropWatch {
     /// Its file system (`st_dev`) when the daemon started.
     pub device: Option<u64>,
     bad_checks: std::sync::atomic::AtomicU32,
+    /// A probe that did not answer within [`DROP_CHECK_LIMIT`] and still runs (a hung mount):
+    /// the next check waits for it again instead of starting another, so that a mount hung for
+    /// weeks holds one blocking thread, not one per check.
+    probe: tokio::sync::Mutex<Option<tokio::task::JoinHandle<Option<String>>>>,
 }
 
 impl DropWatch {
@@ -82,6 +86,7 @@ impl DropWatch {
             dir: dir.to_path_buf(),
             device: std::fs::metadata(dir).ok().map(|m| m.dev()),
             bad_checks: Default::default(),
+            probe: Default::default(),
         }
     }
 
@@ -89,8 +94,28 @@ impl DropWatch {
     /// `None`. Asked on a blocking thread, and given up on after [`DROP_CHECK_LIMIT`]: a network
     /// mount that hangs must not hang the daemon.
     pub async fn problem(&self) -> Option<String> {
+        let mut slot = self.probe.lock().await;
+        let mut probe = match slot.take() {
+            Some(hung) if !hung.is_finished() => hung,
+            _ => self.spawn_probe(),
+        };
+        match tokio::time::timeout(DROP_CHECK_LIMIT, &mut probe).await {
+            Ok(Ok(p)) => p,
+            Ok(Err(e)) => Some(format!("could not be checked: {e}")),
+            Err(_) => {
+                *slot = Some(probe);
+                Some(format!(
+                    "did not answer within {} s (a network mount that hangs?)",
+                    DROP_CHECK_LIMIT.as_secs()
+                ))
+            }
+        }
+    }
+
+    /// The check itself, on a blocking thread.
+    fn spawn_probe(&self) -> tokio::task::JoinHandle<Option<String>> {
         let (dir, device) = (self.dir.clone(), self.device);
-        let probe = tokio::task::spawn_blocking(move || {
+        tokio::task::spawn_blocking(move || {
             use std::os::unix::fs::MetadataExt as _;
             let m = match std::fs::metadata(&dir) {
                 Ok(m) => m,
@@ -113,15 +138,7 @@ impl DropWatch {
                 )),
                 _ => None,
             }
-        });
-        match tokio::time::timeout(DROP_CHECK_LIMIT, probe).await {
-            Ok(Ok(p)) => p,
-            Ok(Err(e)) => Some(format!("could not be checked: {e}")),
-            Err(_) => Some(format!(
-                "did not answer within {} s (a network mount that hangs?)",
-                DROP_CHECK_LIMIT.as_secs()
-            )),
-        }
+        })
     }
 
     /// [`DropWatch::problem`], counted: only a problem found at two checks in a row is

@@ -15,6 +15,16 @@ use daemon_support::{
     wait_until, wall,
 };
 
+/// `damwatch --config CONFIG ARGS...`, run to its end.
+fn damwatch(config: &std::path::Path, args: &[&str]) -> std::process::Output {
+    Command::new(bin())
+        .arg("--config")
+        .arg(config)
+        .args(args)
+        .output()
+        .unwrap()
+}
+
 /// A loopback port where nothing listens (bound, then released).
 fn dead_port() -> u16 {
     let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
@@ -72,12 +82,7 @@ fn an_email_the_first_relay_does_not_take_goes_through_the_fallback_and_that_is_
     );
 
     // The site's monitoring hears that the first relay is broken.
-    let o = Command::new(bin())
-        .arg("--config")
-        .arg(&cfg)
-        .args(["status", "--check"])
-        .output()
-        .unwrap();
+    let o = damwatch(&cfg, &["status", "--check"]);
     let out = String::from_utf8_lossy(&o.stdout);
     // WARNING (1) at least: the moved warning fires too; nothing critical.
     assert_eq!(o.status.code(), Some(1), "{out}");
@@ -88,12 +93,7 @@ fn an_email_the_first_relay_does_not_take_goes_through_the_fallback_and_that_is_
         "{out}"
     );
     // And `damwatch status` says it on its own line.
-    let o = Command::new(bin())
-        .arg("--config")
-        .arg(&cfg)
-        .arg("status")
-        .output()
-        .unwrap();
+    let o = damwatch(&cfg, &["status"]);
     let out = String::from_utf8_lossy(&o.stdout);
     assert!(o.status.success(), "{out}");
     assert!(
@@ -105,12 +105,7 @@ fn an_email_the_first_relay_does_not_take_goes_through_the_fallback_and_that_is_
 
     // test-email tries each relay on its own: the fallback's is accepted, the first relay's
     // failure fails the command.
-    let o = Command::new(bin())
-        .arg("--config")
-        .arg(&cfg)
-        .args(["test-email", "--to", "eng@dam.example.org"])
-        .output()
-        .unwrap();
+    let o = damwatch(&cfg, &["test-email", "--to", "eng@dam.example.org"]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success(), "{err}");
     assert!(
@@ -127,12 +122,7 @@ fn an_email_the_first_relay_does_not_take_goes_through_the_fallback_and_that_is_
     // Both relays down: test-email names each relay's own keys in its advice...
     let port = server.port;
     drop(server);
-    let o = Command::new(bin())
-        .arg("--config")
-        .arg(&cfg)
-        .args(["test-email", "--to", "eng@dam.example.org"])
-        .output()
-        .unwrap();
+    let o = damwatch(&cfg, &["test-email", "--to", "eng@dam.example.org"]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
         err.contains(&format!(

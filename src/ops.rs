@@ -1321,9 +1321,9 @@ pub async fn test_email(cfg: &Config, args: &TestEmailArgs) -> anyhow::Result<St
     let mailer = Mailer::new(smtp).map_err(|e| {
         anyhow::anyhow!("test email not sent: {e}\nwhat to do: {}", setup_advice(&e))
     })?;
-    let message = smtp::test_message(smtp, &to, Utc::now())?;
     let names: Vec<String> = to.iter().map(|m| m.email.to_string()).collect();
     let Some(fallback) = mailer.fallback() else {
+        let message = smtp::test_message(smtp, &to, Utc::now(), "")?;
         return match mailer.send(&message).await {
             Ok(reply) => Ok(format!(
                 "test email to {} accepted\nthe server said: {} {}",
@@ -1342,18 +1342,19 @@ pub async fn test_email(cfg: &Config, args: &TestEmailArgs) -> anyhow::Result<St
     // that a broken one shows before an alarm needs it.
     let mut lines = Vec::new();
     let mut ok = true;
-    for (which, m, conf, section) in [
-        ("the first relay", &mailer, smtp, "smtp"),
+    for (which, m, conf, section, id) in [
+        ("the first relay", &mailer, smtp, "smtp", ""),
         (
             "the fallback relay",
             fallback,
             fallback.config(),
             "smtp.fallback",
+            "fallback.",
         ),
     ] {
-        // A message of its own (its own Message-ID: a mail system may drop a second email
-        // with the same one as a duplicate).
-        let message = smtp::test_message(smtp, &to, Utc::now())?;
+        // A message of its own: its own Message-ID (a mail system may drop a second email
+        // with the same one as a duplicate), also when both are built in one millisecond.
+        let message = smtp::test_message(smtp, &to, Utc::now(), id)?;
         match m.send_here(message.envelope(), &message.formatted()).await {
             Ok(reply) => lines.push(format!(
                 "test email to {} through {which} ({}) accepted\nthe server said: {} {}",

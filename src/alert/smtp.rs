@@ -959,15 +959,18 @@ pub async fn send_test(config: &SmtpConfig, to: &str) -> anyhow::Result<ServerRe
         .parse()
         .map_err(|e| anyhow::anyhow!("test-email recipient {to:?}: {e}"))?;
     let mailer = Mailer::new(&smtp)?;
-    let message = test_message(&smtp, &[to], chrono::Utc::now())?;
+    let message = test_message(&smtp, &[to], chrono::Utc::now(), "")?;
     Ok(mailer.send(&message).await?)
 }
 
 /// The test message of `damwatch test-email`: from the configured sender to `to`, dated `now`.
+/// `relay` (`""`, or `fallback.` for the second relay's test) goes into the Message-ID, so that
+/// two tests built in the same millisecond still differ.
 pub fn test_message(
     smtp: &Smtp,
     to: &[Mailbox],
     now: chrono::DateTime<chrono::Utc>,
+    relay: &str,
 ) -> anyhow::Result<Message> {
     let mut builder = Message::builder().from(smtp.from.clone());
     for t in to {
@@ -979,7 +982,7 @@ pub fn test_message(
             now.format("%Y-%m-%d %H:%M UTC")
         ))
         .message_id(Some(format!(
-            "<damwatch.test.{}@{}>",
+            "<damwatch.test.{relay}{}@{}>",
             now.timestamp_millis(),
             smtp.from.email.domain()
         )))

@@ -1405,6 +1405,35 @@ fn space_alert(m: &mut Machine<'_>, alert: &'static str, d: DiskSpace, what: &st
     }
 }
 
+/// Fires [`SYSTEM_DROP_UNREADABLE`] while the drop folder `dir` has a lasting `problem`;
+/// resolves it when it has none.
+fn drop_alert(m: &mut Machine<'_>, dir: &std::path::Path, problem: Option<&str>) {
+    let phase = m.phase(None, SYSTEM_DROP_UNREADABLE);
+    match problem {
+        Some(why) if phase != Phase::Firing => m.system(
+            None,
+            SYSTEM_DROP_UNREADABLE,
+            TransitionKind::Firing,
+            Phase::Firing,
+            None,
+            format!(
+                "the drop folder {} {why}: scans dropped there are not seen, and no alarm \
+                 can come from them",
+                dir.display()
+            ),
+        ),
+        None if phase == Phase::Firing => m.system(
+            None,
+            SYSTEM_DROP_UNREADABLE,
+            TransitionKind::Resolved,
+            Phase::Resolved,
+            None,
+            format!("the drop folder {} can be read again", dir.display()),
+        ),
+        _ => {}
+    }
+}
+
 /// Fires [`SYSTEM_BACKUP_STALE`] when the last backup (or, without one, the start of the
 /// count) is older than 1.5 × `every`; resolves it when a backup at most that old is recorded.
 fn backup_alert(m: &mut Machine<'_>, b: BackupAge, now: DateTime<Utc>) {
@@ -1466,30 +1495,7 @@ pub fn tick_measured(
     let (disk, tmp) = (measured.disk, measured.tmp);
     let mut m = Machine::new(rules, previous, now);
     if let Some((dir, problem)) = measured.drop {
-        let phase = m.phase(None, SYSTEM_DROP_UNREADABLE);
-        match problem {
-            Some(why) if phase != Phase::Firing => m.system(
-                None,
-                SYSTEM_DROP_UNREADABLE,
-                TransitionKind::Firing,
-                Phase::Firing,
-                None,
-                format!(
-                    "the drop folder {} {why}: scans dropped there are not seen, and no alarm \
-                     can come from them",
-                    dir.display()
-                ),
-            ),
-            None if phase == Phase::Firing => m.system(
-                None,
-                SYSTEM_DROP_UNREADABLE,
-                TransitionKind::Resolved,
-                Phase::Resolved,
-                None,
-                format!("the drop folder {} can be read again", dir.display()),
-            ),
-            _ => {}
-        }
+        drop_alert(&mut m, dir, problem);
     }
     if let Some(b) = measured.backup {
         backup_alert(&mut m, b, now);

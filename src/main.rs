@@ -114,12 +114,10 @@ fn needs_config_file(command: &Command) -> bool {
         | Command::PrintConfig
         | Command::Demo(_) => false,
         Command::Backup(a) => a.check.is_none(),
-        // These fall back to the configuration the daemon last started with.
+        // These fall back to the configuration the daemon last started with (`status --check`
+        // says UNKNOWN itself when there is neither).
         Command::NotifyDown(_) => false,
-        Command::Status(a) if a.check => !matches!(
-            damwatch::last_good::load(&damwatch::last_good::read_dir()),
-            Ok(Some(_))
-        ),
+        Command::Status(a) if a.check => false,
         _ => true,
     }
 }
@@ -143,19 +141,6 @@ fn main() -> ExitCode {
     let env = std::env::var_os(damwatch::config::ENV_PATH);
     let config = damwatch::config::resolve_path(cli.config.as_deref(), env.as_deref());
     if needs_config_file(&cli.command) && !config.exists() {
-        if matches!(&cli.command, Command::Status(a) if a.check) {
-            // The monitoring-plugin convention: UNKNOWN, on standard output.
-            println!(
-                "DAMWATCH UNKNOWN - {}",
-                damwatch::config::not_found_message(
-                    &config,
-                    cli.config.is_some(),
-                    env.is_some_and(|e| !e.is_empty())
-                )
-                .replace('\n', " ")
-            );
-            return ExitCode::from(3);
-        }
         eprintln!(
             "damwatch: {}",
             damwatch::config::not_found_message(
@@ -184,7 +169,16 @@ fn main() -> ExitCode {
         Command::Demo(a) => damwatch::demo::run(a),
         Command::Alerts(a) => damwatch::ops::run_alerts(&config, a),
         Command::Status(a) if a.check => {
-            return ExitCode::from(damwatch::ops::run_status_check(&config));
+            // Said instead of the fallback's error when the file does not exist and there is no
+            // copy of the last good one either.
+            let not_found = (!config.exists()).then(|| {
+                damwatch::config::not_found_message(
+                    &config,
+                    cli.config.is_some(),
+                    env.is_some_and(|e| !e.is_empty()),
+                )
+            });
+            return ExitCode::from(damwatch::ops::run_status_check(&config, not_found));
         }
         Command::Status(a) => damwatch::ops::run_status(&config, a),
         Command::TestEmail(a) => damwatch::ops::run_test_email(&config, a),

@@ -363,12 +363,15 @@ fn plural(n: usize) -> &'static str {
 /// Runs `damwatch status --check`; returns the process's exit status (3, UNKNOWN, when neither
 /// the configuration nor the one the daemon last started with can be used, or the database
 /// cannot be read).
-pub fn run_status_check(config: &Path) -> u8 {
+///
+/// `not_found`: what to say when neither the configuration nor the last good one can be used
+/// and the configuration does not exist (which path was looked for, and how to give one).
+pub fn run_status_check(config: &Path, not_found: Option<String>) -> u8 {
     let r = block_on(async {
         // A configuration that cannot be used is checked with the one the daemon last started
         // with (crate::last_good): the daemon may still run with it, and a restart would fail.
-        let (cfg, problem) =
-            crate::last_good::config_or_last_good(config).map_err(anyhow::Error::msg)?;
+        let (cfg, problem) = crate::last_good::config_or_last_good(config)
+            .map_err(|e| anyhow::Error::msg(not_found.unwrap_or(e)))?;
         let problems = problem
             .map(|(e, lg)| {
                 let e = e

@@ -14,12 +14,14 @@ use crate::cloud::spill::{Replay, replay_file};
 use crate::cluster::c2c;
 use rayon::prelude::*;
 
-use crate::cluster::fit::{FieldPoints, collect_field_points, fit_epoch_with_points};
+use crate::cluster::fit::{
+    FieldPoints, collect_field_points, fit_epoch_located, fit_epoch_with_points,
+};
 use crate::cluster::frame::FrameOptions;
 use crate::cluster::grid::{NamedRect, Rect};
 use crate::cluster::{
     ClusterError, CompareParams, Comparison, EpochFit, FieldComparison, FieldDef, FieldFit,
-    FitParams, Frame, Grid, Layout, Surface, build_frame, compare, fit_epoch,
+    FitParams, Frame, Grid, Layout, Surface, build_frame, compare,
 };
 
 /// A field size given as `2` (square) or `2x3` (u × v), metres.
@@ -321,8 +323,6 @@ pub struct Analysis {
 
 /// The changed fields' current points.
 enum Wanted<'a> {
-    /// Copied out of the fit's points (the rest freed): element `k` is the `k`-th changed field.
-    Copied(Vec<Vec<[f32; 3]>>),
     /// Read again for C2C, group by group.
     Read(&'a dyn Replay),
     /// All of the fit's points (most fields changed): field `i` is field `i` of the grid.
@@ -356,7 +356,9 @@ pub struct C2cBudget<'a> {
 pub enum C2cSource {
     /// All the fit's points stay and each changed field is gathered from them.
     Kept,
-    /// The changed fields are copied out of the fit's points, which are then freed.
+    /// Only the changed fields' points are kept, the rest of the fit's points freed (points in
+    /// the one-pass placement's blocks are moved within them; points of a fit in groups are
+    /// copied out, which holds both for a moment: the plan counts that peak either way).
     Copied,
     /// The fit's points are freed; each group of fields is read again from both epochs.
     Read,
@@ -467,24 +469,36 @@ pub fn detail_changed_fields(
         kept,
         budget.limit,
     );
-    // The kept current points: with a few fields changed, these are copied out and the rest
+    // The kept current points: with a few fields changed, only theirs are kept and the rest
     // freed before the reference is read (so the two epochs are not both in memory); with most
-    // changed, copying them out would hold them twice for a while, so they are gathered one by
-    // one from what the fit kept. Points read for C2C stay in their blocks, and each field is
+    // changed, all are kept. Points read for C2C stay in their blocks, and each field is
     // gathered only while its C2C runs.
     let cur = match (current, source) {
         (CurrentPoints::Kept(p, _), C2cSource::Kept) => Wanted::Kept(p),
-        (CurrentPoints::Kept(p, _), C2cSource::Copied) => {
-            Wanted::Copied(wanted.iter().map(|&i| p.field(i)).collect())
+        (CurrentPoints::Kept(mut p, _), C2cSource::Copied) => {
+            p.keep_only(&wanted);
+            Wanted::Kept(p)
         }
         (CurrentPoints::Kept(_, r) | CurrentPoints::Read(r), _) => Wanted::Read(r),
     };
     let n_groups = groups.len();
-    let mut first = 0usize;
     for group in groups {
-        let rp = collect_field_points(reference, frame, grid, group)?;
+        let located = |fit: &EpochFit| fit.locator.0.clone();
+        let rp = collect_field_points(
+            reference,
+            frame,
+            grid,
+            group,
+            located(budget.reference).as_deref(),
+        )?;
         let cp = match &cur {
-            Wanted::Read(r) => Some(collect_field_points(*r, frame, grid, group)?),
+            Wanted::Read(r) => Some(collect_field_points(
+                *r,
+                frame,
+                grid,
+                group,
+                located(budget.current).as_deref(),
+            )?),
             _ => None,
         };
         let fields = &comparison.fields;
@@ -493,7 +507,6 @@ pub fn detail_changed_fields(
             .enumerate()
             .map(|(j, &i)| {
                 let c = match (&cur, &cp) {
-                    (Wanted::Copied(v), _) => std::borrow::Cow::Borrowed(v[first + j].as_slice()),
                     (Wanted::Kept(p), _) => std::borrow::Cow::Owned(p.field(i)),
                     (Wanted::Read(_), Some(cp)) => std::borrow::Cow::Owned(cp.field(j)),
                     (Wanted::Read(_), None) => std::borrow::Cow::Owned(Vec::new()),
@@ -504,7 +517,6 @@ pub fn detail_changed_fields(
         for (&i, r) in group.iter().zip(results) {
             comparison.fields[i].c2c = r;
         }
-        first += group.len();
     }
     tracing::debug!(
         fields = wanted.len(),
@@ -527,7 +539,8 @@ pub fn analyze(
     let frame = build_frame(reference, &opts.frame)?;
     let grid = Grid::new(&frame, &opts.layout)?;
     let t = std::time::Instant::now();
-    let ref_fit = fit_epoch(reference, &frame, &grid, &opts.fit, None)?;
+    // The reference's fit notes where its fields lie: C2C reads only the changed ones again.
+    let ref_fit = fit_epoch_located(reference, &frame, &grid, &opts.fit, None)?;
     let t_ref = t.elapsed();
     // The current epoch's points stay in memory (12 bytes a point) for C2C, unless it was fitted
     // in groups of fields; the reference's are freed first, so at most one epoch is held.
@@ -623,20 +636,33 @@ pub fn field_json(def: &FieldDef, r: &FieldFit, c: &FieldFit, cmp: &FieldCompari
 impl Analysis {
     /// The whole result as JSON: frame, grid summary and fields.
     pub fn to_json(&self) -> Value {
-        let fields: Vec<Value> = self
-            .grid
-            .fields
-            .iter()
-            .enumerate()
-            .map(|(i, d)| {
-                field_json(
-                    d,
-                    &self.reference.fields[i],
-                    &self.current.fields[i],
-                    &self.comparison.fields[i],
-                )
-            })
-            .collect();
+        let mut v = self.head_json();
+        v["fields"] = Value::Array(
+            (0..self.grid.fields.len())
+                .map(|i| self.field_json(i))
+                .collect(),
+        );
+        v
+    }
+
+    /// Writes [`Analysis::to_json`], pretty-printed, without building it whole: one field's
+    /// value at a time (a large grid's JSON tree would otherwise be the largest thing in memory
+    /// after the fits are freed).
+    pub fn write_json(&self, out: &mut dyn Write) -> serde_json::Result<()> {
+        serde_json::to_writer_pretty(out, &JsonOut(self))
+    }
+
+    fn field_json(&self, i: usize) -> Value {
+        field_json(
+            &self.grid.fields[i],
+            &self.reference.fields[i],
+            &self.current.fields[i],
+            &self.comparison.fields[i],
+        )
+    }
+
+    /// Everything of [`Analysis::to_json`] but the fields.
+    fn head_json(&self) -> Value {
         json!({
             "frame": self.frame,
             "grid": {
@@ -650,8 +676,49 @@ impl Analysis {
             "points": { "reference": self.reference.points_read, "current": self.current.points_read },
             "compare": self.comparison.params,
             "fit": self.reference.params,
-            "fields": fields,
         })
+    }
+}
+
+/// [`Analysis::write_json`]'s value: the head's keys and `fields`, in the order of a JSON map
+/// (sorted), the fields made one at a time.
+struct JsonOut<'a>(&'a Analysis);
+
+impl serde::Serialize for JsonOut<'_> {
+    fn serialize<S: serde::Serializer>(&self, ser: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeMap;
+        let Value::Object(head) = self.0.head_json() else {
+            return Err(serde::ser::Error::custom(
+                "the analysis head is not a JSON object",
+            ));
+        };
+        let mut map = ser.serialize_map(Some(head.len() + 1))?;
+        let mut fields_written = false;
+        for (k, v) in &head {
+            if !fields_written && k.as_str() > "fields" {
+                map.serialize_entry("fields", &JsonFields(self.0))?;
+                fields_written = true;
+            }
+            map.serialize_entry(k, v)?;
+        }
+        if !fields_written {
+            map.serialize_entry("fields", &JsonFields(self.0))?;
+        }
+        map.end()
+    }
+}
+
+struct JsonFields<'a>(&'a Analysis);
+
+impl serde::Serialize for JsonFields<'_> {
+    fn serialize<S: serde::Serializer>(&self, ser: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeSeq;
+        let n = self.0.grid.fields.len();
+        let mut seq = ser.serialize_seq(Some(n))?;
+        for i in 0..n {
+            seq.serialize_element(&self.0.field_json(i))?;
+        }
+        seq.end()
     }
 }
 
@@ -784,7 +851,7 @@ pub fn run(args: &AnalyzeArgs) -> anyhow::Result<()> {
         OutputFormat::Table => write_table(&mut out, &a)?,
         OutputFormat::Csv => write_csv(&mut out, &a)?,
         OutputFormat::Json => {
-            serde_json::to_writer_pretty(&mut out, &a.to_json())?;
+            a.write_json(&mut out)?;
             writeln!(out)?;
         }
     }

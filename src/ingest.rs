@@ -733,6 +733,7 @@ fn epoch_fit(
         points_read: 0,
         points_in_fields: 0,
         fields,
+        locator: Default::default(),
     }
 }
 

@@ -254,18 +254,35 @@ fn an_epoch_that_changes_between_passes_is_an_error_not_a_wrong_fit() {
             .unwrap_err()
             .to_string()
     };
-    // Ten more points in the first field.
+    // The same number of points, ten of them moved into the first field (000_000, u < 2 m)
+    // from the first column of the second (points 40 000.. are u = 2.00 m). The placing passes
+    // read only the stretches of the file that hold their fields' points (see
+    // `damwatch::cluster::locate`); these ten lie in a stretch that holds both fields, so the
+    // first field's pass sees them.
     let mut more = patch(0.0, 400);
-    more.extend((0..10).map(|k| [0.5 + 0.001 * k as f64, 0.5, 0.0]));
+    for p in &mut more[40_000..40_010] {
+        p[0] = 1.995;
+    }
     let e = fit(more);
     assert!(
         e.contains("<memory>") && e.contains("changed while it was being read"),
         "{e}"
     );
     assert!(e.contains("more points"), "{e}");
-    // Points dropped at the end: a field gets fewer.
-    let e = fit(patch(0.0, 300));
+    // Ten points of the first field moved into the second: the first gets fewer.
+    let mut fewer = patch(0.0, 400);
+    for p in &mut fewer[..10] {
+        p[0] = 2.5;
+    }
+    let e = fit(fewer);
     assert!(e.contains("fewer points"), "{e}");
+    // Points dropped at the end, or added: another declared count.
+    let e = fit(patch(0.0, 300));
+    assert!(e.contains("declares 60000 points instead of 80000"), "{e}");
+    let mut added = patch(0.0, 400);
+    added.extend((0..10).map(|k| [0.5 + 0.001 * k as f64, 0.5, 0.0]));
+    let e = fit(added);
+    assert!(e.contains("declares 80010 points instead of 80000"), "{e}");
     // Four times the points: it splits into more parts than the count was made for.
     let mut big = patch(0.0, 400);
     for k in 1..4 {
@@ -315,7 +332,7 @@ fn fits_in_groups_of_fields_are_identical_to_one_buffer() {
     // collecting the fields one by one finds (bit for bit: the same f32 offsets).
     let all: Vec<usize> = (0..grid.fields.len()).collect();
     let collected =
-        damwatch::cluster::fit::collect_fields(replay.as_ref(), &frame, &grid, &all).unwrap();
+        damwatch::cluster::fit::collect_fields(replay.as_ref(), &frame, &grid, &all, None).unwrap();
     assert!(collected.iter().filter(|p| p.len() > 10_000).count() >= 20);
     for (i, pts) in collected.iter().enumerate() {
         assert!(kept.field(i) == *pts, "field {i}");
@@ -403,7 +420,7 @@ fn one_pass_and_groups_agree_with_named_rectangles_exclusions_and_crop() {
     );
     let all: Vec<usize> = (0..grid.fields.len()).collect();
     let collected =
-        damwatch::cluster::fit::collect_fields(replay.as_ref(), &frame, &grid, &all).unwrap();
+        damwatch::cluster::fit::collect_fields(replay.as_ref(), &frame, &grid, &all, None).unwrap();
     for (i, pts) in collected.iter().enumerate() {
         assert!(kept.field(i) == *pts, "field {i}");
     }
@@ -474,6 +491,13 @@ fn analyze_in_groups_reads_the_current_epoch_again_for_c2c_and_agrees() {
         .count();
     assert!(with_c2c >= 1, "the moved field gets its C2C detail");
     assert_eq!(whole.comparison, grouped.comparison);
+    // The JSON written field by field is the JSON value printed.
+    let mut written = Vec::new();
+    whole.write_json(&mut written).unwrap();
+    assert_eq!(
+        String::from_utf8(written).unwrap(),
+        serde_json::to_string_pretty(&whole.to_json()).unwrap()
+    );
 }
 
 #[test]
@@ -510,4 +534,199 @@ fn c2c_of_a_wall_that_moved_as_a_whole_agrees_kept_and_read_again() {
     // (sub-millimetre): every field is significant and gets its detail.
     assert_eq!(with_c2c, fields.len(), "every field gets its C2C detail");
     assert_eq!(whole.comparison, grouped.comparison);
+}
+
+/// A replay whose readers count the points they hand out (points skipped are not counted).
+struct Counting<'a> {
+    inner: &'a dyn Replay,
+    delivered: std::sync::Arc<std::sync::atomic::AtomicU64>,
+}
+
+struct CountingSource {
+    inner: Box<dyn PointSource>,
+    delivered: std::sync::Arc<std::sync::atomic::AtomicU64>,
+}
+
+impl<'a> Counting<'a> {
+    fn new(inner: &'a dyn Replay) -> Self {
+        Self {
+            inner,
+            delivered: Default::default(),
+        }
+    }
+
+    fn delivered(&self) -> u64 {
+        self.delivered.load(std::sync::atomic::Ordering::SeqCst)
+    }
+
+    fn wrap(&self, inner: Box<dyn PointSource>) -> Box<dyn PointSource> {
+        Box::new(CountingSource {
+            inner,
+            delivered: self.delivered.clone(),
+        })
+    }
+}
+
+impl Replay for Counting<'_> {
+    fn open(&self) -> Result<Box<dyn PointSource>, damwatch::cloud::CloudError> {
+        Ok(self.wrap(self.inner.open()?))
+    }
+
+    fn open_parts(
+        &self,
+        max_parts: usize,
+    ) -> Result<Vec<Box<dyn PointSource>>, damwatch::cloud::CloudError> {
+        Ok(self
+            .inner
+            .open_parts(max_parts)?
+            .into_iter()
+            .map(|p| self.wrap(p))
+            .collect())
+    }
+}
+
+impl PointSource for CountingSource {
+    fn info(&self) -> &damwatch::cloud::SourceInfo {
+        self.inner.info()
+    }
+
+    fn next_chunk(
+        &mut self,
+        chunk: &mut PointChunk,
+        max_points: usize,
+    ) -> Result<bool, damwatch::cloud::CloudError> {
+        let more = self.inner.next_chunk(chunk, max_points)?;
+        self.delivered
+            .fetch_add(chunk.xyz.len() as u64, std::sync::atomic::Ordering::SeqCst);
+        Ok(more)
+    }
+
+    fn skip_points(&mut self, n: u64) -> Result<u64, damwatch::cloud::CloudError> {
+        self.inner.skip_points(n)
+    }
+}
+
+#[test]
+fn las_records_skipped_are_the_ones_a_full_read_would_give() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = wall(dir.path(), "las");
+    let all = drain(Box::new(
+        damwatch::cloud::las::LasSource::open(&path).unwrap(),
+    ));
+    let mut src = damwatch::cloud::las::LasSource::open(&path).unwrap();
+    let mut chunk = PointChunk::with_capacity(1000);
+    let mut got = Vec::new();
+    let mut pos = 0u64;
+    // Skips inside the first block (read at opening), across blocks, and past the end.
+    for (skip, read) in [(10u64, 5usize), (1_000, 300), (100_000, 2), (7, 40_000)] {
+        assert_eq!(src.skip_points(skip).unwrap(), skip);
+        pos += skip;
+        assert!(src.next_chunk(&mut chunk, read).unwrap());
+        assert_eq!(chunk.xyz.len(), read);
+        got.push((pos, chunk.xyz.clone()));
+        pos += read as u64;
+    }
+    let left = all.len() as u64 - pos;
+    assert_eq!(src.skip_points(u64::MAX).unwrap(), left);
+    assert!(!src.next_chunk(&mut chunk, 10).unwrap());
+    for (at, pts) in got {
+        let want: Vec<[f64; 3]> = all[at as usize..at as usize + pts.len()]
+            .iter()
+            .map(|(p, _)| *p)
+            .collect();
+        assert!(pts == want, "points after skipping to {at}");
+    }
+    // A compressed file cannot skip: nothing moves.
+    let laz = wall(dir.path(), "laz");
+    let mut src = damwatch::cloud::las::LasSource::open(&laz).unwrap();
+    assert_eq!(src.skip_points(10).unwrap(), 0);
+}
+
+#[test]
+fn collecting_some_fields_reads_only_their_stretches_and_gets_the_same_points() {
+    let dir = tempfile::tempdir().unwrap();
+    for ext in ["las", "laz"] {
+        let path = wall(dir.path(), ext);
+        let replay = replay_file(&path, &ReadOptions::default()).unwrap();
+        let frame = build_frame(replay.as_ref(), &FrameOptions::default()).unwrap();
+        let grid = Grid::new(&frame, &Layout::square(2.0)).unwrap();
+        let fit = damwatch::cluster::fit::fit_epoch_located(
+            replay.as_ref(),
+            &frame,
+            &grid,
+            &FitParams::default(),
+            None,
+        )
+        .unwrap();
+        let locator = fit
+            .locator
+            .0
+            .clone()
+            .expect("a wall in scan order is located");
+        // Three of the 32 fields (8 columns × 4 rows): two side by side and one elsewhere.
+        let wanted = [9usize, 10, 22];
+        let ranged = Counting::new(replay.as_ref());
+        let located =
+            damwatch::cluster::fit::collect_fields(&ranged, &frame, &grid, &wanted, Some(&locator))
+                .unwrap();
+        let full = Counting::new(replay.as_ref());
+        let everything =
+            damwatch::cluster::fit::collect_fields(&full, &frame, &grid, &wanted, None).unwrap();
+        assert!(
+            located == everything,
+            "{ext}: the same points, in the same order"
+        );
+        assert!(located.iter().all(|p| p.len() > 10_000), "{ext}");
+        let total = fit.points_read;
+        assert_eq!(full.delivered(), total, "{ext}");
+        if ext == "las" {
+            // A line of the 16 m wall at 1.4 cm is 1 143 points, 143 of them in each field. A
+            // field's stretch of a line is its 143 points plus at most one 128-point segment at
+            // each end (less where two wanted fields touch): at most (143 + 2 · 127) / 143 =
+            // 2.8 times the field's share, 3/32 of the points for three fields.
+            let bound = (total as f64 * 3.0 / 32.0 * (143.0 + 254.0) / 143.0) as u64;
+            let n = ranged.delivered();
+            assert!(n <= bound, "{n} points read of {total}, bound {bound}");
+            assert!(n >= located.iter().map(|p| p.len() as u64).sum::<u64>());
+        } else {
+            // The spilled copy of a compressed file cannot skip: each part is read through up
+            // to its last stretch (field 22 is in the third of four rows: past half the file),
+            // and only the stretches reach the placing step.
+            let n = ranged.delivered();
+            assert!(n <= total && n > total / 2, "{ext}: {n} of {total}");
+        }
+    }
+}
+
+#[test]
+fn keeping_only_some_fields_keeps_their_points_and_drops_the_rest() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = wall(dir.path(), "las");
+    let replay = replay_file(&path, &ReadOptions::default()).unwrap();
+    let frame = build_frame(replay.as_ref(), &FrameOptions::default()).unwrap();
+    let grid = Grid::new(&frame, &Layout::square(2.0)).unwrap();
+    let (fit, kept) = damwatch::cluster::fit::fit_epoch_with_points(
+        replay.as_ref(),
+        &frame,
+        &grid,
+        &FitParams::default(),
+        None,
+    )
+    .unwrap();
+    let kept = kept.unwrap();
+    // Both ways of holding points: the one-pass blocks and the one buffer of a fit in groups.
+    let one_group = placed_in_one_group(replay.as_ref(), &frame, &grid, fit.points_in_fields);
+    for held in [kept, one_group] {
+        let wanted = [3usize, 17, 31];
+        let mut some = held.clone();
+        some.keep_only(&wanted);
+        for i in 0..grid.fields.len() {
+            if wanted.contains(&i) {
+                assert!(some.field(i) == held.field(i), "field {i} kept");
+                assert!(!some.field(i).is_empty());
+            } else {
+                assert!(some.field(i).is_empty(), "field {i} dropped");
+            }
+        }
+    }
 }

@@ -832,7 +832,7 @@ impl LasSource {
             header.global_encoding & 1 == 1 && gps_time_offset(header.point_format).is_some();
         if read_time && gps_possible && header.points > 0 {
             // The first block is read now (and kept) to look at the first point's GPS time.
-            source.refill()?;
+            source.refill(usize::MAX)?;
             source.info.acquired_at =
                 acquisition_time(&header, &source.buf[..record_len.min(source.end)]);
         }
@@ -883,9 +883,14 @@ impl LasSource {
         self.unread = (count - held).min(self.unread);
     }
 
-    /// Reads the next block of records into `buf`.
-    fn refill(&mut self) -> Result<(), CloudError> {
-        let n = self.unread.min(self.block_points as u64) as usize;
+    /// Reads the next block of records into `buf`: for uncompressed records at most `want` of
+    /// them (but not fewer than an eighth of a block), so that a pass that skips through the
+    /// file does not read a whole block for a few records.
+    fn refill(&mut self, want: usize) -> Result<(), CloudError> {
+        let mut n = self.unread.min(self.block_points as u64) as usize;
+        if matches!(self.backend, Backend::Las(_)) {
+            n = n.min(want.max(self.block_points / 8).max(1));
+        }
         let bytes = n * self.record_len;
         if self.buf.len() < bytes {
             self.buf.resize(bytes, 0);
@@ -967,7 +972,7 @@ impl PointSource for LasSource {
                 if self.unread == 0 {
                     break;
                 }
-                self.refill()?;
+                self.refill(want - chunk.xyz.len())?;
             }
             let n = (want - chunk.xyz.len()).min((self.end - self.pos) / self.record_len);
             let stop = self.pos + n * self.record_len;
@@ -982,5 +987,31 @@ impl PointSource for LasSource {
             self.delivered += n as u64;
         }
         Ok(!chunk.xyz.is_empty())
+    }
+
+    /// Uncompressed records: the ones already read are passed over in the buffer, the rest by
+    /// moving the file position. Compressed records cannot be skipped (0).
+    fn skip_points(&mut self, n: u64) -> Result<u64, CloudError> {
+        let Backend::Las(file) = &mut self.backend else {
+            return Ok(0);
+        };
+        let record_len = self.record_len as u64;
+        let buffered = ((self.end - self.pos) as u64 / record_len).min(n);
+        self.pos += (buffered * record_len) as usize;
+        let rest = (n - buffered).min(self.unread);
+        if rest > 0 {
+            // (rest * record_len is below the file size, which fits an i64.)
+            if let Err(e) = file.seek(SeekFrom::Current((rest * record_len) as i64)) {
+                let path = self.info.path.clone();
+                self.backend = Backend::Done;
+                self.unread = 0;
+                self.pos = 0;
+                self.end = 0;
+                return Err(CloudError::io(&path, e));
+            }
+            self.unread -= rest;
+        }
+        self.delivered += buffered + rest;
+        Ok(buffered + rest)
     }
 }

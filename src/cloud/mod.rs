@@ -128,6 +128,15 @@ pub trait PointSource: Send {
     /// fewer than `max_points` points even before the end.
     fn next_chunk(&mut self, chunk: &mut PointChunk, max_points: usize)
     -> Result<bool, CloudError>;
+
+    /// Moves past the next `n` points without decoding them, where the format allows it, and
+    /// returns how many it moved past: fewer than `n` only at the end of the points, and 0 for a
+    /// source that cannot skip (the caller then reads the points instead). A pass that needs
+    /// only some ranges of an epoch skips the rest (see [`crate::cluster::locate`]).
+    fn skip_points(&mut self, n: u64) -> Result<u64, CloudError> {
+        let _ = n;
+        Ok(0)
+    }
 }
 
 /// Why a point-cloud file could not be read.

@@ -157,6 +157,24 @@ impl PointSource for MemorySource {
         }
         Ok(false)
     }
+
+    fn skip_points(&mut self, n: u64) -> Result<u64, CloudError> {
+        let mut left = n.min(self.left as u64) as usize;
+        let mut done = 0u64;
+        while left > 0 && self.scan < self.cloud.scans.len() {
+            let len = self.cloud.scans[self.scan].len();
+            let k = (len - self.pos.min(len)).min(left);
+            self.pos += k;
+            self.left -= k;
+            left -= k;
+            done += k as u64;
+            if self.pos >= len {
+                self.scan += 1;
+                self.pos = 0;
+            }
+        }
+        Ok(done)
+    }
 }
 
 /// A file on disk, re-opened for every pass.

@@ -25,8 +25,9 @@ use crate::cloud::spill::Replay;
 use super::ClusterError;
 use super::frame::Frame;
 use super::grid::Grid;
+use super::locate::{Carried, Locator, Recorder};
 use super::moments::{Moments, ShiftedSums};
-use super::pass::{MAX_PARTS, over_parts, over_parts_informed, over_same_parts};
+use super::pass::{MAX_PARTS, over_parts_informed, over_ranges, over_same_parts};
 use super::sor;
 
 /// Parameters of steps 2–4.
@@ -188,6 +189,10 @@ pub struct EpochFit {
     pub points_read: u64,
     /// Points that fell into at least one field.
     pub points_in_fields: u64,
+    /// Where each field's points lie in the file, when the fit found out (not part of the
+    /// result: a later pass over some fields of the same file reads only their stretches).
+    #[serde(skip)]
+    pub locator: Carried,
     /// One result per field, in grid order.
     pub fields: Vec<FieldFit>,
 }
@@ -200,6 +205,8 @@ struct Census {
     /// Counts per part of the file (see [`super::pass`]) and field: where each part's points of
     /// a field go in the placing pass.
     per_part: Vec<Vec<u64>>,
+    /// Where each field's points lie, for the placing passes (`None`: they read everything).
+    locator: Option<Locator>,
 }
 
 /// No field: the point is cropped, excluded or outside the grid.
@@ -257,6 +264,10 @@ struct PartBlocks {
     cover: Vec<u16>,
     /// Points read in this part.
     read: u64,
+    /// Notes where each field's points lie, when the pass records a [`Locator`].
+    recorder: Option<Recorder>,
+    /// The points the file declares.
+    declared: Option<u64>,
 }
 
 impl PartBlocks {
@@ -270,6 +281,8 @@ impl PartBlocks {
             counts: vec![0; fields],
             cover: vec![0; fields],
             read: 0,
+            recorder: None,
+            declared: None,
         }
     }
 
@@ -306,6 +319,62 @@ impl PartBlocks {
         true
     }
 
+    /// Keeps the points of the fields `wanted[f]` only, moved to the front of the slabs (in
+    /// place, so nothing more is allocated), and frees the slabs left empty.
+    fn keep_only(&mut self, wanted: &[bool]) {
+        let size = 1usize << self.shift;
+        let mut keep: Vec<u32> = Vec::new();
+        for (f, &w) in wanted.iter().enumerate().take(self.head.len()) {
+            if !w {
+                continue;
+            }
+            let mut b = self.head[f];
+            while b != NONE {
+                keep.push(b);
+                b = self.next[b as usize];
+            }
+        }
+        keep.sort_unstable();
+        let mut new_id = vec![NONE; self.next.len()];
+        for (k, &b) in keep.iter().enumerate() {
+            new_id[b as usize] = k as u32;
+        }
+        // Block k's new place is at or before its old one, and every wanted block before it
+        // has already moved: moving in order overwrites only blocks not kept or already moved.
+        let mut tmp = vec![[0f32; 3]; size];
+        for (k, &b) in keep.iter().enumerate() {
+            let (from, to) = ((b as usize) << self.shift, k << self.shift);
+            if from == to {
+                continue;
+            }
+            let (fs, fo) = (from / SLAB_POINTS, from % SLAB_POINTS);
+            let (ts, to) = (to / SLAB_POINTS, to % SLAB_POINTS);
+            tmp.copy_from_slice(&self.slabs[fs][fo..fo + size]);
+            self.slabs[ts][to..to + size].copy_from_slice(&tmp);
+        }
+        let next: Vec<u32> = keep
+            .iter()
+            .map(|&b| match self.next[b as usize] {
+                NONE => NONE,
+                n => new_id[n as usize],
+            })
+            .collect();
+        for f in 0..self.head.len() {
+            if wanted.get(f).copied().unwrap_or(false) && self.head[f] != NONE {
+                self.head[f] = new_id[self.head[f] as usize];
+                self.tail[f] = new_id[self.tail[f] as usize];
+            } else {
+                self.head[f] = NONE;
+                self.tail[f] = NONE;
+                self.counts[f] = 0;
+            }
+        }
+        self.next = next;
+        self.slabs
+            .truncate((keep.len() << self.shift).div_ceil(SLAB_POINTS));
+        self.slabs.shrink_to_fit();
+    }
+
     /// Appends field `f`'s points of this part to `out`, in file order.
     fn extend_field(&self, f: usize, out: &mut Vec<[f32; 3]>) {
         let size = 1usize << self.shift;
@@ -332,19 +401,30 @@ fn gather(parts: &[PartBlocks], f: usize) -> Vec<[f32; 3]> {
     out
 }
 
-/// Places every field's points in one pass (see the module doc). `None` when they would take
-/// more than `limit` points of blocks: the caller fits in groups instead.
+/// Places every field's points in one pass (see the module doc), noting where they lie when
+/// `locate`. `None` when they would take more than `limit` points of blocks: the caller fits in
+/// groups instead.
 fn place_in_one_pass(
     epoch: &dyn Replay,
     frame: &Frame,
     grid: &Grid,
     limit: u64,
-) -> Result<Option<Vec<PartBlocks>>, ClusterError> {
+    locate: bool,
+) -> Result<Option<Placed>, ClusterError> {
     let t = std::time::Instant::now();
     let nf = grid.fields.len();
-    let placed = place_blocks(epoch, frame, grid, one_pass_parts(nf), nf, Some, limit)?;
+    let how = Placing {
+        max_parts: one_pass_parts(nf),
+        locate,
+        ranges: None,
+    };
+    let placed = place_blocks(epoch, frame, grid, &how, nf, Some, limit)?;
     match &placed {
-        Some(_) => tracing::debug!(place_s = t.elapsed().as_secs_f64(), "one-pass placement"),
+        Some((_, loc)) => tracing::debug!(
+            place_s = t.elapsed().as_secs_f64(),
+            locator_bytes = loc.as_ref().map(Locator::heap_bytes),
+            "one-pass placement"
+        ),
         None => tracing::debug!(
             limit,
             s = t.elapsed().as_secs_f64(),
@@ -354,19 +434,33 @@ fn place_in_one_pass(
     Ok(placed)
 }
 
-/// Reads `epoch` once, in at most `max_parts` parts, and appends the points of every field `f`
-/// with `list(f) = Some(k)` to block chain `k < lists` of its part (with the chain's sub-cell
-/// cover). `None` when the blocks would take more than `limit` points, or when the file
-/// declares more than that (it would be read up to the limit for nothing).
+/// What a placing pass holds: every part's blocks, and where the fields lie when it noted it.
+type Placed = (Vec<PartBlocks>, Option<Locator>);
+
+/// How [`place_blocks`] reads the epoch.
+struct Placing<'a> {
+    /// Parts to read the epoch in, at most.
+    max_parts: usize,
+    /// Note where every field's points lie (a full pass only).
+    locate: bool,
+    /// Read only these ranges of the parts of `locator` (see [`Locator::ranges`]).
+    ranges: Option<(&'a Locator, Vec<Vec<std::ops::Range<u64>>>)>,
+}
+
+/// Reads `epoch` once, in at most `how.max_parts` parts, and appends the points of every field
+/// `f` with `list(f) = Some(k)` to block chain `k < lists` of its part (with the chain's sub-cell
+/// cover), with a [`Locator`] of every field when `how.locate` (and no part gave up). `None`
+/// when the blocks would take more than `limit` points, or when the file declares more than
+/// that (it would be read up to the limit for nothing).
 fn place_blocks(
     epoch: &dyn Replay,
     frame: &Frame,
     grid: &Grid,
-    max_parts: usize,
+    how: &Placing<'_>,
     lists: usize,
     list: impl Fn(usize) -> Option<usize> + Sync,
     limit: u64,
-) -> Result<Option<Vec<PartBlocks>>, ClusterError> {
+) -> Result<Option<Placed>, ClusterError> {
     let nf = grid.fields.len();
     let asg = Assigner::new(frame, grid);
     let used = AtomicU64::new(0);
@@ -375,54 +469,119 @@ fn place_blocks(
         over.store(true, Ordering::Relaxed);
         ClusterError::Params("over the memory limit".into())
     };
-    let placed = over_parts_informed(
-        epoch,
-        max_parts,
-        |_, parts, info| {
-            if info.declared_points.is_some_and(|n| n > limit) {
-                return Err(over_limit());
+    let init = |parts: usize, declared: Option<u64>| {
+        if declared.is_some_and(|n| n > limit) {
+            return Err(over_limit());
+        }
+        // Blocks sized from the share of the points the lists can expect.
+        let share = declared.map(|n| {
+            if lists == nf {
+                n
+            } else {
+                (n as f64 * lists as f64 / nf.max(1) as f64) as u64
             }
-            // Blocks sized from the share of the points the lists can expect.
-            let share = info.declared_points.map(|n| {
-                if lists == nf {
-                    n
-                } else {
-                    (n as f64 * lists as f64 / nf.max(1) as f64) as u64
-                }
-            });
-            Ok(PartBlocks::new(lists, block_shift(share, parts, lists)))
-        },
-        |part, chunk| {
-            if over.load(Ordering::Relaxed) {
-                return Err(over_limit());
+        });
+        let mut blocks = PartBlocks::new(lists, block_shift(share, parts, lists));
+        blocks.declared = declared;
+        if how.locate && how.ranges.is_none() {
+            blocks.recorder = Some(Recorder::new(nf));
+        }
+        Ok(blocks)
+    };
+    let step = |part: &mut PartBlocks, chunk: &crate::cloud::PointChunk| {
+        if over.load(Ordering::Relaxed) {
+            return Err(over_limit());
+        }
+        let first = part.read;
+        part.read += chunk.xyz.len() as u64;
+        let full = match part.recorder.take() {
+            None => place_chunk(part, chunk, &asg, &list, &used, limit, None, first),
+            Some(mut r) => {
+                let full = place_chunk(part, chunk, &asg, &list, &used, limit, Some(&mut r), first);
+                part.recorder = Some(r);
+                full
             }
-            part.read += chunk.xyz.len() as u64;
-            let mut full = false;
-            for &p in &chunk.xyz {
-                asg.each(
-                    p,
-                    #[inline(always)]
-                    |f, q| {
-                        if let Some(k) = list(f)
-                            && !full
-                        {
-                            part.cover[k] |= 1 << asg.sub(f, q);
-                            full = !part.push(k, asg.offsets(f, q), &used, limit);
-                        }
-                    },
-                );
-                if full {
-                    return Err(over_limit());
-                }
-            }
-            Ok(())
-        },
-    );
+        };
+        if full {
+            return Err(over_limit());
+        }
+        Ok(())
+    };
+    let placed = match &how.ranges {
+        None => over_parts_informed(
+            epoch,
+            how.max_parts,
+            |_, n, info| init(n, info.declared_points),
+            step,
+        ),
+        Some((loc, ranges)) => {
+            let states = (0..loc.parts())
+                .map(|_| init(loc.parts(), loc.declared_points))
+                .collect::<Result<Vec<_>, _>>()?;
+            over_ranges(epoch, loc, ranges, states, step)
+        }
+    };
     match placed {
-        Ok(parts) => Ok(Some(parts)),
+        Ok(mut parts) => {
+            let declared = parts.first().and_then(|p| p.declared);
+            let locator = if how.locate && how.ranges.is_none() {
+                Locator::new(
+                    how.max_parts,
+                    declared,
+                    parts
+                        .iter_mut()
+                        .map(|p| (p.recorder.take().and_then(Recorder::finish), p.read))
+                        .collect(),
+                )
+            } else {
+                None
+            };
+            Ok(Some((parts, locator)))
+        }
         Err(_) if over.load(Ordering::Relaxed) => Ok(None),
         Err(e) => Err(e),
     }
+}
+
+/// Places one chunk's points (see [`place_blocks`]): true when the memory limit was reached.
+/// `first`: the index of the chunk's first point in its part (for the recorder).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn place_chunk(
+    part: &mut PartBlocks,
+    chunk: &crate::cloud::PointChunk,
+    asg: &Assigner<'_>,
+    list: &impl Fn(usize) -> Option<usize>,
+    used: &AtomicU64,
+    limit: u64,
+    mut recorder: Option<&mut Recorder>,
+    first: u64,
+) -> bool {
+    let mut full = false;
+    for (i, &p) in chunk.xyz.iter().enumerate() {
+        if let Some(r) = recorder.as_deref_mut() {
+            r.at(first + i as u64);
+        }
+        asg.each(
+            p,
+            #[inline(always)]
+            |f, q| {
+                if let Some(r) = recorder.as_deref_mut() {
+                    r.note(f);
+                }
+                if let Some(k) = list(f)
+                    && !full
+                {
+                    part.cover[k] |= 1 << asg.sub(f, q);
+                    full = !part.push(k, asg.offsets(f, q), used, limit);
+                }
+            },
+        );
+        if full {
+            return true;
+        }
+    }
+    false
 }
 
 /// Assignment of frame points to fields, with the divisions precomputed.
@@ -545,17 +704,28 @@ impl<'a> Assigner<'a> {
 fn census(epoch: &dyn Replay, frame: &Frame, grid: &Grid) -> Result<Census, ClusterError> {
     let nf = grid.fields.len();
     let asg = Assigner::new(frame, grid);
-    let parts = over_parts(
+    let parts = over_parts_informed(
         epoch,
-        |_, _| Ok((vec![0u64; nf], vec![0u16; nf], 0u64)),
-        |(counts, cover, read), chunk| {
-            *read += chunk.xyz.len() as u64;
-            for &p in &chunk.xyz {
+        MAX_PARTS,
+        |_, _, info| {
+            Ok((
+                vec![0u64; nf],
+                vec![0u16; nf],
+                0u64,
+                Recorder::new(nf),
+                info.declared_points,
+            ))
+        },
+        |(counts, cover, read, rec, _), chunk| {
+            for (i, &p) in chunk.xyz.iter().enumerate() {
+                rec.at(*read + i as u64);
                 asg.each(p, |f, q| {
+                    rec.note(f);
                     counts[f] += 1;
                     cover[f] |= 1 << asg.sub(f, q);
                 });
             }
+            *read += chunk.xyz.len() as u64;
             Ok(())
         },
     )?;
@@ -563,19 +733,23 @@ fn census(epoch: &dyn Replay, frame: &Frame, grid: &Grid) -> Result<Census, Clus
     let mut cover = vec![0u16; nf];
     let mut read = 0;
     let mut per_part = Vec::with_capacity(parts.len());
-    for (c, cv, r) in parts {
+    let declared = parts.first().and_then(|p| p.4);
+    let mut index = Vec::with_capacity(parts.len());
+    for (c, cv, r, rec, _) in parts {
         for f in 0..nf {
             counts[f] += c[f];
             cover[f] |= cv[f];
         }
         read += r;
         per_part.push(c);
+        index.push((rec.finish(), r));
     }
     Ok(Census {
         counts,
         cover,
         read,
         per_part,
+        locator: Locator::new(MAX_PARTS, declared, index),
     })
 }
 
@@ -627,7 +801,11 @@ fn place(
             if more { "more" } else { "fewer" }
         ))
     };
-    let placed = over_same_parts(epoch, slices, |(out, fill), chunk| {
+    let ranges = census
+        .locator
+        .as_ref()
+        .and_then(|l| Some((l, l.ranges(|f| group.contains(&f))?)));
+    let step = |(out, fill): &mut PartSlots<'_>, chunk: &crate::cloud::PointChunk| {
         let mut overflow = None;
         for &p in &chunk.xyz {
             asg.each(p, |f, q| {
@@ -648,7 +826,11 @@ fn place(
             }
         }
         Ok(())
-    })?;
+    };
+    let placed = match ranges {
+        Some((l, ranges)) => over_ranges(epoch, l, &ranges, slices, step)?,
+        None => over_same_parts(epoch, slices, step)?,
+    };
     for (out, fill) in &placed {
         if let Some(g) = (0..ng).find(|&g| fill[g] != out[g].len()) {
             return Err(changed(group.start + g, false));
@@ -769,6 +951,43 @@ impl FieldPoints {
             Held::Blocks(_) => Vec::new(),
         }
     }
+
+    /// Keeps the points of the fields `wanted` only, freeing the rest. Points placed in blocks
+    /// are moved within the memory they take (nothing more is allocated, so the peak does not
+    /// grow); other holdings are copied. Field `i` stays field `i`.
+    pub fn keep_only(&mut self, wanted: &[usize]) {
+        let n = match &self.held {
+            Held::Nothing => return,
+            Held::Contiguous { start, .. } => start.len().saturating_sub(1),
+            Held::Blocks(parts) => parts.first().map_or(0, |p| p.counts.len()),
+        };
+        let mut mask = vec![false; n];
+        for &i in wanted {
+            if let Some(m) = mask.get_mut(i) {
+                *m = true;
+            }
+        }
+        match &mut self.held {
+            Held::Blocks(parts) => {
+                for p in parts.iter_mut() {
+                    p.keep_only(&mask);
+                }
+            }
+            Held::Contiguous { .. } => {
+                let mut buf = Vec::new();
+                let mut start = Vec::with_capacity(n + 1);
+                start.push(0);
+                for (i, &m) in mask.iter().enumerate() {
+                    if m {
+                        buf.extend_from_slice(&self.field(i));
+                    }
+                    start.push(buf.len());
+                }
+                self.held = Held::Contiguous { buf, start };
+            }
+            Held::Nothing => {}
+        }
+    }
 }
 
 /// [`fit_epoch`], also returning the placed points (12 bytes a point) when they were all held
@@ -781,14 +1000,40 @@ pub fn fit_epoch_with_points(
     params: &FitParams,
     density_per_m2: Option<f64>,
 ) -> Result<(EpochFit, Option<FieldPoints>), ClusterError> {
+    fit_epoch_inner(epoch, frame, grid, params, density_per_m2, false)
+}
+
+/// [`fit_epoch`], also noting where each field's points lie in the file (the fit's
+/// [`EpochFit::locator`], about 0.2 bytes a point), for a later pass over some of its fields:
+/// for the reference epoch, whose changed fields C2C reads again.
+pub fn fit_epoch_located(
+    epoch: &dyn Replay,
+    frame: &Frame,
+    grid: &Grid,
+    params: &FitParams,
+    density_per_m2: Option<f64>,
+) -> Result<EpochFit, ClusterError> {
+    fit_epoch_inner(epoch, frame, grid, params, density_per_m2, true).map(|(fit, _)| fit)
+}
+
+/// A fit in groups always notes where the fields lie (its placing passes use it); `locate` asks
+/// the one-pass placement to note it too.
+fn fit_epoch_inner(
+    epoch: &dyn Replay,
+    frame: &Frame,
+    grid: &Grid,
+    params: &FitParams,
+    density_per_m2: Option<f64>,
+    locate: bool,
+) -> Result<(EpochFit, Option<FieldPoints>), ClusterError> {
     let density = |counts: &[u64], cover: &[u16]| {
         params
             .density_per_m2
             .or(density_per_m2)
             .unwrap_or_else(|| reference_density(grid, counts, cover))
     };
-    let fitted = match place_in_one_pass(epoch, frame, grid, params.max_points_in_memory)? {
-        Some(parts) => fit_placed(frame, grid, params, parts, density),
+    let fitted = match place_in_one_pass(epoch, frame, grid, params.max_points_in_memory, locate)? {
+        Some((parts, locator)) => fit_placed(frame, grid, params, parts, locator, density),
         None => fit_in_groups(epoch, frame, grid, params, density)?,
     };
     let fit = EpochFit {
@@ -799,6 +1044,7 @@ pub fn fit_epoch_with_points(
         points_read: fitted.read,
         points_in_fields: fitted.in_fields,
         fields: fitted.fields,
+        locator: Carried(fitted.locator.map(std::sync::Arc::new)),
     };
     Ok((fit, fitted.kept))
 }
@@ -810,6 +1056,7 @@ struct Fitted {
     in_fields: u64,
     fields: Vec<FieldFit>,
     kept: Option<FieldPoints>,
+    locator: Option<Locator>,
 }
 
 /// Fits every field from the blocks of the one-pass placement (which it keeps).
@@ -818,6 +1065,7 @@ fn fit_placed(
     grid: &Grid,
     params: &FitParams,
     parts: Vec<PartBlocks>,
+    locator: Option<Locator>,
     density_of: impl Fn(&[u64], &[u16]) -> f64,
 ) -> Fitted {
     let t = std::time::Instant::now();
@@ -856,6 +1104,7 @@ fn fit_placed(
         kept: Some(FieldPoints {
             held: Held::Blocks(parts),
         }),
+        locator,
     }
 }
 
@@ -905,6 +1154,7 @@ fn fit_in_groups(
         in_fields,
         fields,
         kept,
+        locator: census.locator,
     })
 }
 
@@ -916,8 +1166,9 @@ pub fn collect_fields(
     frame: &Frame,
     grid: &Grid,
     wanted: &[usize],
+    locator: Option<&Locator>,
 ) -> Result<Vec<Vec<[f32; 3]>>, ClusterError> {
-    let held = collect_field_points(epoch, frame, grid, wanted)?;
+    let held = collect_field_points(epoch, frame, grid, wanted, locator)?;
     Ok((0..wanted.len()).map(|k| held.field(k)).collect())
 }
 
@@ -926,11 +1177,15 @@ pub fn collect_fields(
 /// file order. Each point is held once, in fixed-size slabs (a growing vector per field and part
 /// would hold them up to twice while it grows, and twice again while the parts were joined, and
 /// fragment the heap): every field of a wall that moved as a whole can be wanted.
+///
+/// With the `locator` of an earlier full pass over the same file, only the stretches of the file
+/// that hold the wanted fields are read (see [`super::locate`]).
 pub fn collect_field_points(
     epoch: &dyn Replay,
     frame: &Frame,
     grid: &Grid,
     wanted: &[usize],
+    locator: Option<&Locator>,
 ) -> Result<FieldPoints, ClusterError> {
     if wanted.is_empty() {
         return Ok(FieldPoints::default());
@@ -939,11 +1194,25 @@ pub fn collect_field_points(
     for (k, &f) in wanted.iter().enumerate() {
         slot[f] = Some(k);
     }
-    let parts = place_blocks(
+    let how = match locator
+        .and_then(|l| Some((l, l.ranges(|f| slot.get(f).is_some_and(Option::is_some))?)))
+    {
+        Some((l, ranges)) => Placing {
+            max_parts: l.max_parts,
+            locate: false,
+            ranges: Some((l, ranges)),
+        },
+        None => Placing {
+            max_parts: MAX_PARTS,
+            locate: false,
+            ranges: None,
+        },
+    };
+    let (parts, _) = place_blocks(
         epoch,
         frame,
         grid,
-        MAX_PARTS,
+        &how,
         wanted.len(),
         |f| slot[f],
         u64::MAX,

@@ -14,6 +14,7 @@ pub mod compare;
 pub mod fit;
 pub mod frame;
 pub mod grid;
+pub mod locate;
 pub mod moments;
 pub mod pass;
 pub mod sor;

@@ -8,10 +8,14 @@
 //! points reach `step` in file order, and the parts come back in file order, so merging them in
 //! that order gives the same result as one sequential pass, whatever the number of threads.
 
+use std::ops::Range;
+
 use rayon::prelude::*;
 
 use crate::cloud::spill::Replay;
 use crate::cloud::{PointChunk, SourceInfo};
+
+use super::locate::Locator;
 
 use super::ClusterError;
 
@@ -73,6 +77,108 @@ pub fn over_same_parts<S: Send>(
         )));
     }
     run(parts, states, step)
+}
+
+/// Like [`over_same_parts`], reading only the point ranges `ranges[k]` (from the start of part
+/// `k`, sorted and disjoint; from [`Locator::ranges`]) of each part of the epoch, opened as when
+/// `locator` was recorded: the rest is skipped where the format allows it, else read and not
+/// handed to `step`. `step` gets the points of the ranges only, in file order, in chunks that
+/// lie within one range. Another number of parts or another declared point count than when the
+/// locator was recorded means the file changed: an error.
+pub fn over_ranges<S: Send>(
+    epoch: &dyn Replay,
+    locator: &Locator,
+    ranges: &[Vec<Range<u64>>],
+    states: Vec<S>,
+    step: impl Fn(&mut S, &PointChunk) -> Result<(), ClusterError> + Sync,
+) -> Result<Vec<S>, ClusterError> {
+    let parts = epoch.open_parts(locator.max_parts)?;
+    let path = || {
+        parts
+            .first()
+            .map(|p| p.info().path.display().to_string())
+            .unwrap_or_default()
+    };
+    if parts.len() != locator.parts() || parts.len() != states.len() || parts.len() != ranges.len()
+    {
+        return Err(ClusterError::Params(format!(
+            "{}: the file changed while it was being read (it now splits into {} parts instead of {})",
+            path(),
+            parts.len(),
+            locator.parts()
+        )));
+    }
+    let declared = parts.first().and_then(|p| p.info().declared_points);
+    if declared != locator.declared_points {
+        let n = |d: Option<u64>| d.map_or("no".to_string(), |n| n.to_string());
+        return Err(ClusterError::Params(format!(
+            "{}: the file changed while it was being read (it now declares {} points instead of {})",
+            path(),
+            n(declared),
+            n(locator.declared_points)
+        )));
+    }
+    parts
+        .into_par_iter()
+        .zip(states)
+        .zip(ranges)
+        .map(|((mut src, mut state), ranges)| {
+            read_ranges(src.as_mut(), ranges, |c| step(&mut state, c))?;
+            Ok(state)
+        })
+        .collect()
+}
+
+/// Reads `ranges` of `src` (see [`over_ranges`]) and hands each stretch of points inside them
+/// to `step`.
+fn read_ranges(
+    src: &mut dyn crate::cloud::PointSource,
+    ranges: &[Range<u64>],
+    mut step: impl FnMut(&PointChunk) -> Result<(), ClusterError>,
+) -> Result<(), ClusterError> {
+    let mut chunk = PointChunk::with_capacity(PASS_CHUNK_POINTS);
+    let mut piece = PointChunk::with_capacity(PASS_CHUNK_POINTS);
+    let mut pos = 0u64;
+    let mut next = 0usize;
+    while let Some(r) = ranges.get(next) {
+        if pos >= r.end {
+            next += 1;
+            continue;
+        }
+        if pos < r.start {
+            pos += src.skip_points(r.start - pos)?;
+        }
+        // Up to the range's end (a source that cannot skip reads its way to the start).
+        let want = (r.end - pos).min(PASS_CHUNK_POINTS as u64) as usize;
+        if !src.next_chunk(&mut chunk, want)? {
+            break;
+        }
+        let (c0, c1) = (pos, pos + chunk.xyz.len() as u64);
+        // The chunk may reach into later ranges (a source that hands out more than asked).
+        let mut k = next;
+        while let Some(r) = ranges.get(k) {
+            let (lo, hi) = (r.start.max(c0), r.end.min(c1));
+            if lo < hi {
+                if lo == c0 && hi == c1 {
+                    step(&chunk)?;
+                } else {
+                    piece.xyz.clear();
+                    piece
+                        .xyz
+                        .extend_from_slice(&chunk.xyz[(lo - c0) as usize..(hi - c0) as usize]);
+                    piece.scan = chunk.scan;
+                    step(&piece)?;
+                }
+            }
+            if r.end > c1 {
+                break;
+            }
+            k += 1;
+        }
+        pos = c1;
+        crate::progress::tick();
+    }
+    Ok(())
 }
 
 fn run<S: Send>(

@@ -192,6 +192,7 @@ fn stored_fit(frame: &Frame, grid: &Grid, e: &EpochRow, fields: Vec<FieldFit>) -
         points_read: e.point_count.map(super::uncount).unwrap_or(0),
         points_in_fields: e.points_in_fields.map(super::uncount).unwrap_or(0),
         fields,
+        locator: Default::default(),
     }
 }
 

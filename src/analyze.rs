@@ -501,6 +501,7 @@ pub fn detail_changed_fields(
             )?),
             _ => None,
         };
+        let t_read = t.elapsed();
         let fields = &comparison.fields;
         let results: Vec<_> = group
             .par_iter()
@@ -514,6 +515,12 @@ pub fn detail_changed_fields(
                 c2c::c2c(&rp.field(j), &c, fields[i].change_n_m)
             })
             .collect();
+        tracing::debug!(
+            fields = group.len(),
+            read_s = t_read.as_secs_f64(),
+            c2c_s = (t.elapsed() - t_read).as_secs_f64(),
+            "C2C group"
+        );
         for (&i, r) in group.iter().zip(results) {
             comparison.fields[i].c2c = r;
         }

@@ -32,9 +32,9 @@ pub fn c2c(reference: &[[f32; 3]], current: &[[f32; 3]], change_n_m: f64) -> Opt
         return None;
     }
     let mut d = nearest_distances(reference, current);
-    d.sort_by(f64::total_cmp);
     let n = d.len();
-    let within = d.partition_point(|&x| x < change_n_m);
+    // Counting and selecting instead of sorting: the same values, in linear time.
+    let within = d.iter().filter(|&&x| x < change_n_m).count();
     // Bins up to twice change N (at least 1 cm), so the share within change N sits mid-histogram.
     let top = (2.0 * change_n_m).max(0.01);
     let width = top / BINS as f64;
@@ -44,10 +44,13 @@ pub fn c2c(reference: &[[f32; 3]], current: &[[f32; 3]], change_n_m: f64) -> Opt
         let b = ((x / width).floor() as usize).min(BINS - 1);
         counts[b] += 1;
     }
+    // The (n/2)-th smallest, and for even n the largest of the n/2 below it.
+    let (below, &mut mid, _) = d.select_nth_unstable_by(n / 2, f64::total_cmp);
     let median_m = if n % 2 == 1 {
-        d[n / 2]
+        mid
     } else {
-        (d[n / 2 - 1] + d[n / 2]) / 2.0
+        let lower = below.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        (lower + mid) / 2.0
     };
     Some(C2c {
         points: n as u64,

@@ -516,9 +516,9 @@ fn place_blocks(
         ),
         Some((loc, ranges)) => {
             let states = (0..loc.parts())
-                .map(|_| init(loc.parts(), loc.declared_points))
+                .map(|_| init(loc.parts(), loc.split.declared_points))
                 .collect::<Result<Vec<_>, _>>()?;
-            over_ranges(epoch, loc, ranges, states, step)
+            over_ranges(epoch, &loc.split, ranges, states, step)
         }
     };
     match placed {
@@ -828,7 +828,7 @@ fn place(
         Ok(())
     };
     let placed = match ranges {
-        Some((l, ranges)) => over_ranges(epoch, l, &ranges, slices, step)?,
+        Some((l, ranges)) => over_ranges(epoch, &l.split, &ranges, slices, step)?,
         None => over_same_parts(epoch, slices, step)?,
     };
     for (out, fill) in &placed {
@@ -1198,7 +1198,7 @@ pub fn collect_field_points(
         .and_then(|l| Some((l, l.ranges(|f| slot.get(f).is_some_and(Option::is_some))?)))
     {
         Some((l, ranges)) => Placing {
-            max_parts: l.max_parts,
+            max_parts: l.split.max_parts,
             locate: false,
             ranges: Some((l, ranges)),
         },

@@ -147,14 +147,23 @@ impl PartIndex {
     }
 }
 
+/// How a pass split an epoch into parts: a later pass that reads ranges of those parts must
+/// open the epoch the same way and find the same split, or the file changed in between.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Split {
+    /// The `max_parts` the epoch was opened with.
+    pub max_parts: usize,
+    /// The parts it gave.
+    pub parts: usize,
+    /// The points the file declared (`None`: it declares none).
+    pub declared_points: Option<u64>,
+}
+
 /// Where each field's points lie in one epoch, per part of the file (see the module doc).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Locator {
-    /// The `max_parts` the recording pass opened the epoch with: a pass that uses the index
-    /// must open it the same way and get the same number of parts.
-    pub max_parts: usize,
-    /// The points the file declared (`None`: it declares none): a later pass checks it.
-    pub declared_points: Option<u64>,
+    /// How the recording pass split the epoch.
+    pub split: Split,
     /// Points read in each part by the recording pass.
     part_points: Vec<u64>,
     parts: Vec<PartIndex>,
@@ -175,8 +184,11 @@ impl Locator {
             counts.push(n);
         }
         Some(Self {
-            max_parts,
-            declared_points,
+            split: Split {
+                max_parts,
+                parts: index.len(),
+                declared_points,
+            },
             part_points: counts,
             parts: index,
         })

@@ -15,7 +15,7 @@ use rayon::prelude::*;
 use crate::cloud::spill::Replay;
 use crate::cloud::{PointChunk, SourceInfo};
 
-use super::locate::Locator;
+use super::locate::Split;
 
 use super::ClusterError;
 
@@ -80,42 +80,41 @@ pub fn over_same_parts<S: Send>(
 }
 
 /// Like [`over_same_parts`], reading only the point ranges `ranges[k]` (from the start of part
-/// `k`, sorted and disjoint; from [`Locator::ranges`]) of each part of the epoch, opened as when
-/// `locator` was recorded: the rest is skipped where the format allows it, else read and not
-/// handed to `step`. `step` gets the points of the ranges only, in file order, in chunks that
-/// lie within one range. Another number of parts or another declared point count than when the
-/// locator was recorded means the file changed: an error.
+/// `k`, sorted and disjoint; e.g. from [`super::locate::Locator::ranges`]) of each part of the
+/// epoch, opened as an earlier pass `split` it: the rest is skipped where the format allows it,
+/// else read and not handed to `step`. `step` gets the points of the ranges only, in file order,
+/// in chunks that lie within one range. Another number of parts or another declared point count
+/// than that pass found means the file changed: an error.
 pub fn over_ranges<S: Send>(
     epoch: &dyn Replay,
-    locator: &Locator,
+    split: &Split,
     ranges: &[Vec<Range<u64>>],
     states: Vec<S>,
     step: impl Fn(&mut S, &PointChunk) -> Result<(), ClusterError> + Sync,
 ) -> Result<Vec<S>, ClusterError> {
-    let parts = epoch.open_parts(locator.max_parts)?;
+    let parts = epoch.open_parts(split.max_parts)?;
     let path = || {
         parts
             .first()
             .map(|p| p.info().path.display().to_string())
             .unwrap_or_default()
     };
-    if parts.len() != locator.parts() || parts.len() != states.len() || parts.len() != ranges.len()
-    {
+    if parts.len() != split.parts || parts.len() != states.len() || parts.len() != ranges.len() {
         return Err(ClusterError::Params(format!(
             "{}: the file changed while it was being read (it now splits into {} parts instead of {})",
             path(),
             parts.len(),
-            locator.parts()
+            split.parts
         )));
     }
     let declared = parts.first().and_then(|p| p.info().declared_points);
-    if declared != locator.declared_points {
+    if declared != split.declared_points {
         let n = |d: Option<u64>| d.map_or("no".to_string(), |n| n.to_string());
         return Err(ClusterError::Params(format!(
             "{}: the file changed while it was being read (it now declares {} points instead of {})",
             path(),
             n(declared),
-            n(locator.declared_points)
+            n(split.declared_points)
         )));
     }
     parts

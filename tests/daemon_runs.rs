@@ -115,3 +115,53 @@ fn runs_that_died_are_reported_once_when_a_start_holds_and_a_clean_stop_is_not()
     assert!(text.contains("daemon          running since"), "{text}");
     d.stop_ok();
 }
+
+#[test]
+fn a_report_of_earlier_runs_that_cannot_be_queued_is_retried_until_it_is() {
+    let test = "a_report_of_earlier_runs_that_cannot_be_queued_is_retried_until_it_is";
+    let Some(site) = Site::new(test, &wall(0, &[])) else {
+        return;
+    };
+    // expect_every 20 s makes the alert check run every 2 s (a tenth of it): the retry comes
+    // within seconds. stable_after 1 s: the first try comes soon after the start.
+    let cfg = site.write_config(&SiteConfig {
+        alarm_recipients: true,
+        daemon: "stable_after = \"1s\"\n",
+        expect_every: Some("20s"),
+        ..SiteConfig::default()
+    });
+    let d = site.start_with_reference(&cfg);
+    d.signal("KILL");
+    // The database refuses the report (as a full disk or a broken table would), then accepts
+    // it again: a trigger of the real SQLite file.
+    site.db.exec(
+        "CREATE TRIGGER refuse_runs_again BEFORE INSERT ON outbox \
+         WHEN NEW.subject LIKE '%runs again%' \
+         BEGIN SELECT RAISE(ABORT, 'refused by the test'); END",
+    );
+    let mut d = site.start(&cfg);
+    d.wait_for(Duration::from_secs(30), "the refused report logged", || {
+        d.log_text()
+            .contains("cannot report the earlier runs that stopped uncleanly")
+    });
+    assert!(runs_again(&site).is_empty());
+    assert_eq!(
+        site.db
+            .count("SELECT COUNT(*) FROM daemon_runs WHERE reported_at IS NOT NULL"),
+        0,
+        "nothing marked reported while the report was refused"
+    );
+    site.db.exec("DROP TRIGGER refuse_runs_again");
+    d.wait_for(
+        Duration::from_secs(30),
+        "the report queued at a later alert check",
+        || !runs_again(&site).is_empty(),
+    );
+    assert_eq!(runs_again(&site).len(), 1);
+    assert_eq!(
+        site.db
+            .count("SELECT COUNT(*) FROM daemon_runs WHERE reported_at IS NOT NULL"),
+        1
+    );
+    d.stop_ok();
+}

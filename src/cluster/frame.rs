@@ -1,9 +1,10 @@
 //! Step 0: the structure frame, fitted once to the reference epoch and then frozen.
 //!
-//! In: the reference epoch's points (replayable: two passes), an optional approximate outward
-//! direction and an optional crop distance. Out: a [`Frame`]: origin and the axes u (along the
-//! structure, horizontal), v (up in the surface) and w (out of the surface), plus the extent of
-//! the reference data in (u, v). The grid of fields lies in that frame, so it follows a vertical
+//! In: the reference epoch's points (replayable: one pass for the plane, then a second over the
+//! stretches of the file that can hold the extreme u and v, see [`extent`]), an optional
+//! approximate outward direction and an optional crop distance. Out: a [`Frame`]: origin and the
+//! axes u (along the structure, horizontal), v (up in the surface) and w (out of the surface),
+//! plus the extent of the reference data in (u, v). The grid of fields lies in that frame, so it follows a vertical
 //! wall or an inclined slope instead of world XY.
 
 use crate::cloud::{PointChunk, spill::Replay};

@@ -476,14 +476,18 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
     let stable = tokio::time::sleep(d.stable_after);
     tokio::pin!(stable);
     let mut stable_seen = false;
+    // The report of earlier runs that died is retried at every alert tick until it is queued
+    // (a database that was busy or full at the moment must not lose it until the next start).
+    let mut runs_reported = false;
     tokio::pin!(shutdown);
     while !stopping {
         tokio::select! {
             () = &mut shutdown => break,
             () = &mut stable, if !stable_seen => {
                 stable_seen = true;
-                if let Err(e) = runs_again(&store, &config, started).await {
-                    error!(error = %format!("{e:#}"), "cannot report the earlier runs that stopped uncleanly");
+                match runs_again(&store, &config, started).await {
+                    Ok(()) => runs_reported = true,
+                    Err(e) => error!(error = %format!("{e:#}"), "cannot report the earlier runs that stopped uncleanly (retried at the next alert check)"),
                 }
                 wake.notify_one();
             }
@@ -501,6 +505,15 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
             _ = alert_tick.tick() => {
                 let now = chrono::Utc::now();
                 seen(&store, now).await;
+                if stable_seen && !runs_reported {
+                    match runs_again(&store, &config, started).await {
+                        Ok(()) => {
+                            runs_reported = true;
+                            wake.notify_one();
+                        }
+                        Err(e) => error!(error = %format!("{e:#}"), "cannot report the earlier runs that stopped uncleanly (retried at the next alert check)"),
+                    }
+                }
                 for f in folders.iter_mut() {
                     match f.pipeline.tick(now).await {
                         Ok(n) => {

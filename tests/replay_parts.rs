@@ -536,6 +536,14 @@ fn c2c_of_a_wall_that_moved_as_a_whole_agrees_kept_and_read_again() {
     assert_eq!(whole.comparison, grouped.comparison);
 }
 
+/// The epoch at `path`, its frame and its grid of 2 m fields.
+fn opened(path: &Path) -> (Box<dyn Replay>, damwatch::cluster::Frame, Grid) {
+    let replay = replay_file(path, &ReadOptions::default()).unwrap();
+    let frame = build_frame(replay.as_ref(), &FrameOptions::default()).unwrap();
+    let grid = Grid::new(&frame, &Layout::square(2.0)).unwrap();
+    (replay, frame, grid)
+}
+
 /// A replay whose readers count the points they hand out (points skipped are not counted).
 struct Counting<'a> {
     inner: &'a dyn Replay,
@@ -647,9 +655,7 @@ fn collecting_some_fields_reads_only_their_stretches_and_gets_the_same_points() 
     let dir = tempfile::tempdir().unwrap();
     for ext in ["las", "laz"] {
         let path = wall(dir.path(), ext);
-        let replay = replay_file(&path, &ReadOptions::default()).unwrap();
-        let frame = build_frame(replay.as_ref(), &FrameOptions::default()).unwrap();
-        let grid = Grid::new(&frame, &Layout::square(2.0)).unwrap();
+        let (replay, frame, grid) = opened(&path);
         let fit = damwatch::cluster::fit::fit_epoch_located(
             replay.as_ref(),
             &frame,
@@ -702,9 +708,7 @@ fn collecting_some_fields_reads_only_their_stretches_and_gets_the_same_points() 
 fn keeping_only_some_fields_keeps_their_points_and_drops_the_rest() {
     let dir = tempfile::tempdir().unwrap();
     let path = wall(dir.path(), "las");
-    let replay = replay_file(&path, &ReadOptions::default()).unwrap();
-    let frame = build_frame(replay.as_ref(), &FrameOptions::default()).unwrap();
-    let grid = Grid::new(&frame, &Layout::square(2.0)).unwrap();
+    let (replay, frame, grid) = opened(&path);
     let (fit, kept) = damwatch::cluster::fit::fit_epoch_with_points(
         replay.as_ref(),
         &frame,

@@ -25,6 +25,7 @@
 
 pub mod interrupted;
 pub mod notifier;
+pub mod off_loop;
 pub mod pipeline;
 pub mod service;
 pub mod watcher;
@@ -45,18 +46,49 @@ use crate::alert::smtp::Mailer;
 use crate::config::Config;
 use crate::progress;
 use crate::store::Store;
+use off_loop::{FOLDER_IO_LIMIT, OffLoop, Outcome};
 use pipeline::{FileOutcome, Pipeline, READ_ATTEMPTS};
 use watcher::Settler;
 
 struct Folder {
     drop: PathBuf,
-    settler: Settler,
+    /// Its files waiting to settle; listing the folder and looking at the files runs off the
+    /// event loop (see [`off_loop`]): a hung network share must not stop the loop.
+    settler: OffLoop<Settler>,
     pipeline: Pipeline,
     /// Whether its epochs currently fail to be processed (see [`interrupted`]).
     interruption: interrupted::Interruption,
     /// Whether its time-driven checks (overdue, reminders, disk space) currently fail: kept
     /// apart, since a check that reads fine says nothing about epochs that fail to be written.
     checks_interruption: interrupted::Interruption,
+}
+
+/// Forgets a file in the folder's settler (no I/O; a settler held by a hung call is left as it
+/// is: it takes the file again once it is back, and the store's hash check makes that harmless).
+fn forget(f: &mut Folder, p: &Path) {
+    if let Some(s) = f.settler.here() {
+        s.forget(p);
+    }
+}
+
+/// Logs a drop folder's file-system work that did not happen: at the moment it times out
+/// (once), and a panic; a call skipped while an earlier one hangs is only a debug line (the
+/// check runs every few seconds; the drop-folder alert tells the operators).
+fn folder_io_problem<R>(drop: &Path, what: &str, outcome: &Outcome<R>) {
+    match outcome {
+        Outcome::Done(_) => {}
+        Outcome::TimedOut => warn!(
+            folder = %drop.display(),
+            limit_s = FOLDER_IO_LIMIT.as_secs(),
+            "{what} the drop folder did not return within the limit (a hung network share?): it is not waited for, and the folder is skipped until it returns"
+        ),
+        Outcome::Busy => {
+            tracing::debug!(folder = %drop.display(), "{what} the drop folder skipped: an earlier call has not returned")
+        }
+        Outcome::Panicked => {
+            error!(folder = %drop.display(), "{what} the drop folder panicked; its files are looked at afresh")
+        }
+    }
 }
 
 /// Oldest first: the time in the name, else the mtime (the sidecar's time is read later, by
@@ -342,7 +374,10 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
             .with_context(|| format!("watching {}", drop.display()))?;
         folders.push(Folder {
             drop: drop.clone(),
-            settler: Settler::new(d.settle),
+            settler: {
+                let settle = d.settle;
+                OffLoop::new(Settler::new(settle), move || Settler::new(settle))
+            },
             pipeline: Pipeline {
                 store: store.clone(),
                 structure: Arc::new(st.clone()),
@@ -358,17 +393,26 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
             checks_interruption: interrupted::Interruption::default(),
         });
     }
-    let rescan = |folders: &mut Vec<Folder>| {
-        let now = Instant::now();
+    async fn rescan(folders: &mut [Folder]) {
         for f in folders.iter_mut() {
-            match watcher::scan(&f.drop) {
-                Ok(files) => files.iter().for_each(|p| f.settler.saw(p, false, now)),
-                Err(e) => {
+            let drop = f.drop.clone();
+            let scanned = f
+                .settler
+                .run(FOLDER_IO_LIMIT, move |s| {
+                    let now = Instant::now();
+                    watcher::scan(&drop)
+                        .map(|files| files.iter().for_each(|p| s.saw(p, false, now)))
+                })
+                .await;
+            match scanned {
+                Outcome::Done(Ok(())) => {}
+                Outcome::Done(Err(e)) => {
                     warn!(folder = %f.drop.display(), error = %e, "cannot scan the drop folder")
                 }
+                other => folder_io_problem(&f.drop, "scanning", &other),
             }
         }
-    };
+    }
     // Every watched structure has its row from the first start on: the overdue check counts
     // from it while no epoch was ever accepted.
     for f in &folders {
@@ -449,7 +493,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
             );
         }
     }
-    rescan(&mut folders);
+    rescan(&mut folders).await;
     service::ready();
     info!(folders = folders.len(), "damwatch running");
     // The file it started with, for the emails and checks that need it once it cannot be
@@ -493,14 +537,30 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
             }
             Some(ev) = ev_rx.recv() => {
                 let renamed = matches!(ev.kind, EventKind::Modify(ModifyKind::Name(_)));
-                let now = Instant::now();
-                for p in &ev.paths {
-                    if let Some(f) = folders.iter_mut().find(|f| p.parent() == Some(f.drop.as_path())) {
-                        f.settler.saw(p, renamed, now);
+                for f in folders.iter_mut() {
+                    let paths: Vec<PathBuf> = ev
+                        .paths
+                        .iter()
+                        .filter(|p| p.parent() == Some(f.drop.as_path()))
+                        .cloned()
+                        .collect();
+                    if paths.is_empty() {
+                        continue;
+                    }
+                    // Not seen now (the folder is busy or hung): the periodic rescan finds them.
+                    let seen = f
+                        .settler
+                        .run(FOLDER_IO_LIMIT, move |s| {
+                            let now = Instant::now();
+                            paths.iter().for_each(|p| s.saw(p, renamed, now));
+                        })
+                        .await;
+                    if seen != Outcome::Done(()) {
+                        folder_io_problem(&f.drop, "looking at new files in", &seen);
                     }
                 }
             }
-            _ = rescan_tick.tick() => rescan(&mut folders),
+            _ = rescan_tick.tick() => rescan(&mut folders).await,
             _ = watchdog.tick(), if watchdog_every.is_some() => service::watchdog(),
             _ = alert_tick.tick() => {
                 let now = chrono::Utc::now();
@@ -537,7 +597,13 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
             }
             _ = check.tick() => {
                 'folders: for f in folders.iter_mut() {
-                    let mut ready = f.settler.ready(Instant::now());
+                    let mut ready = match f.settler.run(FOLDER_IO_LIMIT, |s| s.ready(Instant::now())).await {
+                        Outcome::Done(r) => r,
+                        other => {
+                            folder_io_problem(&f.drop, "checking the files of", &other);
+                            continue;
+                        }
+                    };
                     ready.sort_by_cached_key(|p| order_key(p));
                     for p in ready {
                         // A stop between two files: the rest stay for the next start.
@@ -582,13 +648,13 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                                 // Not the database's doing, and nothing stored: the file is
                                 // offered again once it is stable (forgotten, it settles anew).
                                 warn!(path = %p.display(), reason = %reason, "the file changed while it was being read; nothing stored, it is read again once it is stable");
-                                f.settler.forget(&p);
+                                forget(f, &p);
                             }
                             Ok(FileOutcome::Unread { reason, attempt }) => {
                                 // Not the scan's fault either: forgotten, the next rescan
                                 // offers it again; the last attempt fails it.
                                 warn!(path = %p.display(), reason = %reason, attempt, of = READ_ATTEMPTS, "the file could not be read; nothing stored, it is read again at the next rescan");
-                                f.settler.forget(&p);
+                                forget(f, &p);
                                 if std::fs::symlink_metadata(&p)
                                     .is_err_and(|e| e.kind() == std::io::ErrorKind::NotFound)
                                 {
@@ -608,7 +674,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                                     FileOutcome::Changed { .. } | FileOutcome::Unread { .. } => {}
                                 }
                                 if !p.exists() {
-                                    f.settler.forget(&p);
+                                    forget(f, &p);
                                 }
                                 wake.notify_one();
                                 seen(&store, chrono::Utc::now()).await;
@@ -621,7 +687,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                                 // it is retried every `rescan_every` until it goes through.
                                 let reason = format!("{e:#}");
                                 error!(path = %p.display(), error = %reason, "epoch not processed; retried at the next rescan");
-                                f.settler.forget(&p);
+                                forget(f, &p);
                                 if f.interruption.failed(Instant::now()) {
                                     tell_interrupted(f, mailer.as_ref(), Some(&p), &reason, d.rescan_every);
                                 }

@@ -325,7 +325,8 @@ pub struct Analysis {
 enum Wanted<'a> {
     /// Read again for C2C, group by group.
     Read(&'a dyn Replay),
-    /// All of the fit's points (most fields changed): field `i` is field `i` of the grid.
+    /// The fit's points: all of them (most fields changed), or only the changed fields' (see
+    /// [`FieldPoints::keep_only`]); field `i` is field `i` of the grid either way.
     Kept(FieldPoints),
 }
 
@@ -482,8 +483,9 @@ pub fn detail_changed_fields(
         (CurrentPoints::Kept(_, r) | CurrentPoints::Read(r), _) => Wanted::Read(r),
     };
     let n_groups = groups.len();
+    let located = |fit: &EpochFit| fit.locator.0.clone();
     for group in groups {
-        let located = |fit: &EpochFit| fit.locator.0.clone();
+        let t_group = std::time::Instant::now();
         let rp = collect_field_points(
             reference,
             frame,
@@ -501,7 +503,7 @@ pub fn detail_changed_fields(
             )?),
             _ => None,
         };
-        let t_read = t.elapsed();
+        let t_read = t_group.elapsed();
         let fields = &comparison.fields;
         let results: Vec<_> = group
             .par_iter()
@@ -518,7 +520,7 @@ pub fn detail_changed_fields(
         tracing::debug!(
             fields = group.len(),
             read_s = t_read.as_secs_f64(),
-            c2c_s = (t.elapsed() - t_read).as_secs_f64(),
+            c2c_s = (t_group.elapsed() - t_read).as_secs_f64(),
             "C2C group"
         );
         for (&i, r) in group.iter().zip(results) {

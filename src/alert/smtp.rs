@@ -78,8 +78,9 @@ pub struct RetryConfig {
     pub factor: Option<f64>,
 }
 
-/// `[smtp]` as written in the config file (raw, not yet validated).
-#[derive(Clone, PartialEq, Serialize, Deserialize)]
+/// `[smtp]` as written in the config file (raw, not yet validated). It holds no secret (only
+/// the password's path), so its `Debug` is the derived one.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SmtpConfig {
     /// Server name or address (required for `transport = "smtp"`).
@@ -150,27 +151,6 @@ pub struct FallbackConfig {
     /// first relay's).
     #[serde(default)]
     pub password_file: Option<PathBuf>,
-}
-
-impl fmt::Debug for SmtpConfig {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        // No secret here (only the password's path), but keep the shape explicit.
-        f.debug_struct("SmtpConfig")
-            .field("host", &self.host)
-            .field("port", &self.port)
-            .field("tls", &self.tls)
-            .field("allow_plain", &self.allow_plain)
-            .field("ca_file", &self.ca_file)
-            .field("username", &self.username)
-            .field("password_file", &self.password_file)
-            .field("from", &self.from)
-            .field("transport", &self.transport)
-            .field("outbox_dir", &self.outbox_dir)
-            .field("timeout", &self.timeout)
-            .field("retry", &self.retry)
-            .field("fallback", &self.fallback)
-            .finish()
-    }
 }
 
 /// Exponential backoff: wait `initial · factor^attempt`, at most `max`.

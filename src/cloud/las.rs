@@ -883,6 +883,14 @@ impl LasSource {
         self.unread = (count - held).min(self.unread);
     }
 
+    /// Stops reading after an error: no more points, nothing buffered.
+    fn stop(&mut self) {
+        self.backend = Backend::Done;
+        self.unread = 0;
+        self.pos = 0;
+        self.end = 0;
+    }
+
     /// Reads the next block of records into `buf`: for uncompressed records at most `want` of
     /// them (but not fewer than an eighth of a block), so that a pass that skips through the
     /// file does not read a whole block for a few records.
@@ -940,10 +948,7 @@ impl LasSource {
             }
         };
         if let Err(e) = result {
-            self.backend = Backend::Done;
-            self.unread = 0;
-            self.pos = 0;
-            self.end = 0;
+            self.stop();
             return Err(e);
         }
         self.unread -= n as u64;
@@ -1002,12 +1007,9 @@ impl PointSource for LasSource {
         if rest > 0 {
             // (rest * record_len is below the file size, which fits an i64.)
             if let Err(e) = file.seek(SeekFrom::Current((rest * record_len) as i64)) {
-                let path = self.info.path.clone();
-                self.backend = Backend::Done;
-                self.unread = 0;
-                self.pos = 0;
-                self.end = 0;
-                return Err(CloudError::io(&path, e));
+                let e = CloudError::io(&self.info.path, e);
+                self.stop();
+                return Err(e);
             }
             self.unread -= rest;
         }

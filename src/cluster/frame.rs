@@ -245,6 +245,13 @@ fn extent(
         // Round-off of the corner projections (far below this for coordinates within a few
         // kilometres of the centroid): a segment on the edge of a bound is read.
         let tol = |x: f64| 1e-7 * (1.0 + x.abs());
+        // How far a segment's box must reach to maybe hold each extreme.
+        let reach = [
+            bound[0] + tol(bound[0]),
+            bound[1] + tol(bound[1]),
+            bound[2] - tol(bound[2]),
+            bound[3] - tol(bound[3]),
+        ];
         let mut covered = 0u64;
         let mut ranges = Vec::with_capacity(boxes.len());
         for part in boxes {
@@ -259,10 +266,10 @@ fn extent(
                         hi[k] = hi[k].max(q[k]);
                     }
                 }
-                let can_hold_an_extreme = lo[0] <= bound[0] + tol(bound[0])
-                    || lo[1] <= bound[1] + tol(bound[1])
-                    || hi[0] >= bound[2] - tol(bound[2])
-                    || hi[1] >= bound[3] - tol(bound[3]);
+                let can_hold_an_extreme = lo[0] <= reach[0]
+                    || lo[1] <= reach[1]
+                    || hi[0] >= reach[2]
+                    || hi[1] >= reach[3];
                 if !can_hold_an_extreme {
                     continue;
                 }

@@ -288,34 +288,43 @@ impl PartBlocks {
 
     /// Appends `p` to field `f`. False, with nothing placed, when a new slab would take the
     /// points allocated by all parts (`used`) over `limit`.
-    #[inline]
+    #[inline(always)]
     fn push(&mut self, f: usize, p: [f32; 3], used: &AtomicU64, limit: u64) -> bool {
         let n = self.counts[f];
         let at = n as usize & ((1 << self.shift) - 1);
-        if at == 0 {
-            let id = self.next.len();
-            if (id << self.shift).is_multiple_of(SLAB_POINTS) {
-                let before = used.fetch_add(SLAB_POINTS as u64, Ordering::Relaxed);
-                // (A slab holds fewer than SLAB_POINTS blocks: the ids stay below NONE.)
-                if before.saturating_add(SLAB_POINTS as u64) > limit
-                    || id + SLAB_POINTS >= NONE as usize
-                {
-                    return false;
-                }
-                self.slabs
-                    .push(vec![[0f32; 3]; SLAB_POINTS].into_boxed_slice());
-            }
-            self.next.push(NONE);
-            let id = id as u32;
-            match self.tail[f] {
-                NONE => self.head[f] = id,
-                t => self.next[t as usize] = id,
-            }
-            self.tail[f] = id;
+        if at == 0 && !self.new_block(f, used, limit) {
+            return false;
         }
         let pos = ((self.tail[f] as usize) << self.shift) + at;
         self.slabs[pos / SLAB_POINTS][pos % SLAB_POINTS] = p;
         self.counts[f] = n + 1;
+        true
+    }
+
+    /// Starts a new block at the end of field `f`'s chain (once every block's worth of points,
+    /// so kept out of [`Self::push`]'s inlined path); false as [`Self::push`].
+    #[cold]
+    #[inline(never)]
+    fn new_block(&mut self, f: usize, used: &AtomicU64, limit: u64) -> bool {
+        let id = self.next.len();
+        if (id << self.shift).is_multiple_of(SLAB_POINTS) {
+            let before = used.fetch_add(SLAB_POINTS as u64, Ordering::Relaxed);
+            // (A slab holds fewer than SLAB_POINTS blocks: the ids stay below NONE.)
+            if before.saturating_add(SLAB_POINTS as u64) > limit
+                || id + SLAB_POINTS >= NONE as usize
+            {
+                return false;
+            }
+            self.slabs
+                .push(vec![[0f32; 3]; SLAB_POINTS].into_boxed_slice());
+        }
+        self.next.push(NONE);
+        let id = id as u32;
+        match self.tail[f] {
+            NONE => self.head[f] = id,
+            t => self.next[t as usize] = id,
+        }
+        self.tail[f] = id;
         true
     }
 
@@ -557,6 +566,9 @@ fn place_chunk(
     mut recorder: Option<&mut Recorder>,
     first: u64,
 ) -> bool {
+    if asg.grid.layout.named.is_empty() {
+        return place_chunk_grid(part, chunk, asg, list, used, limit, recorder, first);
+    }
     let mut full = false;
     for (i, &p) in chunk.xyz.iter().enumerate() {
         if let Some(r) = recorder.as_deref_mut() {
@@ -579,6 +591,56 @@ fn place_chunk(
         );
         if full {
             return true;
+        }
+    }
+    false
+}
+
+/// Points [`place_chunk_grid`] takes to the frame at a time.
+const BATCH: usize = 256;
+
+/// [`place_chunk`] for a layout without named rectangles: the points go to the frame and to
+/// their cells a batch at a time (arithmetic only, which the processor overlaps across points),
+/// then to their fields' blocks in the same order as one at a time.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn place_chunk_grid(
+    part: &mut PartBlocks,
+    chunk: &crate::cloud::PointChunk,
+    asg: &Assigner<'_>,
+    list: &impl Fn(usize) -> Option<usize>,
+    used: &AtomicU64,
+    limit: u64,
+    mut recorder: Option<&mut Recorder>,
+    first: u64,
+) -> bool {
+    let mut qs = [[0f64; 3]; BATCH];
+    let mut cells = [NONE; BATCH];
+    for (b, pts) in chunk.xyz.chunks(BATCH).enumerate() {
+        for (j, &p) in pts.iter().enumerate() {
+            let q = asg.frame.to_frame(p);
+            qs[j] = q;
+            cells[j] = asg.cell(q);
+        }
+        let base = first + (b * BATCH) as u64;
+        for j in 0..pts.len() {
+            if let Some(r) = recorder.as_deref_mut() {
+                r.at(base + j as u64);
+            }
+            let c = cells[j];
+            if c == NONE {
+                continue;
+            }
+            let (f, q) = (c as usize, qs[j]);
+            if let Some(r) = recorder.as_deref_mut() {
+                r.note(f);
+            }
+            if let Some(k) = list(f) {
+                part.cover[k] |= 1 << asg.sub(f, q);
+                if !part.push(k, asg.offsets(f, q), used, limit) {
+                    return true;
+                }
+            }
         }
     }
     false
@@ -659,11 +721,12 @@ impl<'a> Assigner<'a> {
     fn sub(&self, f: usize, q: [f64; 3]) -> u8 {
         let g = &self.geo[f];
         let (o, k) = (g.origin, g.sub_scale);
-        // `as i64` saturates (cheaper than to usize); a negative product (round-off at the
-        // edge) gives sub-cell 0.
-        let su = (((q[0] - o[0]) * k[0]) as i64).clamp(0, 3);
-        let sv = (((q[1] - o[1]) * k[1]) as i64).clamp(0, 3);
-        (sv * 4 + su) as u8
+        // Clamped before the conversion (the same sub-cell as clamping after it, in fewer
+        // instructions); a negative product (round-off at the edge) gives sub-cell 0, and so
+        // does NaN.
+        let su = ((q[0] - o[0]) * k[0]).clamp(0.0, 3.0) as u8;
+        let sv = ((q[1] - o[1]) * k[1]).clamp(0.0, 3.0) as u8;
+        sv * 4 + su
     }
 
     /// The grid cell of a frame point (see [`Grid::cell`]: same rule, no divisions).
@@ -675,9 +738,11 @@ impl<'a> Assigner<'a> {
         if self.excludes && self.grid.excluded(q) {
             return NONE;
         }
-        // `as i64` saturates: a point within the tolerance below 0 is in cell 0.
-        let c = ((q[0] * self.inv[0]) as i64).clamp(0, self.last[0]) as usize;
-        let r = ((q[1] * self.inv[1]) as i64).clamp(0, self.last[1]) as usize;
+        // Negative products are raised to 0 before the conversion, large ones lowered after it
+        // (the same cell as clamping the integer, in fewer instructions): a point within the
+        // tolerance below 0 is in cell 0, one past the last edge in the last cell.
+        let c = ((q[0] * self.inv[0]).max(0.0) as i64).min(self.last[0]) as usize;
+        let r = ((q[1] * self.inv[1]).max(0.0) as i64).min(self.last[1]) as usize;
         (r * self.cols + c) as u32
     }
 
@@ -1557,6 +1622,74 @@ mod tests {
             assert_eq!(part.counts[f], want.len() as u64);
         }
         assert!(gather(std::slice::from_ref(&part), 1) == expected[1]);
+    }
+
+    /// An identity frame over `size` (u, v), so frame and world coordinates coincide.
+    fn flat_frame(size: [f64; 2]) -> Frame {
+        Frame {
+            origin: [0.0; 3],
+            u: [1.0, 0.0, 0.0],
+            v: [0.0, 1.0, 0.0],
+            w: [0.0, 0.0, 1.0],
+            orientation: super::super::frame::Orientation::Up,
+            size,
+            plane_rms_m: 0.0,
+        }
+    }
+
+    proptest::proptest! {
+        /// The placing geometry (multiplications by precomputed inverses, clamped in floating
+        /// point) puts every point in the cell [`Grid::cell`] gives (divisions, floor, clamped
+        /// integers) and in the 4 × 4 sub-cell its position in that cell's rectangle gives. Only
+        /// a point within round-off (1e-9 of a cell) of an edge may go either way: a product and
+        /// a quotient can round to different sides of it.
+        #[test]
+        fn placing_puts_a_point_in_the_grids_cell_and_sub_cell(
+            size in (0.5f64..300.0, 0.5f64..80.0),
+            field in (0.3f64..5.0, 0.3f64..5.0),
+            at in (-0.02f64..1.02, -0.02f64..1.02),
+            edge in 0u8..4,
+        ) {
+            let frame = flat_frame([size.0, size.1]);
+            let layout = super::super::grid::Layout {
+                field_size: [field.0, field.1],
+                ..super::super::grid::Layout::square(1.0)
+            };
+            let grid = Grid::new(&frame, &layout).map_err(|e| proptest::test_runner::TestCaseError::fail(e.to_string()))?;
+            let asg = Assigner::new(&frame, &grid);
+            let (umax, vmax) = (grid.u_edges[grid.cols()], grid.v_edges[grid.rows()]);
+            // Anywhere over and around the grid, or exactly on its low or high edge.
+            let mut q = [at.0 * umax, at.1 * vmax, 0.0];
+            match edge {
+                1 => q[0] = 0.0,
+                2 => q[0] = umax,
+                3 => q[1] = -1e-9 * (1.0 + vmax) * 0.5,
+                _ => {}
+            }
+            let want = grid.cell(q[0], q[1]);
+            let got = asg.cell(q);
+            let near_edge = |x: f64, d: f64| {
+                let t = x / d;
+                (t - t.round()).abs() < 1e-9
+            };
+            if !(near_edge(q[0], field.0) || near_edge(q[1], field.1)) {
+                proptest::prop_assert_eq!(got, want.map_or(NONE, |c| c as u32));
+            }
+            if got != NONE {
+                let f = got as usize;
+                let r = &grid.fields[f].rect;
+                let brute = |x: f64, lo: f64, hi: f64| {
+                    ((x - lo) / ((hi - lo) / 4.0)).floor().clamp(0.0, 3.0) as u8
+                };
+                let (su, sv) = (brute(q[0], r.u0, r.u1), brute(q[1], r.v0, r.v1));
+                let sub = asg.sub(f, q);
+                let (wu, wv) = ((r.u1 - r.u0) / 4.0, (r.v1 - r.v0) / 4.0);
+                if !(near_edge(q[0] - r.u0, wu) || near_edge(q[1] - r.v0, wv)) {
+                    proptest::prop_assert_eq!(sub, sv * 4 + su);
+                }
+                proptest::prop_assert!(sub < 16);
+            }
+        }
     }
 
     #[test]

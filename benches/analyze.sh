@@ -3,9 +3,11 @@
 # numpy baseline. Usage: benches/analyze.sh [SIZES...]   (default: 1000000 5000000 20000000)
 #
 # For each size it writes a reference and a current epoch (LAS and LAZ) with `damwatch
-# simulate`, then measures with /usr/bin/time -v: `cat` of both LAS files (page-cache floor),
-# `damwatch analyze` on LAS and on LAZ (JSON to /dev/null), and benches/baseline.py (laspy +
-# numpy per-field SVD with two rounds of 3-sigma clipping). Prints a markdown table.
+# simulate`, then measures with /usr/bin/time -v: the floor of reading both files (`cat` of the
+# LAS files from the page cache; for LAZ, `damwatch info` of each file, which decompresses every
+# point and does nothing else), `damwatch analyze` on LAS and on LAZ (JSON to /dev/null), and
+# benches/baseline.py (laspy + numpy per-field SVD with two rounds of 3-sigma clipping). Prints a
+# markdown table.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 sizes=("$@")
@@ -32,7 +34,7 @@ measure() { # label, command... -> "seconds peak_kib"
   python3 -c "import sys; p='$wall'.split(':'); s=sum(float(x)*60**i for i,x in enumerate(reversed(p))); print(f'{s:.3f} $rss')"
 }
 
-echo "| points/epoch | input | file MB (2 files) | cat s | damwatch s | M points/s | peak MB | peak / input | numpy s | speed-up |"
+echo "| points/epoch | input | file MB (2 files) | read floor s | damwatch s | M points/s | peak MB | peak / input | numpy s | speed-up |"
 echo "|---|---|---|---|---|---|---|---|---|---|"
 for n in "${sizes[@]}"; do
   # 100 m × 20 m wall, 2 m fields; spacing from the point count. 0.5 % of the points sit 2–30 cm
@@ -53,7 +55,13 @@ for n in "${sizes[@]}"; do
     bytes=$(( $(stat -c %s "$r") + $(stat -c %s "$c") ))
     mb=$(python3 -c "print(f'{$bytes/1e6:.0f}')")
     cat "$r" "$c" >/dev/null
-    read -r cat_s _ < <(measure cat "$r" "$c")
+    if [ "$ext" = las ]; then
+      read -r cat_s _ < <(measure cat "$r" "$c")
+    else
+      read -r ref_s _ < <(measure "$bin" info "$r")
+      read -r cur_s _ < <(measure "$bin" info "$c")
+      cat_s=$(python3 -c "print($ref_s + $cur_s)")
+    fi
     read -r dw_s dw_kib < <(measure "$bin" analyze "$r" "$c" --field-size 2 --format json)
     if [ "$ext" = las ]; then
       read -r py_s _ < <(measure benches/.venv/bin/python benches/baseline.py "$r" "$c" 2 "$out/baseline.json")

@@ -14,11 +14,15 @@ use crate::cloud::spill::{Replay, replay_file};
 use crate::cluster::c2c;
 use rayon::prelude::*;
 
+use std::sync::Arc;
+
 use crate::cluster::fit::{
-    FieldPoints, collect_field_points, fit_epoch_located, fit_epoch_with_points,
+    FieldPoints, collect_field_points, collect_field_points_noting, fit_epoch_located,
+    fit_epoch_with_points,
 };
 use crate::cluster::frame::FrameOptions;
 use crate::cluster::grid::{NamedRect, Rect};
+use crate::cluster::locate::Locator;
 use crate::cluster::{
     ClusterError, CompareParams, Comparison, EpochFit, FieldComparison, FieldDef, FieldFit,
     FitParams, Frame, Grid, Layout, Surface, build_frame, compare,
@@ -437,6 +441,11 @@ pub fn c2c_groups(wanted: &[usize], points: impl Fn(usize) -> u64, limit: u64) -
 /// of those fields again: in groups of fields that keep what C2C holds within `budget.limit`
 /// ([`c2c_plan`]), one reading of the reference per group (usually one; more when most fields
 /// of a large epoch changed).
+///
+/// With the reference fit's [`EpochFit::locator`], each reading covers only the stretches of the
+/// file that hold the group's fields. Without one, the first reading (which reads the whole
+/// file) notes one, the later groups use it, and it is returned: a caller that checks the
+/// reference's file has not changed can give it to the next epoch's C2C (the daemon does).
 pub fn detail_changed_fields(
     reference: &dyn Replay,
     current: CurrentPoints<'_>,
@@ -445,7 +454,7 @@ pub fn detail_changed_fields(
     comparison: &mut Comparison,
     budget: &C2cBudget<'_>,
     changed: impl Fn(&FieldComparison) -> bool,
-) -> Result<(), ClusterError> {
+) -> Result<Option<Arc<Locator>>, ClusterError> {
     let wanted: Vec<usize> = comparison
         .fields
         .iter()
@@ -454,7 +463,7 @@ pub fn detail_changed_fields(
         .map(|(i, _)| i)
         .collect();
     if wanted.is_empty() {
-        return Ok(());
+        return Ok(None);
     }
     let t = std::time::Instant::now();
     let count = |fit: &EpochFit, i: usize| fit.fields.get(i).map_or(0, |f| f.points);
@@ -484,15 +493,19 @@ pub fn detail_changed_fields(
     };
     let n_groups = groups.len();
     let located = |fit: &EpochFit| fit.locator.0.clone();
+    let mut ref_index = located(budget.reference);
+    let mut noted = None;
     for group in groups {
         let t_group = std::time::Instant::now();
-        let rp = collect_field_points(
-            reference,
-            frame,
-            grid,
-            group,
-            located(budget.reference).as_deref(),
-        )?;
+        let rp = match &ref_index {
+            Some(index) => collect_field_points(reference, frame, grid, group, Some(index))?,
+            None => {
+                let (rp, index) = collect_field_points_noting(reference, frame, grid, group)?;
+                ref_index = index.map(Arc::new);
+                noted.clone_from(&ref_index);
+                rp
+            }
+        };
         let cp = match &cur {
             Wanted::Read(r) => Some(collect_field_points(
                 *r,
@@ -535,7 +548,7 @@ pub fn detail_changed_fields(
         s = t.elapsed().as_secs_f64(),
         "C2C timing"
     );
-    Ok(())
+    Ok(noted)
 }
 
 /// The cluster algorithm on two epochs.

@@ -25,6 +25,7 @@
 use std::collections::HashMap;
 use std::io::Read;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use chrono::{DateTime, NaiveDate, NaiveDateTime, NaiveTime, TimeDelta, Utc};
 use serde_json::json;
@@ -34,6 +35,7 @@ use crate::analyze::{AnalysisOptions, C2cBudget, CurrentPoints, detail_changed_f
 use crate::cloud::ReadOptions;
 use crate::cloud::spill::{Replay, replay_for, replay_once_for};
 use crate::cluster::fit::fit_epoch_with_points;
+use crate::cluster::locate::{Carried, Locator};
 use crate::cluster::{
     ClusterError, CompareParams, Comparison, EpochFit, FieldFit, Frame, Grid, build_frame, compare,
     fit_epoch,
@@ -205,8 +207,27 @@ pub fn changed_since(path: &Path, before: Option<FileStamp>) -> Option<String> {
 /// The reference epoch's file as last checked against its stored hash: the path, the stamp
 /// it had then and the hash. Kept between epochs (by the daemon, per structure), so a file is
 /// hashed once and then trusted while its stamp stays the same.
+///
+/// It also keeps the index of where that file's fields lie ([`Locator`]), which the first C2C
+/// pass over it notes: later epochs' C2C then reads only the stretches of the file that hold
+/// their changed fields. The index goes with the file's check: a file with another stamp is
+/// checked again and its index noted again.
 #[derive(Debug, Default)]
-pub struct CheckedReference(std::sync::Mutex<Option<(PathBuf, FileStamp, String)>>);
+pub struct CheckedReference(std::sync::Mutex<Option<Checked>>);
+
+/// What [`CheckedReference`] knows of the file it checked last.
+#[derive(Debug)]
+struct Checked {
+    path: PathBuf,
+    stamp: FileStamp,
+    sha256: String,
+    index: Option<Arc<Locator>>,
+}
+
+/// The largest index of a reference file kept between epochs (an index takes at most a byte
+/// a point, about 0.16 for a scan in line order: this is a 200 M point reference in line
+/// order). A larger one is used for its own epoch's C2C only.
+const MAX_KEPT_INDEX_BYTES: usize = 32 << 20;
 
 impl CheckedReference {
     /// The file of `reference` (an epoch row) for the C2C detail of changed fields, when it
@@ -228,10 +249,10 @@ impl CheckedReference {
             .find(|p| p.is_file())?;
         let stamp = file_stamp(&path)?;
         let mut known = self.0.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some((p, s, h)) = known.as_ref()
-            && *p == path
-            && *s == stamp
-            && *h == reference.sha256
+        if let Some(k) = known.as_ref()
+            && k.path == path
+            && k.stamp == stamp
+            && k.sha256 == reference.sha256
         {
             return Some(path);
         }
@@ -249,7 +270,12 @@ impl CheckedReference {
         };
         match why {
             None => {
-                *known = Some((path.clone(), stamp, reference.sha256.clone()));
+                *known = Some(Checked {
+                    path: path.clone(),
+                    stamp,
+                    sha256: reference.sha256.clone(),
+                    index: None,
+                });
                 Some(path)
             }
             Some(why) => {
@@ -262,6 +288,33 @@ impl CheckedReference {
                 *known = None;
                 None
             }
+        }
+    }
+
+    /// The index of the file last checked, if a C2C pass noted one.
+    pub fn index(&self) -> Option<Arc<Locator>> {
+        let known = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        known.as_ref().and_then(|k| k.index.clone())
+    }
+
+    /// Keeps `index`, noted by a C2C pass over the file last checked (not kept when it is
+    /// larger than [`MAX_KEPT_INDEX_BYTES`]).
+    pub fn keep_index(&self, index: Arc<Locator>) {
+        if index.heap_bytes() > MAX_KEPT_INDEX_BYTES {
+            return;
+        }
+        let mut known = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(k) = known.as_mut() {
+            k.index = Some(index);
+        }
+    }
+
+    /// Drops the index (a pass that used it failed: the next one reads the whole file and
+    /// notes it again).
+    pub fn forget_index(&self) {
+        let mut known = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(k) = known.as_mut() {
+            k.index = None;
         }
     }
 }
@@ -805,14 +858,18 @@ pub async fn prepare_reads(
 /// was hashed ([`changed_since`]), whatever the outcome otherwise: a read error or a fit of a
 /// file being rewritten says nothing about the scan, and its hash and points would be of two
 /// versions.
+///
+/// `checked`: where the reference's file was checked (by the caller, which gives its points as
+/// `reference_points`): C2C uses and keeps the index of the file's fields there.
 pub fn prepare_with(
     cfg: &StructureConfig,
     reads: PrepareReads,
     points: &dyn Replay,
     meta: &EpochMeta,
     reference_points: Option<&dyn Replay>,
+    checked: Option<&CheckedReference>,
 ) -> Result<Prepared, IngestError> {
-    let prepared = prepare_points(cfg, reads, points, meta, reference_points);
+    let prepared = prepare_points(cfg, reads, points, meta, reference_points, checked);
     if let Some(reason) = changed_since(&meta.path, meta.stamp) {
         return Err(IngestError::Changed {
             path: meta.path.clone(),
@@ -828,6 +885,7 @@ fn prepare_points(
     points: &dyn Replay,
     meta: &EpochMeta,
     reference_points: Option<&dyn Replay>,
+    checked: Option<&CheckedReference>,
 ) -> Result<Prepared, IngestError> {
     let opts = cfg.analysis_options();
     let config_json = serde_json::to_string(cfg).map_err(|e| IngestError::Config {
@@ -916,11 +974,13 @@ fn prepare_points(
             return Ok(prepared);
         }
     };
-    let ref_fit = epoch_fit(&frame, &grid, &opts, ref_fields);
+    let mut ref_fit = epoch_fit(&frame, &grid, &opts, ref_fields);
+    // Where the reference file's fields lie, if an earlier epoch's C2C noted it.
+    ref_fit.locator = Carried(checked.and_then(CheckedReference::index));
     let mut vs_reference = compare(&ref_fit, &fit, &opts.compare);
     let c2c_note = match reference_points {
         None => Some("the reference points are not available".to_string()),
-        Some(rp) if opts.c2c => detail_changed_fields(
+        Some(rp) if opts.c2c => match detail_changed_fields(
             rp,
             match kept {
                 Some(kept) => CurrentPoints::Kept(kept, points),
@@ -935,9 +995,20 @@ fn prepare_points(
                 limit: opts.fit.max_points_in_memory,
             },
             |f| f.significant,
-        )
-        .err()
-        .map(|e| format!("reading the reference again failed: {e}")),
+        ) {
+            Ok(noted) => {
+                if let (Some(checked), Some(index)) = (checked, noted) {
+                    checked.keep_index(index);
+                }
+                None
+            }
+            Err(e) => {
+                if let Some(checked) = checked {
+                    checked.forget_index();
+                }
+                Some(format!("reading the reference again failed: {e}"))
+            }
+        },
         Some(_) => None,
     };
     prepared.work = Work::Compared {
@@ -962,7 +1033,7 @@ pub async fn prepare(
     reference_points: Option<&dyn Replay>,
 ) -> Result<Prepared, IngestError> {
     let reads = prepare_reads(store, cfg, &meta.sha256).await?;
-    prepare_with(cfg, reads, points, meta, reference_points)
+    prepare_with(cfg, reads, points, meta, reference_points, None)
 }
 
 fn years_between(t0: DateTime<Utc>, t: DateTime<Utc>) -> f64 {

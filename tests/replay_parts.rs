@@ -734,3 +734,184 @@ fn keeping_only_some_fields_keeps_their_points_and_drops_the_rest() {
         }
     }
 }
+
+#[test]
+fn c2c_without_an_index_notes_one_and_the_next_c2c_reads_only_its_fields_with_it() {
+    use damwatch::analyze::{C2cBudget, CurrentPoints, detail_changed_fields};
+    use damwatch::cluster::locate::Carried;
+    use damwatch::cluster::{CompareParams, compare};
+    let dir = tempfile::tempdir().unwrap();
+    let reference = wall(dir.path(), "las");
+    let (ref_replay, frame, grid) = opened(&reference);
+    // The current epoch: the same wall with other noise and three fields moved by 5 mm (more
+    // than their level of detection, so C2C runs on them).
+    let path = dir.path().join("current.las");
+    let moved = ["001_001", "001_002", "002_006"];
+    let spec = SimSpec {
+        kind: SurfaceKind::Wall,
+        size_m: [16.0, 8.0],
+        spacing_m: 0.014,
+        field_size_m: [2.0, 2.0],
+        seed: 9,
+        deformations: moved
+            .iter()
+            .map(|id| {
+                (
+                    id.to_string(),
+                    damwatch::simulate::FieldDeformation {
+                        offset_m: 0.005,
+                        ..Default::default()
+                    },
+                )
+            })
+            .collect(),
+        ..SimSpec::default()
+    };
+    write_epoch(&spec, &path, SimFormat::from_path(&path).unwrap()).unwrap();
+    let current = replay_file(&path, &ReadOptions::default()).unwrap();
+    let params = FitParams::default();
+    // The reference fit as the daemon has it: read from the store, with no index.
+    let mut ref_fit = fit_epoch(ref_replay.as_ref(), &frame, &grid, &params, None).unwrap();
+    assert!(ref_fit.locator.0.is_none());
+    let (cur_fit, _) = damwatch::cluster::fit::fit_epoch_with_points(
+        current.as_ref(),
+        &frame,
+        &grid,
+        &params,
+        Some(ref_fit.density_per_m2),
+    )
+    .unwrap();
+    let run = |ref_fit: &damwatch::cluster::EpochFit| {
+        let counting = Counting::new(ref_replay.as_ref());
+        let mut cmp = compare(ref_fit, &cur_fit, &CompareParams::default());
+        let noted = detail_changed_fields(
+            &counting,
+            CurrentPoints::Read(current.as_ref()),
+            &frame,
+            &grid,
+            &mut cmp,
+            &C2cBudget {
+                reference: ref_fit,
+                current: &cur_fit,
+                limit: params.max_points_in_memory,
+            },
+            |f| f.significant,
+        )
+        .unwrap();
+        (cmp, noted, counting.delivered())
+    };
+    let (first, noted, read_first) = run(&ref_fit);
+    let with_c2c: Vec<&str> = first
+        .fields
+        .iter()
+        .filter(|f| f.c2c.is_some())
+        .map(|f| f.id.as_str())
+        .collect();
+    for id in moved {
+        assert!(with_c2c.contains(&id), "{id} has C2C: {with_c2c:?}");
+    }
+    // (Undeformed fields may come out significant too, at about the 5 % the level of detection
+    // allows; they only add stretches to read.)
+    let total = ref_fit.points_read;
+    assert_eq!(
+        read_first, total,
+        "without an index the whole reference is read"
+    );
+    let index = noted.expect("a wall in scan order gives an index");
+
+    ref_fit.locator = Carried(Some(index));
+    let (second, noted_again, read_second) = run(&ref_fit);
+    assert!(noted_again.is_none(), "an index given is not noted again");
+    assert!(
+        second == first,
+        "the same C2C figures from the stretches alone"
+    );
+    // Each field with C2C reads at most 2.8 times its share of the points (see
+    // `collecting_some_fields_reads_only_their_stretches_and_gets_the_same_points`): 2.8 · k/32 of them.
+    let bound = (2.8 * with_c2c.len() as f64 / 32.0 * total as f64) as u64;
+    assert!(
+        read_second <= bound,
+        "{read_second} of {total} points read for {} fields (bound {bound})",
+        with_c2c.len()
+    );
+}
+
+#[test]
+fn the_reference_files_index_is_kept_only_while_the_file_is_the_one_checked() {
+    use damwatch::ingest::{CheckedReference, hash_file};
+    use damwatch::store::epochs::EpochRow;
+    let dir = tempfile::tempdir().unwrap();
+    let path = wall(dir.path(), "las");
+    let (replay, frame, grid) = opened(&path);
+    let fit = damwatch::cluster::fit::fit_epoch_located(
+        replay.as_ref(),
+        &frame,
+        &grid,
+        &FitParams::default(),
+        None,
+    )
+    .unwrap();
+    let index = fit
+        .locator
+        .0
+        .clone()
+        .expect("a wall in scan order is located");
+    let (sha256, size) = hash_file(&path).unwrap();
+    let row = EpochRow {
+        id: 1,
+        structure_id: 1,
+        file_path: path.display().to_string(),
+        sha256,
+        size_bytes: size as i64,
+        point_count: None,
+        points_in_fields: None,
+        density_per_m2: None,
+        acquired_at: String::new(),
+        acquired_at_source: "mtime".into(),
+        water_level_m: None,
+        temperature_c: None,
+        notes: None,
+        status: "accepted".into(),
+        error: None,
+        parameters_json: String::new(),
+        damwatch_version: String::new(),
+        reference_epoch_id: None,
+        processed_at: String::new(),
+    };
+    let checked = CheckedReference::default();
+    assert_eq!(checked.file(&row), Some(path.clone()));
+    assert!(
+        checked.index().is_none(),
+        "no index before a C2C pass noted one"
+    );
+    checked.keep_index(index.clone());
+    assert_eq!(checked.file(&row), Some(path.clone()));
+    assert!(
+        checked.index().is_some(),
+        "kept while the file keeps its stamp"
+    );
+    checked.forget_index();
+    assert!(checked.index().is_none());
+
+    // The same bytes written again (another inode and time): checked again, the index dropped.
+    checked.keep_index(index.clone());
+    let bytes = std::fs::read(&path).unwrap();
+    let tmp = dir.path().join("copy.tmp");
+    std::fs::write(&tmp, &bytes).unwrap();
+    std::fs::rename(&tmp, &path).unwrap();
+    assert_eq!(checked.file(&row), Some(path.clone()), "the same content");
+    assert!(
+        checked.index().is_none(),
+        "an index of another version of the file is not kept"
+    );
+
+    // Other content of the same size: not the reference any more, and nothing is kept.
+    checked.keep_index(index);
+    let mut other = bytes;
+    let last = other.len() - 1;
+    other[last] ^= 0xff;
+    std::fs::write(&tmp, &other).unwrap();
+    std::fs::rename(&tmp, &path).unwrap();
+    assert_eq!(checked.file(&row), None);
+    assert!(checked.index().is_none());
+}

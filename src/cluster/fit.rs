@@ -1252,8 +1252,32 @@ pub fn collect_field_points(
     wanted: &[usize],
     locator: Option<&Locator>,
 ) -> Result<FieldPoints, ClusterError> {
+    collect_inner(epoch, frame, grid, wanted, locator, false).map(|(points, _)| points)
+}
+
+/// [`collect_field_points`] without an index of the file, noting one on the way (the pass
+/// reads the whole file anyway): with it, a later pass over the same file for other fields
+/// reads only their stretches. The index is `None` when nothing was read or the file's order
+/// made it too large to keep (see [`super::locate`]).
+pub fn collect_field_points_noting(
+    epoch: &dyn Replay,
+    frame: &Frame,
+    grid: &Grid,
+    wanted: &[usize],
+) -> Result<(FieldPoints, Option<Locator>), ClusterError> {
+    collect_inner(epoch, frame, grid, wanted, None, true)
+}
+
+fn collect_inner(
+    epoch: &dyn Replay,
+    frame: &Frame,
+    grid: &Grid,
+    wanted: &[usize],
+    locator: Option<&Locator>,
+    note: bool,
+) -> Result<(FieldPoints, Option<Locator>), ClusterError> {
     if wanted.is_empty() {
-        return Ok(FieldPoints::default());
+        return Ok((FieldPoints::default(), None));
     }
     let mut slot = vec![None; grid.fields.len()];
     for (k, &f) in wanted.iter().enumerate() {
@@ -1269,11 +1293,11 @@ pub fn collect_field_points(
         },
         None => Placing {
             max_parts: MAX_PARTS,
-            locate: false,
+            locate: note,
             ranges: None,
         },
     };
-    let (parts, _) = place_blocks(
+    let (parts, noted) = place_blocks(
         epoch,
         frame,
         grid,
@@ -1285,9 +1309,10 @@ pub fn collect_field_points(
     .ok_or_else(|| {
         ClusterError::Params("too many points in the changed fields to hold for C2C".into())
     })?;
-    Ok(FieldPoints {
+    let points = FieldPoints {
         held: Held::Blocks(parts),
-    })
+    };
+    Ok((points, noted))
 }
 
 /// Fits one field from its points (f32 offsets from the field centre, frame axes).

@@ -581,7 +581,14 @@ impl Pipeline {
                 .as_ref()
                 .and_then(|(e, _)| checked.file(e))
                 .map(|p| replay_once_for(&p, &read));
-            ingest::prepare_with(&cfg, reads, points.as_ref(), &meta, ref_cloud.as_deref())
+            ingest::prepare_with(
+                &cfg,
+                reads,
+                points.as_ref(),
+                &meta,
+                ref_cloud.as_deref(),
+                Some(&checked),
+            )
         })
         .await;
         match done {

@@ -544,6 +544,26 @@ fn opened(path: &Path) -> (Box<dyn Replay>, damwatch::cluster::Frame, Grid) {
     (replay, frame, grid)
 }
 
+/// The fit of `replay` with its index of where the fields lie (a wall in scan order has one).
+fn located(
+    replay: &dyn Replay,
+    frame: &damwatch::cluster::Frame,
+    grid: &Grid,
+) -> (
+    damwatch::cluster::EpochFit,
+    std::sync::Arc<damwatch::cluster::locate::Locator>,
+) {
+    let fit =
+        damwatch::cluster::fit::fit_epoch_located(replay, frame, grid, &FitParams::default(), None)
+            .unwrap();
+    let index = fit
+        .locator
+        .0
+        .clone()
+        .expect("a wall in scan order is located");
+    (fit, index)
+}
+
 /// A replay whose readers count the points they hand out (points skipped are not counted).
 struct Counting<'a> {
     inner: &'a dyn Replay,
@@ -656,19 +676,7 @@ fn collecting_some_fields_reads_only_their_stretches_and_gets_the_same_points() 
     for ext in ["las", "laz"] {
         let path = wall(dir.path(), ext);
         let (replay, frame, grid) = opened(&path);
-        let fit = damwatch::cluster::fit::fit_epoch_located(
-            replay.as_ref(),
-            &frame,
-            &grid,
-            &FitParams::default(),
-            None,
-        )
-        .unwrap();
-        let locator = fit
-            .locator
-            .0
-            .clone()
-            .expect("a wall in scan order is located");
+        let (fit, locator) = located(replay.as_ref(), &frame, &grid);
         // Three of the 32 fields (8 columns × 4 rows): two side by side and one elsewhere.
         let wanted = [9usize, 10, 22];
         let ranged = Counting::new(replay.as_ref());
@@ -843,19 +851,7 @@ fn the_reference_files_index_is_kept_only_while_the_file_is_the_one_checked() {
     let dir = tempfile::tempdir().unwrap();
     let path = wall(dir.path(), "las");
     let (replay, frame, grid) = opened(&path);
-    let fit = damwatch::cluster::fit::fit_epoch_located(
-        replay.as_ref(),
-        &frame,
-        &grid,
-        &FitParams::default(),
-        None,
-    )
-    .unwrap();
-    let index = fit
-        .locator
-        .0
-        .clone()
-        .expect("a wall in scan order is located");
+    let (_, index) = located(replay.as_ref(), &frame, &grid);
     let (sha256, size) = hash_file(&path).unwrap();
     let row = EpochRow {
         id: 1,

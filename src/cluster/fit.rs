@@ -503,10 +503,16 @@ fn place_blocks(
         }
         let first = part.read;
         part.read += chunk.xyz.len() as u64;
+        let to = Placer {
+            asg: &asg,
+            list: &list,
+            used: &used,
+            limit,
+        };
         let full = match part.recorder.take() {
-            None => place_chunk(part, chunk, &asg, &list, &used, limit, None, first),
+            None => place_chunk(part, chunk, &to, None, first),
             Some(mut r) => {
-                let full = place_chunk(part, chunk, &asg, &list, &used, limit, Some(&mut r), first);
+                let full = place_chunk(part, chunk, &to, Some(&mut r), first);
                 part.recorder = Some(r);
                 full
             }
@@ -552,22 +558,33 @@ fn place_blocks(
     }
 }
 
+/// Where a placing pass puts points: the assignment to fields, the block list of each field
+/// (`None`: not placed), and the points all parts' blocks may take.
+struct Placer<'a, L> {
+    asg: &'a Assigner<'a>,
+    list: &'a L,
+    used: &'a AtomicU64,
+    limit: u64,
+}
+
 /// Places one chunk's points (see [`place_blocks`]): true when the memory limit was reached.
 /// `first`: the index of the chunk's first point in its part (for the recorder).
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn place_chunk(
+fn place_chunk<L: Fn(usize) -> Option<usize>>(
     part: &mut PartBlocks,
     chunk: &crate::cloud::PointChunk,
-    asg: &Assigner<'_>,
-    list: &impl Fn(usize) -> Option<usize>,
-    used: &AtomicU64,
-    limit: u64,
+    to: &Placer<'_, L>,
     mut recorder: Option<&mut Recorder>,
     first: u64,
 ) -> bool {
+    let Placer {
+        asg,
+        list,
+        used,
+        limit,
+    } = *to;
     if asg.grid.layout.named.is_empty() {
-        return place_chunk_grid(part, chunk, asg, list, used, limit, recorder, first);
+        return place_chunk_grid(part, chunk, to, recorder, first);
     }
     let mut full = false;
     for (i, &p) in chunk.xyz.iter().enumerate() {
@@ -603,17 +620,19 @@ const BATCH: usize = 256;
 /// their cells a batch at a time (arithmetic only, which the processor overlaps across points),
 /// then to their fields' blocks in the same order as one at a time.
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn place_chunk_grid(
+fn place_chunk_grid<L: Fn(usize) -> Option<usize>>(
     part: &mut PartBlocks,
     chunk: &crate::cloud::PointChunk,
-    asg: &Assigner<'_>,
-    list: &impl Fn(usize) -> Option<usize>,
-    used: &AtomicU64,
-    limit: u64,
+    to: &Placer<'_, L>,
     mut recorder: Option<&mut Recorder>,
     first: u64,
 ) -> bool {
+    let Placer {
+        asg,
+        list,
+        used,
+        limit,
+    } = *to;
     let mut qs = [[0f64; 3]; BATCH];
     let mut cells = [NONE; BATCH];
     for (b, pts) in chunk.xyz.chunks(BATCH).enumerate() {

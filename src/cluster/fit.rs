@@ -567,8 +567,15 @@ struct Placer<'a, L> {
     limit: u64,
 }
 
+/// Points a placing pass takes to the frame at a time (see [`place_chunk`]).
+const BATCH: usize = 256;
+
 /// Places one chunk's points (see [`place_blocks`]): true when the memory limit was reached.
 /// `first`: the index of the chunk's first point in its part (for the recorder).
+///
+/// Without named rectangles (each point in one field at most), the points go to the frame and
+/// to their cells a batch at a time (arithmetic only, which the processor overlaps across
+/// points), then to their fields' blocks in the same order as one at a time.
 #[inline(always)]
 fn place_chunk<L: Fn(usize) -> Option<usize>>(
     part: &mut PartBlocks,
@@ -584,7 +591,36 @@ fn place_chunk<L: Fn(usize) -> Option<usize>>(
         limit,
     } = *to;
     if asg.grid.layout.named.is_empty() {
-        return place_chunk_grid(part, chunk, to, recorder, first);
+        let mut qs = [[0f64; 3]; BATCH];
+        let mut cells = [NONE; BATCH];
+        for (b, pts) in chunk.xyz.chunks(BATCH).enumerate() {
+            for (j, &p) in pts.iter().enumerate() {
+                let q = asg.frame.to_frame(p);
+                qs[j] = q;
+                cells[j] = asg.cell(q);
+            }
+            let base = first + (b * BATCH) as u64;
+            for j in 0..pts.len() {
+                if let Some(r) = recorder.as_deref_mut() {
+                    r.at(base + j as u64);
+                }
+                let c = cells[j];
+                if c == NONE {
+                    continue;
+                }
+                let (f, q) = (c as usize, qs[j]);
+                if let Some(r) = recorder.as_deref_mut() {
+                    r.note(f);
+                }
+                if let Some(k) = list(f) {
+                    part.cover[k] |= 1 << asg.sub(f, q);
+                    if !part.push(k, asg.offsets(f, q), used, limit) {
+                        return true;
+                    }
+                }
+            }
+        }
+        return false;
     }
     let mut full = false;
     for (i, &p) in chunk.xyz.iter().enumerate() {
@@ -608,58 +644,6 @@ fn place_chunk<L: Fn(usize) -> Option<usize>>(
         );
         if full {
             return true;
-        }
-    }
-    false
-}
-
-/// Points [`place_chunk_grid`] takes to the frame at a time.
-const BATCH: usize = 256;
-
-/// [`place_chunk`] for a layout without named rectangles: the points go to the frame and to
-/// their cells a batch at a time (arithmetic only, which the processor overlaps across points),
-/// then to their fields' blocks in the same order as one at a time.
-#[inline(always)]
-fn place_chunk_grid<L: Fn(usize) -> Option<usize>>(
-    part: &mut PartBlocks,
-    chunk: &crate::cloud::PointChunk,
-    to: &Placer<'_, L>,
-    mut recorder: Option<&mut Recorder>,
-    first: u64,
-) -> bool {
-    let Placer {
-        asg,
-        list,
-        used,
-        limit,
-    } = *to;
-    let mut qs = [[0f64; 3]; BATCH];
-    let mut cells = [NONE; BATCH];
-    for (b, pts) in chunk.xyz.chunks(BATCH).enumerate() {
-        for (j, &p) in pts.iter().enumerate() {
-            let q = asg.frame.to_frame(p);
-            qs[j] = q;
-            cells[j] = asg.cell(q);
-        }
-        let base = first + (b * BATCH) as u64;
-        for j in 0..pts.len() {
-            if let Some(r) = recorder.as_deref_mut() {
-                r.at(base + j as u64);
-            }
-            let c = cells[j];
-            if c == NONE {
-                continue;
-            }
-            let (f, q) = (c as usize, qs[j]);
-            if let Some(r) = recorder.as_deref_mut() {
-                r.note(f);
-            }
-            if let Some(k) = list(f) {
-                part.cover[k] |= 1 << asg.sub(f, q);
-                if !part.push(k, asg.offsets(f, q), used, limit) {
-                    return true;
-                }
-            }
         }
     }
     false

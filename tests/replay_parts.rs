@@ -911,3 +911,38 @@ fn the_reference_files_index_is_kept_only_while_the_file_is_the_one_checked() {
     assert_eq!(checked.file(&row), None);
     assert!(checked.index().is_none());
 }
+
+#[test]
+fn a_damaged_spill_gives_an_error_not_a_huge_allocation() {
+    use std::io::{Seek, SeekFrom, Write};
+    let dir = tempfile::tempdir().unwrap();
+    let laz = wall(dir.path(), "laz");
+    let spills = dir.path().join("spills");
+    std::fs::create_dir(&spills).unwrap();
+    let cloud = SpillCloud::new(&laz, ReadOptions::default(), Some(&spills));
+    // The first pass decodes the file and writes the spill.
+    let all = drain(cloud.open().unwrap());
+    assert!(!all.is_empty());
+    let files: Vec<_> = std::fs::read_dir(&spills)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert_eq!(files.len(), 1, "{files:?}");
+    // The first chunk's header (scan: u32, points: u32) as a failing disk could return it.
+    let mut f = std::fs::OpenOptions::new()
+        .write(true)
+        .open(&files[0])
+        .unwrap();
+    f.seek(SeekFrom::Start(4)).unwrap();
+    f.write_all(&u32::MAX.to_le_bytes()).unwrap();
+    f.sync_all().unwrap();
+    let mut src = cloud.open().unwrap();
+    let mut chunk = PointChunk::with_capacity(1000);
+    let err = src.next_chunk(&mut chunk, 1000).unwrap_err().to_string();
+    // Named by the scan it is a copy of, with the reason. (Without the check, the reader would
+    // ask for 4 294 967 295 × 24 bytes and the process would abort.)
+    assert!(
+        err.contains("wall.laz") && err.contains("damaged") && err.contains("4294967295"),
+        "{err}"
+    );
+}

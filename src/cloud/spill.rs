@@ -505,6 +505,10 @@ impl PointSource for SpillWriter {
     }
 }
 
+/// Points in a spilled chunk, at most: far more than any reader hands out at a time
+/// ([`super::DEFAULT_CHUNK_POINTS`], or a pass's chunk size).
+const MAX_SPILLED_CHUNK_POINTS: usize = 1 << 22;
+
 struct SpillReader {
     reader: std::io::BufReader<std::fs::File>,
     info: SourceInfo,
@@ -539,7 +543,17 @@ impl PointSource for SpillReader {
         }
         let scan = u32::from_le_bytes([head[0], head[1], head[2], head[3]]) as usize;
         let n = u32::from_le_bytes([head[4], head[5], head[6], head[7]]) as usize;
-        // The spill was written by this process from chunks of at most the reader's chunk size.
+        // The spill was written by this process from chunks of at most the reader's chunk size;
+        // a header beyond any chunk it writes means a damaged temporary file (a failing disk),
+        // which must give an error, not an allocation of up to 100 GB.
+        if n > MAX_SPILLED_CHUNK_POINTS {
+            return Err(CloudError::spill(
+                &self.path,
+                std::io::Error::other(format!(
+                    "the temporary copy is damaged: a chunk header claims {n} points"
+                )),
+            ));
+        }
         self.buf.resize(n * 24, 0);
         self.reader
             .read_exact(&mut self.buf)

@@ -6,6 +6,7 @@
 
 use std::io::Write;
 use std::path::PathBuf;
+use std::sync::Arc;
 
 use serde_json::{Value, json};
 
@@ -13,8 +14,6 @@ use crate::cloud::ReadOptions;
 use crate::cloud::spill::{Replay, replay_file};
 use crate::cluster::c2c;
 use rayon::prelude::*;
-
-use std::sync::Arc;
 
 use crate::cluster::fit::{
     FieldPoints, collect_field_points, collect_field_points_noting, fit_epoch_located,

@@ -243,6 +243,22 @@ async fn seen(store: &Store, now: chrono::DateTime<chrono::Utc>) {
     }
 }
 
+/// [`runs_again`], with its failure logged (the caller tries again at the next alert check):
+/// true when the report is queued.
+async fn report_runs_again(
+    store: &Store,
+    config: &Config,
+    started: chrono::DateTime<chrono::Utc>,
+) -> bool {
+    match runs_again(store, config, started).await {
+        Ok(()) => true,
+        Err(e) => {
+            error!(error = %format!("{e:#}"), "cannot report the earlier runs that stopped uncleanly (retried at the next alert check)");
+            false
+        }
+    }
+}
+
 /// Once the run has kept going for `[daemon] stable_after`: earlier runs that died and were not
 /// reported yet are emailed to every recipient of every structure (through the outbox, like
 /// alerts) and marked reported, in one transaction.
@@ -529,10 +545,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
             () = &mut shutdown => break,
             () = &mut stable, if !stable_seen => {
                 stable_seen = true;
-                match runs_again(&store, &config, started).await {
-                    Ok(()) => runs_reported = true,
-                    Err(e) => error!(error = %format!("{e:#}"), "cannot report the earlier runs that stopped uncleanly (retried at the next alert check)"),
-                }
+                runs_reported = report_runs_again(&store, &config, started).await;
                 wake.notify_one();
             }
             Some(ev) = ev_rx.recv() => {
@@ -566,12 +579,9 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                 let now = chrono::Utc::now();
                 seen(&store, now).await;
                 if stable_seen && !runs_reported {
-                    match runs_again(&store, &config, started).await {
-                        Ok(()) => {
-                            runs_reported = true;
-                            wake.notify_one();
-                        }
-                        Err(e) => error!(error = %format!("{e:#}"), "cannot report the earlier runs that stopped uncleanly (retried at the next alert check)"),
+                    runs_reported = report_runs_again(&store, &config, started).await;
+                    if runs_reported {
+                        wake.notify_one();
                     }
                 }
                 for f in folders.iter_mut() {

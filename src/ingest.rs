@@ -19,8 +19,11 @@
 //!    outbox rows to the same transaction before committing.
 //! 3. The caller commits. [`ingest`] does all three.
 //!
-//! An epoch whose points cannot be read or fitted is recorded as `failed` with the error; the
-//! same content hash again is a no-op.
+//! An epoch whose points cannot be read or fitted is recorded as `failed` with the error. The
+//! same content hash again is a no-op when that epoch was accepted, or when it fails again with
+//! the same error; a failed content with a new outcome (after a fix of its sidecar, the
+//! configuration or damwatch) is stored as a new epoch, and the failed row keeps its history
+//! under the key [`superseded_key`]. So a content hash is stored at most once per structure.
 
 use std::collections::HashMap;
 use std::io::Read;
@@ -700,9 +703,18 @@ impl std::fmt::Display for IngestOutcome {
                 epoch_id,
                 status,
                 file_path,
-            } => write!(
+            } if status == EpochStatus::Accepted.name() => write!(
                 f,
                 "{structure}: already ingested as epoch {epoch_id} ({status}, {file_path}): same content hash, nothing to do"
+            ),
+            IngestOutcome::Duplicate {
+                structure,
+                epoch_id,
+                status,
+                file_path,
+            } => write!(
+                f,
+                "{structure}: same content as epoch {epoch_id} ({status}, {file_path}), and it fails the same way again: nothing new stored"
             ),
             IngestOutcome::Failed {
                 structure,
@@ -805,8 +817,14 @@ fn fit_reference(
 pub struct PrepareReads {
     /// The structure's row (`None`: its first epoch).
     pub structure: Option<store::StructureRow>,
-    /// The epoch already stored with the same content hash, if any.
+    /// The accepted epoch already stored with the same content hash, if any.
     pub duplicate: Option<EpochRow>,
+    /// The failed (or quarantined) epoch stored with the same content hash, if any: the file
+    /// is processed again (it may have been dropped again after a fix of its sidecar, of the
+    /// configuration or of damwatch). Failing again the same way, it is a duplicate of that
+    /// epoch; otherwise the new outcome is stored and the old row keeps its history under a
+    /// key of its own ([`write`]).
+    pub failed_before: Option<EpochRow>,
     /// The reference epoch and its stored per-field fit, in grid order (`None`: no frozen frame
     /// yet, so this epoch becomes the reference).
     pub reference: Option<(EpochRow, Vec<FieldFit>)>,
@@ -829,8 +847,11 @@ pub async fn prepare_reads(
         return Ok(reads);
     };
     if let Some(e) = epochs::by_hash(&mut conn, s.id, sha256).await? {
-        reads.duplicate = Some(e);
-        return Ok(reads);
+        if e.accepted() {
+            reads.duplicate = Some(e);
+            return Ok(reads);
+        }
+        reads.failed_before = Some(e);
     }
     if s.frame_grid()?.is_none() {
         return Ok(reads);
@@ -869,14 +890,51 @@ pub fn prepare_with(
     reference_points: Option<&dyn Replay>,
     checked: Option<&CheckedReference>,
 ) -> Result<Prepared, IngestError> {
-    let prepared = prepare_points(cfg, reads, points, meta, reference_points, checked);
+    let failed_before = reads.failed_before.clone();
+    let mut prepared = prepare_points(cfg, reads, points, meta, reference_points, checked);
     if let Some(reason) = changed_since(&meta.path, meta.stamp) {
         return Err(IngestError::Changed {
             path: meta.path.clone(),
             reason,
         });
     }
+    if let (Ok(p), Some(old)) = (&mut prepared, failed_before)
+        && fails_as_before(p, &old)
+    {
+        p.work = Work::Duplicate(old);
+    }
     prepared
+}
+
+/// The content key a failed epoch keeps when the same content is stored again with a new
+/// outcome: `superseded:HASH:ID`, which no file's hash can equal.
+pub fn superseded_key(e: &EpochRow) -> String {
+    format!("superseded:{}:{}", e.sha256, e.id)
+}
+
+/// True when `p` fails exactly as the stored epoch `old` did, under the same key: nothing new
+/// to store (a file left in the drop folder after its failure, seen again after a restart).
+fn fails_as_before(p: &Prepared, old: &EpochRow) -> bool {
+    matches!(&p.work, Work::Failed { error } if same_failure(error, &p.meta.path, old))
+        && p.meta.sha256 == old.sha256
+}
+
+/// True when `error`, met on the file at `path`, is the error `old` was recorded with, apart
+/// from the file's name: the same broken content dropped again under another name is the same
+/// failure.
+pub fn same_failure(error: &str, path: &Path, old: &EpochRow) -> bool {
+    let Some(before) = old.error.as_deref() else {
+        return false;
+    };
+    let now = path.display().to_string();
+    let unnamed = |text: &str, name: &str| {
+        if name.is_empty() {
+            text.to_string()
+        } else {
+            text.replace(name, "\u{1}")
+        }
+    };
+    unnamed(error, &now) == unnamed(before, &old.file_path)
 }
 
 fn prepare_points(
@@ -1058,7 +1116,18 @@ pub async fn write(
         file_path: e.file_path,
     };
     if let Some(e) = tx.epoch_by_hash(s.id, &p.meta.sha256).await? {
-        return Ok(duplicate(e));
+        if e.accepted() || fails_as_before(p, &e) || matches!(p.work, Work::Duplicate(_)) {
+            return Ok(duplicate(e));
+        }
+        // The content failed before and has a new outcome now: the old row keeps its history
+        // (and what refers to it) under a key of its own, which no file's hash can equal.
+        tx.rekey_epoch(e.id, &superseded_key(&e)).await?;
+        tracing::info!(
+            structure = %p.structure,
+            old_epoch = e.id,
+            "the same content failed before as epoch {}; its new outcome is stored as a new epoch",
+            e.id
+        );
     }
     let conflict = |reason: String| IngestError::Conflict {
         structure: p.structure.clone(),
@@ -1693,8 +1762,13 @@ pub fn run_ingest(config: &Path, args: &IngestArgs) -> anyhow::Result<()> {
         let mut failed = None;
         for o in &outcomes {
             println!("{o}");
-            if let IngestOutcome::Failed { epoch_id, .. } = o {
-                failed = Some(*epoch_id);
+            match o {
+                IngestOutcome::Failed { epoch_id, .. } => failed = Some(*epoch_id),
+                // Failing again as the stored epoch did: still a failure to the caller.
+                IngestOutcome::Duplicate {
+                    epoch_id, status, ..
+                } if status != EpochStatus::Accepted.name() => failed = Some(*epoch_id),
+                _ => {}
             }
         }
         match failed {

@@ -322,13 +322,17 @@ fn ingest_files_with_sidecars() {
     assert_eq!(o.status.code(), Some(1), "{}", stdout(&o));
     assert!(stdout(&o).contains("recorded as failed"), "{}", stdout(&o));
     assert!(stderr(&o).contains("junk.xyz"), "{}", stderr(&o));
-    // And the same bytes again are a no-op.
+    // And the same bytes again store nothing new, and still fail.
     let o = damwatch(
         &cfg,
         &["ingest", junk.to_str().unwrap(), "--structure", "cli-files"],
     );
-    assert!(o.status.success(), "{}", stderr(&o));
-    assert!(stdout(&o).contains("nothing to do"), "{}", stdout(&o));
+    assert_eq!(o.status.code(), Some(1), "{}", stdout(&o));
+    assert!(
+        stdout(&o).contains("fails the same way again: nothing new stored"),
+        "{}",
+        stdout(&o)
+    );
 
     let first = dir.path().join("wall_2026-04-01T10-00.xyz");
     write_xyz(&first, 1);

@@ -170,6 +170,70 @@ async fn a_file_that_changed_while_it_was_read_is_not_stored() {
     assert!(matches!(o, IngestOutcome::Accepted(_)), "{o}");
 }
 
+/// A failure is not the content's last word: the same content failing the same way again stores
+/// nothing new, but the same content with another outcome (accepted after a fix of damwatch or
+/// of the configuration, say) is stored, and the failed row keeps its history under a key of its
+/// own.
+#[tokio::test]
+async fn content_that_failed_is_processed_again_and_stored_when_its_outcome_differs() {
+    let (_dir, store) = temp_store().await;
+    let cfg = structure("wall-again", 2.0);
+    // A first epoch without points fails (a later one would be accepted with every field
+    // without data).
+    let empty = MemoryCloud::new(Vec::new(), None);
+    let fail = |cloud: &MemoryCloud| {
+        let (store, cfg, cloud) = (store.clone(), cfg.clone(), cloud.clone());
+        async move {
+            ingest::ingest(
+                &store,
+                &cfg,
+                &cloud,
+                &meta("c", 7),
+                &IngestOptions::default(),
+            )
+            .await
+            .unwrap()
+        }
+    };
+    let first = fail(&empty).await;
+    let IngestOutcome::Failed { epoch_id: old, .. } = first else {
+        panic!("expected a failed epoch, got {first:?}");
+    };
+    let before = counts(&store).await;
+    // The same failure again: a duplicate of the failed epoch, nothing written.
+    let again = fail(&empty).await;
+    match &again {
+        IngestOutcome::Duplicate {
+            epoch_id, status, ..
+        } => assert_eq!((*epoch_id, status.as_str()), (old, "failed")),
+        other => panic!("expected a duplicate of the failure, got {other:?}"),
+    }
+    assert!(again.to_string().contains("fails the same way"), "{again}");
+    assert_eq!(counts(&store).await, before);
+    // The same content hash with points now: accepted as a new epoch (the reference).
+    let c = epoch(&SMALL, 2, still);
+    let s = accepted(fail(&c).await);
+    assert!(s.epoch_id > old && s.is_reference, "{s:?}");
+    let mut conn = store.conn().await.unwrap();
+    let hash = meta("c", 7).sha256;
+    let kept = epochs::by_id(&mut conn, old).await.unwrap().unwrap();
+    assert_eq!(kept.status, "failed");
+    assert_eq!(kept.sha256, format!("superseded:{hash}:{old}"));
+    let now = epochs::by_hash(&mut conn, kept.structure_id, &hash)
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(now.id, s.epoch_id);
+    drop(conn);
+    // And once accepted, the content is a plain duplicate, whatever happens to it later.
+    match fail(&empty).await {
+        IngestOutcome::Duplicate {
+            epoch_id, status, ..
+        } => assert_eq!((epoch_id, status.as_str()), (s.epoch_id, "accepted")),
+        other => panic!("expected a duplicate of the accepted epoch, got {other:?}"),
+    }
+}
+
 #[tokio::test]
 async fn c2c_runs_against_the_reference_file_only_while_it_is_the_stored_one() {
     use damwatch::cluster::Surface;

@@ -455,8 +455,13 @@ impl Pipeline {
                     )
                     .await?;
                 if let Some(e) = tx.epoch_by_hash(s.id, sha256).await? {
-                    tx.rollback().await?;
-                    return Ok(FileOutcome::Duplicate { epoch_id: e.id });
+                    if e.accepted() || ingest::same_failure(reason, path, &e) {
+                        tx.rollback().await?;
+                        return Ok(FileOutcome::Duplicate { epoch_id: e.id });
+                    }
+                    // Failed before for another reason: recorded again, the old row kept
+                    // under a key of its own (as `ingest::write` does).
+                    tx.rekey_epoch(e.id, &ingest::superseded_key(&e)).await?;
                 }
                 let e = tx
                     .insert_epoch(&NewEpoch {

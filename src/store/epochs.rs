@@ -307,6 +307,19 @@ impl StoreTx {
         by_hash(self.conn()?, structure_id, sha256).await
     }
 
+    /// Gives a failed epoch another content key (`superseded:HASH:ID`), so that the same
+    /// content can be stored again with its new outcome; the row and everything that refers to
+    /// it stay.
+    pub async fn rekey_epoch(&mut self, id: i64, key: &str) -> Result<(), StoreError> {
+        sqlx::query("UPDATE epochs SET sha256 = ? WHERE id = ? AND status <> 'accepted'")
+            .bind(key)
+            .bind(id)
+            .execute(self.conn()?)
+            .await
+            .ctx("giving a failed epoch a key of its own")?;
+        Ok(())
+    }
+
     /// Reads an epoch inside the transaction.
     pub async fn epoch_by_id(&mut self, id: i64) -> Result<Option<EpochRow>, StoreError> {
         by_id(self.conn()?, id).await

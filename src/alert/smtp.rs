@@ -7,6 +7,14 @@
 //! where it answered, and a [`FailureClass`]: `transient` (4xx, connection refused, timeouts,
 //! dropped connections: retry later, see [`backoff`]) or `permanent` (5xx, authentication
 //! refused, certificate or protocol problems: retrying will not help without a change).
+//! Only a refusal of the message itself ([`SendError::message_refused`]: every recipient refused
+//! for good, or the content refused after DATA) makes retrying that message pointless; a
+//! connection, TLS, login or sender problem concerns every message alike, and the notifier keeps
+//! retrying until a person fixed it.
+//!
+//! Recipients are offered one by one: a recipient the server refuses does not stop the others.
+//! The message goes to every recipient it accepted, and the reply lists the refused ones
+//! ([`ServerReply::refused`]) with the server's code and text.
 //!
 //! One [`Mailer`] is built at start-up: it reads the password (from `password_file`, else
 //! `$CREDENTIALS_DIRECTORY/smtp-password`, systemd's `LoadCredential=`) and the optional CA
@@ -19,12 +27,14 @@ use std::net::IpAddr;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
+use lettre::Address;
 use lettre::message::Mailbox;
 use lettre::transport::smtp::authentication::{Credentials, Mechanism};
 use lettre::transport::smtp::client::{
     AsyncSmtpConnection, Certificate, CertificateStore, TlsParameters,
 };
-use lettre::transport::smtp::extension::ClientId;
+use lettre::transport::smtp::commands::{Data, Mail, Rcpt};
+use lettre::transport::smtp::extension::{ClientId, Extension, MailBodyParameter, MailParameter};
 use lettre::transport::smtp::response::{Response, Severity};
 use lettre::{AsyncFileTransport, AsyncTransport, Message, Tokio1Executor};
 use serde::{Deserialize, Serialize};
@@ -502,6 +512,29 @@ pub struct ServerReply {
     /// When the fallback relay delivered: why the first relay did not.
     #[serde(default)]
     pub fallback_after: Option<String>,
+    /// Recipients the server refused at RCPT TO while it accepted others (the message went to
+    /// those others only), in envelope order.
+    #[serde(default)]
+    pub refused: Vec<Refusal>,
+}
+
+/// A recipient the server refused.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Refusal {
+    /// The address as in the envelope.
+    pub address: String,
+    /// `transient` (4xx: try this recipient again later) or `permanent` (5xx).
+    pub class: FailureClass,
+    /// The server's reply code.
+    pub code: u16,
+    /// The server's text.
+    pub text: String,
+}
+
+impl fmt::Display for Refusal {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{} ({} {})", self.address, self.code, self.text)
+    }
 }
 
 impl fmt::Display for ServerReply {
@@ -524,12 +557,25 @@ pub struct SendError {
     pub code: Option<u16>,
     /// The server's text, or the local reason.
     pub text: String,
+    /// True when the server refused this message itself (every recipient, or the content
+    /// after DATA) rather than the connection, the TLS handshake, the login or the sender,
+    /// which concern every message alike.
+    #[serde(default)]
+    pub message_refused: bool,
 }
 
 impl SendError {
-    /// True when the notifier should retry later.
+    /// True when the failure is of the transient kind (4xx, unreachable, timeout).
     pub fn is_transient(&self) -> bool {
         self.class == FailureClass::Transient
+    }
+
+    /// True when sending this message again cannot succeed without changing it: a permanent
+    /// refusal of the message itself. Every other failure (connection, TLS, login, sender,
+    /// anything transient) is retried by the notifier, since a person can fix it (a renewed
+    /// certificate, the new password) and the alarm must then still go out.
+    pub fn is_permanent_for_message(&self) -> bool {
+        self.class == FailureClass::Permanent && self.message_refused
     }
 }
 
@@ -701,6 +747,9 @@ impl Mailer {
                     FailureClass::Permanent
                 },
                 code: e2.code,
+                // Given up only when both relays refused the message itself: a first relay
+                // that only refused the login may accept it once the password is fixed.
+                message_refused: e.message_refused && e2.message_refused,
                 // The fallback's failure is the stage and code above; the first relay's
                 // follows in words.
                 text: format!(
@@ -741,6 +790,7 @@ impl Mailer {
             class: FailureClass::Transient,
             code: None,
             text,
+            message_refused: false,
         };
         let dir = self
             .smtp
@@ -759,6 +809,7 @@ impl Mailer {
             code: 250,
             text: format!("written to {}", dir.join(format!("{id}.eml")).display()),
             fallback_after: None,
+            refused: Vec::new(),
         })
     }
 
@@ -830,10 +881,100 @@ impl Mailer {
             )
             .await?;
         }
+        self.transfer(conn, envelope, bytes).await
+    }
+
+    /// MAIL FROM, one RCPT TO per recipient, DATA and the message. A recipient the server
+    /// refuses is skipped and reported in the reply; the message goes to the others. Only when
+    /// it refused every recipient is that the error (permanent for the message when every
+    /// refusal was permanent).
+    async fn transfer(
+        &self,
+        conn: &mut AsyncSmtpConnection,
+        envelope: &lettre::address::Envelope,
+        bytes: &[u8],
+    ) -> Result<ServerReply, SendError> {
+        // The same MAIL parameters as lettre's own `send` (RFC 6531 SMTPUTF8, RFC 6152 8BITMIME).
+        let mut options = Vec::new();
+        let non_ascii = envelope
+            .from()
+            .into_iter()
+            .chain(envelope.to())
+            .any(|a: &Address| !AsRef::<str>::as_ref(a).is_ascii());
+        if non_ascii {
+            if !conn.server_info().supports_feature(Extension::SmtpUtfEight) {
+                return Err(self.local(
+                    Stage::Message,
+                    "an address is not ASCII and the server does not support SMTPUTF8",
+                ));
+            }
+            options.push(MailParameter::SmtpUtfEight);
+        }
+        if !bytes.is_ascii() {
+            if !conn.server_info().supports_feature(Extension::EightBitMime) {
+                return Err(self.local(
+                    Stage::Message,
+                    "the message is not ASCII and the server does not support 8BITMIME",
+                ));
+            }
+            options.push(MailParameter::Body(MailBodyParameter::EightBitMime));
+        }
+        self.stage(
+            Stage::Message,
+            conn.command(Mail::new(envelope.from().cloned(), options)),
+        )
+        .await?;
+        let mut accepted = 0usize;
+        let mut refused = Vec::new();
+        for to in envelope.to() {
+            match self
+                .stage(Stage::Message, conn.command(Rcpt::new(to.clone(), vec![])))
+                .await
+            {
+                Ok(_) => accepted += 1,
+                // The server answered: this recipient is refused, the dialogue goes on.
+                Err(e) if e.code.is_some() => refused.push(Refusal {
+                    address: to.to_string(),
+                    class: e.class,
+                    code: e.code.unwrap_or_default(),
+                    text: e.text,
+                }),
+                // A timeout or a broken connection ends the dialogue.
+                Err(e) => return Err(e),
+            }
+        }
+        if accepted == 0 {
+            let permanent = refused.iter().all(|r| r.class == FailureClass::Permanent);
+            let text = refused
+                .iter()
+                .map(Refusal::to_string)
+                .collect::<Vec<_>>()
+                .join("; ");
+            return Err(SendError {
+                server: self.server(),
+                stage: Stage::Message,
+                class: if permanent {
+                    FailureClass::Permanent
+                } else {
+                    FailureClass::Transient
+                },
+                code: refused.first().map(|r| r.code),
+                text: format!("every recipient was refused: {text}"),
+                message_refused: permanent && !refused.is_empty(),
+            });
+        }
+        self.stage(Stage::Message, conn.command(Data)).await?;
         let response = self
-            .stage(Stage::Message, conn.send(envelope, bytes))
-            .await?;
-        Ok(reply(&response))
+            .stage(Stage::Message, conn.message(bytes))
+            .await
+            .map_err(|mut e| {
+                // A 5xx to the content (552 too large, 554 rejected) refuses this message.
+                e.message_refused = e.code.is_some() && e.class == FailureClass::Permanent;
+                e
+            })?;
+        let mut r = reply(&response);
+        r.refused = refused;
+        Ok(r)
     }
 
     fn local(&self, stage: Stage, text: &str) -> SendError {
@@ -843,6 +984,7 @@ impl Mailer {
             class: FailureClass::Permanent,
             code: None,
             text: text.to_string(),
+            message_refused: false,
         }
     }
 
@@ -861,6 +1003,7 @@ impl Mailer {
                 class: FailureClass::Transient,
                 code: None,
                 text: format!("no answer within {:?}", self.smtp.timeout),
+                message_refused: false,
             }),
         }
     }
@@ -871,6 +1014,7 @@ fn reply(r: &Response) -> ServerReply {
         code: u16::from(r.code()),
         text: r.message().collect::<Vec<_>>().join("\n"),
         fallback_after: None,
+        refused: Vec::new(),
     }
 }
 
@@ -928,6 +1072,7 @@ fn classify(server: String, stage: Stage, e: &lettre::transport::smtp::Error) ->
         class,
         code,
         text,
+        message_refused: false,
     }
 }
 

@@ -1009,3 +1009,106 @@ fn a_control_field_that_is_only_significant_does_not_hold_back_deformation_alert
     );
     assert_eq!(kinds(&ev), [(Some("f"), W, TransitionKind::Firing)]);
 }
+
+#[test]
+fn a_firing_silenced_after_earlier_notified_episodes_is_told_when_the_silence_ends() {
+    // No repeat_every: the "tell once when the silence ends" reminder is the only one.
+    let r = rules(&[rule("change_n", Level::Warning, 0.030)]);
+    let ev = run(
+        &r,
+        &[
+            epoch(1, day(0), vec![field("f", 0.040)]),
+            epoch(2, day(30), vec![field("f", 0.0)]),
+        ],
+    );
+    assert_eq!(notified(&ev[0]).len(), 1);
+    assert_eq!(kinds(&ev[1]), [(Some("f"), W, TransitionKind::Resolved)]);
+    assert_eq!(notified(&ev[1]).len(), 1);
+    let silence = Silence {
+        structure: S.into(),
+        field: None,
+        metric: None,
+        from: day(50),
+        until: day(65),
+        who: "eng".into(),
+        reason: "spillway works".into(),
+    };
+    let silences = std::slice::from_ref(&silence);
+    let e3 = epoch(3, day(54), vec![field("f", 0.040)]);
+    let ev = evaluate(&r, &ev[1].states, &e3, silences, day(54));
+    assert_eq!(kinds(&ev), [(Some("f"), W, TransitionKind::Firing)]);
+    assert!(!ev.transitions[0].notify);
+    assert_eq!(state(&ev, Some("f"), W).last_notified_at, None);
+    let ev = tick(&r, &ev.states, Some(day(54)), silences, day(60));
+    assert!(ev.transitions.is_empty());
+    let ev = tick(&r, &ev.states, Some(day(54)), silences, day(66));
+    assert_eq!(kinds(&ev), [(Some("f"), W, TransitionKind::Reminder)]);
+    assert!(ev.transitions[0].notify);
+    let ev = tick(&r, &ev.states, Some(day(54)), silences, day(67));
+    assert!(ev.transitions.is_empty(), "told once only");
+}
+
+#[test]
+fn an_acknowledged_pending_alert_that_is_cancelled_forgets_the_acknowledgement() {
+    let mut w = rule("change_n", Level::Warning, 0.030);
+    w.persistence = Some(2);
+    w.repeat_every = Some("1d".into());
+    let r = rules(&[w]);
+    let ev = run(&r, &[epoch(1, day(0), vec![field("f", 0.040)])]);
+    assert_eq!(kinds(&ev[0]), [(Some("f"), W, TransitionKind::Pending)]);
+    let (acked, _) = acknowledge(state(&ev[0], Some("f"), W), ack_now()).unwrap();
+    let ev = evaluate(
+        &r,
+        &[acked],
+        &epoch(2, day(7), vec![field("f", 0.0)]),
+        &[],
+        day(7),
+    );
+    assert_eq!(kinds(&ev), [(Some("f"), W, TransitionKind::Cancelled)]);
+    assert_eq!(state(&ev, Some("f"), W).acknowledged, None);
+
+    // A later, unrelated firing of the same field and rule is reminded.
+    let mut states = ev.states;
+    for (i, d) in [(3, 60), (4, 67)] {
+        let ev = evaluate(
+            &r,
+            &states,
+            &epoch(i, day(d), vec![field("f", 0.040)]),
+            &[],
+            day(d),
+        );
+        states = ev.states;
+    }
+    assert_eq!(state_in(&states, W).phase, Phase::Firing);
+    let ev = tick(&r, &states, Some(day(67)), &[], day(68));
+    assert_eq!(kinds(&ev), [(Some("f"), W, TransitionKind::Reminder)]);
+}
+
+fn state_in<'a>(states: &'a [AlertState], alert: &str) -> &'a AlertState {
+    states.iter().find(|s| s.alert == alert).unwrap()
+}
+
+#[test]
+fn a_chi2_that_cannot_be_computed_neither_advances_nor_cancels_a_significant_rule() {
+    let mut w = rule("change_n", Level::Warning, 0.030);
+    w.persistence = Some(2);
+    w.require_significant = true;
+    let r = rules(&[w]);
+    // A singular covariance: chi² NaN, and so `significant` false.
+    let mut nan = field("f", 0.040);
+    nan.vs_reference.chi2 = f64::NAN;
+    nan.vs_reference.significant = false;
+    let ev = run(
+        &r,
+        &[
+            epoch(1, day(0), vec![field("f", 0.040)]),
+            epoch(2, day(7), vec![nan]),
+            epoch(3, day(14), vec![field("f", 0.040)]),
+        ],
+    );
+    assert_eq!(kinds(&ev[0]), [(Some("f"), W, TransitionKind::Pending)]);
+    assert!(ev[1].transitions.is_empty(), "{:?}", kinds(&ev[1]));
+    let st = state(&ev[1], Some("f"), W);
+    assert_eq!((st.phase, st.over_count), (Phase::Pending, 1));
+    assert_eq!(kinds(&ev[2]), [(Some("f"), W, TransitionKind::Firing)]);
+}

@@ -598,9 +598,11 @@ pub struct AlertState {
     pub last_value: Option<f64>,
     /// Epoch of the last observation.
     pub last_epoch_id: Option<i64>,
-    /// Evaluation time of the last notified transition.
+    /// Evaluation time of the last notified transition of the current episode (reset when the
+    /// alert starts firing again).
     pub last_notified_at: Option<DateTime<Utc>>,
-    /// Acknowledgement of the current firing (cleared on resolution).
+    /// Acknowledgement of the current firing or pending streak (cleared on resolution and on
+    /// cancellation).
     pub acknowledged: Option<Ack>,
 }
 
@@ -787,6 +789,10 @@ impl<'a> Machine<'a> {
         if from != to {
             st.phase = to;
             st.since = Some(self.now);
+            if to == Phase::Firing {
+                // A new episode: nothing of it has been told yet (see `reminders`).
+                st.last_notified_at = None;
+            }
         }
         if to == Phase::Resolved {
             st.acknowledged = None;
@@ -987,6 +993,11 @@ fn observe(rule: &Rule, f: &FieldInput) -> Option<Obs> {
             if !v.is_finite() {
                 return None;
             }
+            // A chi² that could not be computed (singular covariance, NaN inputs) says nothing
+            // about significance: not "below", which would cancel a pending streak.
+            if rule.require_significant && !c.chi2.is_finite() {
+                return None;
+            }
             let value = mag(m, v);
             let over_limit = value > rule.above;
             let gate = (over_limit && rule.require_significant && !c.significant).then(|| {
@@ -1076,6 +1087,10 @@ fn deformation(m: &mut Machine<'_>, input: &EpochInput) {
                             st.over_count >= rule.persistence && elapsed >= rule.min_duration;
                         if ready {
                             st.phase = Phase::Firing;
+                            // A new episode: nothing of it has been told yet, whatever was
+                            // told of earlier ones (a silenced firing is told once the
+                            // silence ends, see `reminders`).
+                            st.last_notified_at = None;
                             kind = Some(TransitionKind::Firing);
                             message = format!(
                                 "{} {}: {value_text} > {} ({} epoch(s) over the limit since {})",
@@ -1103,6 +1118,8 @@ fn deformation(m: &mut Machine<'_>, input: &EpochInput) {
                         st.phase = Phase::Inactive;
                         st.over_count = 0;
                         st.first_over_at = None;
+                        // The acknowledgement was of this streak; a later one is news.
+                        st.acknowledged = None;
                         kind = Some(TransitionKind::Cancelled);
                         message = format!(
                             "{} {}: {value_text} back under the limit before firing{}",

@@ -823,6 +823,8 @@ fn moved_control_fields_hold_back_the_epoch_with_one_data_quality_alert() {
     let t = &ev.transitions[0];
     assert!(t.notify);
     assert!(t.message.contains("000_000"), "{}", t.message);
+    // It holds back alarm firings: it goes out at their level (to the alarm recipients).
+    assert_eq!(t.level, Level::Alarm);
     // Held back: 9 × (warning + alarm) firings + f's resolution + the control field's own
     // warning (it is over the 0.030 limit too) = 20.
     assert!(t.message.contains("20 transition(s)"), "{}", t.message);

@@ -99,6 +99,40 @@ impl RecipientLists {
             Some(Level::Warning) | None => &self.warning,
         }
     }
+
+    /// The recipients of a mail reporting transitions at `levels` (a resolution counts at the
+    /// level it had): the union of the lists of every level present, each address once, in
+    /// list order (alarm list first). Nobody on the alarm list misses an alarm's news because
+    /// the same mail also holds a warning, and the reverse.
+    pub fn for_levels(&self, levels: impl IntoIterator<Item = Level>) -> Vec<Mailbox> {
+        let mut alarm = false;
+        let mut warning = false;
+        for l in levels {
+            match l {
+                Level::Alarm => alarm = true,
+                Level::Warning => warning = true,
+            }
+        }
+        if !alarm && !warning {
+            warning = true;
+        }
+        let mut out: Vec<Mailbox> = Vec::new();
+        let lists = [(alarm, &self.alarm), (warning, &self.warning)];
+        for m in lists
+            .iter()
+            .filter(|(on, _)| *on)
+            .flat_map(|(_, l)| l.iter())
+        {
+            let addr: &str = m.email.as_ref();
+            if !out.iter().any(|o| {
+                let seen: &str = o.email.as_ref();
+                seen.eq_ignore_ascii_case(addr)
+            }) {
+                out.push(m.clone());
+            }
+        }
+        out
+    }
 }
 
 /// One row of the per-field table.
@@ -180,9 +214,10 @@ pub struct Composed {
     pub message_id: String,
     /// Its subject.
     pub subject: String,
-    /// The level that chose the recipients (`None`: resolutions only).
+    /// The highest level of the mail's new (not resolved) transitions, for the subject
+    /// (`None`: resolutions only).
     pub level: Option<Level>,
-    /// The recipients.
+    /// The recipients: every list of a level the mail reports ([`RecipientLists::for_levels`]).
     pub to: Vec<Mailbox>,
     /// The text part.
     pub text: String,
@@ -464,7 +499,9 @@ fn compose_about(
         .filter(|t| t.kind != TransitionKind::Resolved)
         .map(|t| t.level)
         .max();
-    let to = input.recipients.for_level(level).to_vec();
+    let to = input
+        .recipients
+        .for_levels(reported.iter().map(|t| t.level));
     let subject = subject(input.structure, about, level, &reported);
 
     // Field rows: one per field with a reported transition or a still-firing alert.
@@ -1004,7 +1041,10 @@ mod tests {
             c.subject,
             "[ALARM] klimkowka-downstream: 2 fields firing, 1 resolved (epoch 2026-12-12 08:00)"
         );
-        assert_eq!(c.to, l.alarm);
+        // An alarm and warnings in one mail: both lists, each address once.
+        let mut both = l.alarm.clone();
+        both.extend(l.warning.clone());
+        assert_eq!(c.to, both);
         assert_eq!(
             c.message_id,
             "<damwatch.klimkowka-downstream.42.0@dam.example.org>"
@@ -1035,6 +1075,20 @@ mod tests {
                 .starts_with("[RESOLVED] klimkowka-downstream: 1 resolved")
         );
         assert_eq!(c.to, l.warning);
+
+        // An alarm's resolution goes to the alarm list (the level it had).
+        let alarm_resolved = [transition(
+            Some("001_002"),
+            "alarm:change_n",
+            Level::Alarm,
+            TransitionKind::Resolved,
+        )];
+        let c = compose(&MailInput {
+            transitions: &alarm_resolved,
+            ..input.clone()
+        })
+        .unwrap();
+        assert_eq!(c.to, l.alarm);
 
         // A time-driven mail (overdue): its own Message-ID series, no field table, the time
         // in the subject instead of an epoch.

@@ -1342,6 +1342,15 @@ pub fn evaluate(
         deformation(&mut trial, input);
         let held = trial.transitions.len();
         let notifying = trial.transitions.iter().filter(|t| t.notify).count();
+        // The alert goes to the people the held-back emails would have reached: its level is
+        // the highest of the notifying transitions it holds back.
+        let level = trial
+            .transitions
+            .iter()
+            .filter(|t| t.notify)
+            .map(|t| t.level)
+            .max()
+            .unwrap_or(Level::Warning);
         let (kind, to) = if m.phase(None, SYSTEM_CONTROL_MOVED) == Phase::Firing {
             (TransitionKind::Event, Phase::Firing)
         } else {
@@ -1360,6 +1369,9 @@ pub fn evaluate(
                 moved.join("; ")
             ),
         );
+        if let Some(t) = m.transitions.last_mut() {
+            t.level = level;
+        }
     }
     m.finish(silences)
 }

@@ -703,18 +703,40 @@ fn data_packet(streams: &[Vec<u8>]) -> Vec<u8> {
     p
 }
 
-/// A complete E57 file: one scan with `prototype` (XML elements) and `records`, whose binary
-/// section holds `packets`.
-fn build_e57(prototype: &str, records: u64, packets: &[u8]) -> Vec<u8> {
+/// A compressed vector section starting at logical offset `at`, its data packets right behind
+/// its 32-byte header.
+fn cv_section(at: usize, packets: &[u8]) -> Vec<u8> {
+    let mut s = vec![1u8];
+    s.extend_from_slice(&[0; 7]);
+    s.extend_from_slice(&((32 + packets.len()) as u64).to_le_bytes());
+    s.extend_from_slice(&phys(at + 32).to_le_bytes());
+    s.extend_from_slice(&0u64.to_le_bytes());
+    s.extend_from_slice(packets);
+    s
+}
+
+/// One `data3D` child: a scan of `records` with `prototype` whose section is at `file_offset`.
+fn scan_xml(guid: &str, file_offset: u64, records: u64, prototype: &str) -> String {
+    format!(
+        r#"<vectorChild type="Structure">
+<guid type="String"><![CDATA[{guid}]]></guid>
+<points type="CompressedVector" fileOffset="{file_offset}" recordCount="{records}">
+<prototype type="Structure">{prototype}</prototype>
+<codecs type="Vector" allowHeterogeneousChildren="1"></codecs>
+</points>
+</vectorChild>
+"#
+    )
+}
+
+/// A complete E57 file: `sections` at logical (= physical) offset 48, then the XML section with
+/// `data3d` as the children of `data3D` and `extra` before `images2D`.
+fn e57_file(sections: &[u8], data3d: &str, extra: &str) -> Vec<u8> {
     let mut logical = vec![0u8; 48];
-    // Compressed vector section header at logical (= physical) offset 48.
-    let section_len = (32 + packets.len()) as u64;
-    logical.push(1);
-    logical.extend_from_slice(&[0; 7]);
-    logical.extend_from_slice(&section_len.to_le_bytes());
-    logical.extend_from_slice(&phys(80).to_le_bytes());
-    logical.extend_from_slice(&0u64.to_le_bytes());
-    logical.extend_from_slice(packets);
+    logical.extend_from_slice(sections);
+    while !logical.len().is_multiple_of(4) {
+        logical.push(0);
+    }
     let xml = format!(
         r#"<?xml version="1.0" encoding="UTF-8"?>
 <e57Root type="Structure" xmlns="http://www.astm.org/COMMIT/E57/2010-e57-v1.0">
@@ -723,15 +745,8 @@ fn build_e57(prototype: &str, records: u64, packets: &[u8]) -> Vec<u8> {
 <versionMajor type="Integer">1</versionMajor>
 <versionMinor type="Integer">0</versionMinor>
 <data3D type="Vector" allowHeterogeneousChildren="1">
-<vectorChild type="Structure">
-<guid type="String"><![CDATA[{{scan}}]]></guid>
-<points type="CompressedVector" fileOffset="48" recordCount="{records}">
-<prototype type="Structure">{prototype}</prototype>
-<codecs type="Vector" allowHeterogeneousChildren="1"></codecs>
-</points>
-</vectorChild>
-</data3D>
-<images2D type="Vector" allowHeterogeneousChildren="1"></images2D>
+{data3d}</data3D>
+{extra}<images2D type="Vector" allowHeterogeneousChildren="1"></images2D>
 </e57Root>
 "#
     );
@@ -745,6 +760,16 @@ fn build_e57(prototype: &str, records: u64, packets: &[u8]) -> Vec<u8> {
         xml.len() as u64,
     );
     paginate(&logical)
+}
+
+/// A complete E57 file: one scan with `prototype` (XML elements) and `records`, whose binary
+/// section holds `packets`.
+fn build_e57(prototype: &str, records: u64, packets: &[u8]) -> Vec<u8> {
+    e57_file(
+        &cv_section(48, packets),
+        &scan_xml("{scan}", 48, records, prototype),
+        "",
+    )
 }
 
 const XYZ_1BIT: &str = r#"<cartesianX type="Integer" minimum="0" maximum="1"/><cartesianY type="Integer" minimum="0" maximum="1"/><cartesianZ type="Integer" minimum="0" maximum="1"/>"#;
@@ -830,6 +855,56 @@ fn hand_built_e57_files_read_and_hostile_ones_fail_cleanly() {
     );
     let p = write_file(tmp.path(), "no-xyz.e57", &bad);
     assert_error_names_file(&read_e57(&p).unwrap_err(), &p, "neither cartesian");
+}
+
+#[test]
+fn e57_xml_with_many_namespaces_or_deep_nesting_is_refused_before_parsing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let section = cv_section(48, &data_packet(&[vec![0x0f], vec![0x00], vec![0xff]]));
+    let scan = scan_xml("{scan}", 48, 8, XYZ_1BIT);
+
+    // 10 000 nested elements, each declaring a new prefix (about 300 KB of XML): the XML parser
+    // would need O(D³) time for it, minutes at this size. Refused at the 65th declaration.
+    let d = 10_000;
+    let nest: String = (0..d)
+        .map(|i| format!(r#"<n{i} xmlns:p{i}="u">"#))
+        .chain((0..d).rev().map(|i| format!("</n{i}>")))
+        .collect();
+    let p = write_file(tmp.path(), "xmlns.e57", &e57_file(&section, &scan, &nest));
+    assert_error_names_file(&read_e57(&p).unwrap_err(), &p, "more than 64 namespaces");
+
+    // Plain nesting far deeper than any E57 document.
+    let nest: String = "<a>".repeat(1000) + &"</a>".repeat(1000);
+    let p = write_file(tmp.path(), "deep.e57", &e57_file(&section, &scan, &nest));
+    assert_error_names_file(&read_e57(&p).unwrap_err(), &p, "more than 256 levels");
+
+    // A document type declaration could define entities that expand to elements.
+    let mut doc = e57_file(&section, &scan, "");
+    let logical = unpaginate(&doc);
+    let xml_at = u64::from_le_bytes(logical[24..32].try_into().unwrap()) as usize;
+    let mut l = logical.clone();
+    let decl = b"<!DOCTYPE e57Root>\n";
+    let at = xml_at + l[xml_at..].iter().position(|&b| b == b'\n').unwrap() + 1;
+    l.splice(at..at, decl.iter().copied());
+    let xml_len = u64::from_le_bytes(l[32..40].try_into().unwrap()) + decl.len() as u64;
+    let pages = l.len().div_ceil(1020) as u64;
+    set_header(&mut l, pages * 1024, xml_at as u64, xml_len);
+    doc = paginate(&l);
+    let p = write_file(tmp.path(), "doctype.e57", &doc);
+    assert_error_names_file(&read_e57(&p).unwrap_err(), &p, "document type");
+
+    // Within the bounds, and with `xmlns`, `<` and deep-looking markup inside comments, CDATA,
+    // attribute values and processing instructions (none of which count), the file reads.
+    let noise = "<x>".repeat(300);
+    let quiet = format!(
+        r#"<!-- {noise} xmlns xmlns:a="u" - > --><?pi {noise} xmlns ?><e57x:ext xmlns:e57x="urn:x" note="{} xmlns:q='u' &lt;a/>"/><name type="String"><![CDATA[{noise} xmlns:z="u" ]] >]]></name>{}{}"#,
+        "xmlns ".repeat(100),
+        "<b>".repeat(240),
+        "</b>".repeat(240),
+    );
+    let p = write_file(tmp.path(), "quiet.e57", &e57_file(&section, &scan, &quiet));
+    let (_, scans) = read_e57(&p).unwrap();
+    assert_eq!(scans[0].len(), 8);
 }
 
 #[test]

@@ -17,6 +17,11 @@
 //!   bytes that actually follow it. A header that claims a 4 GB XML section in a small file is
 //!   rejected before anything is allocated for it; the crate itself would also refuse XML larger
 //!   than [`MAX_XML_BYTES`], but only after the allocation-free check here has already said why.
+//! - The XML section is then scanned byte by byte, page by page, before the crate parses it:
+//!   more than [`MAX_XML_NAMESPACES`] namespace declarations, elements nested deeper than
+//!   [`MAX_XML_DEPTH`], or a document type declaration are refused. The XML parser copies the
+//!   namespaces in scope into every element that declares one, so a few hundred KB of nested
+//!   declarations would otherwise take minutes and, at a few MB, hours and gigabytes.
 //! - Each scan's record count times its record size (in bits, from the prototype) must fit in
 //!   the file. A prototype whose every field is constant (zero bits) is refused: the crate would
 //!   generate such points without reading anything, without end.
@@ -79,6 +84,17 @@ const READ_AHEAD_SLACK_BYTES: f64 = 1024.0 * 1024.0;
 /// records' own bytes. Files of libE57Format and the `e57` crate, with packets of about 64 KiB,
 /// spend about 0.5 %.
 const READ_OVERHEAD_FACTOR: f64 = 1.05;
+/// Most namespace declarations (`xmlns` and `xmlns:prefix` attributes) accepted in the XML
+/// section. Real files declare a handful: the E57 namespace and one per extension. The XML
+/// parser copies every namespace in scope into each element that declares one, so many nested
+/// declarations cost time cubic and memory quadratic in their number.
+pub const MAX_XML_NAMESPACES: u32 = 64;
+/// Deepest element nesting accepted in the XML section. Real files nest about 10 levels; a
+/// nesting far deeper is not an E57 document and is refused before the XML parser spends time
+/// and memory on it.
+pub const MAX_XML_DEPTH: u32 = 256;
+/// Logical bytes of the XML section scanned at a time.
+const XML_SCAN_BYTES: usize = 64 * 1024;
 
 /// GPS epoch (1980-01-06T00:00:00Z) as Unix seconds.
 const GPS_EPOCH_UNIX_S: i64 = 315_964_800;
@@ -474,10 +490,201 @@ fn check_header(path: &Path, file: &mut File) -> Result<u64, CloudError> {
             "the XML section of {xml_len} bytes is larger than the {MAX_XML_BYTES} bytes supported"
         )));
     }
+    check_xml_shape(path, file, logical_start, xml_len)?;
     // The crate reads the header again from the current position.
     file.seek(SeekFrom::Start(0))
         .map_err(|e| CloudError::io(path, e))?;
     Ok(len)
+}
+
+/// Physical file offset of a logical (checksum-free) offset.
+fn physical(logical: u64) -> u64 {
+    logical / PAGE_PAYLOAD_BYTES * PAGE_BYTES + logical % PAGE_PAYLOAD_BYTES
+}
+
+/// Fills `buf` with the logical bytes from logical offset `start`, skipping page checksums.
+/// The checksums are not verified here: the crate verifies them when it reads the same pages.
+fn read_logical(file: &mut File, start: u64, buf: &mut [u8]) -> std::io::Result<()> {
+    let mut pos = start;
+    let mut filled = 0;
+    while filled < buf.len() {
+        let in_page = (pos % PAGE_PAYLOAD_BYTES) as usize;
+        let n = (PAGE_PAYLOAD_BYTES as usize - in_page).min(buf.len() - filled);
+        file.seek(SeekFrom::Start(physical(pos)))?;
+        file.read_exact(&mut buf[filled..filled + n])?;
+        filled += n;
+        pos += n as u64;
+    }
+    Ok(())
+}
+
+/// Scans the XML section (`len` logical bytes from logical offset `start`) for the shapes the
+/// XML parser handles badly (see [`XmlShape`]) before the crate parses it.
+fn check_xml_shape(path: &Path, file: &mut File, start: u64, len: u64) -> Result<(), CloudError> {
+    let mut shape = XmlShape::default();
+    let mut buf = vec![0u8; XML_SCAN_BYTES];
+    let mut done = 0u64;
+    while done < len {
+        let n = (len - done).min(XML_SCAN_BYTES as u64) as usize;
+        read_logical(file, start + done, &mut buf[..n]).map_err(|e| CloudError::io(path, e))?;
+        shape.feed(&buf[..n]).map_err(|(at, why)| {
+            CloudError::invalid(
+                path,
+                Format::E57,
+                format!("the XML section {why} (at byte {})", done + at as u64),
+            )
+        })?;
+        done += n as u64;
+    }
+    Ok(())
+}
+
+/// Where [`XmlShape`] is in the markup.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+enum XmlState {
+    /// Character data between tags.
+    #[default]
+    Text,
+    /// Just after `<`.
+    Open,
+    /// Just after `<!`.
+    Bang,
+    /// Inside a start tag (`end == false`) or an end tag, outside attribute values.
+    Tag { end: bool },
+    /// Inside an attribute value of a start tag, quoted with `quote`.
+    Value { quote: u8 },
+    /// Inside `<!-- … -->`.
+    Comment,
+    /// Inside `<![CDATA[ … ]]>`.
+    CData,
+    /// Inside `<? … ?>` (the XML declaration or a processing instruction).
+    Pi,
+}
+
+/// A byte scan of XML that counts namespace declarations and tracks element depth, stopping at
+/// the first that exceeds [`MAX_XML_NAMESPACES`] or [`MAX_XML_DEPTH`].
+///
+/// It errs on the side of counting: every `xmlns` inside a tag outside quotes counts (also as
+/// part of a longer name), and markup that could hide elements from the scan is refused rather
+/// than skipped: a document type declaration (E57 has none) can define entities that expand to
+/// elements. Comments, CDATA sections and processing instructions are skipped up to their first
+/// terminator, where XML ends them too.
+#[derive(Debug, Default)]
+struct XmlShape {
+    state: XmlState,
+    depth: u32,
+    namespaces: u32,
+    /// Bytes of `xmlns` matched so far at the current position of a tag.
+    matched: usize,
+    /// The two bytes before the current one in the current markup (for `/>`, `-->`, `]]>`, `?>`).
+    prev: u8,
+    prev2: u8,
+}
+
+impl XmlShape {
+    /// Scans the next bytes. On error, returns the index in `bytes` and the reason.
+    fn feed(&mut self, bytes: &[u8]) -> Result<(), (usize, String)> {
+        for (i, &b) in bytes.iter().enumerate() {
+            let ended = |s: &Self, last: u8| b == b'>' && s.prev == last && s.prev2 == last;
+            let next = match self.state {
+                XmlState::Text => {
+                    if b == b'<' {
+                        XmlState::Open
+                    } else {
+                        XmlState::Text
+                    }
+                }
+                XmlState::Open => match b {
+                    b'!' => XmlState::Bang,
+                    b'?' => XmlState::Pi,
+                    b'/' => XmlState::Tag { end: true },
+                    _ => {
+                        self.matched = 0;
+                        self.tag_byte(b, false, i)?
+                    }
+                },
+                XmlState::Bang => match b {
+                    b'-' => XmlState::Comment,
+                    b'[' => XmlState::CData,
+                    _ => {
+                        return Err((
+                            i,
+                            "has a document type or other declaration (`<!`), which E57 does not use"
+                                .into(),
+                        ));
+                    }
+                },
+                XmlState::Tag { end } => self.tag_byte(b, end, i)?,
+                XmlState::Value { quote } => {
+                    if b == quote {
+                        XmlState::Tag { end: false }
+                    } else {
+                        XmlState::Value { quote }
+                    }
+                }
+                XmlState::Comment if ended(self, b'-') => XmlState::Text,
+                XmlState::CData if ended(self, b']') => XmlState::Text,
+                XmlState::Pi if b == b'>' && self.prev == b'?' => XmlState::Text,
+                s @ (XmlState::Comment | XmlState::CData | XmlState::Pi) => s,
+            };
+            if next != self.state {
+                // Terminators are matched within one construct only.
+                self.prev = 0;
+                self.prev2 = 0;
+            } else {
+                self.prev2 = self.prev;
+                self.prev = b;
+            }
+            self.state = next;
+        }
+        Ok(())
+    }
+
+    /// One byte of a tag outside quotes: counts `xmlns`, follows quotes, and at `>` updates
+    /// the depth. Returns the next state.
+    fn tag_byte(&mut self, b: u8, end: bool, i: usize) -> Result<XmlState, (usize, String)> {
+        const XMLNS: &[u8] = b"xmlns";
+        if b == XMLNS[self.matched] {
+            self.matched += 1;
+            if self.matched == XMLNS.len() {
+                self.matched = 0;
+                self.namespaces += 1;
+                if self.namespaces > MAX_XML_NAMESPACES {
+                    return Err((
+                        i,
+                        format!(
+                            "declares more than {MAX_XML_NAMESPACES} namespaces (xmlns attributes); E57 files declare a handful"
+                        ),
+                    ));
+                }
+            }
+        } else {
+            // `x` does not occur again in `xmlns`, so a mismatch restarts at 0 or 1.
+            self.matched = usize::from(b == XMLNS[0]);
+        }
+        Ok(match b {
+            b'"' | b'\'' if !end => XmlState::Value { quote: b },
+            b'>' if end => {
+                self.depth = self.depth.saturating_sub(1);
+                XmlState::Text
+            }
+            b'>' => {
+                if self.prev != b'/' {
+                    self.depth += 1;
+                    if self.depth > MAX_XML_DEPTH {
+                        return Err((
+                            i,
+                            format!(
+                                "nests elements more than {MAX_XML_DEPTH} levels deep; E57 files nest about 10"
+                            ),
+                        ));
+                    }
+                }
+                XmlState::Text
+            }
+            _ => XmlState::Tag { end },
+        })
+    }
 }
 
 /// Bits a record of this type takes in a data packet (E57 §9: integers use the fewest bits

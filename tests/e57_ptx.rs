@@ -908,6 +908,84 @@ fn e57_xml_with_many_namespaces_or_deep_nesting_is_refused_before_parsing() {
 }
 
 #[test]
+fn e57_scans_must_have_their_own_binary_sections() {
+    let tmp = tempfile::tempdir().unwrap();
+    // One packet of 1-bit coordinates: 1000 bytes a stream, 8000 records, about 3 KB.
+    let packet = data_packet(&[vec![0x0f; 1000], vec![0x33; 1000], vec![0x55; 1000]]);
+    let records = 8000;
+    let section = cv_section(48, &packet);
+    let scans = |k: usize, n: u64| -> String {
+        (0..k)
+            .map(|i| scan_xml(&format!("{{scan-{i}}}"), 48, n, XYZ_1BIT))
+            .collect()
+    };
+
+    // One scan reads.
+    let p = write_file(
+        tmp.path(),
+        "one.e57",
+        &e57_file(&section, &scans(1, records), ""),
+    );
+    assert_eq!(read_e57(&p).unwrap().1[0].len(), 8000);
+
+    // 1000 scans pointing at the same section: each fits the file on its own, together they
+    // declare 8 million points (and would spill 190 MB) from a file of about 300 KB.
+    let p = write_file(
+        tmp.path(),
+        "aliased-many.e57",
+        &e57_file(&section, &scans(1000, records), ""),
+    );
+    let err = E57Source::open(&p).unwrap_err();
+    assert_error_names_file(&err, &p, "scans together declare 8000000 records");
+
+    // Two scans on the same section, few enough records to pass the sum: still refused.
+    let p = write_file(
+        tmp.path(),
+        "aliased-two.e57",
+        &e57_file(&section, &scans(2, 100), ""),
+    );
+    let err = E57Source::open(&p).unwrap_err();
+    assert_error_names_file(&err, &p, "scans 0 and 1 share binary data");
+
+    // Two sections back to back, one scan each: read, every point once.
+    let second_at = 48 + section.len();
+    let mut both = section.clone();
+    both.extend_from_slice(&cv_section(second_at, &packet));
+    let xml = scan_xml("{a}", 48, records, XYZ_1BIT)
+        + &scan_xml("{b}", phys(second_at), records, XYZ_1BIT);
+    let p = write_file(tmp.path(), "two.e57", &e57_file(&both, &xml, ""));
+    let (info, got) = read_e57(&p).unwrap();
+    assert_eq!(info.declared_points, Some(16_000));
+    assert_eq!((got[0].len(), got[1].len()), (8000, 8000));
+
+    // The first section claiming the second one's bytes as well.
+    let mut over = both.clone();
+    over[8..16].copy_from_slice(&(2 * section.len() as u64).to_le_bytes());
+    let xml = scan_xml("{a}", 48, records, XYZ_1BIT)
+        + &scan_xml("{b}", phys(second_at), records, XYZ_1BIT);
+    let p = write_file(tmp.path(), "overlap.e57", &e57_file(&over, &xml, ""));
+    assert_error_names_file(&E57Source::open(&p).unwrap_err(), &p, "share binary data");
+
+    // A section longer than the file, and point data outside the section.
+    let mut long = section.clone();
+    long[8..16].copy_from_slice(&(1u64 << 40).to_le_bytes());
+    let p = write_file(tmp.path(), "long.e57", &e57_file(&long, &scans(1, 8), ""));
+    assert_error_names_file(
+        &E57Source::open(&p).unwrap_err(),
+        &p,
+        "claims 1099511627776 bytes",
+    );
+    let mut away = section.clone();
+    away[16..24].copy_from_slice(&phys(4000).to_le_bytes());
+    let p = write_file(tmp.path(), "away.e57", &e57_file(&away, &scans(1, 8), ""));
+    assert_error_names_file(
+        &E57Source::open(&p).unwrap_err(),
+        &p,
+        "outside its binary section",
+    );
+}
+
+#[test]
 fn hostile_e57_headers_fail_fast_with_the_reason() {
     let tmp = tempfile::tempdir().unwrap();
     let valid = valid_e57(tmp.path());

@@ -23,8 +23,12 @@
 //!   namespaces in scope into every element that declares one, so a few hundred KB of nested
 //!   declarations would otherwise take minutes and, at a few MB, hours and gigabytes.
 //! - Each scan's record count times its record size (in bits, from the prototype) must fit in
-//!   the file. A prototype whose every field is constant (zero bits) is refused: the crate would
-//!   generate such points without reading anything, without end.
+//!   the file, and so must the sum over all scans. A prototype whose every field is constant
+//!   (zero bits) is refused: the crate would generate such points without reading anything,
+//!   without end.
+//! - Each scan with records must have its own binary section: the section header is read here,
+//!   the section must lie inside the file with its point data inside it, and no two scans'
+//!   sections may overlap. Scans pointing at one section would each deliver its points again.
 //! - While reading, the bytes the crate has pulled from the file are compared with the records it
 //!   has delivered. The crate decodes each stream of a data packet into a queue and only yields
 //!   a point once every queue has a value; a crafted file that feeds one stream and starves
@@ -502,6 +506,12 @@ fn physical(logical: u64) -> u64 {
     logical / PAGE_PAYLOAD_BYTES * PAGE_BYTES + logical % PAGE_PAYLOAD_BYTES
 }
 
+/// Logical offset of a physical one, or `None` when it points into a page checksum.
+fn logical(physical: u64) -> Option<u64> {
+    let in_page = physical % PAGE_BYTES;
+    (in_page < PAGE_PAYLOAD_BYTES).then(|| physical / PAGE_BYTES * PAGE_PAYLOAD_BYTES + in_page)
+}
+
 /// Fills `buf` with the logical bytes from logical offset `start`, skipping page checksums.
 /// The checksums are not verified here: the crate verifies them when it reads the same pages.
 fn read_logical(file: &mut File, start: u64, buf: &mut [u8]) -> std::io::Result<()> {
@@ -714,8 +724,88 @@ struct ScanPlan {
     rotation: [[f64; 3]; 3],
     /// Local → world translation, metres.
     translation: [f64; 3],
-    /// Bytes one record takes in the data packets (sum of the prototype's bits / 8).
+    /// Bits one record takes in the data packets (sum of the prototype's bits).
+    record_bits: u64,
+    /// The same in bytes.
     record_bytes: f64,
+}
+
+/// Checks the binary section of every scan with records: its header lies in the file, the
+/// section (as long as its header says) ends inside the file, its data starts inside it, and no
+/// two scans' sections overlap. Scans sharing one section would deliver its points once per
+/// scan, each within the file-size check on its own.
+fn check_sections(
+    path: &Path,
+    file: &mut File,
+    pcs: &[PointCloud],
+    plans: &[ScanPlan],
+    logical_len: u64,
+) -> Result<(), CloudError> {
+    let header_bytes = 32u64;
+    // (logical start, logical end, scan index)
+    let mut ranges: Vec<(u64, u64, usize)> = Vec::with_capacity(pcs.len());
+    for (k, (pc, plan)) in pcs.iter().zip(plans).enumerate() {
+        if plan.records == 0 {
+            continue;
+        }
+        let bad =
+            |reason: String| CloudError::invalid(path, Format::E57, format!("scan {k}: {reason}"));
+        let start = logical(pc.file_offset)
+            .filter(|s| s.saturating_add(header_bytes) <= logical_len)
+            .ok_or_else(|| {
+                bad(format!(
+                    "the binary section offset {} is not inside the file's data",
+                    pc.file_offset
+                ))
+            })?;
+        let mut h = [0u8; 32];
+        read_logical(file, start, &mut h).map_err(|e| CloudError::io(path, e))?;
+        let u64_at = |o: usize| {
+            let mut b = [0u8; 8];
+            b.copy_from_slice(&h[o..o + 8]);
+            u64::from_le_bytes(b)
+        };
+        if h[0] != 1 {
+            return Err(bad(format!(
+                "the binary section at offset {} is not a compressed vector section (id {})",
+                pc.file_offset, h[0]
+            )));
+        }
+        let section_len = u64_at(8);
+        let data_offset = u64_at(16);
+        let end = start
+            .checked_add(section_len)
+            .filter(|e| *e <= logical_len)
+            .ok_or_else(|| {
+                bad(format!(
+                    "the binary section at offset {} claims {section_len} bytes, more than the file's data after it",
+                    pc.file_offset
+                ))
+            })?;
+        let inside = logical(data_offset).is_some_and(|d| d >= start + header_bytes && d < end);
+        if !inside {
+            return Err(bad(format!(
+                "the point data offset {data_offset} is outside its binary section at offset {} ({section_len} bytes)",
+                pc.file_offset
+            )));
+        }
+        ranges.push((start, end, k));
+    }
+    ranges.sort_unstable();
+    for w in ranges.windows(2) {
+        let ((_, a_end, a), (b_start, _, b)) = (w[0], w[1]);
+        if b_start < a_end {
+            let (a, b) = (a.min(b), a.max(b));
+            return Err(CloudError::invalid(
+                path,
+                Format::E57,
+                format!(
+                    "scans {a} and {b} share binary data: their sections overlap (each scan needs its own)"
+                ),
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// Checks one scan descriptor and turns it into a plan and its [`ScanInfo`].
@@ -778,6 +868,7 @@ fn plan_scan(
             records: pc.records,
             rotation,
             translation: pose.translation_m,
+            record_bits: bits,
             record_bytes: bits as f64 / 8.0,
         },
         ScanInfo {
@@ -823,6 +914,9 @@ struct Opened {
 fn open_worker(path: &Path) -> Result<Opened, CloudError> {
     let mut file = File::open(path).map_err(|e| CloudError::io(path, e))?;
     let len = check_header(path, &mut file)?;
+    // A second handle for the section headers, read before any point. It shares the position
+    // with the crate's, which seeks before every page it reads.
+    let mut probe = file.try_clone().map_err(|e| CloudError::io(path, e))?;
     let read = Rc::new(Cell::new(0));
     let counting = CountingFile {
         file,
@@ -844,6 +938,23 @@ fn open_worker(path: &Path) -> Result<Opened, CloudError> {
         plans.push(plan);
         scans.push(info);
     }
+    let need_bits: u128 = plans
+        .iter()
+        .map(|p| u128::from(p.records) * u128::from(p.record_bits))
+        .sum();
+    if need_bits > u128::from(logical_len) * 8 {
+        let declared: u128 = plans.iter().map(|p| u128::from(p.records)).sum();
+        return Err(CloudError::invalid(
+            path,
+            Format::E57,
+            format!(
+                "the {} scans together declare {declared} records ({} bytes), more than the file's {logical_len} bytes of data",
+                plans.len(),
+                need_bits.div_ceil(8)
+            ),
+        ));
+    }
+    check_sections(path, &mut probe, &pcs, &plans, logical_len)?;
     let declared: u128 = plans.iter().map(|p| u128::from(p.records)).sum();
     let acquired_at = pcs
         .iter()
@@ -852,7 +963,8 @@ fn open_worker(path: &Path) -> Result<Opened, CloudError> {
     let info = SourceInfo {
         path: path.to_path_buf(),
         format: Format::E57,
-        // Each scan fits in the file (checked above), so the sum fits in a u64 as well.
+        // All scans' records together fit in the file's bits (checked above), so their sum
+        // fits in a u64 as well.
         declared_points: Some(u64::try_from(declared).unwrap_or(u64::MAX)),
         scans,
         acquired_at,

@@ -556,6 +556,27 @@ fn pts_hostile_input_gives_clear_errors() {
 }
 
 #[test]
+fn pts_blocks_are_bounded_even_when_empty() {
+    let dir = tempfile::tempdir().unwrap();
+    // A count of 0 needs no bytes after it, so 2 bytes a block pass the size check; every
+    // block is a scan. 70 000 of them exceed the bound.
+    let zeros = b"0\n".repeat(70_000);
+    let p = write_bytes(dir.path(), "zeros.pts", &zeros);
+    assert_error(&p, &["line 65537", "more than 65536 blocks"]);
+    // Up to the bound, empty blocks among real ones read as scans.
+    let mut ok = b"0\n".repeat(1000);
+    ok.extend_from_slice(b"1\n1 2 3\n0\n2\n4 5 6\n7 8 9\n");
+    let (p, scans) = read_chunked(
+        &write_bytes(dir.path(), "some-empty.pts", &ok),
+        &ReadOptions::default(),
+        10,
+    )
+    .unwrap();
+    assert_eq!(p, vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0], [7.0, 8.0, 9.0]]);
+    assert_eq!(scans.len(), 1003);
+}
+
+#[test]
 fn ascii_hostile_input_gives_clear_errors() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();

@@ -14,7 +14,8 @@
 //!
 //! Every count is checked against the bytes left in the file before it is trusted (a point line
 //! is at least `0 0 0` and a line end, 6 bytes), so a lying count is an error at its line, not a
-//! long read into nothing.
+//! long read into nothing. At most [`MAX_BLOCKS`] blocks per file: a count of 0 needs no bytes,
+//! so the size check alone does not bound the number of blocks.
 
 use std::fs::File;
 use std::io::{Seek, SeekFrom, Write};
@@ -25,6 +26,10 @@ use super::{CloudError, Format, PointChunk, PointSource, ScanInfo, SourceInfo, c
 
 /// Smallest point line: `0 0 0` plus a line end.
 const MIN_POINT_LINE_BYTES: u64 = 6;
+/// Most blocks (scans) accepted in one file, as for PTX ([`super::ptx::MAX_SCANS`]). A block
+/// costs its [`ScanInfo`] until the file is closed, and an empty one (`0`) only two bytes of
+/// file, so without a bound a file of empty blocks would hold 24 times its size in memory.
+pub const MAX_BLOCKS: usize = super::ptx::MAX_SCANS;
 
 /// Streaming PTS reader.
 #[derive(Debug)]
@@ -97,6 +102,12 @@ impl PtsSource {
                     return Ok(false);
                 }
             };
+            if self.info.scans.len() == MAX_BLOCKS {
+                return Err(self.lines.error_at(
+                    no,
+                    format!("more than {MAX_BLOCKS} blocks (scans) in one file"),
+                ));
+            }
             let remaining = remaining_after(&self.lines);
             // The last line may lack its line end: one byte less.
             let need = count.saturating_mul(MIN_POINT_LINE_BYTES).saturating_sub(1);

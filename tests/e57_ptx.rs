@@ -1247,6 +1247,30 @@ fn hostile_ptx_fails_with_the_file_and_the_reason() {
     );
 }
 
+#[test]
+fn ptx_origin_that_overflows_is_an_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    // Every number is finite, and so are the points, but the header position (not the matrix
+    // translation) transformed by the matrix is 1e300 · 1e300 = inf.
+    let ptx = "1\n2\n1e300 0 0\n1 0 0\n0 1 0\n0 0 1\n1e300 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n0 0 0 0.5\n1 2 3 0.5\n";
+    let p = write_file(tmp.path(), "inf-origin.ptx", ptx.as_bytes());
+    assert_error_names_file(
+        &read_ptx(&p).unwrap_err(),
+        &p,
+        "transformed by the matrix is not finite",
+    );
+    // The same scan with a position that stays finite reads, with that origin.
+    let p = write_file(
+        tmp.path(),
+        "finite-origin.ptx",
+        ptx.replacen("1e300 0 0\n1 0 0", "2 0 0\n1 0 0", 1)
+            .as_bytes(),
+    );
+    let (info, scans) = read_ptx(&p).unwrap();
+    assert_eq!(info.scans[0].origin, Some([2e300, 0.0, 0.0]));
+    assert_eq!(scans[0], vec![[1e300, 2.0, 3.0]]);
+}
+
 // ---------------------------------------------------------------------------------------------
 // Property tests: arbitrary and mutated input gives Ok or Err, never a panic
 

@@ -18,7 +18,9 @@
 //!   position equals the translation (within 1 mm) it is the origin. Otherwise the header
 //!   position is taken as local and transformed like a point: this covers files whose matrix is
 //!   the identity and whose points and header position are already registered, and files whose
-//!   header holds the unregistered position (0 0 0) with the registration in the matrix.
+//!   header holds the unregistered position (0 0 0) with the registration in the matrix. A
+//!   transformed position that overflows to infinity is an error, like any non-finite number
+//!   in the header.
 //!
 //! # Defences against bad files
 //! - Lines are read with a bound of [`MAX_LINE_BYTES`]: a longer line (say a 5 MB line of
@@ -401,6 +403,12 @@ impl Parser {
         } else {
             transform(&matrix, position)
         };
+        // Finite numbers can still overflow in the transform (1e300 · 1e300).
+        if !origin.iter().all(|v| v.is_finite()) {
+            return Err(bad(format!(
+                "the scanner position {position:?} transformed by the matrix is not finite ({origin:?})"
+            )));
+        }
         Ok(ScanHeader {
             cols,
             rows,

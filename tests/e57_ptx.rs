@@ -703,18 +703,40 @@ fn data_packet(streams: &[Vec<u8>]) -> Vec<u8> {
     p
 }
 
-/// A complete E57 file: one scan with `prototype` (XML elements) and `records`, whose binary
-/// section holds `packets`.
-fn build_e57(prototype: &str, records: u64, packets: &[u8]) -> Vec<u8> {
+/// A compressed vector section starting at logical offset `at`, its data packets right behind
+/// its 32-byte header.
+fn cv_section(at: usize, packets: &[u8]) -> Vec<u8> {
+    let mut s = vec![1u8];
+    s.extend_from_slice(&[0; 7]);
+    s.extend_from_slice(&((32 + packets.len()) as u64).to_le_bytes());
+    s.extend_from_slice(&phys(at + 32).to_le_bytes());
+    s.extend_from_slice(&0u64.to_le_bytes());
+    s.extend_from_slice(packets);
+    s
+}
+
+/// One `data3D` child: a scan of `records` with `prototype` whose section is at `file_offset`.
+fn scan_xml(guid: &str, file_offset: u64, records: u64, prototype: &str) -> String {
+    format!(
+        r#"<vectorChild type="Structure">
+<guid type="String"><![CDATA[{guid}]]></guid>
+<points type="CompressedVector" fileOffset="{file_offset}" recordCount="{records}">
+<prototype type="Structure">{prototype}</prototype>
+<codecs type="Vector" allowHeterogeneousChildren="1"></codecs>
+</points>
+</vectorChild>
+"#
+    )
+}
+
+/// A complete E57 file: `sections` at logical (= physical) offset 48, then the XML section with
+/// `data3d` as the children of `data3D` and `extra` before `images2D`.
+fn e57_file(sections: &[u8], data3d: &str, extra: &str) -> Vec<u8> {
     let mut logical = vec![0u8; 48];
-    // Compressed vector section header at logical (= physical) offset 48.
-    let section_len = (32 + packets.len()) as u64;
-    logical.push(1);
-    logical.extend_from_slice(&[0; 7]);
-    logical.extend_from_slice(&section_len.to_le_bytes());
-    logical.extend_from_slice(&phys(80).to_le_bytes());
-    logical.extend_from_slice(&0u64.to_le_bytes());
-    logical.extend_from_slice(packets);
+    logical.extend_from_slice(sections);
+    while !logical.len().is_multiple_of(4) {
+        logical.push(0);
+    }
     let xml = format!(
         r#"<?xml version="1.0" encoding="UTF-8"?>
 <e57Root type="Structure" xmlns="http://www.astm.org/COMMIT/E57/2010-e57-v1.0">
@@ -723,15 +745,8 @@ fn build_e57(prototype: &str, records: u64, packets: &[u8]) -> Vec<u8> {
 <versionMajor type="Integer">1</versionMajor>
 <versionMinor type="Integer">0</versionMinor>
 <data3D type="Vector" allowHeterogeneousChildren="1">
-<vectorChild type="Structure">
-<guid type="String"><![CDATA[{{scan}}]]></guid>
-<points type="CompressedVector" fileOffset="48" recordCount="{records}">
-<prototype type="Structure">{prototype}</prototype>
-<codecs type="Vector" allowHeterogeneousChildren="1"></codecs>
-</points>
-</vectorChild>
-</data3D>
-<images2D type="Vector" allowHeterogeneousChildren="1"></images2D>
+{data3d}</data3D>
+{extra}<images2D type="Vector" allowHeterogeneousChildren="1"></images2D>
 </e57Root>
 "#
     );
@@ -745,6 +760,16 @@ fn build_e57(prototype: &str, records: u64, packets: &[u8]) -> Vec<u8> {
         xml.len() as u64,
     );
     paginate(&logical)
+}
+
+/// A complete E57 file: one scan with `prototype` (XML elements) and `records`, whose binary
+/// section holds `packets`.
+fn build_e57(prototype: &str, records: u64, packets: &[u8]) -> Vec<u8> {
+    e57_file(
+        &cv_section(48, packets),
+        &scan_xml("{scan}", 48, records, prototype),
+        "",
+    )
 }
 
 const XYZ_1BIT: &str = r#"<cartesianX type="Integer" minimum="0" maximum="1"/><cartesianY type="Integer" minimum="0" maximum="1"/><cartesianZ type="Integer" minimum="0" maximum="1"/>"#;
@@ -830,6 +855,134 @@ fn hand_built_e57_files_read_and_hostile_ones_fail_cleanly() {
     );
     let p = write_file(tmp.path(), "no-xyz.e57", &bad);
     assert_error_names_file(&read_e57(&p).unwrap_err(), &p, "neither cartesian");
+}
+
+#[test]
+fn e57_xml_with_many_namespaces_or_deep_nesting_is_refused_before_parsing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let section = cv_section(48, &data_packet(&[vec![0x0f], vec![0x00], vec![0xff]]));
+    let scan = scan_xml("{scan}", 48, 8, XYZ_1BIT);
+
+    // 10 000 nested elements, each declaring a new prefix (about 300 KB of XML): the XML parser
+    // would need O(D³) time for it, minutes at this size. Refused at the 65th declaration.
+    let d = 10_000;
+    let nest: String = (0..d)
+        .map(|i| format!(r#"<n{i} xmlns:p{i}="u">"#))
+        .chain((0..d).rev().map(|i| format!("</n{i}>")))
+        .collect();
+    let p = write_file(tmp.path(), "xmlns.e57", &e57_file(&section, &scan, &nest));
+    assert_error_names_file(&read_e57(&p).unwrap_err(), &p, "more than 64 namespaces");
+
+    // Plain nesting far deeper than any E57 document.
+    let nest: String = "<a>".repeat(1000) + &"</a>".repeat(1000);
+    let p = write_file(tmp.path(), "deep.e57", &e57_file(&section, &scan, &nest));
+    assert_error_names_file(&read_e57(&p).unwrap_err(), &p, "more than 256 levels");
+
+    // A document type declaration could define entities that expand to elements.
+    let mut doc = e57_file(&section, &scan, "");
+    let logical = unpaginate(&doc);
+    let xml_at = u64::from_le_bytes(logical[24..32].try_into().unwrap()) as usize;
+    let mut l = logical.clone();
+    let decl = b"<!DOCTYPE e57Root>\n";
+    let at = xml_at + l[xml_at..].iter().position(|&b| b == b'\n').unwrap() + 1;
+    l.splice(at..at, decl.iter().copied());
+    let xml_len = u64::from_le_bytes(l[32..40].try_into().unwrap()) + decl.len() as u64;
+    let pages = l.len().div_ceil(1020) as u64;
+    set_header(&mut l, pages * 1024, xml_at as u64, xml_len);
+    doc = paginate(&l);
+    let p = write_file(tmp.path(), "doctype.e57", &doc);
+    assert_error_names_file(&read_e57(&p).unwrap_err(), &p, "document type");
+
+    // Within the bounds, and with `xmlns`, `<` and deep-looking markup inside comments, CDATA,
+    // attribute values and processing instructions (none of which count), the file reads.
+    let noise = "<x>".repeat(300);
+    let quiet = format!(
+        r#"<!-- {noise} xmlns xmlns:a="u" - > --><?pi {noise} xmlns ?><e57x:ext xmlns:e57x="urn:x" note="{} xmlns:q='u' &lt;a/>"/><name type="String"><![CDATA[{noise} xmlns:z="u" ]] >]]></name>{}{}"#,
+        "xmlns ".repeat(100),
+        "<b>".repeat(240),
+        "</b>".repeat(240),
+    );
+    let p = write_file(tmp.path(), "quiet.e57", &e57_file(&section, &scan, &quiet));
+    let (_, scans) = read_e57(&p).unwrap();
+    assert_eq!(scans[0].len(), 8);
+}
+
+#[test]
+fn e57_scans_must_have_their_own_binary_sections() {
+    let tmp = tempfile::tempdir().unwrap();
+    // One packet of 1-bit coordinates: 1000 bytes a stream, 8000 records, about 3 KB.
+    let packet = data_packet(&[vec![0x0f; 1000], vec![0x33; 1000], vec![0x55; 1000]]);
+    let records = 8000;
+    let section = cv_section(48, &packet);
+    let scans = |k: usize, n: u64| -> String {
+        (0..k)
+            .map(|i| scan_xml(&format!("{{scan-{i}}}"), 48, n, XYZ_1BIT))
+            .collect()
+    };
+
+    // One scan reads.
+    let p = write_file(
+        tmp.path(),
+        "one.e57",
+        &e57_file(&section, &scans(1, records), ""),
+    );
+    assert_eq!(read_e57(&p).unwrap().1[0].len(), 8000);
+
+    // 1000 scans pointing at the same section: each fits the file on its own, together they
+    // declare 8 million points (and would spill 190 MB) from a file of about 300 KB.
+    let p = write_file(
+        tmp.path(),
+        "aliased-many.e57",
+        &e57_file(&section, &scans(1000, records), ""),
+    );
+    let err = E57Source::open(&p).unwrap_err();
+    assert_error_names_file(&err, &p, "scans together declare 8000000 records");
+
+    // Two scans on the same section, few enough records to pass the sum: still refused.
+    let p = write_file(
+        tmp.path(),
+        "aliased-two.e57",
+        &e57_file(&section, &scans(2, 100), ""),
+    );
+    let err = E57Source::open(&p).unwrap_err();
+    assert_error_names_file(&err, &p, "scans 0 and 1 share binary data");
+
+    // Two sections back to back, one scan each: read, every point once.
+    let second_at = 48 + section.len();
+    let mut both = section.clone();
+    both.extend_from_slice(&cv_section(second_at, &packet));
+    let xml = scan_xml("{a}", 48, records, XYZ_1BIT)
+        + &scan_xml("{b}", phys(second_at), records, XYZ_1BIT);
+    let p = write_file(tmp.path(), "two.e57", &e57_file(&both, &xml, ""));
+    let (info, got) = read_e57(&p).unwrap();
+    assert_eq!(info.declared_points, Some(16_000));
+    assert_eq!((got[0].len(), got[1].len()), (8000, 8000));
+
+    // The first section claiming the second one's bytes as well.
+    let mut over = both.clone();
+    over[8..16].copy_from_slice(&(2 * section.len() as u64).to_le_bytes());
+    let xml = scan_xml("{a}", 48, records, XYZ_1BIT)
+        + &scan_xml("{b}", phys(second_at), records, XYZ_1BIT);
+    let p = write_file(tmp.path(), "overlap.e57", &e57_file(&over, &xml, ""));
+    assert_error_names_file(&E57Source::open(&p).unwrap_err(), &p, "share binary data");
+
+    // A section longer than the file, and point data outside the section.
+    let mut long = section.clone();
+    long[8..16].copy_from_slice(&(1u64 << 40).to_le_bytes());
+    let p = write_file(tmp.path(), "long.e57", &e57_file(&long, &scans(1, 8), ""));
+    assert_error_names_file(
+        &E57Source::open(&p).unwrap_err(),
+        &p,
+        "claims 1099511627776 bytes",
+    );
+    let mut away = section.clone();
+    away[16..24].copy_from_slice(&phys(4000).to_le_bytes());
+    let p = write_file(tmp.path(), "away.e57", &e57_file(&away, &scans(1, 8), ""));
+    assert_error_names_file(
+        &E57Source::open(&p).unwrap_err(),
+        &p,
+        "outside its binary section",
+    );
 }
 
 #[test]
@@ -1092,6 +1245,30 @@ fn hostile_ptx_fails_with_the_file_and_the_reason() {
             .to_string()
             .contains("garbage.ptx")
     );
+}
+
+#[test]
+fn ptx_origin_that_overflows_is_an_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    // Every number is finite, and so are the points, but the header position (not the matrix
+    // translation) transformed by the matrix is 1e300 · 1e300 = inf.
+    let ptx = "1\n2\n1e300 0 0\n1 0 0\n0 1 0\n0 0 1\n1e300 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n0 0 0 0.5\n1 2 3 0.5\n";
+    let p = write_file(tmp.path(), "inf-origin.ptx", ptx.as_bytes());
+    assert_error_names_file(
+        &read_ptx(&p).unwrap_err(),
+        &p,
+        "transformed by the matrix is not finite",
+    );
+    // The same scan with a position that stays finite reads, with that origin.
+    let p = write_file(
+        tmp.path(),
+        "finite-origin.ptx",
+        ptx.replacen("1e300 0 0\n1 0 0", "2 0 0\n1 0 0", 1)
+            .as_bytes(),
+    );
+    let (info, scans) = read_ptx(&p).unwrap();
+    assert_eq!(info.scans[0].origin, Some([2e300, 0.0, 0.0]));
+    assert_eq!(scans[0], vec![[1e300, 2.0, 3.0]]);
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -17,9 +17,18 @@
 //!   bytes that actually follow it. A header that claims a 4 GB XML section in a small file is
 //!   rejected before anything is allocated for it; the crate itself would also refuse XML larger
 //!   than [`MAX_XML_BYTES`], but only after the allocation-free check here has already said why.
+//! - The XML section is then scanned byte by byte, page by page, before the crate parses it:
+//!   more than [`MAX_XML_NAMESPACES`] namespace declarations, elements nested deeper than
+//!   [`MAX_XML_DEPTH`], or a document type declaration are refused. The XML parser copies the
+//!   namespaces in scope into every element that declares one, so a few hundred KB of nested
+//!   declarations would otherwise take minutes and, at a few MB, hours and gigabytes.
 //! - Each scan's record count times its record size (in bits, from the prototype) must fit in
-//!   the file. A prototype whose every field is constant (zero bits) is refused: the crate would
-//!   generate such points without reading anything, without end.
+//!   the file, and so must the sum over all scans. A prototype whose every field is constant
+//!   (zero bits) is refused: the crate would generate such points without reading anything,
+//!   without end.
+//! - Each scan with records must have its own binary section: the section header is read here,
+//!   the section must lie inside the file with its point data inside it, and no two scans'
+//!   sections may overlap. Scans pointing at one section would each deliver its points again.
 //! - While reading, the bytes the crate has pulled from the file are compared with the records it
 //!   has delivered. The crate decodes each stream of a data packet into a queue and only yields
 //!   a point once every queue has a value; a crafted file that feeds one stream and starves
@@ -79,6 +88,17 @@ const READ_AHEAD_SLACK_BYTES: f64 = 1024.0 * 1024.0;
 /// records' own bytes. Files of libE57Format and the `e57` crate, with packets of about 64 KiB,
 /// spend about 0.5 %.
 const READ_OVERHEAD_FACTOR: f64 = 1.05;
+/// Most namespace declarations (`xmlns` and `xmlns:prefix` attributes) accepted in the XML
+/// section. Real files declare a handful: the E57 namespace and one per extension. The XML
+/// parser copies every namespace in scope into each element that declares one, so many nested
+/// declarations cost time cubic and memory quadratic in their number.
+pub const MAX_XML_NAMESPACES: u32 = 64;
+/// Deepest element nesting accepted in the XML section. Real files nest about 10 levels; a
+/// nesting far deeper is not an E57 document and is refused before the XML parser spends time
+/// and memory on it.
+pub const MAX_XML_DEPTH: u32 = 256;
+/// Logical bytes of the XML section scanned at a time.
+const XML_SCAN_BYTES: usize = 64 * 1024;
 
 /// GPS epoch (1980-01-06T00:00:00Z) as Unix seconds.
 const GPS_EPOCH_UNIX_S: i64 = 315_964_800;
@@ -474,10 +494,207 @@ fn check_header(path: &Path, file: &mut File) -> Result<u64, CloudError> {
             "the XML section of {xml_len} bytes is larger than the {MAX_XML_BYTES} bytes supported"
         )));
     }
+    check_xml_shape(path, file, logical_start, xml_len)?;
     // The crate reads the header again from the current position.
     file.seek(SeekFrom::Start(0))
         .map_err(|e| CloudError::io(path, e))?;
     Ok(len)
+}
+
+/// Physical file offset of a logical (checksum-free) offset.
+fn physical(logical: u64) -> u64 {
+    logical / PAGE_PAYLOAD_BYTES * PAGE_BYTES + logical % PAGE_PAYLOAD_BYTES
+}
+
+/// Logical offset of a physical one, or `None` when it points into a page checksum.
+fn logical(physical: u64) -> Option<u64> {
+    let in_page = physical % PAGE_BYTES;
+    (in_page < PAGE_PAYLOAD_BYTES).then(|| physical / PAGE_BYTES * PAGE_PAYLOAD_BYTES + in_page)
+}
+
+/// Fills `buf` with the logical bytes from logical offset `start`, skipping page checksums.
+/// The checksums are not verified here: the crate verifies them when it reads the same pages.
+fn read_logical(file: &mut File, start: u64, buf: &mut [u8]) -> std::io::Result<()> {
+    let mut pos = start;
+    let mut filled = 0;
+    while filled < buf.len() {
+        let in_page = (pos % PAGE_PAYLOAD_BYTES) as usize;
+        let n = (PAGE_PAYLOAD_BYTES as usize - in_page).min(buf.len() - filled);
+        file.seek(SeekFrom::Start(physical(pos)))?;
+        file.read_exact(&mut buf[filled..filled + n])?;
+        filled += n;
+        pos += n as u64;
+    }
+    Ok(())
+}
+
+/// Scans the XML section (`len` logical bytes from logical offset `start`) for the shapes the
+/// XML parser handles badly (see [`XmlShape`]) before the crate parses it.
+fn check_xml_shape(path: &Path, file: &mut File, start: u64, len: u64) -> Result<(), CloudError> {
+    let mut shape = XmlShape::default();
+    let mut buf = vec![0u8; XML_SCAN_BYTES];
+    let mut done = 0u64;
+    while done < len {
+        let n = (len - done).min(XML_SCAN_BYTES as u64) as usize;
+        read_logical(file, start + done, &mut buf[..n]).map_err(|e| CloudError::io(path, e))?;
+        shape.feed(&buf[..n]).map_err(|(at, why)| {
+            CloudError::invalid(
+                path,
+                Format::E57,
+                format!("the XML section {why} (at byte {})", done + at as u64),
+            )
+        })?;
+        done += n as u64;
+    }
+    Ok(())
+}
+
+/// Where [`XmlShape`] is in the markup.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+enum XmlState {
+    /// Character data between tags.
+    #[default]
+    Text,
+    /// Just after `<`.
+    Open,
+    /// Just after `<!`.
+    Bang,
+    /// Inside a start tag (`end == false`) or an end tag, outside attribute values.
+    Tag { end: bool },
+    /// Inside an attribute value of a start tag, quoted with `quote`.
+    Value { quote: u8 },
+    /// Inside `<!-- … -->`.
+    Comment,
+    /// Inside `<![CDATA[ … ]]>`.
+    CData,
+    /// Inside `<? … ?>` (the XML declaration or a processing instruction).
+    Pi,
+}
+
+/// A byte scan of XML that counts namespace declarations and tracks element depth, stopping at
+/// the first that exceeds [`MAX_XML_NAMESPACES`] or [`MAX_XML_DEPTH`].
+///
+/// It errs on the side of counting: every `xmlns` inside a tag outside quotes counts (also as
+/// part of a longer name), and markup that could hide elements from the scan is refused rather
+/// than skipped: a document type declaration (E57 has none) can define entities that expand to
+/// elements. Comments, CDATA sections and processing instructions are skipped up to their first
+/// terminator, where XML ends them too.
+#[derive(Debug, Default)]
+struct XmlShape {
+    state: XmlState,
+    depth: u32,
+    namespaces: u32,
+    /// Bytes of `xmlns` matched so far at the current position of a tag.
+    matched: usize,
+    /// The two bytes before the current one in the current markup (for `/>`, `-->`, `]]>`, `?>`).
+    prev: u8,
+    prev2: u8,
+}
+
+impl XmlShape {
+    /// Scans the next bytes. On error, returns the index in `bytes` and the reason.
+    fn feed(&mut self, bytes: &[u8]) -> Result<(), (usize, String)> {
+        for (i, &b) in bytes.iter().enumerate() {
+            let ended = |s: &Self, last: u8| b == b'>' && s.prev == last && s.prev2 == last;
+            let next = match self.state {
+                XmlState::Text => {
+                    if b == b'<' {
+                        XmlState::Open
+                    } else {
+                        XmlState::Text
+                    }
+                }
+                XmlState::Open => match b {
+                    b'!' => XmlState::Bang,
+                    b'?' => XmlState::Pi,
+                    b'/' => XmlState::Tag { end: true },
+                    _ => {
+                        self.matched = 0;
+                        self.tag_byte(b, false, i)?
+                    }
+                },
+                XmlState::Bang => match b {
+                    b'-' => XmlState::Comment,
+                    b'[' => XmlState::CData,
+                    _ => {
+                        return Err((
+                            i,
+                            "has a document type or other declaration (`<!`), which E57 does not use"
+                                .into(),
+                        ));
+                    }
+                },
+                XmlState::Tag { end } => self.tag_byte(b, end, i)?,
+                XmlState::Value { quote } => {
+                    if b == quote {
+                        XmlState::Tag { end: false }
+                    } else {
+                        XmlState::Value { quote }
+                    }
+                }
+                XmlState::Comment if ended(self, b'-') => XmlState::Text,
+                XmlState::CData if ended(self, b']') => XmlState::Text,
+                XmlState::Pi if b == b'>' && self.prev == b'?' => XmlState::Text,
+                s @ (XmlState::Comment | XmlState::CData | XmlState::Pi) => s,
+            };
+            if next != self.state {
+                // Terminators are matched within one construct only.
+                self.prev = 0;
+                self.prev2 = 0;
+            } else {
+                self.prev2 = self.prev;
+                self.prev = b;
+            }
+            self.state = next;
+        }
+        Ok(())
+    }
+
+    /// One byte of a tag outside quotes: counts `xmlns`, follows quotes, and at `>` updates
+    /// the depth. Returns the next state.
+    fn tag_byte(&mut self, b: u8, end: bool, i: usize) -> Result<XmlState, (usize, String)> {
+        const XMLNS: &[u8] = b"xmlns";
+        if b == XMLNS[self.matched] {
+            self.matched += 1;
+            if self.matched == XMLNS.len() {
+                self.matched = 0;
+                self.namespaces += 1;
+                if self.namespaces > MAX_XML_NAMESPACES {
+                    return Err((
+                        i,
+                        format!(
+                            "declares more than {MAX_XML_NAMESPACES} namespaces (xmlns attributes); E57 files declare a handful"
+                        ),
+                    ));
+                }
+            }
+        } else {
+            // `x` does not occur again in `xmlns`, so a mismatch restarts at 0 or 1.
+            self.matched = usize::from(b == XMLNS[0]);
+        }
+        Ok(match b {
+            b'"' | b'\'' if !end => XmlState::Value { quote: b },
+            b'>' if end => {
+                self.depth = self.depth.saturating_sub(1);
+                XmlState::Text
+            }
+            b'>' => {
+                if self.prev != b'/' {
+                    self.depth += 1;
+                    if self.depth > MAX_XML_DEPTH {
+                        return Err((
+                            i,
+                            format!(
+                                "nests elements more than {MAX_XML_DEPTH} levels deep; E57 files nest about 10"
+                            ),
+                        ));
+                    }
+                }
+                XmlState::Text
+            }
+            _ => XmlState::Tag { end },
+        })
+    }
 }
 
 /// Bits a record of this type takes in a data packet (E57 §9: integers use the fewest bits
@@ -507,8 +724,88 @@ struct ScanPlan {
     rotation: [[f64; 3]; 3],
     /// Local → world translation, metres.
     translation: [f64; 3],
-    /// Bytes one record takes in the data packets (sum of the prototype's bits / 8).
+    /// Bits one record takes in the data packets (sum of the prototype's bits).
+    record_bits: u64,
+    /// The same in bytes.
     record_bytes: f64,
+}
+
+/// Checks the binary section of every scan with records: its header lies in the file, the
+/// section (as long as its header says) ends inside the file, its data starts inside it, and no
+/// two scans' sections overlap. Scans sharing one section would deliver its points once per
+/// scan, each within the file-size check on its own.
+fn check_sections(
+    path: &Path,
+    file: &mut File,
+    pcs: &[PointCloud],
+    plans: &[ScanPlan],
+    logical_len: u64,
+) -> Result<(), CloudError> {
+    let header_bytes = 32u64;
+    // (logical start, logical end, scan index)
+    let mut ranges: Vec<(u64, u64, usize)> = Vec::with_capacity(pcs.len());
+    for (k, (pc, plan)) in pcs.iter().zip(plans).enumerate() {
+        if plan.records == 0 {
+            continue;
+        }
+        let bad =
+            |reason: String| CloudError::invalid(path, Format::E57, format!("scan {k}: {reason}"));
+        let start = logical(pc.file_offset)
+            .filter(|s| s.saturating_add(header_bytes) <= logical_len)
+            .ok_or_else(|| {
+                bad(format!(
+                    "the binary section offset {} is not inside the file's data",
+                    pc.file_offset
+                ))
+            })?;
+        let mut h = [0u8; 32];
+        read_logical(file, start, &mut h).map_err(|e| CloudError::io(path, e))?;
+        let u64_at = |o: usize| {
+            let mut b = [0u8; 8];
+            b.copy_from_slice(&h[o..o + 8]);
+            u64::from_le_bytes(b)
+        };
+        if h[0] != 1 {
+            return Err(bad(format!(
+                "the binary section at offset {} is not a compressed vector section (id {})",
+                pc.file_offset, h[0]
+            )));
+        }
+        let section_len = u64_at(8);
+        let data_offset = u64_at(16);
+        let end = start
+            .checked_add(section_len)
+            .filter(|e| *e <= logical_len)
+            .ok_or_else(|| {
+                bad(format!(
+                    "the binary section at offset {} claims {section_len} bytes, more than the file's data after it",
+                    pc.file_offset
+                ))
+            })?;
+        let inside = logical(data_offset).is_some_and(|d| d >= start + header_bytes && d < end);
+        if !inside {
+            return Err(bad(format!(
+                "the point data offset {data_offset} is outside its binary section at offset {} ({section_len} bytes)",
+                pc.file_offset
+            )));
+        }
+        ranges.push((start, end, k));
+    }
+    ranges.sort_unstable();
+    for w in ranges.windows(2) {
+        let ((_, a_end, a), (b_start, _, b)) = (w[0], w[1]);
+        if b_start < a_end {
+            let (a, b) = (a.min(b), a.max(b));
+            return Err(CloudError::invalid(
+                path,
+                Format::E57,
+                format!(
+                    "scans {a} and {b} share binary data: their sections overlap (each scan needs its own)"
+                ),
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// Checks one scan descriptor and turns it into a plan and its [`ScanInfo`].
@@ -571,6 +868,7 @@ fn plan_scan(
             records: pc.records,
             rotation,
             translation: pose.translation_m,
+            record_bits: bits,
             record_bytes: bits as f64 / 8.0,
         },
         ScanInfo {
@@ -616,6 +914,9 @@ struct Opened {
 fn open_worker(path: &Path) -> Result<Opened, CloudError> {
     let mut file = File::open(path).map_err(|e| CloudError::io(path, e))?;
     let len = check_header(path, &mut file)?;
+    // A second handle for the section headers, read before any point. It shares the position
+    // with the crate's, which seeks before every page it reads.
+    let mut probe = file.try_clone().map_err(|e| CloudError::io(path, e))?;
     let read = Rc::new(Cell::new(0));
     let counting = CountingFile {
         file,
@@ -637,6 +938,23 @@ fn open_worker(path: &Path) -> Result<Opened, CloudError> {
         plans.push(plan);
         scans.push(info);
     }
+    let need_bits: u128 = plans
+        .iter()
+        .map(|p| u128::from(p.records) * u128::from(p.record_bits))
+        .sum();
+    if need_bits > u128::from(logical_len) * 8 {
+        let declared: u128 = plans.iter().map(|p| u128::from(p.records)).sum();
+        return Err(CloudError::invalid(
+            path,
+            Format::E57,
+            format!(
+                "the {} scans together declare {declared} records ({} bytes), more than the file's {logical_len} bytes of data",
+                plans.len(),
+                need_bits.div_ceil(8)
+            ),
+        ));
+    }
+    check_sections(path, &mut probe, &pcs, &plans, logical_len)?;
     let declared: u128 = plans.iter().map(|p| u128::from(p.records)).sum();
     let acquired_at = pcs
         .iter()
@@ -645,7 +963,8 @@ fn open_worker(path: &Path) -> Result<Opened, CloudError> {
     let info = SourceInfo {
         path: path.to_path_buf(),
         format: Format::E57,
-        // Each scan fits in the file (checked above), so the sum fits in a u64 as well.
+        // All scans' records together fit in the file's bits (checked above), so their sum
+        // fits in a u64 as well.
         declared_points: Some(u64::try_from(declared).unwrap_or(u64::MAX)),
         scans,
         acquired_at,

@@ -441,7 +441,8 @@ impl Pipeline {
         // The rules below evaluate the transaction's copy of what it stores.
         tx.keep_written();
         let now = Utc::now();
-        let (epoch_id, input) = match &prep {
+        // `later`: an accepted epoch acquired after this one (this one arrived late).
+        let (epoch_id, input, later) = match &prep {
             Prep::Unreadable {
                 sha256,
                 size,
@@ -488,7 +489,7 @@ impl Pipeline {
                 if let Some(stops) = set_aside {
                     attempts::set_aside(tx.conn()?, stops, e.id).await?;
                 }
-                (e.id, failed_input(e.id, now, reason))
+                (e.id, failed_input(e.id, now, reason), None)
             }
             Prep::Ready(p) => match ingest::write(&mut tx, p, store::DEFAULT_BATCH_ROWS).await? {
                 IngestOutcome::Duplicate { epoch_id, .. } => {
@@ -497,14 +498,24 @@ impl Pipeline {
                 }
                 IngestOutcome::Failed {
                     epoch_id, error, ..
-                } => (epoch_id, failed_input(epoch_id, now, &error)),
+                } => (epoch_id, failed_input(epoch_id, now, &error), None),
                 IngestOutcome::Accepted(sum) => {
                     let input = accepted_input(&mut tx, &sum).await?;
-                    (sum.epoch_id, input)
+                    (sum.epoch_id, input, sum.next_epoch_id)
                 }
             },
         };
-        let emails = self.alerts(&mut tx, &input, now).await?;
+        // The alert states follow the structure's latest state: an epoch acquired before one
+        // already accepted (a late delivery, a backlog out of order) is stored and compared, and
+        // its values enter the trends the next epoch's rules read, but it does not move the
+        // alerts (it would resolve an alarm the later scan raised).
+        let emails = match later {
+            Some(next) => {
+                info!(structure = %self.structure.name, epoch = epoch_id, later_epoch = next, "acquired before an epoch already accepted: stored, but the alerts follow the latest epoch");
+                0
+            }
+            None => self.alerts(&mut tx, &input, now).await?,
+        };
         tx.commit().await?;
         let outcome = match &input.outcome {
             EpochOutcome::Accepted => FileOutcome::Accepted { epoch_id, emails },

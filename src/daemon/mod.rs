@@ -6,9 +6,13 @@
 //! at start and every `rescan_every`), [`pipeline`] turns one file into one transaction, and
 //! [`notifier`] delivers the outbox; [`service`] talks to systemd.
 //!
-//! Per structure, files are processed one at a time, oldest acquisition first. Between files
-//! (and every `min(expect_every / 10, 1 h)`), [`pipeline::Pipeline::tick`] runs the time-driven
-//! alert checks: the overdue alert and reminders, each in its own transaction.
+//! Files are processed one at a time. The structures with files waiting take turns, one file
+//! each; a structure's own files go oldest acquisition first. After every file the loop
+//! handles whatever else is due before it takes the next one: a stop, the time-driven checks
+//! of [`pipeline::Pipeline::tick`] (every `min(expect_every / 10, 1 h)`: the overdue alert,
+//! reminders, disk space, the drop folders, each structure in its own transaction), the
+//! rescans and the file events. So a backlog of hundreds of scans in one drop folder delays
+//! another structure's scan by one file, and the checks by at most one file.
 //!
 //! Shutdown does not wait for the epoch in hand: its processing is dropped, so its transaction
 //! is either already committed or rolled back, and the file stays in the drop folder (a
@@ -61,6 +65,32 @@ struct Folder {
     /// Whether its time-driven checks (overdue, reminders, disk space) currently fail: kept
     /// apart, since a check that reads fine says nothing about epochs that fail to be written.
     checks_interruption: interrupted::Interruption,
+    /// Its complete files not processed yet, oldest first (see [`order_key`]).
+    waiting: std::collections::BTreeSet<(chrono::DateTime<chrono::Utc>, PathBuf)>,
+}
+
+impl Folder {
+    /// Adds files the settler handed out to those waiting (a file already waiting is not
+    /// added twice, even when it changed meanwhile: it is read as it is then).
+    fn queue(&mut self, ready: Vec<PathBuf>) {
+        for p in ready {
+            if !self.waiting.iter().any(|(_, w)| *w == p) {
+                self.waiting.insert(order_key(&p));
+            }
+        }
+    }
+}
+
+/// The folder whose next file is processed now: the structures with files waiting take turns,
+/// one file each, starting at `turn` (then moved past the one chosen), so that a backlog in
+/// one drop folder delays another structure's scan by one file, not by the whole backlog.
+fn next_folder(folders: &[Folder], turn: &mut usize) -> Option<usize> {
+    let n = folders.len();
+    let i = (0..n)
+        .map(|k| (*turn + k) % n)
+        .find(|&i| !folders[i].waiting.is_empty())?;
+    *turn = (i + 1) % n;
+    Some(i)
 }
 
 /// Forgets a file in the folder's settler (no I/O; a settler held by a hung call is left as it
@@ -130,12 +160,6 @@ pub fn tick_interval(config: &Config) -> Duration {
         .min()
         .unwrap_or(hour)
         .clamp(Duration::from_millis(100), hour)
-}
-
-/// True when `shutdown` has completed (polled once, without waiting). A completed future must
-/// not be polled again: the caller stops polling it once this said true.
-async fn stop_requested<F: Future<Output = ()>>(shutdown: &mut std::pin::Pin<&mut F>) -> bool {
-    std::future::poll_fn(|cx| std::task::Poll::Ready(shutdown.as_mut().poll(cx).is_ready())).await
 }
 
 /// How long a stop waits for the notifier's email in progress.
@@ -407,6 +431,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
             },
             interruption: interrupted::Interruption::default(),
             checks_interruption: interrupted::Interruption::default(),
+            waiting: Default::default(),
         });
     }
     async fn rescan(folders: &mut [Folder]) {
@@ -524,7 +549,10 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
 
     let check_every = (d.settle / 4).clamp(Duration::from_millis(20), Duration::from_secs(5));
     let mut check = tokio::time::interval(check_every);
+    // After a long file, one check and one rescan, not a burst of the ones it missed.
+    check.set_missed_tick_behavior(MissedTickBehavior::Delay);
     let mut rescan_tick = tokio::time::interval(d.rescan_every);
+    rescan_tick.set_missed_tick_behavior(MissedTickBehavior::Delay);
     rescan_tick.tick().await;
     let watchdog_every = service::watchdog_interval();
     let mut watchdog = tokio::time::interval(watchdog_every.unwrap_or(Duration::from_secs(3600)));
@@ -540,38 +568,19 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
     // (a database that was busy or full at the moment must not lose it until the next start).
     let mut runs_reported = false;
     tokio::pin!(shutdown);
+    // The folder whose file comes next when several have files waiting (see `next_folder`).
+    let mut turn = 0;
     while !stopping {
+        let has_work = folders.iter().any(|f| !f.waiting.is_empty());
+        // Biased: in this order, so that a stop, then the ticks, then the file events all go
+        // before the next file.
         tokio::select! {
+            biased;
             () = &mut shutdown => break,
             () = &mut stable, if !stable_seen => {
                 stable_seen = true;
                 runs_reported = report_runs_again(&store, &config, started).await;
                 wake.notify_one();
-            }
-            Some(ev) = ev_rx.recv() => {
-                let renamed = matches!(ev.kind, EventKind::Modify(ModifyKind::Name(_)));
-                for f in folders.iter_mut() {
-                    let paths: Vec<PathBuf> = ev
-                        .paths
-                        .iter()
-                        .filter(|p| p.parent() == Some(f.drop.as_path()))
-                        .cloned()
-                        .collect();
-                    if paths.is_empty() {
-                        continue;
-                    }
-                    // Not seen now (the folder is busy or hung): the periodic rescan finds them.
-                    let seen = f
-                        .settler
-                        .run(FOLDER_IO_LIMIT, move |s| {
-                            let now = Instant::now();
-                            paths.iter().for_each(|p| s.saw(p, renamed, now));
-                        })
-                        .await;
-                    if seen != Outcome::Done(()) {
-                        folder_io_problem(&f.drop, "looking at new files in", &seen);
-                    }
-                }
             }
             _ = rescan_tick.tick() => rescan(&mut folders).await,
             _ = watchdog.tick(), if watchdog_every.is_some() => service::watchdog(),
@@ -606,102 +615,129 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                 }
             }
             _ = check.tick() => {
-                'folders: for f in folders.iter_mut() {
-                    let mut ready = match f.settler.run(FOLDER_IO_LIMIT, |s| s.ready(Instant::now())).await {
+                for f in folders.iter_mut() {
+                    let ready = match f.settler.run(FOLDER_IO_LIMIT, |s| s.ready(Instant::now())).await {
                         Outcome::Done(r) => r,
                         other => {
                             folder_io_problem(&f.drop, "checking the files of", &other);
                             continue;
                         }
                     };
-                    ready.sort_by_cached_key(|p| order_key(p));
-                    for p in ready {
-                        // A stop between two files: the rest stay for the next start.
-                        if stop_requested(&mut shutdown).await {
-                            info!(path = %p.display(), "stopping before this file");
-                            stopping = true;
-                            break 'folders;
+                    f.queue(ready);
+                }
+            }
+            Some(ev) = ev_rx.recv() => {
+                let renamed = matches!(ev.kind, EventKind::Modify(ModifyKind::Name(_)));
+                for f in folders.iter_mut() {
+                    let paths: Vec<PathBuf> = ev
+                        .paths
+                        .iter()
+                        .filter(|p| p.parent() == Some(f.drop.as_path()))
+                        .cloned()
+                        .collect();
+                    if paths.is_empty() {
+                        continue;
+                    }
+                    // Not seen now (the folder is busy or hung): the periodic rescan finds them.
+                    let seen = f
+                        .settler
+                        .run(FOLDER_IO_LIMIT, move |s| {
+                            let now = Instant::now();
+                            paths.iter().for_each(|p| s.saw(p, renamed, now));
+                        })
+                        .await;
+                    if seen != Outcome::Done(()) {
+                        folder_io_problem(&f.drop, "looking at new files in", &seen);
+                    }
+                }
+            }
+            // One file, then the loop selects again: whatever else is due (a tick, an event, a
+            // stop) goes first, as the select is biased towards the branches above.
+            () = std::future::ready(()), if has_work => {
+                let Some(i) = next_folder(&folders, &mut turn) else { continue };
+                let f = &mut folders[i];
+                let Some((_, p)) = f.waiting.pop_first() else { continue };
+                // A stop during a file does not wait for it: the processing is dropped, its
+                // transaction (not committed) rolls back and the file stays for the next
+                // start. A numerical step still running on a blocking thread is left behind
+                // (`run_main` does not wait for it).
+                //
+                // The watchdog is pinged meanwhile only while the work moves (`progress`): a
+                // long epoch is not killed, a hung one is.
+                let result = {
+                    let work = f.pipeline.process(&p);
+                    tokio::pin!(work);
+                    let mut seen = progress::ticks();
+                    loop {
+                        tokio::select! {
+                            r = &mut work => break Some(r),
+                            () = &mut shutdown => {
+                                info!(path = %p.display(), "stopping during this file: it is left for the next start");
+                                break None;
+                            }
+                            _ = watchdog.tick(), if watchdog_every.is_some() => {
+                                let now = progress::ticks();
+                                if now != seen {
+                                    service::watchdog();
+                                    seen = now;
+                                } else {
+                                    warn!(path = %p.display(), "no progress on this file since the last watchdog check");
+                                }
+                            }
                         }
-                        // A stop during a file does not wait for it: the processing is
-                        // dropped, its transaction (not committed) rolls back and the file
-                        // stays for the next start. A numerical step still running on a
-                        // blocking thread is left behind (`run_main` does not wait for it).
-                        //
-                        // The watchdog is pinged meanwhile only while the work moves
-                        // (`progress`): a long epoch is not killed, a hung one is.
-                        let result = {
-                            let work = f.pipeline.process(&p);
-                            tokio::pin!(work);
-                            let mut seen = progress::ticks();
-                            loop {
-                                tokio::select! {
-                                    r = &mut work => break r,
-                                    () = &mut shutdown => {
-                                        info!(path = %p.display(), "stopping during this file: it is left for the next start");
-                                        stopping = true;
-                                        break 'folders;
-                                    }
-                                    _ = watchdog.tick(), if watchdog_every.is_some() => {
-                                        let now = progress::ticks();
-                                        if now != seen {
-                                            service::watchdog();
-                                            seen = now;
-                                        } else {
-                                            warn!(path = %p.display(), "no progress on this file since the last watchdog check");
-                                        }
-                                    }
-                                }
-                            }
-                        };
-                        match result {
-                            Ok(FileOutcome::Changed { reason }) => {
-                                // Not the database's doing, and nothing stored: the file is
-                                // offered again once it is stable (forgotten, it settles anew).
-                                warn!(path = %p.display(), reason = %reason, "the file changed while it was being read; nothing stored, it is read again once it is stable");
-                                forget(f, &p);
-                            }
-                            Ok(FileOutcome::Unread { reason, attempt }) => {
-                                // Not the scan's fault either: forgotten, the next rescan
-                                // offers it again; the last attempt fails it.
-                                warn!(path = %p.display(), reason = %reason, attempt, of = READ_ATTEMPTS, "the file could not be read; nothing stored, it is read again at the next rescan");
-                                forget(f, &p);
-                                if std::fs::symlink_metadata(&p)
-                                    .is_err_and(|e| e.kind() == std::io::ErrorKind::NotFound)
-                                {
-                                    // Moved away meanwhile: nothing to count any more.
-                                    f.pipeline.read_failures.clear(&p);
-                                }
-                            }
-                            Ok(o) => {
-                                if f.interruption.succeeded() {
-                                    tell_resumed(f, mailer.as_ref(), Some(&p));
-                                }
-                                processed += 1;
-                                match &o {
-                                    FileOutcome::Accepted { epoch_id, emails } => info!(path = %p.display(), epoch = epoch_id, emails, "epoch accepted"),
-                                    FileOutcome::Duplicate { epoch_id } => info!(path = %p.display(), epoch = epoch_id, "already processed (same content)"),
-                                    FileOutcome::Failed { epoch_id, reason } => warn!(path = %p.display(), epoch = epoch_id, reason = %reason, "epoch failed, file quarantined"),
-                                    FileOutcome::Changed { .. } | FileOutcome::Unread { .. } => {}
-                                }
-                                if !p.exists() {
-                                    forget(f, &p);
-                                }
-                                wake.notify_one();
-                                seen(&store, chrono::Utc::now()).await;
-                                service::status(&format!("{processed} files processed; last {}", p.display()));
-                            }
-                            Err(e) => {
-                                // A database problem (or a reference that changed under the
-                                // epoch): nothing was committed and the file stays. Forgotten
-                                // here, the next rescan offers it again (after `settle`), so
-                                // it is retried every `rescan_every` until it goes through.
-                                let reason = format!("{e:#}");
-                                error!(path = %p.display(), error = %reason, "epoch not processed; retried at the next rescan");
-                                forget(f, &p);
-                                if f.interruption.failed(Instant::now()) {
-                                    tell_interrupted(f, mailer.as_ref(), Some(&p), &reason, d.rescan_every);
-                                }
-                            }
+                    }
+                };
+                let Some(result) = result else {
+                    stopping = true;
+                    continue;
+                };
+                match result {
+                    Ok(FileOutcome::Changed { reason }) => {
+                        // Not the database's doing, and nothing stored: the file is offered
+                        // again once it is stable (forgotten, it settles anew).
+                        warn!(path = %p.display(), reason = %reason, "the file changed while it was being read; nothing stored, it is read again once it is stable");
+                        forget(f, &p);
+                    }
+                    Ok(FileOutcome::Unread { reason, attempt }) => {
+                        // Not the scan's fault either: forgotten, the next rescan offers it
+                        // again; the last attempt fails it.
+                        warn!(path = %p.display(), reason = %reason, attempt, of = READ_ATTEMPTS, "the file could not be read; nothing stored, it is read again at the next rescan");
+                        forget(f, &p);
+                        if std::fs::symlink_metadata(&p)
+                            .is_err_and(|e| e.kind() == std::io::ErrorKind::NotFound)
+                        {
+                            // Moved away meanwhile: nothing to count any more.
+                            f.pipeline.read_failures.clear(&p);
+                        }
+                    }
+                    Ok(o) => {
+                        if f.interruption.succeeded() {
+                            tell_resumed(f, mailer.as_ref(), Some(&p));
+                        }
+                        processed += 1;
+                        match &o {
+                            FileOutcome::Accepted { epoch_id, emails } => info!(path = %p.display(), epoch = epoch_id, emails, "epoch accepted"),
+                            FileOutcome::Duplicate { epoch_id } => info!(path = %p.display(), epoch = epoch_id, "already processed (same content)"),
+                            FileOutcome::Failed { epoch_id, reason } => warn!(path = %p.display(), epoch = epoch_id, reason = %reason, "epoch failed, file quarantined"),
+                            FileOutcome::Changed { .. } | FileOutcome::Unread { .. } => {}
+                        }
+                        if !p.exists() {
+                            forget(f, &p);
+                        }
+                        wake.notify_one();
+                        seen(&store, chrono::Utc::now()).await;
+                        service::status(&format!("{processed} files processed; last {}", p.display()));
+                    }
+                    Err(e) => {
+                        // A database problem (or a reference that changed under the epoch):
+                        // nothing was committed and the file stays. Forgotten here, the next
+                        // rescan offers it again (after `settle`), so it is retried every
+                        // `rescan_every` until it goes through.
+                        let reason = format!("{e:#}");
+                        error!(path = %p.display(), error = %reason, "epoch not processed; retried at the next rescan");
+                        forget(f, &p);
+                        if f.interruption.failed(Instant::now()) {
+                            tell_interrupted(f, mailer.as_ref(), Some(&p), &reason, d.rescan_every);
                         }
                     }
                 }

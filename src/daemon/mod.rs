@@ -65,6 +65,9 @@ struct Folder {
     /// Whether its time-driven checks (overdue, reminders, disk space) currently fail: kept
     /// apart, since a check that reads fine says nothing about epochs that fail to be written.
     checks_interruption: interrupted::Interruption,
+    /// Whether the folder is watched: false while it could not be, since the start (it is
+    /// looked at again at every rescan).
+    armed: bool,
     /// Its complete files not processed yet, oldest first (see [`order_key`]).
     waiting: std::collections::BTreeSet<(chrono::DateTime<chrono::Utc>, PathBuf)>,
 }
@@ -404,15 +407,26 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
         Box::new(notify::recommended_watcher(handler).context("starting the file watcher")?)
     };
     let mut folders = Vec::new();
+    // A structure whose drop folder cannot be watched at the start (a network share not mounted
+    // yet) does not stop the others: it is looked at again at every rescan, and the drop-folder
+    // check of the time-driven ticks raises its `system:drop_unreadable` meanwhile. Only when
+    // no drop folder at all can be watched is that a configuration error.
+    let mut problems = Vec::new();
     for st in &config.structures {
         let Some(drop) = &st.drop else { continue };
-        if let Some(problem) = crate::config::drop_folder_problem(st, &config.source) {
-            anyhow::bail!("{problem}");
+        let problem = match crate::config::drop_folder_problem(st, &config.source) {
+            Some(p) => Some(p),
+            None => fs_watcher
+                .watch(drop, RecursiveMode::NonRecursive)
+                .err()
+                .map(|e| format!("structure {}: watching {}: {e}", st.name, drop.display())),
+        };
+        if let Some(p) = &problem {
+            error!(structure = %st.name, problem = %p, "this structure is not monitored until its drop folder can be watched: looked at again at every rescan");
+            problems.push((st.name.clone(), p.clone()));
         }
-        fs_watcher
-            .watch(drop, RecursiveMode::NonRecursive)
-            .with_context(|| format!("watching {}", drop.display()))?;
         folders.push(Folder {
+            armed: problem.is_none(),
             drop: drop.clone(),
             settler: {
                 let settle = d.settle;
@@ -434,8 +448,46 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
             waiting: Default::default(),
         });
     }
-    async fn rescan(folders: &mut [Folder]) {
+    if !folders.is_empty() && problems.len() == folders.len() {
+        return Err(crate::config::ConfigError::Invalid {
+            path: config.source.clone(),
+            key: problems
+                .iter()
+                .map(|(n, _)| format!("structure[{n}].drop"))
+                .collect::<Vec<_>>()
+                .join(", "),
+            reason: format!(
+                "no drop folder can be watched: {}",
+                problems
+                    .iter()
+                    .map(|(_, p)| p.as_str())
+                    .collect::<Vec<_>>()
+                    .join("; ")
+            ),
+        }
+        .into());
+    }
+    async fn rescan(folders: &mut [Folder], fs_watcher: &mut (dyn notify::Watcher + Send)) {
         for f in folders.iter_mut() {
+            if !f.armed {
+                let dir = f.drop.clone();
+                match f.settler.run(FOLDER_IO_LIMIT, move |_| dir.is_dir()).await {
+                    Outcome::Done(true) => {}
+                    Outcome::Done(false) => continue,
+                    other => {
+                        folder_io_problem(&f.drop, "looking for", &other);
+                        continue;
+                    }
+                }
+                if let Err(e) = fs_watcher.watch(&f.drop, RecursiveMode::NonRecursive) {
+                    warn!(folder = %f.drop.display(), error = %e, "the drop folder is there but cannot be watched yet");
+                    continue;
+                }
+                f.armed = true;
+                // Its file system from now on, for the check that it stays mounted.
+                f.pipeline.drop_watch = Some(Arc::new(pipeline::DropWatch::at_start(&f.drop)));
+                info!(structure = %f.pipeline.structure.name, folder = %f.drop.display(), "the drop folder can be watched now: the structure is monitored");
+            }
             let drop = f.drop.clone();
             let scanned = f
                 .settler
@@ -534,7 +586,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
             );
         }
     }
-    rescan(&mut folders).await;
+    rescan(&mut folders, &mut *fs_watcher).await;
     service::ready();
     info!(folders = folders.len(), "damwatch running");
     // The file it started with, for the emails and checks that need it once it cannot be
@@ -582,7 +634,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                 runs_reported = report_runs_again(&store, &config, started).await;
                 wake.notify_one();
             }
-            _ = rescan_tick.tick() => rescan(&mut folders).await,
+            _ = rescan_tick.tick() => rescan(&mut folders, &mut *fs_watcher).await,
             _ = watchdog.tick(), if watchdog_every.is_some() => service::watchdog(),
             _ = alert_tick.tick() => {
                 let now = chrono::Utc::now();

@@ -237,58 +237,72 @@ impl CheckedReference {
     /// be wrong without showing it.
     ///
     /// The file is looked for where it was read from, then in the `archive/` folder beside it
-    /// (where the daemon moves processed files with `on_done = "archive"`).
+    /// (where the daemon moves processed files with `on_done = "archive"`), under the name
+    /// with the epoch id first (the name it is filed under when its own was taken there). A
+    /// file at one of these places that is not the reference (a later scan exported under the
+    /// same name) does not hide the reference at the next.
     pub fn file(&self, reference: &EpochRow) -> Option<PathBuf> {
         let stored = PathBuf::from(&reference.file_path);
         let archived = match (stored.parent(), stored.file_name()) {
-            (Some(dir), Some(name)) => Some(dir.join("archive").join(name)),
-            _ => None,
+            (Some(dir), Some(name)) => {
+                let filed = crate::daemon::pipeline::filed_name(name, reference.id, 1, "");
+                vec![
+                    dir.join("archive").join(filed),
+                    dir.join("archive").join(name),
+                ]
+            }
+            _ => Vec::new(),
         };
-        let path = std::iter::once(stored)
-            .chain(archived)
-            .find(|p| p.is_file())?;
-        let stamp = file_stamp(&path)?;
         let mut known = self.0.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some(k) = known.as_ref()
-            && k.path == path
-            && k.stamp == stamp
-            && k.sha256 == reference.sha256
-        {
-            return Some(path);
+        let mut not_it = None;
+        for path in std::iter::once(stored).chain(archived) {
+            let Some(stamp) = file_stamp(&path).filter(|_| path.is_file()) else {
+                continue;
+            };
+            if let Some(k) = known.as_ref()
+                && k.path == path
+                && k.stamp == stamp
+                && k.sha256 == reference.sha256
+            {
+                return Some(path);
+            }
+            let why = if i64::try_from(stamp.size).ok() != Some(reference.size_bytes) {
+                Some(format!(
+                    "it has {} bytes, the stored reference {}",
+                    stamp.size, reference.size_bytes
+                ))
+            } else {
+                match hash_file(&path) {
+                    Ok((h, _)) if h == reference.sha256 => None,
+                    Ok(_) => Some("its content differs from the stored reference (SHA-256)".into()),
+                    Err(e) => Some(e.to_string()),
+                }
+            };
+            match why {
+                None => {
+                    *known = Some(Checked {
+                        path: path.clone(),
+                        stamp,
+                        sha256: reference.sha256.clone(),
+                        index: None,
+                    });
+                    return Some(path);
+                }
+                Some(why) => {
+                    not_it.get_or_insert((path, why));
+                }
+            }
         }
-        let why = if i64::try_from(stamp.size).ok() != Some(reference.size_bytes) {
-            Some(format!(
-                "it has {} bytes, the stored reference {}",
-                stamp.size, reference.size_bytes
-            ))
-        } else {
-            match hash_file(&path) {
-                Ok((h, _)) if h == reference.sha256 => None,
-                Ok(_) => Some("its content differs from the stored reference (SHA-256)".into()),
-                Err(e) => Some(e.to_string()),
-            }
-        };
-        match why {
-            None => {
-                *known = Some(Checked {
-                    path: path.clone(),
-                    stamp,
-                    sha256: reference.sha256.clone(),
-                    index: None,
-                });
-                Some(path)
-            }
-            Some(why) => {
-                tracing::warn!(
-                    file = %path.display(),
-                    epoch = reference.id,
-                    reason = %why,
-                    "the reference epoch's file is not the one stored: the C2C detail does not run"
-                );
-                *known = None;
-                None
-            }
+        if let Some((path, why)) = not_it {
+            tracing::warn!(
+                file = %path.display(),
+                epoch = reference.id,
+                reason = %why,
+                "the reference epoch's file is not the one stored: the C2C detail does not run"
+            );
         }
+        *known = None;
+        None
     }
 
     /// The index of the file last checked, if a C2C pass noted one.

@@ -965,39 +965,163 @@ impl Pipeline {
         Ok(Some((srow.id, last, ev)))
     }
 
+    /// Moves a processed file (and its sidecars) to `archive/` or, failed, to `quarantine/`
+    /// with its `.error.txt`. Nothing there is ever replaced: a name already taken (a scanner
+    /// that exports under a fixed name) gets the epoch id before its extension
+    /// ([`filed_name`]), and the log names where the file went.
     fn file_away(&self, path: &Path, outcome: &FileOutcome) {
         let Some(dir) = path.parent() else { return };
         let Some(name) = path.file_name() else { return };
-        let (sub, why) = match outcome {
-            FileOutcome::Failed { reason, .. } => ("quarantine", Some(reason)),
-            _ if self.on_done == OnDone::Archive => ("archive", None),
+        let (sub, why, epoch_id) = match outcome {
+            FileOutcome::Failed { reason, epoch_id } => ("quarantine", Some(reason), *epoch_id),
+            FileOutcome::Accepted { epoch_id, .. } if self.on_done == OnDone::Archive => {
+                ("archive", None, *epoch_id)
+            }
             _ => return,
         };
         let target_dir = dir.join(sub);
-        let moved = std::fs::create_dir_all(&target_dir)
-            .and_then(|()| std::fs::rename(path, target_dir.join(name)));
-        if let Err(e) = moved {
+        if let Err(e) = std::fs::create_dir_all(&target_dir) {
             warn!(path = %path.display(), error = %e, "cannot move the file to {sub}/");
             return;
         }
-        for side in [".json", ".done"] {
-            let mut s = path.as_os_str().to_owned();
-            s.push(side);
-            let s = PathBuf::from(s);
-            if s.is_file()
-                && let Some(n) = s.file_name()
-            {
-                let _ = std::fs::rename(&s, target_dir.join(n));
+        // The sidecar read with the scan, found before the scan moves.
+        let sidecar = ingest::sidecar_path(path);
+        let names = (0..).map(|k| filed_name(name, epoch_id, k, ""));
+        let target = match move_no_replace(path, &target_dir, names) {
+            Ok(t) => t,
+            Err(e) => {
+                warn!(path = %path.display(), error = %e, "cannot move the file to {sub}/");
+                return;
+            }
+        };
+        let final_name = target.file_name().unwrap_or(name).to_owned();
+        if final_name == name {
+            info!(path = %path.display(), to = %target.display(), epoch = epoch_id, "file moved to {sub}/");
+        } else {
+            warn!(path = %path.display(), to = %target.display(), epoch = epoch_id, "a file of the same name is in {sub}/ already: this one is filed under another name");
+        }
+        let mut done = path.as_os_str().to_owned();
+        done.push(".done");
+        for (side, suffix) in [(sidecar, ".json"), (Some(PathBuf::from(done)), ".done")] {
+            let Some(side) = side.filter(|s| s.is_file()) else {
+                continue;
+            };
+            let names = (0..).map(|k| filed_name(&final_name, epoch_id, k, suffix));
+            if let Err(e) = move_no_replace(&side, &target_dir, names) {
+                warn!(path = %side.display(), error = %e, "cannot move the sidecar to {sub}/");
             }
         }
         if let Some(why) = why {
-            let mut e = name.to_owned();
-            e.push(".error.txt");
-            if let Err(err) = std::fs::write(target_dir.join(e), format!("{why}\n")) {
-                warn!(path = %path.display(), error = %err, "cannot write the error note");
+            let note = (0..)
+                .map(|k| target_dir.join(filed_name(&final_name, epoch_id, k, ".error.txt")))
+                .take(FILED_NAME_TRIES)
+                .find_map(|p| {
+                    match std::fs::OpenOptions::new()
+                        .write(true)
+                        .create_new(true)
+                        .open(&p)
+                    {
+                        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => None,
+                        r => Some(r.and_then(|mut f| {
+                            use std::io::Write as _;
+                            f.write_all(format!("{why}\n").as_bytes())
+                        })),
+                    }
+                });
+            match note {
+                Some(Ok(())) => {}
+                Some(Err(err)) => {
+                    warn!(path = %path.display(), error = %err, "cannot write the error note")
+                }
+                None => {
+                    warn!(path = %path.display(), "cannot write the error note: every name for it is taken")
+                }
             }
         }
     }
+}
+
+/// How many names [`move_no_replace`] tries before it gives up (the file then stays).
+const FILED_NAME_TRIES: usize = 100;
+
+/// The name a file of epoch `epoch_id` is filed under in `archive/` or `quarantine/`, with
+/// `suffix` (`""` for the scan, `.json`, `.done`, `.error.txt` for its companions): try `k` = 0
+/// is `name` itself; 1 puts `.epoch-ID` before the extension (`ref.xyz` → `ref.epoch-12.xyz`);
+/// from 2 on, `.epoch-ID-K` (the same content filed again).
+pub fn filed_name(
+    name: &std::ffi::OsStr,
+    epoch_id: i64,
+    k: usize,
+    suffix: &str,
+) -> std::ffi::OsString {
+    use std::os::unix::ffi::{OsStrExt as _, OsStringExt as _};
+    let bytes = name.as_bytes();
+    let mut out = Vec::with_capacity(bytes.len() + 24);
+    if k == 0 {
+        out.extend_from_slice(bytes);
+    } else {
+        // The extension is after the last dot that is not the first byte (`.hidden` has none).
+        let split = bytes
+            .iter()
+            .rposition(|&b| b == b'.')
+            .filter(|&i| i > 0)
+            .unwrap_or(bytes.len());
+        let (stem, ext) = bytes.split_at(split);
+        out.extend_from_slice(stem);
+        out.extend_from_slice(format!(".epoch-{epoch_id}").as_bytes());
+        if k > 1 {
+            out.extend_from_slice(format!("-{k}").as_bytes());
+        }
+        out.extend_from_slice(ext);
+    }
+    out.extend_from_slice(suffix.as_bytes());
+    std::ffi::OsString::from_vec(out)
+}
+
+/// Moves `from` into `dir` under the first of `names` that is free (at most
+/// [`FILED_NAME_TRIES`]), never replacing a file; returns the new path. The move is
+/// `renameat2(RENAME_NOREPLACE)`; on a file system without it, a hard link and the removal of
+/// the old name; on one without hard links either, a rename after a check that the name is
+/// free.
+fn move_no_replace(
+    from: &Path,
+    dir: &Path,
+    names: impl Iterator<Item = std::ffi::OsString>,
+) -> std::io::Result<PathBuf> {
+    use rustix::io::Errno;
+    for n in names.take(FILED_NAME_TRIES) {
+        let to = dir.join(n);
+        let r = rustix::fs::renameat_with(
+            rustix::fs::CWD,
+            from,
+            rustix::fs::CWD,
+            &to,
+            rustix::fs::RenameFlags::NOREPLACE,
+        );
+        match r {
+            Ok(()) => return Ok(to),
+            Err(Errno::EXIST) => continue,
+            Err(Errno::INVAL | Errno::NOSYS | Errno::OPNOTSUPP) => {}
+            Err(e) => return Err(e.into()),
+        }
+        match std::fs::hard_link(from, &to) {
+            Ok(()) => {
+                std::fs::remove_file(from)?;
+                return Ok(to);
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
+            Err(_) => {}
+        }
+        if std::fs::symlink_metadata(&to).is_ok() {
+            continue;
+        }
+        std::fs::rename(from, &to)?;
+        return Ok(to);
+    }
+    Err(std::io::Error::other(format!(
+        "no free name for it in {} ({FILED_NAME_TRIES} tried)",
+        dir.display()
+    )))
 }
 
 /// The reason recorded for a file whose `what` step panicked: a fault of damwatch met on this

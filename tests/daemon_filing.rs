@@ -1,0 +1,150 @@
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+//! Where the real daemon (`damwatch::daemon::run`, a temp drop folder, a real SQLite file)
+//! files what it processed: nothing in `archive/` or `quarantine/` is ever replaced (a scanner
+//! that exports under a fixed name), a file whose content was stored before is filed as its
+//! epoch was, and a file replaced while its epoch was stored is left to be processed.
+
+mod daemon_support;
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use daemon_support::{InProcess, SiteConfig, las_works, query_rows, wall};
+use damwatch::config::Config;
+use damwatch::simulate::{SimFormat, SimSpec, write_epoch};
+
+struct Site {
+    _dir: tempfile::TempDir,
+    db: PathBuf,
+    drop: PathBuf,
+    config: Config,
+}
+
+/// A site with `daemon` as more `[daemon]` keys.
+fn site(daemon: &str) -> Site {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().to_path_buf();
+    let drop = root.join("drop");
+    std::fs::create_dir_all(&drop).unwrap();
+    let cfg_path = SiteConfig {
+        settle: "200ms",
+        smtp: None,
+        daemon,
+        ..SiteConfig::default()
+    }
+    .write(&root);
+    Site {
+        config: Config::load(&cfg_path).unwrap(),
+        db: root.join("damwatch.db"),
+        drop,
+        _dir: dir,
+    }
+}
+
+/// Writes `spec` as LAS to `dir/name` through a hidden name and a rename.
+fn drop_as(dir: &Path, name: &str, spec: &SimSpec) -> PathBuf {
+    let tmp = dir.join(format!(".{name}.part"));
+    write_epoch(spec, &tmp, SimFormat::Las).unwrap();
+    let path = dir.join(name);
+    std::fs::rename(&tmp, &path).unwrap();
+    path
+}
+
+/// Polls `cond` every 50 ms for up to `limit`; true when it held.
+async fn until(limit: Duration, mut cond: impl AsyncFnMut() -> bool) -> bool {
+    let start = Instant::now();
+    while start.elapsed() < limit {
+        if cond().await {
+            return true;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    cond().await
+}
+
+async fn accepted(db: &Path) -> usize {
+    let r: Vec<(i64,)> = query_rows(db, "SELECT id FROM epochs WHERE status = 'accepted'").await;
+    r.len()
+}
+
+fn names(dir: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(dir)
+        .map(|r| {
+            r.filter_map(Result::ok)
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .collect()
+        })
+        .unwrap_or_default();
+    v.sort();
+    v
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn scans_exported_under_one_name_are_all_archived_and_the_reference_stays_for_c2c() {
+    let s = site("on_done = \"archive\"\n");
+    let archive = s.drop.join("archive");
+    let specs = [
+        wall(0, &[]),
+        wall(1, &[("001_002", 0.05)]),
+        wall(2, &[("001_002", 0.06)]),
+    ];
+    let first = s.drop.join("scan.las");
+    write_epoch(&specs[0], &s.drop.join(".probe.las"), SimFormat::Las).unwrap();
+    if !las_works(
+        "scans_exported_under_one_name_are_all_archived_and_the_reference_stays_for_c2c",
+        &s.drop.join(".probe.las"),
+    ) {
+        return;
+    }
+    std::fs::remove_file(s.drop.join(".probe.las")).unwrap();
+    let daemon = InProcess::start(&s.config);
+    let mut contents = Vec::new();
+    for (k, spec) in specs.iter().enumerate() {
+        let p = drop_as(&s.drop, "scan.las", spec);
+        contents.push(std::fs::read(&p).unwrap());
+        // The sidecar goes with it.
+        std::fs::write(
+            s.drop.join("scan.las.json"),
+            format!(r#"{{"notes": "scan {k}"}}"#),
+        )
+        .unwrap();
+        let db = s.db.clone();
+        let gone = until(Duration::from_secs(60), async || {
+            accepted(&db).await == k + 1 && !first.exists()
+        })
+        .await;
+        assert!(gone, "scan {k} was not accepted and archived within 60 s");
+    }
+    daemon.stop().await;
+
+    let ids: Vec<(i64, String)> = query_rows(
+        &s.db,
+        "SELECT id, notes FROM epochs WHERE status = 'accepted' ORDER BY id",
+    )
+    .await;
+    assert_eq!(ids.len(), 3, "{ids:?}");
+    // The first keeps its name; the others get their epoch id before the extension.
+    let expect = [
+        "scan.las".to_string(),
+        format!("scan.epoch-{}.las", ids[1].0),
+        format!("scan.epoch-{}.las", ids[2].0),
+    ];
+    for (k, name) in expect.iter().enumerate() {
+        let bytes = std::fs::read(archive.join(name)).unwrap();
+        assert!(bytes == contents[k], "archive/{name} is not scan {k}");
+        let side = std::fs::read_to_string(archive.join(format!("{name}.json"))).unwrap();
+        assert!(side.contains(&format!("scan {k}")), "{name}.json: {side}");
+    }
+    assert_eq!(names(&archive).len(), 6, "{:?}", names(&archive));
+    // The reference's file is still there, so the last epoch's changed field got its C2C.
+    let c2c: Vec<(i64,)> = query_rows(
+        &s.db,
+        "SELECT c.epoch_id FROM comparisons c WHERE c.against = 'reference' \
+         AND c.c2c_points IS NOT NULL ORDER BY c.epoch_id",
+    )
+    .await;
+    assert!(
+        c2c.iter().any(|(e,)| *e == ids[2].0),
+        "no C2C in the third epoch: {c2c:?}"
+    );
+}

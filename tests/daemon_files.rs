@@ -88,17 +88,18 @@ async fn a_corrupt_file_is_quarantined_reported_once_and_not_taken_twice() {
     let subject = header(&eml_files(&s.outbox)[0], "Subject");
     assert!(subject.contains("wall"), "{subject}");
 
-    // The same content again (another name): the hash says it is known; nothing new.
+    // The same content again (another name): the hash says it is known; nothing new is
+    // recorded or sent, and the copy is quarantined as its epoch was, its note naming it.
     std::fs::write(s.drop.join("copy.las"), CORRUPT).unwrap();
     let drop = s.drop.clone();
-    // 3 s = 15 settle periods and 3 rescans: ample time for a second take to show.
-    let held = run_until(&s.config, Duration::from_secs(3), || {
-        std::future::ready(!drop.join("copy.las").exists() || count(&outbox, ".eml") > 1)
+    let held = run_until(&s.config, Duration::from_secs(20), || {
+        std::future::ready(!drop.join("copy.las").exists())
     })
     .await;
-    // A duplicate is neither quarantined nor moved (on_done = keep): it stays, unprocessed
-    // again, so the wait runs out; what matters is that nothing new was recorded or sent.
-    let _ = held;
+    assert!(held, "the copy was not filed away within 20 s");
+    let note = std::fs::read_to_string(q.join("copy.las.error.txt")).unwrap();
+    assert!(note.contains("the same content as epoch "), "{note}");
+    assert_eq!(std::fs::read(q.join("copy.las")).unwrap(), CORRUPT);
     assert_eq!(epochs(&s.root.join("damwatch.db")).await.len(), 1);
     assert_eq!(
         count(&s.outbox, ".eml"),

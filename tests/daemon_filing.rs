@@ -148,3 +148,63 @@ async fn scans_exported_under_one_name_are_all_archived_and_the_reference_stays_
         "no C2C in the third epoch: {c2c:?}"
     );
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_file_already_stored_is_filed_as_its_epoch_was() {
+    let test = "a_file_already_stored_is_filed_as_its_epoch_was";
+    let s = site("");
+    let good = drop_as(&s.drop, "scan.las", &wall(0, &[]));
+    if !las_works(test, &good) {
+        return;
+    }
+    let bad = s.drop.join("bad.las");
+    std::fs::write(&bad, b"LASF not a point cloud").unwrap();
+    let quarantine = s.drop.join("quarantine");
+    let daemon = InProcess::start(&s.config);
+    let db = s.db.clone();
+    let q = quarantine.clone();
+    let done = until(Duration::from_secs(60), async || {
+        accepted(&db).await == 1 && q.join("bad.las").exists()
+    })
+    .await;
+    assert!(
+        done,
+        "the scan was not accepted and the bad file quarantined"
+    );
+    daemon.stop().await;
+    assert!(good.exists(), "on_done = keep keeps it");
+    let rows: Vec<(i64, String)> =
+        query_rows(&s.db, "SELECT id, status FROM epochs ORDER BY id").await;
+    assert_eq!(rows.len(), 2, "{rows:?}");
+
+    // As after a crash between the commit and the move (or the operator moving it back): the
+    // failed file is in the drop folder again, and the accepted one is due for the archive.
+    std::fs::rename(quarantine.join("bad.las"), &bad).unwrap();
+    std::fs::remove_file(quarantine.join("bad.las.error.txt")).unwrap();
+    let archive_cfg = SiteConfig {
+        settle: "200ms",
+        smtp: None,
+        daemon: "on_done = \"archive\"\n",
+        ..SiteConfig::default()
+    }
+    .write(s.db.parent().unwrap());
+    let config = Config::load(&archive_cfg).unwrap();
+    let daemon = InProcess::start(&config);
+    let (g, b) = (good.clone(), bad.clone());
+    let moved = until(Duration::from_secs(30), async || !g.exists() && !b.exists()).await;
+    daemon.stop().await;
+    assert!(moved, "left in the drop folder: {:?}", names(&s.drop));
+    let failed_id = rows.iter().find(|r| r.1 == "failed").unwrap().0;
+    let note = std::fs::read_to_string(quarantine.join("bad.las.error.txt")).unwrap();
+    assert!(
+        note.contains(&format!(
+            "the same content as epoch {failed_id}, which failed: "
+        )),
+        "{note}"
+    );
+    assert!(s.drop.join("archive").join("scan.las").is_file());
+    // Nothing new stored.
+    let again: Vec<(i64, String)> =
+        query_rows(&s.db, "SELECT id, status FROM epochs ORDER BY id").await;
+    assert_eq!(again, rows);
+}

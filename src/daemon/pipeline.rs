@@ -456,7 +456,7 @@ impl Pipeline {
                     .await?;
                 if let Some(e) = tx.epoch_by_hash(s.id, sha256).await? {
                     tx.rollback().await?;
-                    return Ok(FileOutcome::Duplicate { epoch_id: e.id });
+                    return Ok(self.duplicate(path, file_away, e.id, &e.status, e.error));
                 }
                 let e = tx
                     .insert_epoch(&NewEpoch {
@@ -486,9 +486,17 @@ impl Pipeline {
                 (e.id, failed_input(e.id, now, reason))
             }
             Prep::Ready(p) => match ingest::write(&mut tx, p, store::DEFAULT_BATCH_ROWS).await? {
-                IngestOutcome::Duplicate { epoch_id, .. } => {
+                IngestOutcome::Duplicate {
+                    epoch_id, status, ..
+                } => {
+                    let error: Option<String> =
+                        sqlx::query_scalar("SELECT error FROM epochs WHERE id = ?")
+                            .bind(epoch_id)
+                            .fetch_one(tx.conn()?)
+                            .await
+                            .context("reading the stored epoch's error")?;
                     tx.rollback().await?;
-                    return Ok(FileOutcome::Duplicate { epoch_id });
+                    return Ok(self.duplicate(path, file_away, epoch_id, &status, error));
                 }
                 IngestOutcome::Failed {
                     epoch_id, error, ..
@@ -513,9 +521,39 @@ impl Pipeline {
         // After the commit: a crash before the move leaves the file in place, and the hash check
         // makes processing it again a no-op.
         if file_away {
-            self.file_away(path, &outcome);
+            let quarantine = match &outcome {
+                FileOutcome::Failed { reason, .. } => Some(reason.as_str()),
+                _ => None,
+            };
+            self.file_away(path, epoch_id, quarantine);
         }
         Ok(outcome)
+    }
+
+    /// A file whose content is stored as epoch `epoch_id` already (`status`, `error` as
+    /// stored): filed as that epoch was (after a crash between its commit and the move, or the
+    /// same file dropped again), so that it does not stay in the drop folder, hashed again at
+    /// every start.
+    fn duplicate(
+        &self,
+        path: &Path,
+        file_away: bool,
+        epoch_id: i64,
+        status: &str,
+        error: Option<String>,
+    ) -> FileOutcome {
+        if file_away {
+            if status == EpochStatus::Accepted.name() {
+                self.file_away(path, epoch_id, None);
+            } else {
+                let why = format!(
+                    "the same content as epoch {epoch_id}, which failed: {}",
+                    error.as_deref().unwrap_or("no reason was recorded")
+                );
+                self.file_away(path, epoch_id, Some(&why));
+            }
+        }
+        FileOutcome::Duplicate { epoch_id }
     }
 
     /// Reads and fits the file: the file's metadata (hash, times) on a blocking thread, then
@@ -968,16 +1006,15 @@ impl Pipeline {
     /// Moves a processed file (and its sidecars) to `archive/` or, failed, to `quarantine/`
     /// with its `.error.txt`. Nothing there is ever replaced: a name already taken (a scanner
     /// that exports under a fixed name) gets the epoch id before its extension
-    /// ([`filed_name`]), and the log names where the file went.
-    fn file_away(&self, path: &Path, outcome: &FileOutcome) {
+    /// ([`filed_name`]), and the log names where the file went. `quarantine`: why the epoch
+    /// failed; otherwise the file is archived with `on_done = "archive"` and kept with `keep`.
+    fn file_away(&self, path: &Path, epoch_id: i64, quarantine: Option<&str>) {
         let Some(dir) = path.parent() else { return };
         let Some(name) = path.file_name() else { return };
-        let (sub, why, epoch_id) = match outcome {
-            FileOutcome::Failed { reason, epoch_id } => ("quarantine", Some(reason), *epoch_id),
-            FileOutcome::Accepted { epoch_id, .. } if self.on_done == OnDone::Archive => {
-                ("archive", None, *epoch_id)
-            }
-            _ => return,
+        let (sub, why) = match quarantine {
+            Some(reason) => ("quarantine", Some(reason)),
+            None if self.on_done == OnDone::Archive => ("archive", None),
+            None => return,
         };
         let target_dir = dir.join(sub);
         if let Err(e) = std::fs::create_dir_all(&target_dir) {
@@ -986,7 +1023,17 @@ impl Pipeline {
         }
         // The sidecar read with the scan, found before the scan moves.
         let sidecar = ingest::sidecar_path(path);
-        let names = (0..).map(|k| filed_name(name, epoch_id, k, ""));
+        // A name is free when its companions' names are free too, so they stay together.
+        let names = (0..FILED_NAME_TRIES)
+            .filter(|&k| {
+                [".json", ".done", ".error.txt"].iter().all(|suffix| {
+                    std::fs::symlink_metadata(
+                        target_dir.join(filed_name(name, epoch_id, k, suffix)),
+                    )
+                    .is_err()
+                })
+            })
+            .map(|k| filed_name(name, epoch_id, k, ""));
         let target = match move_no_replace(path, &target_dir, names) {
             Ok(t) => t,
             Err(e) => {

@@ -208,3 +208,84 @@ async fn a_file_already_stored_is_filed_as_its_epoch_was() {
         query_rows(&s.db, "SELECT id, status FROM epochs ORDER BY id").await;
     assert_eq!(again, rows);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_scan_renamed_into_place_while_the_last_one_is_stored_is_processed_not_archived() {
+    let test = "a_scan_renamed_into_place_while_the_last_one_is_stored_is_processed_not_archived";
+    let s = site("on_done = \"archive\"\n");
+    // Denser than the other walls (150 000 points), so that reading it takes long enough to
+    // take the lock below meanwhile.
+    let dense = |k| SimSpec {
+        spacing_m: 0.02,
+        ..wall(k, &[])
+    };
+    let path = drop_as(&s.drop, "scan.las", &dense(0));
+    if !las_works(test, &path) {
+        return;
+    }
+    // The next scan, ready to be renamed into place.
+    let next_tmp = s.drop.join(".next.part");
+    write_epoch(&dense(1), &next_tmp, SimFormat::Las).unwrap();
+    let next = std::fs::read(&next_tmp).unwrap();
+    let daemon = InProcess::start(&s.config);
+    // Once the daemon has begun the file (its attempt is recorded), hold the database's write
+    // lock, so that the epoch, read and checked meanwhile, waits to be stored; then rename the
+    // next scan into place and let the transaction go.
+    let start = Instant::now();
+    let url = format!("sqlite://{}", s.db.display());
+    let pool = loop {
+        assert!(start.elapsed() < Duration::from_secs(30), "no database");
+        if s.db.exists()
+            && let Ok(p) = sqlx::SqlitePool::connect(&url).await
+        {
+            break p;
+        }
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    };
+    let mut lock = pool.acquire().await.unwrap();
+    loop {
+        assert!(
+            start.elapsed() < Duration::from_secs(30),
+            "the file was not begun"
+        );
+        let n: Result<i64, _> = sqlx::query_scalar("SELECT COUNT(*) FROM file_attempts")
+            .fetch_one(&mut *lock)
+            .await;
+        if n.is_ok_and(|n| n > 0) {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    sqlx::query("BEGIN IMMEDIATE")
+        .execute(&mut *lock)
+        .await
+        .unwrap();
+    tokio::time::sleep(Duration::from_secs(4)).await;
+    std::fs::rename(&next_tmp, &path).unwrap();
+    sqlx::query("ROLLBACK").execute(&mut *lock).await.unwrap();
+    drop(lock);
+    pool.close().await;
+    let db = s.db.clone();
+    let p = path.clone();
+    let both = until(Duration::from_secs(60), async || {
+        accepted(&db).await == 2 && !p.exists()
+    })
+    .await;
+    daemon.stop().await;
+    assert!(
+        both,
+        "both scans were not accepted and archived: {:?}",
+        names(&s.drop.join("archive"))
+    );
+    let archive = s.drop.join("archive");
+    let ids: Vec<(i64,)> = query_rows(
+        &s.db,
+        "SELECT id FROM epochs WHERE status = 'accepted' ORDER BY id",
+    )
+    .await;
+    // The first scan's file was replaced by the scanner's rename; the second, left in place
+    // when the first's epoch was stored, was processed and then archived.
+    assert_eq!(ids.len(), 2);
+    assert_eq!(names(&archive), vec!["scan.las".to_string()]);
+    assert!(std::fs::read(archive.join("scan.las")).unwrap() == next);
+}

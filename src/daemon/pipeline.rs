@@ -427,6 +427,8 @@ impl Pipeline {
         set_aside: Option<&[Stop]>,
     ) -> anyhow::Result<FileOutcome> {
         info!(structure = %self.structure.name, path = %path.display(), "processing");
+        // The version about to be processed: only that one is filed away afterwards.
+        let version = ingest::file_stamp(path);
         let prep = match set_aside {
             Some(stops) => set_aside_prep(path, stops),
             None => match self.prepare(path).await? {
@@ -456,7 +458,8 @@ impl Pipeline {
                     .await?;
                 if let Some(e) = tx.epoch_by_hash(s.id, sha256).await? {
                     tx.rollback().await?;
-                    return Ok(self.duplicate(path, file_away, e.id, &e.status, e.error));
+                    let stored = (e.id, e.status.as_str(), e.error);
+                    return Ok(self.duplicate(path, file_away.then_some(version), stored));
                 }
                 let e = tx
                     .insert_epoch(&NewEpoch {
@@ -496,7 +499,8 @@ impl Pipeline {
                             .await
                             .context("reading the stored epoch's error")?;
                     tx.rollback().await?;
-                    return Ok(self.duplicate(path, file_away, epoch_id, &status, error));
+                    let stored = (epoch_id, status.as_str(), error);
+                    return Ok(self.duplicate(path, file_away.then_some(version), stored));
                 }
                 IngestOutcome::Failed {
                     epoch_id, error, ..
@@ -525,7 +529,7 @@ impl Pipeline {
                 FileOutcome::Failed { reason, .. } => Some(reason.as_str()),
                 _ => None,
             };
-            self.file_away(path, epoch_id, quarantine);
+            self.file_away(path, version, epoch_id, quarantine);
         }
         Ok(outcome)
     }
@@ -533,24 +537,24 @@ impl Pipeline {
     /// A file whose content is stored as epoch `epoch_id` already (`status`, `error` as
     /// stored): filed as that epoch was (after a crash between its commit and the move, or the
     /// same file dropped again), so that it does not stay in the drop folder, hashed again at
-    /// every start.
+    /// every start. `away`: the version processed ([`ingest::file_stamp`]), when the file is
+    /// to be filed away.
+    #[allow(clippy::option_option)]
     fn duplicate(
         &self,
         path: &Path,
-        file_away: bool,
-        epoch_id: i64,
-        status: &str,
-        error: Option<String>,
+        away: Option<Option<ingest::FileStamp>>,
+        (epoch_id, status, error): (i64, &str, Option<String>),
     ) -> FileOutcome {
-        if file_away {
+        if let Some(version) = away {
             if status == EpochStatus::Accepted.name() {
-                self.file_away(path, epoch_id, None);
+                self.file_away(path, version, epoch_id, None);
             } else {
                 let why = format!(
                     "the same content as epoch {epoch_id}, which failed: {}",
                     error.as_deref().unwrap_or("no reason was recorded")
                 );
-                self.file_away(path, epoch_id, Some(&why));
+                self.file_away(path, version, epoch_id, Some(&why));
             }
         }
         FileOutcome::Duplicate { epoch_id }
@@ -1008,7 +1012,16 @@ impl Pipeline {
     /// that exports under a fixed name) gets the epoch id before its extension
     /// ([`filed_name`]), and the log names where the file went. `quarantine`: why the epoch
     /// failed; otherwise the file is archived with `on_done = "archive"` and kept with `keep`.
-    fn file_away(&self, path: &Path, epoch_id: i64, quarantine: Option<&str>) {
+    ///
+    /// Only the `version` processed is moved: a file put in its place meanwhile (a scanner
+    /// that writes a fixed name renaming its next scan into place) stays to be processed.
+    fn file_away(
+        &self,
+        path: &Path,
+        version: Option<ingest::FileStamp>,
+        epoch_id: i64,
+        quarantine: Option<&str>,
+    ) {
         let Some(dir) = path.parent() else { return };
         let Some(name) = path.file_name() else { return };
         let (sub, why) = match quarantine {
@@ -1016,6 +1029,10 @@ impl Pipeline {
             None if self.on_done == OnDone::Archive => ("archive", None),
             None => return,
         };
+        if let Some(changed) = ingest::changed_since(path, version) {
+            warn!(path = %path.display(), epoch = epoch_id, reason = %changed, "the file is not the one processed any more: it is left in the drop folder to be processed, not moved to {sub}/");
+            return;
+        }
         let target_dir = dir.join(sub);
         if let Err(e) = std::fs::create_dir_all(&target_dir) {
             warn!(path = %path.display(), error = %e, "cannot move the file to {sub}/");

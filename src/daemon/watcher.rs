@@ -52,9 +52,12 @@ pub fn scan(dir: &Path) -> std::io::Result<Vec<PathBuf>> {
 struct Stamp {
     size: u64,
     mtime: Option<SystemTime>,
+    /// A file renamed into the place of one of the same size and mtime is another file.
+    inode: u64,
 }
 
 fn stamp(path: &Path) -> Option<Stamp> {
+    use std::os::unix::fs::MetadataExt as _;
     let m = std::fs::symlink_metadata(path).ok()?;
     if !m.file_type().is_file() {
         return None;
@@ -62,6 +65,7 @@ fn stamp(path: &Path) -> Option<Stamp> {
     Some(Stamp {
         size: m.len(),
         mtime: m.modified().ok(),
+        inode: m.ino(),
     })
 }
 

@@ -1749,14 +1749,31 @@ pub struct IngestArgs {
 pub struct RebaselineArgs {
     /// The structure.
     pub structure: String,
-    /// The accepted epoch (id, as `report` shows) that becomes the reference.
-    pub epoch: i64,
+    /// The accepted epoch that becomes the reference: its id, as `report` shows it, or
+    /// `latest` (the latest accepted epoch by acquisition time).
+    pub epoch: crate::store::report::EpochSel,
     /// Why (repairs, a new scanner set-up, ...): recorded with the change.
     #[arg(long)]
     pub reason: String,
     /// Who (default: $USER).
     #[arg(long)]
     pub by: Option<String>,
+}
+
+/// The latest accepted epoch of `structure` by acquisition time.
+async fn latest_epoch_of(store: &Store, structure: &str) -> Result<i64, IngestError> {
+    let mut conn = store.conn().await?;
+    let s = structures::by_name(&mut conn, structure)
+        .await?
+        .ok_or_else(|| IngestError::Refused(format!("no structure {structure:?} in the store")))?;
+    epochs::latest_accepted(&mut conn, s.id)
+        .await?
+        .map(|e| e.id)
+        .ok_or_else(|| {
+            IngestError::Refused(format!(
+                "rebaseline: structure {structure} has no accepted epoch"
+            ))
+        })
 }
 
 /// Runs `damwatch ingest`.
@@ -1801,21 +1818,31 @@ pub fn run_rebaseline(config: &Path, args: &RebaselineArgs) -> anyhow::Result<()
             .clone()
             .or_else(|| std::env::var("USER").ok())
             .unwrap_or_else(|| "unknown".into());
-        let r = rebaseline(
-            &store,
-            &args.structure,
-            args.epoch,
-            &args.reason,
-            &by,
-            FailAt::never(),
-        )
-        .await;
+        let epoch = match args.epoch {
+            crate::store::report::EpochSel::Id(id) => Ok(id),
+            crate::store::report::EpochSel::Latest => {
+                latest_epoch_of(&store, &args.structure).await
+            }
+        };
+        let r = match epoch {
+            Ok(epoch) => rebaseline(
+                &store,
+                &args.structure,
+                epoch,
+                &args.reason,
+                &by,
+                FailAt::never(),
+            )
+            .await
+            .map(|r| (epoch, r)),
+            Err(e) => Err(e),
+        };
         store.close().await;
-        let (id, old) = r?;
+        let (epoch, (id, old)) = r?;
         println!(
             "{}: epoch {} is the reference now (was {}); rebaseline {id} recorded by {by}: {}",
             args.structure,
-            args.epoch,
+            epoch,
             old.map_or("none".to_string(), |o| o.to_string()),
             args.reason.trim()
         );

@@ -170,7 +170,20 @@ fn a_file_the_daemon_dies_on_is_set_aside_and_a_clean_stop_does_not_count() {
         },
     );
     d.stop_ok();
-    assert!(quarantined.is_file(), "quarantined again");
+    // Quarantined again; the first quarantine's note is still there, so the file is filed
+    // under a name of its own (`NAME.epoch-ID.laz`, never over an older note).
+    let scans: Vec<_> = std::fs::read_dir(site.drop.join("quarantine"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "laz"))
+        .collect();
+    assert_eq!(scans.len(), 1, "quarantined again: {scans:?}");
+    let quarantined = scans[0].clone();
+    assert!(
+        quarantined.with_extension("laz.error.txt").is_file(),
+        "{}",
+        quarantined.display()
+    );
 
     // After a fix, it is moved back (operator.md) and processed as a new file. A clean stop
     // in the middle of it removes its attempt, so that never adds up.

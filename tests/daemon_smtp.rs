@@ -80,32 +80,11 @@ async fn an_email_queued_while_smtp_is_down_is_sent_once_after_it_returns() {
 // in a real SQLite file and the loopback server. server.py answers `550 5.1.1` to the local
 // part `reject` and `451 4.3.0` to `tempfail`, and `535` to a wrong password.
 
-use damwatch::alert::smtp::{Mailer, RetryConfig, SmtpConfig, TlsMode, TransportKind};
+use damwatch::alert::smtp::TlsMode;
 use damwatch::daemon::notifier::deliver_due;
 use damwatch::store::Store;
 
-fn notifier_smtp(port: u16, tls: TlsMode) -> SmtpConfig {
-    SmtpConfig {
-        host: Some("127.0.0.1".into()),
-        port: Some(port),
-        tls,
-        allow_plain: false,
-        ca_file: None,
-        username: None,
-        password_file: None,
-        from: "damwatch <damwatch@dam.example.org>".into(),
-        transport: TransportKind::Smtp,
-        outbox_dir: None,
-        // Loopback answers in milliseconds; 5 s per stage is slack for a busy CI machine.
-        timeout: Some("5s".into()),
-        retry: RetryConfig::default(),
-        fallback: None,
-    }
-}
-
-fn notifier_mailer(c: &SmtpConfig) -> Mailer {
-    Mailer::with_credentials_directory(&c.validate("smtp").unwrap(), None).unwrap()
-}
+use daemon_support::{client_config as notifier_smtp, client_mailer as notifier_mailer};
 
 /// A store in `dir` with one pending email to `to`, due now; returns the store.
 async fn one_queued(dir: &Path, to: &[&str], message_id: &str) -> Store {

@@ -170,7 +170,7 @@ fn readme_tour_after_the_demo_runs() {
         shown == std::fs::read(dir.path().join("wall.png")).unwrap(),
         "docs/img/demo-wall-change-n.png is not what the README's analyze line draws now: copy wall.png over it"
     );
-    // The re-baseline is recorded: epoch 12 is now the structure's reference.
+    // The re-baseline is recorded: the wall's latest accepted epoch is now its reference.
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -184,7 +184,20 @@ fn readme_tour_after_the_demo_runs() {
             .await
             .unwrap()
             .unwrap();
-        assert_eq!(s.reference_epoch_id, Some(12));
+        let latest = damwatch::store::epochs::latest_accepted(&mut c, s.id)
+            .await
+            .unwrap()
+            .unwrap();
+        assert_eq!(s.reference_epoch_id, Some(latest.id));
+        let recorded: i64 = sqlx::query_scalar(
+            "SELECT COUNT(*) FROM rebaselines WHERE structure_id = ? AND new_reference_epoch_id = ?",
+        )
+        .bind(s.id)
+        .bind(latest.id)
+        .fetch_one(&mut *c)
+        .await
+        .unwrap();
+        assert_eq!(recorded, 1);
     });
 }
 

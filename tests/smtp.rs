@@ -21,36 +21,13 @@ use damwatch::alert::rules::{
     EpochInput, EpochOutcome, FieldInput, Level, RuleConfig, StructureRules, evaluate,
     validate_rules,
 };
-use damwatch::alert::smtp::{
-    FailureClass, Mailer, RetryConfig, SmtpConfig, Stage, TlsMode, TransportKind, send_test,
-};
+use damwatch::alert::smtp::{FailureClass, Mailer, Stage, TlsMode, TransportKind, send_test};
 use damwatch::cluster::{FieldComparison, FieldStatus};
 use lettre::message::Mailbox;
 use mailparse::{MailHeaderMap, ParsedMail};
 use smtp_support::SmtpServer;
 
-fn config(port: u16, tls: TlsMode) -> SmtpConfig {
-    SmtpConfig {
-        host: Some("127.0.0.1".into()),
-        port: Some(port),
-        tls,
-        allow_plain: false,
-        ca_file: None,
-        username: None,
-        password_file: None,
-        from: "damwatch <damwatch@dam.example.org>".into(),
-        transport: TransportKind::Smtp,
-        outbox_dir: None,
-        // Loopback answers in milliseconds; 5 s per stage is slack for a busy CI machine.
-        timeout: Some("5s".into()),
-        retry: RetryConfig::default(),
-        fallback: None,
-    }
-}
-
-fn mailer(c: &SmtpConfig) -> Mailer {
-    Mailer::with_credentials_directory(&c.validate("smtp").unwrap(), None).unwrap()
-}
+use smtp_support::{client_config as config, client_mailer as mailer};
 
 /// A small RGB PNG whose pixels depend on `seed`.
 fn png_image(w: u32, h: u32, seed: u8) -> Vec<u8> {

@@ -18,7 +18,7 @@ use damwatch::simulate::{FieldDeformation, SimFormat, SimSpec, write_epoch};
 mod smtp_support;
 // Not every daemon test talks SMTP; those that do take the server from here.
 #[allow(unused_imports)]
-pub use smtp_support::{SmtpServer, python, say_skipped};
+pub use smtp_support::{SmtpServer, client_config, client_mailer, python, say_skipped};
 
 /// The binary under test.
 pub fn bin() -> &'static str {

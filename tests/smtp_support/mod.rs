@@ -180,3 +180,34 @@ impl SmtpServer {
             .collect()
     }
 }
+
+/// The client side of the loopback server: plain SMTP (or `tls`) to 127.0.0.1:`port`, from
+/// damwatch@dam.example.org, no login, default retries.
+pub fn client_config(
+    port: u16,
+    tls: damwatch::alert::smtp::TlsMode,
+) -> damwatch::alert::smtp::SmtpConfig {
+    use damwatch::alert::smtp::{RetryConfig, SmtpConfig, TransportKind};
+    SmtpConfig {
+        host: Some("127.0.0.1".into()),
+        port: Some(port),
+        tls,
+        allow_plain: false,
+        ca_file: None,
+        username: None,
+        password_file: None,
+        from: "damwatch <damwatch@dam.example.org>".into(),
+        transport: TransportKind::Smtp,
+        outbox_dir: None,
+        // Loopback answers in milliseconds; 5 s per stage is slack for a busy CI machine.
+        timeout: Some("5s".into()),
+        retry: RetryConfig::default(),
+        fallback: None,
+    }
+}
+
+/// The mailer of `c`, without a credentials directory.
+pub fn client_mailer(c: &damwatch::alert::smtp::SmtpConfig) -> damwatch::alert::smtp::Mailer {
+    damwatch::alert::smtp::Mailer::with_credentials_directory(&c.validate("smtp").unwrap(), None)
+        .unwrap()
+}

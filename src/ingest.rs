@@ -248,7 +248,7 @@ impl CheckedReference {
         let stored = PathBuf::from(&reference.file_path);
         let archived = match (stored.parent(), stored.file_name()) {
             (Some(dir), Some(name)) => {
-                let filed = crate::daemon::pipeline::filed_name(name, reference.id, 1, "");
+                let filed = filed_name(name, reference.id, 1, "");
                 vec![
                     dir.join("archive").join(filed),
                     dir.join("archive").join(name),
@@ -619,6 +619,8 @@ pub enum IngestOutcome {
         status: String,
         /// Its file as recorded.
         file_path: String,
+        /// Why it failed, as recorded (`None` when accepted).
+        error: Option<String>,
     },
     /// The points could not be read or fitted; recorded as a failed epoch.
     Failed {
@@ -717,6 +719,7 @@ impl std::fmt::Display for IngestOutcome {
                 epoch_id,
                 status,
                 file_path,
+                ..
             } if status == EpochStatus::Accepted.name() => write!(
                 f,
                 "{structure}: already ingested as epoch {epoch_id} ({status}, {file_path}): same content hash, nothing to do"
@@ -726,6 +729,7 @@ impl std::fmt::Display for IngestOutcome {
                 epoch_id,
                 status,
                 file_path,
+                ..
             } => write!(
                 f,
                 "{structure}: same content as epoch {epoch_id} ({status}, {file_path}), and it fails the same way again: nothing new stored"
@@ -918,6 +922,40 @@ pub fn prepare_with(
         p.work = Work::Duplicate(old);
     }
     prepared
+}
+
+/// The name a file of epoch `epoch_id` is filed under in `archive/` or `quarantine/`, with
+/// `suffix` (`""` for the scan, `.json`, `.done`, `.error.txt` for its companions): try `k` = 0
+/// is `name` itself; 1 puts `.epoch-ID` before the extension (`ref.xyz` → `ref.epoch-12.xyz`);
+/// from 2 on, `.epoch-ID-K` (the same content filed again).
+pub fn filed_name(
+    name: &std::ffi::OsStr,
+    epoch_id: i64,
+    k: usize,
+    suffix: &str,
+) -> std::ffi::OsString {
+    use std::os::unix::ffi::{OsStrExt as _, OsStringExt as _};
+    let bytes = name.as_bytes();
+    let mut out = Vec::with_capacity(bytes.len() + 24);
+    if k == 0 {
+        out.extend_from_slice(bytes);
+    } else {
+        // The extension is after the last dot that is not the first byte (`.hidden` has none).
+        let split = bytes
+            .iter()
+            .rposition(|&b| b == b'.')
+            .filter(|&i| i > 0)
+            .unwrap_or(bytes.len());
+        let (stem, ext) = bytes.split_at(split);
+        out.extend_from_slice(stem);
+        out.extend_from_slice(format!(".epoch-{epoch_id}").as_bytes());
+        if k > 1 {
+            out.extend_from_slice(format!("-{k}").as_bytes());
+        }
+        out.extend_from_slice(ext);
+    }
+    out.extend_from_slice(suffix.as_bytes());
+    std::ffi::OsString::from_vec(out)
 }
 
 /// The content key a failed epoch keeps when the same content is stored again with a new
@@ -1128,6 +1166,7 @@ pub async fn write(
         epoch_id: e.id,
         status: e.status,
         file_path: e.file_path,
+        error: e.error,
     };
     if let Some(e) = tx.epoch_by_hash(s.id, &p.meta.sha256).await? {
         if e.accepted() || fails_as_before(p, &e) || matches!(p.work, Work::Duplicate(_)) {
@@ -1496,6 +1535,7 @@ pub async fn ingest(
             epoch_id: e.id,
             status: e.status.clone(),
             file_path: e.file_path.clone(),
+            error: e.error.clone(),
         });
     }
     let mut tx = store.begin(opts.fail_at.clone()).await?;
@@ -1818,14 +1858,14 @@ pub fn run_rebaseline(config: &Path, args: &RebaselineArgs) -> anyhow::Result<()
             .clone()
             .or_else(|| std::env::var("USER").ok())
             .unwrap_or_else(|| "unknown".into());
-        let epoch = match args.epoch {
-            crate::store::report::EpochSel::Id(id) => Ok(id),
-            crate::store::report::EpochSel::Latest => {
-                latest_epoch_of(&store, &args.structure).await
-            }
-        };
-        let r = match epoch {
-            Ok(epoch) => rebaseline(
+        let r = async {
+            let epoch = match args.epoch {
+                crate::store::report::EpochSel::Id(id) => id,
+                crate::store::report::EpochSel::Latest => {
+                    latest_epoch_of(&store, &args.structure).await?
+                }
+            };
+            let done = rebaseline(
                 &store,
                 &args.structure,
                 epoch,
@@ -1833,10 +1873,10 @@ pub fn run_rebaseline(config: &Path, args: &RebaselineArgs) -> anyhow::Result<()
                 &by,
                 FailAt::never(),
             )
-            .await
-            .map(|r| (epoch, r)),
-            Err(e) => Err(e),
-        };
+            .await?;
+            Ok::<_, IngestError>((epoch, done))
+        }
+        .await;
         store.close().await;
         let (epoch, (id, old)) = r?;
         println!(

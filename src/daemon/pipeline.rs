@@ -460,8 +460,10 @@ impl Pipeline {
                 if let Some(e) = tx.epoch_by_hash(s.id, sha256).await? {
                     if e.accepted() || ingest::same_failure(reason, path, &e) {
                         tx.rollback().await?;
-                        let stored = (e.id, e.status.as_str(), e.error);
-                        return Ok(self.duplicate(path, file_away.then_some(version), stored));
+                        if file_away {
+                            self.file_duplicate(path, version, e.id, &e.status, e.error.as_deref());
+                        }
+                        return Ok(FileOutcome::Duplicate { epoch_id: e.id });
                     }
                     // Failed before for another reason: recorded again, the old row kept
                     // under a key of its own (as `ingest::write` does).
@@ -496,17 +498,16 @@ impl Pipeline {
             }
             Prep::Ready(p) => match ingest::write(&mut tx, p, store::DEFAULT_BATCH_ROWS).await? {
                 IngestOutcome::Duplicate {
-                    epoch_id, status, ..
+                    epoch_id,
+                    status,
+                    error,
+                    ..
                 } => {
-                    let error: Option<String> =
-                        sqlx::query_scalar("SELECT error FROM epochs WHERE id = ?")
-                            .bind(epoch_id)
-                            .fetch_one(tx.conn()?)
-                            .await
-                            .context("reading the stored epoch's error")?;
                     tx.rollback().await?;
-                    let stored = (epoch_id, status.as_str(), error);
-                    return Ok(self.duplicate(path, file_away.then_some(version), stored));
+                    if file_away {
+                        self.file_duplicate(path, version, epoch_id, &status, error.as_deref());
+                    }
+                    return Ok(FileOutcome::Duplicate { epoch_id });
                 }
                 IngestOutcome::Failed {
                     epoch_id, error, ..
@@ -550,30 +551,27 @@ impl Pipeline {
         Ok(outcome)
     }
 
-    /// A file whose content is stored as epoch `epoch_id` already (`status`, `error` as
-    /// stored): filed as that epoch was (after a crash between its commit and the move, or the
-    /// same file dropped again), so that it does not stay in the drop folder, hashed again at
-    /// every start. `away`: the version processed ([`ingest::file_stamp`]), when the file is
-    /// to be filed away.
-    #[allow(clippy::option_option)]
-    fn duplicate(
+    /// Files away a file whose content is stored as epoch `epoch_id` already (`status`,
+    /// `error` as stored) as that epoch was (after a crash between its commit and the move, or
+    /// the same file dropped again), so that it does not stay in the drop folder, hashed again
+    /// at every start. `version`: the version processed ([`ingest::file_stamp`]).
+    fn file_duplicate(
         &self,
         path: &Path,
-        away: Option<Option<ingest::FileStamp>>,
-        (epoch_id, status, error): (i64, &str, Option<String>),
-    ) -> FileOutcome {
-        if let Some(version) = away {
-            if status == EpochStatus::Accepted.name() {
-                self.file_away(path, version, epoch_id, None);
-            } else {
-                let why = format!(
-                    "the same content as epoch {epoch_id}, which failed: {}",
-                    error.as_deref().unwrap_or("no reason was recorded")
-                );
-                self.file_away(path, version, epoch_id, Some(&why));
-            }
+        version: Option<ingest::FileStamp>,
+        epoch_id: i64,
+        status: &str,
+        error: Option<&str>,
+    ) {
+        if status == EpochStatus::Accepted.name() {
+            self.file_away(path, version, epoch_id, None);
+        } else {
+            let why = format!(
+                "the same content as epoch {epoch_id}, which failed: {}",
+                error.unwrap_or("no reason was recorded")
+            );
+            self.file_away(path, version, epoch_id, Some(&why));
         }
-        FileOutcome::Duplicate { epoch_id }
     }
 
     /// Reads and fits the file: the file's metadata (hash, times) on a blocking thread, then
@@ -1026,7 +1024,7 @@ impl Pipeline {
     /// Moves a processed file (and its sidecars) to `archive/` or, failed, to `quarantine/`
     /// with its `.error.txt`. Nothing there is ever replaced: a name already taken (a scanner
     /// that exports under a fixed name) gets the epoch id before its extension
-    /// ([`filed_name`]), and the log names where the file went. `quarantine`: why the epoch
+    /// ([`ingest::filed_name`]), and the log names where the file went. `quarantine`: why the epoch
     /// failed; otherwise the file is archived with `on_done = "archive"` and kept with `keep`.
     ///
     /// Only the `version` processed is moved: a file put in its place meanwhile (a scanner
@@ -1061,12 +1059,12 @@ impl Pipeline {
             .filter(|&k| {
                 [".json", ".done", ".error.txt"].iter().all(|suffix| {
                     std::fs::symlink_metadata(
-                        target_dir.join(filed_name(name, epoch_id, k, suffix)),
+                        target_dir.join(ingest::filed_name(name, epoch_id, k, suffix)),
                     )
                     .is_err()
                 })
             })
-            .map(|k| filed_name(name, epoch_id, k, ""));
+            .map(|k| ingest::filed_name(name, epoch_id, k, ""));
         let target = match move_no_replace(path, &target_dir, names) {
             Ok(t) => t,
             Err(e) => {
@@ -1086,14 +1084,16 @@ impl Pipeline {
             let Some(side) = side.filter(|s| s.is_file()) else {
                 continue;
             };
-            let names = (0..).map(|k| filed_name(&final_name, epoch_id, k, suffix));
+            let names = (0..).map(|k| ingest::filed_name(&final_name, epoch_id, k, suffix));
             if let Err(e) = move_no_replace(&side, &target_dir, names) {
                 warn!(path = %side.display(), error = %e, "cannot move the sidecar to {sub}/");
             }
         }
         if let Some(why) = why {
             let note = (0..)
-                .map(|k| target_dir.join(filed_name(&final_name, epoch_id, k, ".error.txt")))
+                .map(|k| {
+                    target_dir.join(ingest::filed_name(&final_name, epoch_id, k, ".error.txt"))
+                })
                 .take(FILED_NAME_TRIES)
                 .find_map(|p| {
                     match std::fs::OpenOptions::new()
@@ -1123,40 +1123,6 @@ impl Pipeline {
 
 /// How many names [`move_no_replace`] tries before it gives up (the file then stays).
 const FILED_NAME_TRIES: usize = 100;
-
-/// The name a file of epoch `epoch_id` is filed under in `archive/` or `quarantine/`, with
-/// `suffix` (`""` for the scan, `.json`, `.done`, `.error.txt` for its companions): try `k` = 0
-/// is `name` itself; 1 puts `.epoch-ID` before the extension (`ref.xyz` → `ref.epoch-12.xyz`);
-/// from 2 on, `.epoch-ID-K` (the same content filed again).
-pub fn filed_name(
-    name: &std::ffi::OsStr,
-    epoch_id: i64,
-    k: usize,
-    suffix: &str,
-) -> std::ffi::OsString {
-    use std::os::unix::ffi::{OsStrExt as _, OsStringExt as _};
-    let bytes = name.as_bytes();
-    let mut out = Vec::with_capacity(bytes.len() + 24);
-    if k == 0 {
-        out.extend_from_slice(bytes);
-    } else {
-        // The extension is after the last dot that is not the first byte (`.hidden` has none).
-        let split = bytes
-            .iter()
-            .rposition(|&b| b == b'.')
-            .filter(|&i| i > 0)
-            .unwrap_or(bytes.len());
-        let (stem, ext) = bytes.split_at(split);
-        out.extend_from_slice(stem);
-        out.extend_from_slice(format!(".epoch-{epoch_id}").as_bytes());
-        if k > 1 {
-            out.extend_from_slice(format!("-{k}").as_bytes());
-        }
-        out.extend_from_slice(ext);
-    }
-    out.extend_from_slice(suffix.as_bytes());
-    std::ffi::OsString::from_vec(out)
-}
 
 /// Moves `from` into `dir` under the first of `names` that is free (at most
 /// [`FILED_NAME_TRIES`]), never replacing a file; returns the new path. The move is

@@ -9,7 +9,9 @@ mod daemon_support;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use daemon_support::{InProcess, SiteConfig, las_works, query_rows, wall};
+use daemon_support::{
+    InProcess, SiteConfig, drop_epoch_as as drop_as, las_works, query_rows, wall,
+};
 use damwatch::config::Config;
 use damwatch::simulate::{SimFormat, SimSpec, write_epoch};
 
@@ -39,15 +41,6 @@ fn site(daemon: &str) -> Site {
         drop,
         _dir: dir,
     }
-}
-
-/// Writes `spec` as LAS to `dir/name` through a hidden name and a rename.
-fn drop_as(dir: &Path, name: &str, spec: &SimSpec) -> PathBuf {
-    let tmp = dir.join(format!(".{name}.part"));
-    write_epoch(spec, &tmp, SimFormat::Las).unwrap();
-    let path = dir.join(name);
-    std::fs::rename(&tmp, &path).unwrap();
-    path
 }
 
 /// Polls `cond` every 50 ms for up to `limit`; true when it held.

@@ -7,6 +7,7 @@
 
 mod daemon_support;
 
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use daemon_support::{InProcess, SiteConfig, drop_epoch, las_works, query_rows, wall, wall_with};
@@ -37,24 +38,33 @@ async fn stored(db: &std::path::Path) -> Vec<(String, String)> {
     .await
 }
 
+/// Drops [`BACKLOG`] scans of `wall` into `root/drop` and one of `gate` into `root/drop-b`,
+/// all before the start (the first scan finds them all at once); returns wall's files in
+/// their order and gate's file, or `None` when [`las_works`] said the test skipped.
+fn backlog(test: &str, root: &Path) -> Option<(Vec<PathBuf>, PathBuf)> {
+    let (a, b) = (root.join("drop"), root.join("drop-b"));
+    std::fs::create_dir_all(&a).unwrap();
+    std::fs::create_dir_all(&b).unwrap();
+    let first = drop_epoch(&a, &wall(0, &[]));
+    if !las_works(test, &first) {
+        return None;
+    }
+    let mut files = vec![first];
+    for k in 1..BACKLOG {
+        files.push(drop_epoch(&a, &wall(k, &[])));
+    }
+    let gate = drop_epoch(&b, &wall_with(3, 999, Default::default()));
+    Some((files, gate))
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_backlog_in_one_drop_folder_does_not_hold_up_another_structure() {
     let test = "a_backlog_in_one_drop_folder_does_not_hold_up_another_structure";
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path();
-    let (a, b) = (root.join("drop"), root.join("drop-b"));
-    std::fs::create_dir_all(&a).unwrap();
-    std::fs::create_dir_all(&b).unwrap();
-    // All dropped before the start: the first scan finds them all at once.
-    let first = drop_epoch(&a, &wall(0, &[]));
-    if !las_works(test, &first) {
+    let Some((backlog, gate)) = backlog(test, root) else {
         return;
-    }
-    let mut backlog = vec![first];
-    for k in 1..BACKLOG {
-        backlog.push(drop_epoch(&a, &wall(k, &[])));
-    }
-    let gate = drop_epoch(&b, &wall_with(3, 999, Default::default()));
+    };
     let config = two_structures(root);
     let db = root.join("damwatch.db");
 
@@ -90,17 +100,9 @@ async fn a_stop_during_a_backlog_ends_the_daemon_promptly() {
     let test = "a_stop_during_a_backlog_ends_the_daemon_promptly";
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path();
-    let (a, b) = (root.join("drop"), root.join("drop-b"));
-    std::fs::create_dir_all(&a).unwrap();
-    std::fs::create_dir_all(&b).unwrap();
-    let first = drop_epoch(&a, &wall(0, &[]));
-    if !las_works(test, &first) {
+    if backlog(test, root).is_none() {
         return;
     }
-    for k in 1..BACKLOG {
-        drop_epoch(&a, &wall(k, &[]));
-    }
-    drop_epoch(&b, &wall_with(3, 999, Default::default()));
     let config = two_structures(root);
     let db = root.join("damwatch.db");
 

@@ -256,6 +256,11 @@ pub fn wall_with(k: u32, seed: u64, deformations: BTreeMap<String, FieldDeformat
 /// order), through a hidden temporary name and a rename (a complete file appears at once).
 pub fn drop_epoch(dir: &Path, spec: &SimSpec) -> PathBuf {
     let name = format!("{}.las", spec.acquired_at.format("%Y-%m-%dT%H-%M"));
+    drop_epoch_as(dir, &name, spec)
+}
+
+/// [`drop_epoch`] under a given `name`.
+pub fn drop_epoch_as(dir: &Path, name: &str, spec: &SimSpec) -> PathBuf {
     let tmp = dir.join(format!(".{name}.part"));
     write_epoch(spec, &tmp, SimFormat::Las).unwrap();
     let path = dir.join(name);

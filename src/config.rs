@@ -156,6 +156,7 @@ struct RawStructure {
     heartbeat_every: Option<String>,
     #[serde(default)]
     control_fields: Vec<String>,
+    implausible_change: Option<String>,
     recipients: Option<Recipients>,
     #[serde(default)]
     rule: Vec<RuleConfig>,
@@ -282,6 +283,8 @@ pub struct StructureConfig {
     pub heartbeat_every: Option<Duration>,
     /// Fields known to be stable (misregistration check).
     pub control_fields: Vec<String>,
+    /// Level of the implausible-change alert (`implausible_change`; alarm by default).
+    pub implausible_level: crate::alert::rules::Level,
     /// Who gets which emails, as written.
     pub recipients: Recipients,
     /// The validated recipient lists (`None`: no address configured; alerts are recorded but
@@ -318,6 +321,7 @@ impl StructureConfig {
             expect_every: None,
             heartbeat_every: None,
             control_fields: Vec::new(),
+            implausible_level: crate::alert::rules::Level::Alarm,
             recipients: Recipients::default(),
             recipient_lists: None,
             rules: Vec::new(),
@@ -331,6 +335,7 @@ impl StructureConfig {
             structure: self.name.clone(),
             rules: self.alert_rules.clone(),
             control_fields: self.control_fields.clone(),
+            implausible_level: self.implausible_level,
             expect_every: self
                 .expect_every
                 .and_then(|d| chrono::TimeDelta::from_std(d).ok()),
@@ -745,6 +750,16 @@ fn validate_structure(
         st.expect_every = Some(ck.duration(&key("expect_every"), e)?);
     }
     st.control_fields = s.control_fields;
+    match s.implausible_change.as_deref() {
+        None | Some("alarm") => {}
+        Some("warning") => st.implausible_level = crate::alert::rules::Level::Warning,
+        Some(other) => {
+            return Err(ck.err(
+                key("implausible_change"),
+                format!("{other:?}: alarm or warning"),
+            ));
+        }
+    }
     if let Some(r) = s.recipients {
         if !(r.warning.is_empty() && r.alarm.is_empty()) {
             st.recipient_lists = Some(r.validate(&key("recipients")).map_err(|e| ck.alert(e))?);
@@ -880,6 +895,11 @@ impl Config {
             if !st.control_fields.is_empty() {
                 let _ = writeln!(s, "  control fields: {}", st.control_fields.join(", "));
             }
+            let _ = writeln!(
+                s,
+                "  implausible change (a field that fits well but moved beyond belief): {}",
+                st.implausible_level.name()
+            );
             for r in &st.alert_rules {
                 let _ = writeln!(
                     s,

@@ -12,9 +12,9 @@ use chrono::{DateTime, TimeDelta, Utc};
 use damwatch::alert::rules::{
     Ack, AlertState, BackupAge, DiskSpace, EpochInput, EpochOutcome, Evaluation, FieldInput, Level,
     Metric, Phase, RuleConfig, RuleMetric, SYSTEM_BACKUP_STALE, SYSTEM_CONTROL_MOVED,
-    SYSTEM_DISK_LOW, SYSTEM_EPOCH_FAILED, SYSTEM_FIELD_UNUSABLE, SYSTEM_OVERDUE, SYSTEM_TMP_LOW,
-    Silence, StructureRules, TickMeasures, Transition, TransitionKind, acknowledge, evaluate, tick,
-    tick_measured, validate_rules,
+    SYSTEM_DISK_LOW, SYSTEM_EPOCH_FAILED, SYSTEM_FIELD_UNUSABLE, SYSTEM_IMPLAUSIBLE_CHANGE,
+    SYSTEM_OVERDUE, SYSTEM_TMP_LOW, Silence, StructureRules, TickMeasures, Transition,
+    TransitionKind, acknowledge, evaluate, tick, tick_measured, validate_rules,
 };
 use damwatch::cluster::{FieldComparison, FieldStatus};
 use damwatch::trend::{TrendStats, TrendStatus};
@@ -53,6 +53,7 @@ fn rules(cfgs: &[RuleConfig]) -> StructureRules {
         rules: validate_rules(cfgs, "structure[0]").unwrap(),
         control_fields: vec![],
         expect_every: None,
+        implausible_level: Level::Alarm,
     }
 }
 
@@ -717,10 +718,11 @@ fn require_significant_ignores_changes_within_the_level_of_detection() {
 #[test]
 fn unusable_fields_raise_no_deformation_alert_and_keep_their_state() {
     let r = rules(&[rule("change_n", Level::Warning, 0.030)]);
+    // As `compare_field` returns a field one of whose fits is unusable: nothing computed.
     let bad = |status: FieldStatus, prev: FieldStatus| {
         let mut f = field("f", 0.5);
-        f.vs_reference.status = status;
-        f.vs_reference.reason = "current: fill 0.31 < 0.75".into();
+        f.vs_reference =
+            FieldComparison::empty("f".into(), status, "current: fill 0.31 < 0.75".into(), 7.07);
         f.previous_status = Some(prev);
         f
     };
@@ -1113,4 +1115,240 @@ fn a_chi2_that_cannot_be_computed_neither_advances_nor_cancels_a_significant_rul
     let st = state(&ev[1], Some("f"), W);
     assert_eq!((st.phase, st.over_count), (Phase::Pending, 1));
     assert_eq!(kinds(&ev[2]), [(Some("f"), W, TransitionKind::Firing)]);
+}
+
+/// A field whose fits are both good but whose comparison failed the plausibility check, as
+/// `compare_field` leaves it: numbers computed, status `error`, not significant.
+fn implausible_field(id: &str, change_n_m: f64) -> FieldInput {
+    let mut f = field(id, change_n_m);
+    f.vs_reference.status = FieldStatus::Error;
+    f.vs_reference.reason = format!("change N {change_n_m:.3} m > change_max 1.000 m");
+    f.vs_reference.significant = false;
+    f
+}
+
+#[test]
+fn an_implausible_change_of_a_well_fitted_field_is_an_alarm_until_it_is_plausible_again() {
+    let r = rules(&[
+        rule("change_n", Level::Warning, 0.030),
+        rule("change_n", Level::Alarm, 0.050),
+    ]);
+    // Epoch 1: the field collapses by 1.4 m: implausible, so no deformation alert, but the
+    // data-quality alert goes out at alarm level (to the alarm recipients), beside the
+    // field-unusable warning (the field was ok before).
+    let ev = evaluate(
+        &r,
+        &[],
+        &epoch(1, day(0), vec![implausible_field("f", 1.4)]),
+        &[],
+        day(0),
+    );
+    assert_eq!(
+        kinds(&ev),
+        [
+            (Some("f"), SYSTEM_FIELD_UNUSABLE, TransitionKind::Firing),
+            (Some("f"), SYSTEM_IMPLAUSIBLE_CHANGE, TransitionKind::Firing)
+        ]
+    );
+    let t = &ev.transitions[1];
+    assert_eq!(t.level, Level::Alarm);
+    assert!(t.notify);
+    assert!(t.message.contains("1.400"), "{}", t.message);
+    assert!(t.message.contains("change_max"), "{}", t.message);
+    assert_eq!(
+        state(&ev, Some("f"), SYSTEM_IMPLAUSIBLE_CHANGE).level,
+        Level::Alarm
+    );
+    // Epoch 2: still implausible: nothing new (no second email per epoch).
+    let ev = evaluate(
+        &r,
+        &ev.states,
+        &epoch(2, day(7), vec![implausible_field("f", 1.5)]),
+        &[],
+        day(7),
+    );
+    assert!(ev.transitions.is_empty(), "{:?}", kinds(&ev));
+    // Epoch 3: the field has no data (the wall piece is gone): no data is no all-clear.
+    let mut gone = field("f", 0.0);
+    gone.vs_reference = FieldComparison::empty(
+        "f".into(),
+        FieldStatus::NoData,
+        "current: no points".into(),
+        7.07,
+    );
+    let ev = evaluate(&r, &ev.states, &epoch(3, day(14), vec![gone]), &[], day(14));
+    assert!(ev.transitions.is_empty(), "{:?}", kinds(&ev));
+    assert_eq!(
+        state(&ev, Some("f"), SYSTEM_IMPLAUSIBLE_CHANGE).phase,
+        Phase::Firing
+    );
+    // Epoch 4: a plausible comparison again (repaired, or the scan fixed): it resolves.
+    let ev = evaluate(
+        &r,
+        &ev.states,
+        &epoch(4, day(21), vec![field("f", 0.001)]),
+        &[],
+        day(21),
+    );
+    assert!(
+        kinds(&ev).contains(&(
+            Some("f"),
+            SYSTEM_IMPLAUSIBLE_CHANGE,
+            TransitionKind::Resolved
+        )),
+        "{:?}",
+        kinds(&ev)
+    );
+}
+
+#[test]
+fn the_implausible_change_level_follows_the_configuration() {
+    let mut r = rules(&[rule("change_n", Level::Warning, 0.030)]);
+    r.implausible_level = Level::Warning;
+    let ev = evaluate(
+        &r,
+        &[],
+        &epoch(1, day(0), vec![implausible_field("f", 1.4)]),
+        &[],
+        day(0),
+    );
+    let t = ev
+        .transitions
+        .iter()
+        .find(|t| t.alert == SYSTEM_IMPLAUSIBLE_CHANGE)
+        .expect("the alert fires");
+    assert_eq!(t.level, Level::Warning);
+}
+
+#[test]
+fn a_field_that_could_not_be_compared_is_not_an_implausible_change() {
+    // A fit failure gives status error too, but with nothing computed.
+    let r = rules(&[rule("change_n", Level::Warning, 0.030)]);
+    let mut f = field("f", 0.0);
+    f.vs_reference = FieldComparison::empty(
+        "f".into(),
+        FieldStatus::Error,
+        "current: degenerate fit".into(),
+        7.07,
+    );
+    let ev = evaluate(&r, &[], &epoch(1, day(0), vec![f]), &[], day(0));
+    assert!(
+        ev.transitions
+            .iter()
+            .all(|t| t.alert != SYSTEM_IMPLAUSIBLE_CHANGE),
+        "{:?}",
+        kinds(&ev)
+    );
+}
+
+#[test]
+fn implausible_changes_are_held_back_with_the_deformation_alerts_when_control_fields_moved() {
+    let mut r = rules(&[rule("change_n", Level::Warning, 0.030)]);
+    r.control_fields = vec!["c".into()];
+    let mut moved = field("c", 0.04);
+    moved.vs_reference.significant = true;
+    let ev = evaluate(
+        &r,
+        &[],
+        &epoch(1, day(0), vec![moved, implausible_field("f", 1.4)]),
+        &[],
+        day(0),
+    );
+    let alerts: Vec<&str> = ev.transitions.iter().map(|t| t.alert.as_str()).collect();
+    assert!(!alerts.contains(&SYSTEM_IMPLAUSIBLE_CHANGE), "{alerts:?}");
+    let t = ev
+        .transitions
+        .iter()
+        .find(|t| t.alert == SYSTEM_CONTROL_MOVED)
+        .expect("control moved");
+    // What it holds back includes an alarm, so it goes to the alarm recipients.
+    assert_eq!(t.level, Level::Alarm);
+}
+
+#[test]
+fn the_alerts_of_a_removed_rule_end_with_a_recorded_and_told_transition() {
+    // Firing warning on f; on g a firing warning and a pending alarm (persistence 3).
+    let w = rule("change_n", Level::Warning, 0.030);
+    let mut a = rule("change_n", Level::Alarm, 0.050);
+    a.persistence = Some(3);
+    let both = rules(&[w.clone(), a]);
+    let ev = run(
+        &both,
+        &[epoch(1, day(0), vec![field("f", 0.040), field("g", 0.060)])],
+    );
+    assert_eq!(state(&ev[0], Some("f"), W).phase, Phase::Firing);
+    assert_eq!(state(&ev[0], Some("g"), A).phase, Phase::Pending);
+
+    // The engineer removes the alarm rule and renames the warning: both old ids are gone. The
+    // first time-driven check after the restart ends them.
+    let mut renamed = w;
+    renamed.name = Some("crest warning".into());
+    let now = rules(&[renamed]);
+    let ev = tick(
+        &now,
+        &ev[0].states,
+        Some(day(0)),
+        &[],
+        day(0) + TimeDelta::hours(1),
+    );
+    let mut k = kinds(&ev);
+    k.sort_by_key(|x| x.0);
+    assert_eq!(
+        k,
+        [
+            (Some("f"), W, TransitionKind::Retired),
+            (Some("g"), A, TransitionKind::Cancelled),
+            (Some("g"), W, TransitionKind::Retired)
+        ]
+    );
+    let retired = ev
+        .transitions
+        .iter()
+        .find(|t| t.kind == TransitionKind::Retired)
+        .unwrap();
+    assert!(
+        retired.notify,
+        "the people who were told it fires are told it ends"
+    );
+    assert!(retired.message.contains("no longer in the configuration"));
+    assert!(retired.message.contains("0.0400"), "{}", retired.message);
+    let cancelled = ev
+        .transitions
+        .iter()
+        .find(|t| t.kind == TransitionKind::Cancelled)
+        .unwrap();
+    assert!(!cancelled.notify);
+    assert_eq!(state(&ev, Some("f"), W).phase, Phase::Resolved);
+    assert_eq!(state(&ev, Some("g"), A).phase, Phase::Resolved);
+    // Nothing more of them afterwards, and the renamed rule starts on its own.
+    let ev = tick(&now, &ev.states, Some(day(0)), &[], day(2));
+    assert!(ev.transitions.is_empty(), "{:?}", kinds(&ev));
+    let ev = evaluate(
+        &now,
+        &ev.states,
+        &epoch(2, day(7), vec![field("f", 0.040)]),
+        &[],
+        day(7),
+    );
+    assert_eq!(
+        kinds(&ev),
+        [(Some("f"), "crest warning", TransitionKind::Firing)]
+    );
+}
+
+#[test]
+fn an_epoch_also_ends_the_alerts_of_a_removed_rule() {
+    let (_, states) = firing_setup(None);
+    let none = rules(&[]);
+    // Even a failed epoch: the removal is a fact of the configuration, not of the data.
+    let mut failed = epoch(2, day(7), vec![]);
+    failed.outcome = EpochOutcome::Failed {
+        reason: "truncated".into(),
+    };
+    let ev = evaluate(&none, &states, &failed, &[], day(7));
+    assert!(
+        kinds(&ev).contains(&(Some("f"), W, TransitionKind::Retired)),
+        "{:?}",
+        kinds(&ev)
+    );
 }

@@ -110,6 +110,7 @@ fn alert_mail(raster: Picture, trend: Picture) -> Composed {
         .unwrap(),
         control_fields: vec![],
         expect_every: None,
+        implausible_level: Level::Alarm,
     };
     let comps = [
         cmp("001_002", 0.062),

@@ -383,6 +383,7 @@ fn change_label(kind: TransitionKind) -> &'static str {
         TransitionKind::Pending => "pending",
         TransitionKind::Cancelled => "cancelled",
         TransitionKind::Acknowledged => "acknowledged",
+        TransitionKind::Retired => "ended: rule removed",
     }
 }
 
@@ -494,9 +495,10 @@ fn compose_about(
             about: about.label(),
         });
     }
+    // Resolutions and alerts ended by a configuration change are not alerts of their own.
     let level = reported
         .iter()
-        .filter(|t| t.kind != TransitionKind::Resolved)
+        .filter(|t| !matches!(t.kind, TransitionKind::Resolved | TransitionKind::Retired))
         .map(|t| t.level)
         .max();
     let to = input
@@ -653,9 +655,12 @@ fn subject(
     level: Option<Level>,
     reported: &[&Transition],
 ) -> String {
+    let only_retired = reported.iter().all(|t| t.kind == TransitionKind::Retired);
     let prefix = match level {
         Some(Level::Alarm) => "[ALARM]",
         Some(Level::Warning) => "[WARNING]",
+        // Not an all-clear: nothing was measured.
+        None if only_retired => "[CONFIGURATION]",
         None => "[RESOLVED]",
     };
     let fields_with = |kinds: &[TransitionKind]| {
@@ -697,13 +702,24 @@ fn subject(
     let sys = |alert: &str| {
         reported
             .iter()
-            .filter(|t| t.alert == alert && t.kind != TransitionKind::Resolved)
+            .filter(|t| {
+                t.alert == alert
+                    && !matches!(t.kind, TransitionKind::Resolved | TransitionKind::Retired)
+            })
             .count()
     };
     use super::rules::{
         SYSTEM_BACKUP_STALE, SYSTEM_CONTROL_MOVED, SYSTEM_DISK_LOW, SYSTEM_DROP_UNREADABLE,
-        SYSTEM_EPOCH_FAILED, SYSTEM_FIELD_UNUSABLE, SYSTEM_OVERDUE, SYSTEM_TMP_LOW,
+        SYSTEM_EPOCH_FAILED, SYSTEM_FIELD_UNUSABLE, SYSTEM_IMPLAUSIBLE_CHANGE, SYSTEM_OVERDUE,
+        SYSTEM_TMP_LOW,
     };
+    let implausible = sys(SYSTEM_IMPLAUSIBLE_CHANGE);
+    if implausible > 0 {
+        parts.push(format!(
+            "{} with an implausible change",
+            plural(implausible, "field", "fields")
+        ));
+    }
     if sys(SYSTEM_EPOCH_FAILED) > 0 {
         parts.push("epoch failed".to_string());
     }
@@ -731,6 +747,16 @@ fn subject(
     }
     if !resolved.is_empty() {
         parts.push(format!("{} resolved", resolved.len()));
+    }
+    let retired = reported
+        .iter()
+        .filter(|t| t.kind == TransitionKind::Retired)
+        .count();
+    if retired > 0 {
+        parts.push(format!(
+            "{} ended by a configuration change",
+            plural(retired, "alert", "alerts")
+        ));
     }
     let when = match about {
         About::Epoch { acquired_at, .. } => {

@@ -34,13 +34,26 @@
 //!   While the alarm fires, the warning's reminders are suppressed.
 //! - Reminders: a firing, unacknowledged alert is reminded every `repeat_every`, and once as
 //!   soon as no silence covers it if its firing was silenced.
+//! - Retirement: the state of a rule id no longer configured (the rule removed or renamed)
+//!   ends at the next evaluation or time-driven check: a firing one with a told
+//!   [`TransitionKind::Retired`], a pending one cancelled.
 //! - Silences: a silenced transition is still recorded and still moves the state, but has
 //!   `notify = false` and names the silence.
 //!
-//! ## System alerts (structure- or field-level, level warning)
+//! ## System alerts (structure- or field-level, level warning unless said otherwise)
 //! - [`SYSTEM_EPOCH_FAILED`]: an event (no state) for each failed or quarantined epoch.
-//! - [`SYSTEM_FIELD_UNUSABLE`]: a field usable in the previous epoch is now rejected, has no
-//!   data or failed a plausibility check; resolved when it is usable again.
+//! - [`SYSTEM_FIELD_UNUSABLE`]: a field usable in the previous epoch (or, in the first epoch
+//!   after a reference, in the reference) is now rejected, has no data or failed a plausibility
+//!   check; resolved when it is usable again.
+//! - [`SYSTEM_IMPLAUSIBLE_CHANGE`] (level [`StructureRules::implausible_level`], alarm unless
+//!   configured otherwise): both epochs fit the field well, but the comparison failed a
+//!   plausibility check (change N over `change_max`, a centroid moved more than D/2, an angle
+//!   over 100 gon). ALGORITHM.md step 8 makes such a field an `error` that raises no
+//!   deformation alarm, because the numbers cannot be trusted; but a collapse looks exactly
+//!   like this, so the data-quality problem itself is told at alarm level. It stays firing
+//!   while the field is unusable (missing data is no all-clear) and resolves at the field's
+//!   next plausible comparison. Held back with the deformation alerts when control fields
+//!   moved.
 //! - [`SYSTEM_OVERDUE`]: no accepted epoch within `expect_every` (raised by [`tick`]). Staleness
 //!   never resolves anything, and only a new accepted epoch resolves the overdue alert itself.
 //! - [`SYSTEM_DISK_LOW`]: the database's filesystem has less free space than it needs (raised
@@ -77,6 +90,9 @@ use crate::trend::{TrendStats, TrendStatus};
 pub const SYSTEM_EPOCH_FAILED: &str = "system:epoch_failed";
 /// Alert id of a field that was usable and no longer is.
 pub const SYSTEM_FIELD_UNUSABLE: &str = "system:field_unusable";
+/// Alert id of a field whose two fits are good but whose change fails a plausibility check
+/// (ALGORITHM.md step 8): a movement too large to believe, or a gross data problem.
+pub const SYSTEM_IMPLAUSIBLE_CHANGE: &str = "system:implausible_change";
 /// Alert id of a structure with no accepted epoch within `expect_every`.
 pub const SYSTEM_OVERDUE: &str = "system:overdue";
 /// Alert id of moved control fields (a data-quality alert).
@@ -444,6 +460,9 @@ pub struct StructureRules {
     pub control_fields: Vec<String>,
     /// An accepted epoch is expected at least this often.
     pub expect_every: Option<TimeDelta>,
+    /// Level of [`SYSTEM_IMPLAUSIBLE_CHANGE`] (`implausible_change` in the structure's
+    /// configuration; alarm by default).
+    pub implausible_level: Level,
 }
 
 /// How an epoch's processing ended.
@@ -652,6 +671,9 @@ pub enum TransitionKind {
     Acknowledged,
     /// A one-off system event (failed epoch; repeated control-field movement).
     Event,
+    /// The rule of a firing alert is no longer in the configuration (removed, or renamed): the
+    /// alert ends without a measurement saying so. Its state becomes resolved.
+    Retired,
 }
 
 impl TransitionKind {
@@ -664,6 +686,7 @@ impl TransitionKind {
                 | TransitionKind::Reminder
                 | TransitionKind::Resolved
                 | TransitionKind::Event
+                | TransitionKind::Retired
         )
     }
 
@@ -678,6 +701,7 @@ impl TransitionKind {
             TransitionKind::Resolved => "resolved",
             TransitionKind::Acknowledged => "acknowledged",
             TransitionKind::Event => "event",
+            TransitionKind::Retired => "retired",
         }
     }
 }
@@ -769,9 +793,85 @@ impl<'a> Machine<'a> {
             .map_or(Phase::Inactive, |s| s.phase)
     }
 
-    /// Moves a system alert to `to` and records the transition.
+    /// Ends the alerts of rules that are no longer configured (removed, or renamed: a rule's
+    /// id is its `name`, or its level and metric): a firing one with a [`TransitionKind::Retired`]
+    /// transition, which is told, a pending one cancelled (recorded only). Otherwise they would
+    /// stay firing in every email and heartbeat for good, with nothing able to resolve them.
+    fn retire_removed_rules(&mut self, epoch_id: Option<i64>) {
+        let gone: Vec<StateKey> = self
+            .states
+            .iter()
+            .filter(|(k, s)| {
+                !k.1.starts_with("system:")
+                    && matches!(s.phase, Phase::Pending | Phase::Firing)
+                    && !self.rules.rules.iter().any(|r| r.id == k.1)
+            })
+            .map(|(k, _)| k.clone())
+            .collect();
+        for k in gone {
+            let Some(st) = self.states.get_mut(&k) else {
+                continue;
+            };
+            let from = st.phase;
+            let kind = if from == Phase::Firing {
+                TransitionKind::Retired
+            } else {
+                TransitionKind::Cancelled
+            };
+            st.phase = Phase::Resolved;
+            st.since = Some(self.now);
+            st.over_count = 0;
+            st.acknowledged = None;
+            let message = format!(
+                "{} {}: the rule is no longer in the configuration; its alert ends here \
+                 without a measurement saying so (last value {})",
+                k.1,
+                field_label(k.0.as_deref()),
+                match (st.last_value, st.metric) {
+                    (Some(v), Some(m)) => fmt_value(v, m),
+                    _ => "unknown".to_string(),
+                }
+            );
+            let t = Transition {
+                structure: self.rules.structure.clone(),
+                field: k.0.clone(),
+                alert: k.1.clone(),
+                metric: st.metric,
+                level: st.level,
+                kind,
+                from,
+                to: Phase::Resolved,
+                value: st.last_value,
+                above: None,
+                clear_below: None,
+                epoch_id,
+                at: self.now,
+                notify: kind.notifies(),
+                silenced_by: None,
+                message,
+            };
+            self.transitions.push(t);
+        }
+    }
+
+    /// Moves a system alert to `to` and records the transition (level warning).
     fn system(
         &mut self,
+        field: Option<&str>,
+        alert: &str,
+        kind: TransitionKind,
+        to: Phase,
+        epoch_id: Option<i64>,
+        message: String,
+    ) {
+        self.system_at(Level::Warning, field, alert, kind, to, epoch_id, message);
+    }
+
+    /// [`Machine::system`] at a given level.
+    #[allow(clippy::too_many_arguments)]
+    fn system_at(
+        &mut self,
+        level: Level,
         field: Option<&str>,
         alert: &str,
         kind: TransitionKind,
@@ -782,9 +882,9 @@ impl<'a> Machine<'a> {
         let st = self
             .states
             .entry((field.map(str::to_string), alert.to_string()))
-            .or_insert_with(|| {
-                AlertState::new(&self.rules.structure, field, alert, None, Level::Warning)
-            });
+            .or_insert_with(|| AlertState::new(&self.rules.structure, field, alert, None, level));
+        // The level follows the configuration if it was edited.
+        st.level = level;
         let from = st.phase;
         if from != to {
             st.phase = to;
@@ -803,7 +903,7 @@ impl<'a> Machine<'a> {
             field: field.map(str::to_string),
             alert: alert.to_string(),
             metric: None,
-            level: Level::Warning,
+            level,
             kind,
             from,
             to,
@@ -1037,7 +1137,65 @@ fn observe(rule: &Rule, f: &FieldInput) -> Option<Obs> {
 }
 
 /// Advances the deformation states of one accepted epoch on `m` (which it mutates).
+/// True when both epochs fitted the field but their comparison failed a plausibility check
+/// (ALGORITHM.md step 8): a comparison that was computed (its centroid distance is a number)
+/// and still has status `error`. A field that could not be compared (no data, rejected) has
+/// no computed numbers.
+pub fn implausible(c: &FieldComparison) -> bool {
+    c.status == FieldStatus::Error && c.centroid_distance_m.is_finite()
+}
+
+/// [`SYSTEM_IMPLAUSIBLE_CHANGE`] for every field of an accepted epoch.
+fn implausible_changes(m: &mut Machine<'_>, input: &EpochInput) {
+    let level = m.rules.implausible_level;
+    for f in &input.fields {
+        let c = &f.vs_reference;
+        let phase = m.phase(Some(&f.field), SYSTEM_IMPLAUSIBLE_CHANGE);
+        if implausible(c) {
+            if phase != Phase::Firing {
+                m.system_at(
+                    level,
+                    Some(&f.field),
+                    SYSTEM_IMPLAUSIBLE_CHANGE,
+                    TransitionKind::Firing,
+                    Phase::Firing,
+                    Some(input.epoch_id),
+                    format!(
+                        "field {}: both scans fit the field well, but the change cannot be \
+                         believed ({}; change N {:.3} m, centroid moved {:.3} m, angle {:.3} gon). \
+                         Either the structure moved this much here (inspect it) or the scan is \
+                         misregistered or covers the field differently",
+                        f.field, c.reason, c.change_n_m, c.centroid_distance_m, c.angle_gon
+                    ),
+                );
+            } else if let Some(st) = m
+                .states
+                .get_mut(&(Some(f.field.clone()), SYSTEM_IMPLAUSIBLE_CHANGE.to_string()))
+            {
+                st.last_epoch_id = Some(input.epoch_id);
+                st.level = level;
+            }
+        } else if phase == Phase::Firing && c.status.usable() {
+            m.system_at(
+                level,
+                Some(&f.field),
+                SYSTEM_IMPLAUSIBLE_CHANGE,
+                TransitionKind::Resolved,
+                Phase::Resolved,
+                Some(input.epoch_id),
+                format!(
+                    "field {}: the change is plausible again ({}, change N {:.3} m)",
+                    f.field,
+                    c.status.name(),
+                    c.change_n_m
+                ),
+            );
+        }
+    }
+}
+
 fn deformation(m: &mut Machine<'_>, input: &EpochInput) {
+    implausible_changes(m, input);
     let before: BTreeMap<StateKey, Phase> =
         m.states.iter().map(|(k, s)| (k.clone(), s.phase)).collect();
     let first_new = m.transitions.len();
@@ -1239,6 +1397,7 @@ pub fn evaluate(
     now: DateTime<Utc>,
 ) -> Evaluation {
     let mut m = Machine::new(rules, previous, now);
+    m.retire_removed_rules(Some(input.epoch_id));
     let reason = match &input.outcome {
         EpochOutcome::Accepted => None,
         EpochOutcome::Failed { reason } => {
@@ -1523,6 +1682,7 @@ pub fn tick_measured(
 ) -> Evaluation {
     let (disk, tmp) = (measured.disk, measured.tmp);
     let mut m = Machine::new(rules, previous, now);
+    m.retire_removed_rules(None);
     if let Some((dir, problem)) = measured.drop {
         drop_alert(&mut m, dir, problem);
     }

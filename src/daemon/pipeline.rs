@@ -1476,9 +1476,15 @@ async fn accepted_input(
         // is stored without reading 4 × (fields) rows back; read only if it wrote none.
         let vs_ref = comparisons(tx, sum.epoch_id, Against::Reference).await?;
         let vs_prev = comparisons(tx, sum.epoch_id, Against::Previous).await?;
+        // How each field was before this epoch: its comparison status in the previous epoch;
+        // in the first epoch compared with the reference (no previous epoch, or the previous
+        // one is the reference itself), the reference's own fit status, so that a field lost
+        // in that first epoch is told like one lost later.
         let prev_status = match sum.previous_epoch_id {
-            Some(p) => results::statuses_of(tx.conn()?, p, Against::Reference).await?,
-            None => Vec::new(),
+            Some(p) if p != sum.reference_epoch_id => {
+                results::statuses_of(tx.conn()?, p, Against::Reference).await?
+            }
+            _ => results::fit_statuses_of(tx.conn()?, sum.reference_epoch_id).await?,
         };
         let srow = tx
             .structure_by_name(&sum.structure)

@@ -316,6 +316,24 @@ pub async fn fit_of(
     rows.iter().map(FieldResultRow::to_fit).collect()
 }
 
+/// The fit statuses of an epoch's fields, in grid order, without the rest of each row (the
+/// daemon needs only these of the reference, for the first epoch compared with it).
+pub async fn fit_statuses_of(
+    conn: &mut SqliteConnection,
+    epoch_id: i64,
+) -> Result<Vec<(String, FieldStatus)>, StoreError> {
+    let rows: Vec<(String, String)> = sqlx::query_as(
+        "SELECT field_id, status FROM field_results WHERE epoch_id = ? ORDER BY field_index",
+    )
+    .bind(epoch_id)
+    .fetch_all(conn)
+    .await
+    .ctx("reading field statuses")?;
+    rows.into_iter()
+        .map(|(field, status)| Ok((field, parse_status(&status)?)))
+        .collect()
+}
+
 /// The epoch of the most recently computed set of comparisons of `epoch_id` against one kind
 /// of epoch; `None` when it has none.
 async fn latest_other(

@@ -89,15 +89,7 @@ fn a_moved_control_field_holds_back_deformation_alerts_with_one_data_quality_ema
     let t2 = plain(m2);
     assert!(t2.contains("001_002"), "{t2}");
     assert!(t2.contains("control fields are stable again"), "{t2}");
-    let kinds: Vec<(String, String)> = db
-        .rows(
-            "SELECT json_extract(transition_json, '$.alert'), \
-             json_extract(transition_json, '$.kind') FROM alert_transitions \
-             WHERE epoch_id = (SELECT MAX(id) FROM epochs) ORDER BY id",
-        )
-        .into_iter()
-        .map(|r| (r[0].clone(), r[1].clone()))
-        .collect();
+    let kinds = db.latest_transitions();
     assert!(
         kinds.contains(&("moved".to_string(), "firing".to_string())),
         "{kinds:?}"

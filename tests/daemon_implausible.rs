@@ -17,19 +17,6 @@ use std::time::Duration;
 use daemon_support::{Site, SiteConfig, drop_epoch, eml_files, header, plain, wall};
 use damwatch::cluster::grid::Rect;
 
-/// (alert, kind) of the transitions stored with the latest epoch.
-fn transitions(site: &Site) -> Vec<(String, String)> {
-    site.db
-        .rows(
-            "SELECT json_extract(transition_json, '$.alert'), \
-             json_extract(transition_json, '$.kind') FROM alert_transitions \
-             WHERE epoch_id = (SELECT MAX(id) FROM epochs) ORDER BY id",
-        )
-        .into_iter()
-        .map(|r| (r[0].clone(), r[1].clone()))
-        .collect()
-}
-
 #[test]
 fn a_collapse_sized_movement_is_told_at_alarm_level() {
     let test = "a_collapse_sized_movement_is_told_at_alarm_level";
@@ -48,7 +35,7 @@ fn a_collapse_sized_movement_is_told_at_alarm_level() {
         site.accepted() == 2 && !eml_files(&site.outbox).is_empty()
     });
     d.stop_ok();
-    let t = transitions(&site);
+    let t = site.db.latest_transitions();
     assert!(
         t.contains(&(
             "system:implausible_change".to_string(),
@@ -98,7 +85,7 @@ fn a_field_lost_in_the_first_epoch_after_the_reference_is_told() {
     });
     d.stop_ok();
     assert_eq!(
-        transitions(&site),
+        site.db.latest_transitions(),
         [("system:field_unusable".to_string(), "firing".to_string())]
     );
     assert!(plain(&eml_files(&site.outbox)[0]).contains("001_002"));

@@ -298,6 +298,18 @@ impl Db {
         }
     }
 
+    /// (alert, kind) of the alert transitions stored with the latest epoch, in order.
+    pub fn latest_transitions(&self) -> Vec<(String, String)> {
+        self.rows(
+            "SELECT json_extract(transition_json, '$.alert'), \
+             json_extract(transition_json, '$.kind') FROM alert_transitions \
+             WHERE epoch_id = (SELECT MAX(id) FROM epochs) ORDER BY id",
+        )
+        .into_iter()
+        .map(|r| (r[0].clone(), r[1].clone()))
+        .collect()
+    }
+
     /// Rows of `sql` as strings (NULL as ""), or nothing while the database or its tables do
     /// not exist yet.
     pub fn rows(&self, sql: &'static str) -> Vec<Vec<String>> {

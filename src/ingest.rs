@@ -422,40 +422,43 @@ pub fn parse_time(s: &str) -> Option<DateTime<Utc>> {
 }
 
 /// A timestamp in a file name: `2026-12-12T08-00`, optionally with seconds (`T08-00-30`); `:`
-/// also separates the time. Read as UTC.
+/// also separates the time. Read as UTC. The first candidate that is a real date and time
+/// counts: one that only looks like a timestamp (`2026-13-45T99-99`, a job number) is passed
+/// over for a later one.
 pub fn time_from_name(name: &str) -> Option<DateTime<Utc>> {
     let b = name.as_bytes();
+    (0..b.len()).find_map(|i| time_at(&b[i..]))
+}
+
+/// The timestamp at the start of `w` (see [`time_from_name`]), if it is one and a valid time.
+fn time_at(w: &[u8]) -> Option<DateTime<Utc>> {
     let digits = |s: &[u8]| s.iter().all(u8::is_ascii_digit);
     let num = |s: &[u8]| -> Option<u32> { std::str::from_utf8(s).ok()?.parse().ok() };
-    for i in 0..b.len() {
-        let w = &b[i..];
-        if w.len() < 16
-            || !(digits(&w[0..4])
-                && w[4] == b'-'
-                && digits(&w[5..7])
-                && w[7] == b'-'
-                && digits(&w[8..10])
-                && (w[10] == b'T' || w[10] == b't')
-                && digits(&w[11..13])
-                && (w[13] == b'-' || w[13] == b':')
-                && digits(&w[14..16]))
-        {
-            continue;
-        }
-        let sec = if w.len() >= 19 && (w[16] == b'-' || w[16] == b':') && digits(&w[17..19]) {
-            num(&w[17..19])?
-        } else {
-            0
-        };
-        let date = NaiveDate::from_ymd_opt(
-            i32::try_from(num(&w[0..4])?).ok()?,
-            num(&w[5..7])?,
-            num(&w[8..10])?,
-        )?;
-        let time = NaiveTime::from_hms_opt(num(&w[11..13])?, num(&w[14..16])?, sec)?;
-        return Some(date.and_time(time).and_utc());
+    if w.len() < 16
+        || !(digits(&w[0..4])
+            && w[4] == b'-'
+            && digits(&w[5..7])
+            && w[7] == b'-'
+            && digits(&w[8..10])
+            && (w[10] == b'T' || w[10] == b't')
+            && digits(&w[11..13])
+            && (w[13] == b'-' || w[13] == b':')
+            && digits(&w[14..16]))
+    {
+        return None;
     }
-    None
+    let sec = if w.len() >= 19 && (w[16] == b'-' || w[16] == b':') && digits(&w[17..19]) {
+        num(&w[17..19])?
+    } else {
+        0
+    };
+    let date = NaiveDate::from_ymd_opt(
+        i32::try_from(num(&w[0..4])?).ok()?,
+        num(&w[5..7])?,
+        num(&w[8..10])?,
+    )?;
+    let time = NaiveTime::from_hms_opt(num(&w[11..13])?, num(&w[14..16])?, sec)?;
+    Some(date.and_time(time).and_utc())
 }
 
 /// SHA-256 (lowercase hex) and size of a file, read in 1 MiB blocks.
@@ -1756,6 +1759,27 @@ mod tests {
         assert!(time_from_name("scan-2026-13-12T08-00.las").is_none());
         assert!(time_from_name("scan.las").is_none());
         assert!(time_from_name("2026-12-12").is_none());
+    }
+
+    #[test]
+    fn an_invalid_timestamp_in_a_name_does_not_hide_a_later_valid_one() {
+        // An invalid month, then the real time.
+        let t = time_from_name("job-2026-13-01T00-00_dam_2026-12-12T08-00.las").unwrap();
+        assert_eq!(store::ts(t), "2026-12-12T08:00:00.000Z");
+        // An invalid hour and minute.
+        let t = time_from_name("2026-12-12T99-99-x-2026-12-13T07-30-15.laz").unwrap();
+        assert_eq!(store::ts(t), "2026-12-13T07:30:15.000Z");
+        // A day that does not exist in that month (30 February).
+        let t = time_from_name("2026-02-30T08-00_2026-03-02T08-00.e57").unwrap();
+        assert_eq!(store::ts(t), "2026-03-02T08:00:00.000Z");
+        // Invalid seconds: the whole candidate is passed over, not read without them.
+        let t = time_from_name("2026-12-12T08-00-61_2026-12-14T09-00.las").unwrap();
+        assert_eq!(store::ts(t), "2026-12-14T09:00:00.000Z");
+        // Overlapping candidates: a valid time starting inside an invalid one is found.
+        let t = time_from_name("19992026-12-12T08-00.las").unwrap();
+        assert_eq!(store::ts(t), "2026-12-12T08:00:00.000Z");
+        // Only invalid candidates: no time from the name.
+        assert!(time_from_name("2026-13-01T00-00_2026-00-10T10-10.las").is_none());
     }
 
     #[test]

@@ -37,7 +37,7 @@ use sha2::{Digest, Sha256};
 use crate::analyze::{AnalysisOptions, C2cBudget, CurrentPoints, detail_changed_fields};
 use crate::cloud::ReadOptions;
 use crate::cloud::spill::{Replay, replay_for, replay_once_for};
-use crate::cluster::fit::fit_epoch_with_points;
+use crate::cluster::fit::{FieldStatus, fit_epoch_with_points};
 use crate::cluster::locate::{Carried, Locator};
 use crate::cluster::{
     ClusterError, CompareParams, Comparison, EpochFit, FieldFit, Frame, Grid, build_frame, compare,
@@ -1087,6 +1087,13 @@ fn prepare_points(
             return Ok(prepared);
         }
     };
+    if let Some(error) = no_points_in_fields(&meta.path, &fit) {
+        // Nothing was measured. Accepted, it would count as a scan that arrived (no overdue
+        // alert), enter the trends and be the previous epoch of the next scan, with nothing
+        // to compare; failed, the `epoch failed` alert tells the operators.
+        prepared.work = Work::Failed { error };
+        return Ok(prepared);
+    }
     let mut ref_fit = epoch_fit(&frame, &grid, &opts, ref_fields);
     // Where the reference file's fields lie, if an earlier epoch's C2C noted it.
     ref_fit.locator = Carried(checked.and_then(CheckedReference::index));
@@ -1132,6 +1139,31 @@ fn prepare_points(
         c2c_note,
     };
     Ok(prepared)
+}
+
+/// Why an epoch fitted against the reference's grid (`fit`, of the file at `path`) measured
+/// nothing: every field has no data, because the file holds no points or none of them lies in
+/// a field. `None` when at least one field has points.
+fn no_points_in_fields(path: &Path, fit: &EpochFit) -> Option<String> {
+    if fit.fields.iter().any(|f| f.status != FieldStatus::NoData) {
+        return None;
+    }
+    let what = if fit.points_read == 0 {
+        "the file holds no points".to_string()
+    } else {
+        format!(
+            "none of its {} points lies in a field of the structure (all {} fields have no \
+             data): a scan of another structure or area, in another coordinate system or not \
+             registered",
+            fit.points_read,
+            fit.fields.len()
+        )
+    };
+    Some(format!(
+        "{}: {what}; nothing was measured. Check the export (and its registration), then drop \
+         the corrected scan",
+        path.display()
+    ))
 }
 
 /// Step 1: reads what the epoch needs from the store ([`prepare_reads`]) and runs the numerical

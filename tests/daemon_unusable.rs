@@ -12,7 +12,7 @@ mod daemon_support;
 
 use std::time::Duration;
 
-use daemon_support::{Site, SiteConfig, drop_epoch, eml_files, header, plain, wall};
+use daemon_support::{Site, SiteConfig, drop_epoch, eml_files, header, mail_with, plain, wall};
 use damwatch::cluster::grid::Rect;
 
 #[test]
@@ -73,4 +73,59 @@ fn a_field_that_loses_its_data_raises_a_system_alert_and_resolves_when_it_is_bac
         transitions(),
         [("system:field_unusable".to_string(), "resolved".to_string())]
     );
+}
+
+#[test]
+fn an_epoch_with_no_point_in_any_field_fails_and_stays_out_of_the_trends() {
+    let test = "an_epoch_with_no_point_in_any_field_fails_and_stays_out_of_the_trends";
+    let Some(site) = Site::new(test, &wall(0, &[])) else {
+        return;
+    };
+    let cfg = site.write_config(&SiteConfig::default());
+    let (drop, db) = (&site.drop, &site.db);
+    let mut d = site.start_with_reference(&cfg);
+    drop_epoch(drop, &wall(1, &[]));
+    d.wait_for(Duration::from_secs(60), "epoch 1 not accepted", || {
+        site.accepted() == 2
+    });
+    let trends_before = db.count("SELECT COUNT(*) FROM field_trends");
+    // A scan of somewhere else (another structure's, or one not registered to the site's
+    // coordinates): the same wall 1 km further along x, so no point lies in any field.
+    let mut elsewhere = wall(2, &[]);
+    elsewhere.origin[0] += 1000.0;
+    let path = drop_epoch(drop, &elsewhere);
+    let name = path.file_name().unwrap().to_string_lossy().into_owned();
+    d.wait_for(Duration::from_secs(60), "the epoch was not failed", || {
+        db.count("SELECT COUNT(*) FROM epochs WHERE status = 'failed'") == 1
+    });
+    // The epoch-failed alert tells the operators, naming the file.
+    d.wait_for(Duration::from_secs(30), "no epoch-failed email", || {
+        mail_with(&site.outbox, "epoch failed").is_some()
+    });
+    d.stop_ok();
+    let rows = db.rows("SELECT id, error FROM epochs WHERE status = 'failed'");
+    let (id, error) = (&rows[0][0], &rows[0][1]);
+    assert!(error.contains(&name), "{error}");
+    assert!(
+        error.contains("lies in a field of the structure"),
+        "{error}"
+    );
+    let mail = plain(&mail_with(&site.outbox, "epoch failed").unwrap());
+    assert!(mail.contains(&name), "{mail}");
+    // Nothing of it is stored as a measurement, and the trends are those of before.
+    assert_eq!(site.accepted(), 2);
+    assert_eq!(
+        db.count("SELECT COUNT(*) FROM field_results r JOIN epochs e ON e.id = r.epoch_id WHERE e.status = 'failed'"),
+        0
+    );
+    assert_eq!(db.count("SELECT COUNT(*) FROM field_trends"), trends_before);
+    let at_failed: i64 = db.count(
+        "SELECT COUNT(*) FROM field_trends t JOIN epochs e ON e.id = t.computed_at_epoch_id \
+         WHERE e.status = 'failed'",
+    );
+    assert_eq!(at_failed, 0, "epoch {id} entered the trends");
+    // It is quarantined with its reason.
+    let note =
+        std::fs::read_to_string(drop.join("quarantine").join(format!("{name}.error.txt"))).unwrap();
+    assert!(note.contains("nothing was measured"), "{note}");
 }

@@ -178,8 +178,10 @@ pub const CHECK_EMAIL_LATE: TimeDelta = TimeDelta::hours(1);
 /// text, one summary line (`DAMWATCH CRITICAL - ...` with performance data after `|`) and one
 /// line per problem. CRITICAL: the daemon not running (stopped, never started, not seen for two
 /// check intervals), an alarm-level alert firing, an email given up on or waiting longer than
-/// [`CHECK_EMAIL_LATE`]. WARNING: a warning-level alert firing, a structure overdue, its last
-/// epoch failed, the last backup older than 1.5 × `[store] backup_every`.
+/// [`CHECK_EMAIL_LATE`], a structure whose configured reference is not taken (none of its
+/// scans is processed). WARNING: a warning-level alert firing, a structure overdue, its last
+/// epoch failed, a configured recipient the mail server refuses, the last backup older than
+/// 1.5 × `[store] backup_every`.
 pub async fn check(
     cfg: &Config,
     store: &Store,
@@ -267,6 +269,23 @@ pub async fn check(
             && e["id"] == err["epoch_id"]
         {
             problems.push((1, format!("{name}: the last epoch failed")));
+        }
+        if let Some(p) = &s.reference_problem {
+            problems.push((
+                2,
+                format!("{name}: not monitored: the configured reference is not taken: {p}"),
+            ));
+        }
+        for r in &s.recipients_refused {
+            problems.push((
+                1,
+                format!(
+                    "{name}: recipient {} refused by the mail server ({} email{} in a row)",
+                    r.reply,
+                    r.emails,
+                    plural(r.emails)
+                ),
+            ));
         }
     }
     // Emails about no one structure (damwatch runs again).
@@ -866,6 +885,208 @@ struct StructureStatus {
     heartbeat_every_s: Option<u64>,
     /// The last heartbeat email: when it was queued and its outbox status.
     last_heartbeat: Option<Value>,
+    /// Why the configured reference is not the structure's reference (the daemon processes
+    /// none of its scans meanwhile); `None` when it is, or none is configured.
+    reference_problem: Option<String>,
+    /// Configured recipients the mail server refused for good in the latest email addressed
+    /// to them (see [`recipient_progress`]).
+    recipients_refused: Vec<RefusedRecipient>,
+    /// Recipients of emails delivered to the others that the server refused for now: retried.
+    recipients_waiting: Vec<WaitingRecipient>,
+}
+
+/// A configured recipient the mail server refused for good (`refused_to` of the outbox).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+struct RefusedRecipient {
+    address: String,
+    /// As recorded: `address (code text)`.
+    reply: String,
+    /// Emails to it refused in a row, up to the latest.
+    emails: usize,
+    /// When the first of those was sent (or given up on).
+    since: String,
+    /// When the latest was.
+    last_at: String,
+}
+
+/// A recipient an email still waits for after it went to the others (`pending_to`).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+struct WaitingRecipient {
+    address: String,
+    /// Emails waiting for it.
+    emails: usize,
+    /// The last attempt's error (the server's reply to it, among others).
+    last_error: Option<String>,
+}
+
+/// One outbox row, for [`recipient_progress`].
+#[derive(Debug, sqlx::FromRow)]
+struct Progress {
+    recipients_json: String,
+    status: String,
+    pending_to: Option<String>,
+    refused_to: Option<String>,
+    last_error: Option<String>,
+    at: String,
+}
+
+/// How many of a structure's latest attempted emails [`recipient_progress`] reads: enough for
+/// years of alerts and heartbeats to every configured address, few enough to stay quick.
+const PROGRESS_EMAILS: i64 = 500;
+
+/// The address of a recipient as stored (`Name <a@b>` or `a@b`), lowercase.
+fn address_of(r: &str) -> String {
+    r.parse::<Mailbox>()
+        .map(|m| m.email.to_string())
+        .unwrap_or_else(|_| r.trim().to_string())
+        .to_lowercase()
+}
+
+/// Which configured recipients (`configured`) of a structure's emails the mail server refuses:
+/// from its latest attempted emails, newest first (`rows`), each address decided by the latest
+/// email that reached a verdict for it. Refused for good there (`refused_to`): refused, with
+/// the emails refused in a row up to it. Delivered there: nothing to say. Still waiting for it
+/// after the others got it (`pending_to`): waiting. An email not delivered to anyone yet, or
+/// given up on as a whole, decides nothing (the outbox counts and `email error` say it).
+fn recipient_progress(
+    rows: &[Progress],
+    configured: &[String],
+) -> (Vec<RefusedRecipient>, Vec<WaitingRecipient>) {
+    enum Verdict {
+        Delivered,
+        Refused(RefusedRecipient, bool),
+        Waiting(WaitingRecipient),
+    }
+    let mut verdicts: std::collections::BTreeMap<String, Verdict> = Default::default();
+    for row in rows {
+        let to: Vec<String> = serde_json::from_str::<Vec<String>>(&row.recipients_json)
+            .unwrap_or_default()
+            .iter()
+            .map(|r| address_of(r))
+            .collect();
+        let refused: Vec<(String, &str)> = row
+            .refused_to
+            .iter()
+            .flat_map(|r| r.lines())
+            .map(|l| (address_of(l.split(" (").next().unwrap_or(l)), l))
+            .collect();
+        let pending: Option<Vec<String>> = row
+            .pending_to
+            .as_deref()
+            .and_then(|p| serde_json::from_str::<Vec<String>>(p).ok())
+            .map(|v| v.iter().map(|r| address_of(r)).collect());
+        for a in to.iter().filter(|a| configured.contains(a)) {
+            let refusal = refused.iter().find(|(r, _)| r == a).map(|(_, l)| *l);
+            match verdicts.get_mut(a) {
+                // A streak of refusals goes back until an email that was not refused.
+                Some(Verdict::Refused(r, open)) if *open => match refusal {
+                    Some(_) => {
+                        r.emails += 1;
+                        r.since = row.at.clone();
+                    }
+                    None => *open = false,
+                },
+                Some(Verdict::Waiting(w))
+                    if row.status == "pending"
+                        && pending.as_ref().is_some_and(|p| p.contains(a)) =>
+                {
+                    w.emails += 1;
+                }
+                Some(_) => {}
+                None => {
+                    let verdict = if let Some(line) = refusal {
+                        Verdict::Refused(
+                            RefusedRecipient {
+                                address: a.clone(),
+                                reply: line.to_string(),
+                                emails: 1,
+                                since: row.at.clone(),
+                                last_at: row.at.clone(),
+                            },
+                            true,
+                        )
+                    } else if row.status == "sent" {
+                        Verdict::Delivered
+                    } else if row.status == "pending"
+                        && let Some(p) = &pending
+                    {
+                        if p.contains(a) {
+                            Verdict::Waiting(WaitingRecipient {
+                                address: a.clone(),
+                                emails: 1,
+                                last_error: row.last_error.clone(),
+                            })
+                        } else {
+                            Verdict::Delivered
+                        }
+                    } else {
+                        continue;
+                    };
+                    verdicts.insert(a.clone(), verdict);
+                }
+            }
+        }
+    }
+    let (mut refused, mut waiting) = (Vec::new(), Vec::new());
+    for v in verdicts.into_values() {
+        match v {
+            Verdict::Refused(r, _) => refused.push(r),
+            Verdict::Waiting(w) => waiting.push(w),
+            Verdict::Delivered => {}
+        }
+    }
+    (refused, waiting)
+}
+
+/// Why `st`'s configured reference is not its reference (`taken`: the stored row has one):
+/// the file's problem as it is now, else the failed epoch it was recorded as, else that it
+/// was not processed yet. `None` when it is the reference or none is configured.
+async fn reference_problem(
+    c: &mut sqlx::SqliteConnection,
+    st: &crate::config::StructureConfig,
+    srow: Option<&store::StructureRow>,
+) -> anyhow::Result<Option<String>> {
+    // Only the daemon takes it, and only for a structure it watches.
+    let (Some(path), Some(_)) = (&st.reference, &st.drop) else {
+        return Ok(None);
+    };
+    if srow.is_some_and(|s| s.reference_epoch_id.is_some()) {
+        return Ok(None);
+    }
+    let file = match std::fs::metadata(path) {
+        Ok(m) if !m.is_file() => Some("is not a file".to_string()),
+        Ok(_) => std::fs::File::open(path)
+            .err()
+            .map(|e| format!("cannot be read: {e}")),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Some("does not exist".to_string()),
+        Err(e) => Some(format!("cannot be read: {e}")),
+    };
+    let failed: Option<(i64, Option<String>)> = match (&file, srow) {
+        (None, Some(s)) => sqlx::query_as(
+            "SELECT id, error FROM epochs WHERE structure_id = ? AND file_path = ? \
+             AND status <> 'accepted' ORDER BY id DESC LIMIT 1",
+        )
+        .bind(s.id)
+        .bind(path.display().to_string())
+        .fetch_optional(&mut *c)
+        .await
+        .context("reading the configured reference's failed epoch")?,
+        _ => None,
+    };
+    let why = match (file, failed) {
+        (Some(f), _) => format!("{} {f}", path.display()),
+        (None, Some((id, e))) => format!(
+            "{} failed as epoch {id}: {}",
+            path.display(),
+            e.as_deref().unwrap_or("no reason was recorded")
+        ),
+        (None, None) => format!(
+            "{} is not processed yet (the daemon takes it at its start, or at a rescan if it \
+             could not then: see the journal)",
+            path.display()
+        ),
+    };
+    Ok(Some(why))
 }
 
 async fn last_epoch(
@@ -913,9 +1134,14 @@ async fn structure_status(
         last_email_error: None,
         heartbeat_every_s: st.heartbeat_every.map(|d| d.as_secs()),
         last_heartbeat: None,
+        reference_problem: None,
+        recipients_refused: Vec::new(),
+        recipients_waiting: Vec::new(),
     };
     let mut c = store.conn().await?;
-    let Some(srow) = structures::by_name(&mut c, &st.name).await? else {
+    let srow = structures::by_name(&mut c, &st.name).await?;
+    s.reference_problem = reference_problem(&mut c, st, srow.as_ref()).await?;
+    let Some(srow) = srow else {
         return Ok(s);
     };
     let heartbeat: Option<(String, String)> = sqlx::query_as(
@@ -1000,6 +1226,27 @@ async fn structure_status(
     .fetch_optional(&mut *c)
     .await
     .context("reading the last email error")?;
+    if let Some(lists) = &st.recipient_lists {
+        let mut configured: Vec<String> = lists
+            .warning
+            .iter()
+            .chain(&lists.alarm)
+            .map(|m| m.email.to_string().to_lowercase())
+            .collect();
+        configured.sort();
+        configured.dedup();
+        let rows: Vec<Progress> = sqlx::query_as(
+            "SELECT recipients_json, status, pending_to, refused_to, last_error, \
+             COALESCE(sent_at, created_at) AS at FROM outbox \
+             WHERE structure_id = ? AND attempts > 0 ORDER BY id DESC LIMIT ?",
+        )
+        .bind(srow.id)
+        .bind(PROGRESS_EMAILS)
+        .fetch_all(&mut *c)
+        .await
+        .context("reading the recipients of the last emails")?;
+        (s.recipients_refused, s.recipients_waiting) = recipient_progress(&rows, &configured);
+    }
     Ok(s)
 }
 
@@ -1166,6 +1413,12 @@ pub async fn status(
             for s in &all {
                 writeln!(out)?;
                 writeln!(out, "{}", s.structure)?;
+                if let Some(p) = &s.reference_problem {
+                    writeln!(
+                        out,
+                        "  reference     NOT TAKEN: {p}; none of its scans is processed until it is"
+                    )?;
+                }
                 match &s.last_epoch {
                     None => writeln!(out, "  last epoch    none yet")?,
                     Some(e) => writeln!(
@@ -1241,6 +1494,34 @@ pub async fn status(
                 }
                 if let Some(e) = &s.last_email_error {
                     writeln!(out, "  email error   {e}")?;
+                }
+                for r in &s.recipients_refused {
+                    writeln!(
+                        out,
+                        "  REFUSED       {}: the mail server refused it {} (since {}); correct it in [structure.recipients]",
+                        r.reply,
+                        if r.emails == 1 {
+                            "the last email".to_string()
+                        } else {
+                            format!("the last {} emails", r.emails)
+                        },
+                        fmt_stored(&r.since)
+                    )?;
+                }
+                for w in &s.recipients_waiting {
+                    writeln!(
+                        out,
+                        "  not yet to    {}: {} delivered to the others, retried for it{}",
+                        w.address,
+                        if w.emails == 1 {
+                            "1 email".to_string()
+                        } else {
+                            format!("{} emails", w.emails)
+                        },
+                        w.last_error
+                            .as_deref()
+                            .map_or_else(String::new, |e| format!(" ({e})"))
+                    )?;
                 }
             }
             if other_pending + other_failed > 0 {

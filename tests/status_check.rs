@@ -165,3 +165,104 @@ fn an_email_the_mail_server_refused_for_good_is_critical() {
     );
     assert!(out.contains("emails_failed=1"), "{out}");
 }
+
+#[test]
+fn status_shows_a_recipient_the_mail_server_refuses_while_the_others_get_the_emails() {
+    let test = "status_shows_a_recipient_the_mail_server_refuses_while_the_others_get_the_emails";
+    let Some(site) = Site::new(test, &wall(0, &[])) else {
+        return;
+    };
+    let Some(server) = SmtpServer::start(test, "plain", None) else {
+        return;
+    };
+    // Alarms to eng@ and to the safety officer, whose address the server refuses for good (the
+    // test server answers 550 to the local part `reject`); warnings to eng@ only.
+    let rules = "[[structure.rule]]\nname = \"moved-far\"\nmetric = \"offset\"\n\
+                 level = \"alarm\"\nabove = 0.03\n"
+        .to_string();
+    let text = SiteConfig {
+        smtp: Some(plain_smtp(server.port, "5s", "100ms", "100ms")),
+        alarm_recipients: true,
+        rules,
+        ..SiteConfig::default()
+    }
+    .toml()
+    .replace("safety@dam.example.org", "reject@dam.example.org");
+    let cfg = site.dir.path().join("damwatch.toml");
+    std::fs::write(&cfg, text).unwrap();
+    let mut d = site.start_with_reference(&cfg);
+    let db = &site.db;
+    let sent = |n: i64| {
+        move || {
+            db.count("SELECT COUNT(*) FROM outbox WHERE status = 'sent' AND refused_to IS NOT NULL")
+                == n
+        }
+    };
+    // The alarm fires: delivered to eng@, refused for reject@.
+    drop_epoch(&site.drop, &wall(1, &[("001_002", 0.04)]));
+    d.wait_for(
+        Duration::from_secs(60),
+        "the alarm email was not sent",
+        sent(1),
+    );
+    let table = status(&cfg);
+    let line = table
+        .lines()
+        .find(|l| l.starts_with("  REFUSED"))
+        .unwrap_or_else(|| panic!("no refused recipient in status:\n{table}"));
+    assert!(line.contains("reject@dam.example.org (550"), "{line}");
+    assert!(line.contains("the last email"), "{line}");
+    assert!(
+        !table.contains("eng@dam.example.org"),
+        "eng@ got it:\n{table}"
+    );
+    // The monitoring system hears of it too.
+    let (code, out) = check(&cfg);
+    assert_eq!(code, 2, "the alarm fires: {out}");
+    assert!(
+        out.contains("WARNING: wall: recipient reject@dam.example.org (550"),
+        "{out}"
+    );
+    // The alarm resolves: that email is refused too, and status counts both.
+    drop_epoch(&site.drop, &wall(2, &[]));
+    d.wait_for(
+        Duration::from_secs(60),
+        "the resolution email was not sent",
+        sent(2),
+    );
+    d.stop_ok();
+    let table = status(&cfg);
+    assert!(
+        table.contains("reject@dam.example.org (550") && table.contains("the last 2 emails"),
+        "{table}"
+    );
+    let json = status_json(&cfg);
+    let refused = &json["structures"][0]["recipients_refused"];
+    assert_eq!(refused.as_array().map(Vec::len), Some(1), "{json}");
+    assert_eq!(refused[0]["address"], "reject@dam.example.org");
+    assert_eq!(refused[0]["emails"], 2);
+}
+
+/// `damwatch --config CONFIG status`, its standard output (it must succeed).
+fn status(config: &Path) -> String {
+    let o = Command::new(bin())
+        .arg("--config")
+        .arg(config)
+        .arg("status")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+/// `damwatch --config CONFIG status --format json`, parsed.
+fn status_json(config: &Path) -> serde_json::Value {
+    let o = Command::new(bin())
+        .arg("--config")
+        .arg(config)
+        .args(["status", "--format", "json"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    serde_json::from_slice(&o.stdout).unwrap()
+}

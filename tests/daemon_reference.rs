@@ -1,12 +1,21 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 //! A structure whose configuration names its reference scan (`reference = FILE`): the real
 //! `damwatch run` processes that file first, so it (and not the first scan dropped) becomes the
-//! reference, and leaves it where it is. A configured reference that is missing stops the
-//! daemon at start with a message naming the key.
+//! reference, and leaves it where it is. A configured reference that is missing or broken holds
+//! back its own structure only: the others are monitored, the problem is logged, emailed (the
+//! `epoch failed` alert) and shown by `status`, and the reference is taken once it is fixed.
+//! Only when no structure can be monitored does the daemon stop, with the configuration-error
+//! status.
+
+mod daemon_support;
 
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
+
+use daemon_support::{
+    Daemon, Site, SiteConfig, bin, drop_epoch, header, mail_with, plain, wall, wall_with,
+};
 
 fn damwatch(dir: &Path, args: &[&str]) {
     let out = Command::new(env!("CARGO_BIN_EXE_damwatch"))
@@ -156,7 +165,7 @@ fn the_configured_reference_goes_first_and_stays_where_it_is() {
 }
 
 #[test]
-fn a_missing_configured_reference_stops_the_daemon_naming_the_key() {
+fn a_missing_configured_reference_of_the_only_structure_is_a_configuration_error() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path();
     std::fs::create_dir_all(dir.join("drop")).unwrap();
@@ -165,11 +174,19 @@ fn a_missing_configured_reference_stops_the_daemon_naming_the_key() {
         .args(["run", "--config"])
         .arg(&cfg)
         .current_dir(dir)
+        .env_remove("STATE_DIRECTORY")
         .output()
         .unwrap();
-    assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
+    // Nothing could be monitored: not restarted by systemd (RestartPreventExitStatus=78).
+    assert_eq!(
+        out.status.code(),
+        Some(i32::from(damwatch::config::EXIT_CONFIG)),
+        "{err}"
+    );
+    assert!(err.contains("no structure can be monitored"), "{err}");
     assert!(err.contains("missing.las"), "{err}");
+    assert!(err.contains("No such file or directory"), "{err}");
     assert!(err.contains("structure[wall].reference"), "{err}");
     // check-config says the same before anyone starts the service.
     let out = Command::new(env!("CARGO_BIN_EXE_damwatch"))
@@ -182,5 +199,220 @@ fn a_missing_configured_reference_stops_the_daemon_naming_the_key() {
     assert!(
         err.contains("missing.las") && err.contains("structure[wall].reference"),
         "{err}"
+    );
+    assert!(err.contains("the daemon would not start"), "{err}");
+}
+
+/// The second structure, `gate`, with its drop folder `drop-b/` (its first scan becomes its
+/// reference).
+const GATE: &str = "[[structure]]\nname = \"gate\"\ndrop = \"drop-b\"\nsurface = \"concrete\"\n\
+                    field_size = 2.0\n[structure.recipients]\nwarning = [\"eng@dam.example.org\"]\n";
+
+/// A site where `wall` names `ref/ref.las` as its reference and has a scan waiting in its drop
+/// folder, and `gate` has its first scan in `drop-b/`: the configuration's path, and the good
+/// reference's bytes (the site's first wall scan, moved out of the drop folder).
+fn two_structures(site: &Site) -> (std::path::PathBuf, Vec<u8>) {
+    let dir = site.dir.path();
+    let good = std::fs::read(&site.first).unwrap();
+    std::fs::remove_file(&site.first).unwrap();
+    std::fs::create_dir_all(dir.join("ref")).unwrap();
+    std::fs::create_dir_all(dir.join("drop-b")).unwrap();
+    drop_epoch(&site.drop, &wall(1, &[]));
+    drop_epoch(&dir.join("drop-b"), &wall_with(0, 999, Default::default()));
+    let mut text = SiteConfig {
+        structure: "reference = \"ref/ref.las\"\n",
+        ..SiteConfig::default()
+    }
+    .toml();
+    text.push_str(GATE);
+    let cfg = dir.join("damwatch.toml");
+    std::fs::write(&cfg, text).unwrap();
+    (cfg, good)
+}
+
+/// Puts `bytes` in place as `path` at once (a hidden temporary name, then a rename).
+fn put_in_place(path: &Path, bytes: &[u8]) {
+    let tmp = path.with_file_name(".ref.tmp");
+    std::fs::write(&tmp, bytes).unwrap();
+    std::fs::rename(&tmp, path).unwrap();
+}
+
+/// The count of `sql` on the site's database.
+fn count(site: &Site, sql: &'static str) -> i64 {
+    site.db.count(sql)
+}
+
+const WALL_ACCEPTED: &str = "SELECT COUNT(*) FROM epochs e JOIN structures s ON \
+     s.id = e.structure_id WHERE s.name = 'wall' AND e.status = 'accepted'";
+const WALL_FAILED: &str = "SELECT COUNT(*) FROM epochs e JOIN structures s ON \
+     s.id = e.structure_id WHERE s.name = 'wall' AND e.status <> 'accepted'";
+const GATE_ACCEPTED: &str = "SELECT COUNT(*) FROM epochs e JOIN structures s ON \
+     s.id = e.structure_id WHERE s.name = 'gate' AND e.status = 'accepted'";
+
+/// `damwatch status` of the site (table), as text.
+fn status(cfg: &Path) -> String {
+    let out = Command::new(bin())
+        .arg("--config")
+        .arg(cfg)
+        .arg("status")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// Once the wall's reference is taken: it is the configured file, and the scan that waited is
+/// compared with it; then the daemon stops cleanly.
+fn reference_taken_then_stop(site: &Site, d: &mut Daemon, what: &str) {
+    d.wait_for(Duration::from_secs(60), what, || {
+        count(site, WALL_ACCEPTED) == 2
+    });
+    assert!(
+        d.log_text()
+            .contains("the configured reference is the reference now"),
+        "{}",
+        d.log_text()
+    );
+    d.stop_ok();
+    let rows = site.db.rows(
+        "SELECT e.id, e.file_path, e.reference_epoch_id, s.reference_epoch_id FROM epochs e \
+         JOIN structures s ON s.id = e.structure_id WHERE s.name = 'wall' AND \
+         e.status = 'accepted' ORDER BY e.id",
+    );
+    assert!(rows[0][1].ends_with("ref/ref.las"), "{rows:?}");
+    assert_eq!(
+        rows[0][3], rows[0][0],
+        "the structure's reference: {rows:?}"
+    );
+    assert_eq!(rows[1][2], rows[0][0], "compared with it: {rows:?}");
+}
+
+#[test]
+fn a_broken_configured_reference_holds_back_its_structure_only_until_it_is_fixed() {
+    let test = "a_broken_configured_reference_holds_back_its_structure_only_until_it_is_fixed";
+    let Some(site) = Site::new(test, &wall(0, &[])) else {
+        return;
+    };
+    let (cfg, good) = two_structures(&site);
+    let reference = site.dir.path().join("ref/ref.las");
+    // A truncated copy: the header promises points the file does not hold.
+    put_in_place(&reference, &good[..good.len() / 2]);
+
+    let mut d = site.start(&cfg);
+    d.wait_for(
+        Duration::from_secs(60),
+        "gate was not monitored beside the broken reference",
+        || count(&site, GATE_ACCEPTED) == 1,
+    );
+    assert!(d.running(), "the daemon stopped; log:\n{}", d.log_text());
+    // The broken reference is a failed epoch of wall, and nothing of wall is accepted: its
+    // dropped scan waits in the drop folder rather than becoming the reference.
+    d.wait_for(
+        Duration::from_secs(30),
+        "no failed epoch for the reference",
+        || count(&site, WALL_FAILED) == 1,
+    );
+    assert_eq!(count(&site, WALL_ACCEPTED), 0);
+    assert!(site.drop.join("2026-01-08T08-00.las").is_file());
+    assert!(!site.drop.join("quarantine").exists());
+    // The journal names the file and the reason.
+    let log = d.log_text();
+    let held = log
+        .lines()
+        .find(|l| l.contains("this structure is not monitored until its configured reference"))
+        .unwrap_or_else(|| panic!("no error line; log:\n{log}"));
+    assert!(held.contains("ERROR"), "{held}");
+    assert!(held.contains(&reference.display().to_string()), "{held}");
+    assert!(held.contains("did not become the reference"), "{held}");
+    assert!(
+        held.contains("it is tried again once the file changes"),
+        "{held}"
+    );
+    // The operators are told: the `epoch failed` email names the reference's file.
+    d.wait_for(Duration::from_secs(30), "no epoch-failed email", || {
+        mail_with(&site.outbox, "epoch failed").is_some()
+    });
+    let mail = mail_with(&site.outbox, "epoch failed").unwrap();
+    assert!(header(&mail, "Subject").contains("wall"));
+    assert!(plain(&mail).contains("ref.las"), "{}", plain(&mail));
+    // So does `status`.
+    let st = status(&cfg);
+    let line = st
+        .lines()
+        .find(|l| l.contains("reference     NOT TAKEN"))
+        .unwrap_or_else(|| panic!("{st}"));
+    assert!(line.contains("ref.las failed as epoch"), "{line}");
+    // The rescans (every second) do not read the unchanged file again: nothing more is
+    // recorded, and no second email.
+    std::thread::sleep(Duration::from_secs(3));
+    assert_eq!(count(&site, WALL_FAILED), 1);
+    assert_eq!(count(&site, WALL_ACCEPTED), 0);
+
+    // The engineer puts the good file in its place: taken at the next rescan.
+    put_in_place(&reference, &good);
+    reference_taken_then_stop(&site, &mut d, "the fixed reference was not taken");
+    assert!(!status(&cfg).contains("NOT TAKEN"));
+}
+
+#[test]
+fn a_missing_configured_reference_is_reported_and_taken_when_it_appears() {
+    let test = "a_missing_configured_reference_is_reported_and_taken_when_it_appears";
+    let Some(site) = Site::new(test, &wall(0, &[])) else {
+        return;
+    };
+    let (cfg, good) = two_structures(&site);
+    let reference = site.dir.path().join("ref/ref.las");
+
+    let mut d = site.start(&cfg);
+    d.wait_for(
+        Duration::from_secs(60),
+        "gate was not monitored beside the missing reference",
+        || count(&site, GATE_ACCEPTED) == 1,
+    );
+    let log = d.log_text();
+    let held = log
+        .lines()
+        .find(|l| l.contains("this structure is not monitored until its configured reference"))
+        .unwrap_or_else(|| panic!("no error line; log:\n{log}"));
+    assert!(held.contains(&reference.display().to_string()), "{held}");
+    assert!(held.contains("No such file or directory"), "{held}");
+    assert!(held.contains("it is tried again at every rescan"), "{held}");
+    // As for any file the system would not let damwatch read: recorded as failed (and
+    // emailed) at the third attempt, two rescans on, not at the first.
+    d.wait_for(
+        Duration::from_secs(30),
+        "no failed epoch for the reference",
+        || count(&site, WALL_FAILED) == 1,
+    );
+    let error = site.db.rows(
+        "SELECT e.error FROM epochs e JOIN structures s ON s.id = e.structure_id \
+         WHERE s.name = 'wall'",
+    );
+    assert!(error[0][0].contains("read 3 times"), "{error:?}");
+    d.wait_for(Duration::from_secs(30), "no epoch-failed email", || {
+        mail_with(&site.outbox, "epoch failed").is_some()
+    });
+    let st = status(&cfg);
+    assert!(
+        st.contains(&format!(
+            "reference     NOT TAKEN: {} does not exist",
+            reference.display()
+        )),
+        "{st}"
+    );
+    // Recorded once: the rescans look for the file without recording it again.
+    std::thread::sleep(Duration::from_secs(3));
+    assert_eq!(count(&site, WALL_FAILED), 1);
+    assert_eq!(count(&site, WALL_ACCEPTED), 0);
+
+    put_in_place(&reference, &good);
+    reference_taken_then_stop(
+        &site,
+        &mut d,
+        "the reference was not taken once it appeared",
     );
 }

@@ -70,9 +70,21 @@ struct Folder {
     armed: bool,
     /// Its complete files not processed yet, oldest first (see [`order_key`]).
     waiting: std::collections::BTreeSet<(chrono::DateTime<chrono::Utc>, PathBuf)>,
+    /// Its configured reference, while it could not be taken: none of its files is processed
+    /// meanwhile (the first of them would become the reference).
+    held: Option<HeldReference>,
 }
 
 impl Folder {
+    /// Whether the folder has something to process now: its configured reference when that is
+    /// due again, else its waiting files (none while the reference is held).
+    fn has_work(&self) -> bool {
+        match &self.held {
+            Some(h) => h.due,
+            None => !self.waiting.is_empty(),
+        }
+    }
+
     /// Adds files the settler handed out to those waiting (a file already waiting is not
     /// added twice, even when it changed meanwhile: it is read as it is then).
     fn queue(&mut self, ready: Vec<PathBuf>) {
@@ -91,9 +103,235 @@ fn next_folder(folders: &[Folder], turn: &mut usize) -> Option<usize> {
     let n = folders.len();
     let i = (0..n)
         .map(|k| (*turn + k) % n)
-        .find(|&i| !folders[i].waiting.is_empty())?;
+        .find(|&i| folders[i].has_work())?;
     *turn = (i + 1) % n;
     Some(i)
+}
+
+/// The version of a configured reference file: device, inode, size, modification time and
+/// change time (which `chmod` and `chown` move too, so that a permission fixed counts as a
+/// change); `None` when the file cannot be looked at (missing).
+type RefStamp = Option<(u64, u64, u64, i64, i64, i64, i64)>;
+
+fn ref_stamp(path: &Path) -> RefStamp {
+    use std::os::unix::fs::MetadataExt as _;
+    let m = std::fs::metadata(path).ok()?;
+    Some((
+        m.dev(),
+        m.ino(),
+        m.size(),
+        m.mtime(),
+        m.mtime_nsec(),
+        m.ctime(),
+        m.ctime_nsec(),
+    ))
+}
+
+/// A structure's configured reference that could not be taken (missing, unreadable, broken):
+/// the structure is not monitored, since its first dropped scan would become the reference,
+/// while the other structures are. It is tried again at the rescans (see [`due_references`]).
+struct HeldReference {
+    /// The configured file.
+    path: PathBuf,
+    /// Why it is not the reference, naming the file, with what to do.
+    problem: String,
+    /// `None`: nothing was recorded (a read the operating system refused, a file that changed
+    /// while it was read, a database problem): tried again at every rescan. `Some(version)`: it
+    /// is recorded as a failed epoch (the `epoch failed` alert told the operators): tried again
+    /// once the file is not that version any more (replaced, rewritten, its permissions
+    /// changed, or there at last).
+    failed_at: Option<RefStamp>,
+    /// Not the file's problem: the database or the machine failed (not a configuration
+    /// error, even when it holds back every structure).
+    not_the_file: bool,
+    /// To be tried at the loop's next file turn.
+    due: bool,
+    /// Looking at the file runs off the loop: a reference on a network share that hangs must
+    /// not stop the loop.
+    look: OffLoop<()>,
+}
+
+impl HeldReference {
+    fn new(path: &Path, problem: String, failed_at: Option<RefStamp>) -> Self {
+        HeldReference {
+            path: path.to_path_buf(),
+            problem,
+            failed_at,
+            not_the_file: false,
+            due: false,
+            look: OffLoop::new((), || ()),
+        }
+    }
+
+    /// What the journal says of when it is tried again.
+    fn retry(&self) -> &'static str {
+        if self.failed_at.is_some() {
+            "it is tried again once the file changes"
+        } else {
+            "it is tried again at every rescan"
+        }
+    }
+}
+
+/// What an attempt to take `path`, the configured reference of `pipeline`'s structure, left:
+/// `None` when the structure has its reference now, else why not (see [`HeldReference`]).
+/// `before`: the file's version before the attempt. `config`: the configuration file, for what
+/// to do.
+async fn reference_held(
+    pipeline: &Pipeline,
+    path: &Path,
+    attempt: anyhow::Result<Option<FileOutcome>>,
+    before: RefStamp,
+    config: &Path,
+) -> Option<HeldReference> {
+    let name = &pipeline.structure.name;
+    let advice = format!(
+        "correct the file, or structure[{name}].reference in {}",
+        config.display()
+    );
+    let transient = |what: String| {
+        Some(HeldReference::new(
+            path,
+            format!(
+                "structure {name}: the configured reference {} {what}; nothing was stored",
+                path.display()
+            ),
+            None,
+        ))
+    };
+    // How the epoch it was stored as ended.
+    let (epoch_id, ended) = match attempt {
+        Err(e) => {
+            return transient(format!("was not processed: {e:#}")).map(|mut h| {
+                h.not_the_file = true;
+                h
+            });
+        }
+        Ok(None) => return None,
+        Ok(Some(FileOutcome::Changed { reason })) => {
+            return transient(format!("changed while it was being read ({reason})"));
+        }
+        Ok(Some(FileOutcome::Unread { reason, attempt })) => {
+            return transient(format!(
+                "cannot be read now: {reason} (attempt {attempt} of {READ_ATTEMPTS}; at the \
+                 last it is recorded as a failed epoch); {advice}"
+            ));
+        }
+        Ok(Some(FileOutcome::Failed { epoch_id, reason })) => {
+            (epoch_id, format!("epoch {epoch_id} failed: {reason}"))
+        }
+        Ok(Some(FileOutcome::Duplicate { epoch_id })) => {
+            // The same content failed the same way before (an earlier start): its stored reason.
+            let stored = async {
+                let mut conn = pipeline.store.conn().await?;
+                anyhow::Ok(crate::store::epochs::by_id(&mut conn, epoch_id).await?)
+            }
+            .await;
+            let ended = match stored {
+                Ok(Some(e)) if e.accepted() => format!("it is stored as epoch {epoch_id}"),
+                Ok(Some(e)) => format!(
+                    "epoch {epoch_id} failed: {}",
+                    e.error.as_deref().unwrap_or("no reason was recorded")
+                ),
+                Ok(None) => format!("epoch {epoch_id} is not stored any more"),
+                Err(e) => format!("epoch {epoch_id} failed, and its reason cannot be read: {e:#}"),
+            };
+            (epoch_id, ended)
+        }
+        Ok(Some(FileOutcome::Accepted { epoch_id, .. })) => {
+            (epoch_id, format!("it is stored as epoch {epoch_id}"))
+        }
+    };
+    match pipeline.has_reference().await {
+        Ok(true) => None,
+        Ok(false) => Some(HeldReference::new(
+            path,
+            format!(
+                "structure {name}: the configured reference {} did not become the reference: \
+                 {ended}; {advice}",
+                path.display()
+            ),
+            Some(before),
+        )),
+        Err(e) => transient(format!(
+            "was processed (epoch {epoch_id}), but whether it is the reference cannot be read: \
+             {e:#}"
+        )),
+    }
+}
+
+/// Logs what [`reference_held`] found: an error naming the file and the reason while the
+/// reference is held, and when a reference held before is taken.
+fn log_reference(name: &str, path: &Path, held: Option<&HeldReference>, was_held: bool) {
+    match held {
+        Some(h) => error!(
+            structure = %name,
+            reference = %path.display(),
+            problem = %h.problem,
+            "this structure is not monitored until its configured reference can be taken: {}",
+            h.retry()
+        ),
+        None if was_held => info!(
+            structure = %name,
+            reference = %path.display(),
+            "the configured reference is the reference now: the structure is monitored"
+        ),
+        None => {}
+    }
+}
+
+/// At a rescan: marks each held reference due whose file is worth another attempt (see
+/// [`HeldReference::failed_at`]). The file is looked at off the loop, within
+/// [`FOLDER_IO_LIMIT`].
+async fn due_references(folders: &mut [Folder]) {
+    for f in folders.iter_mut() {
+        let Some(h) = f.held.as_mut().filter(|h| !h.due) else {
+            continue;
+        };
+        let path = h.path.clone();
+        let now = match h.look.run(FOLDER_IO_LIMIT, move |_| ref_stamp(&path)).await {
+            Outcome::Done(v) => v,
+            Outcome::TimedOut => {
+                warn!(reference = %h.path.display(), limit_s = FOLDER_IO_LIMIT.as_secs(), "the configured reference did not answer within the limit (a hung network share?): it is looked at again at the next rescan");
+                continue;
+            }
+            Outcome::Busy | Outcome::Panicked => continue,
+        };
+        h.due = h.failed_at.is_none_or(|was| was != now);
+    }
+}
+
+/// Runs `work` (one file's processing) until it ends or `shutdown` completes (`None`: the
+/// processing is dropped, its transaction, not committed, rolls back). Meanwhile the watchdog
+/// (`watchdog_on`) is pinged only while the work moves ([`progress`]): a long epoch is not
+/// killed, a hung one is.
+async fn watched<T>(
+    work: impl Future<Output = T>,
+    shutdown: &mut (impl Future<Output = ()> + Unpin),
+    watchdog: &mut tokio::time::Interval,
+    watchdog_on: bool,
+    path: &Path,
+) -> Option<T> {
+    tokio::pin!(work);
+    let mut seen = progress::ticks();
+    loop {
+        tokio::select! {
+            r = &mut work => break Some(r),
+            () = &mut *shutdown => {
+                info!(path = %path.display(), "stopping during this file: it is left for the next start");
+                break None;
+            }
+            _ = watchdog.tick(), if watchdog_on => {
+                let now = progress::ticks();
+                if now != seen {
+                    service::watchdog();
+                    seen = now;
+                } else {
+                    warn!(path = %path.display(), "no progress on this file since the last watchdog check");
+                }
+            }
+        }
+    }
 }
 
 /// Forgets a file in the folder's settler (no I/O; a settler held by a hung call is left as it
@@ -446,6 +684,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
             interruption: interrupted::Interruption::default(),
             checks_interruption: interrupted::Interruption::default(),
             waiting: Default::default(),
+            held: None,
         });
     }
     if !folders.is_empty() && problems.len() == folders.len() {
@@ -527,19 +766,15 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
             warn!(structure = %f.pipeline.structure.name, path = %s.path, started_at = %s.started_at, run = %s.run, "an earlier run of the daemon stopped while processing this file (a crash, a kill, a power cut); a dropped file is set aside after {} such runs", crate::store::attempts::STOPS_BEFORE_SET_ASIDE);
         }
     }
-    // A configured reference goes first, before any dropped scan can become the reference.
-    for f in &folders {
-        let st = &f.pipeline.structure;
-        let Some(r) = &st.reference else { continue };
-        if !r.is_file() {
-            anyhow::bail!(
-                "structure {}: the configured reference {} is not a readable file: correct or remove structure[{}].reference in {}",
-                st.name,
-                r.display(),
-                st.name,
-                config.source.display()
-            );
-        }
+    // A configured reference goes first, before any dropped scan can become the reference. One
+    // that cannot be taken (missing, unreadable, broken) holds its structure back (none of its
+    // files is processed) and is tried again at the rescans; the other structures run. A broken
+    // one is recorded as a failed epoch, so the `epoch failed` alert tells the operators.
+    for f in folders.iter_mut() {
+        let Some(r) = f.pipeline.structure.reference.clone() else {
+            continue;
+        };
+        let before = ref_stamp(&r);
         // Before READY=1, so systemd's start timeout runs: while the reference's work moves
         // (a large file takes minutes), ask for more time, as the watchdog pings do later.
         let first = {
@@ -550,7 +785,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
             extend.tick().await;
             loop {
                 tokio::select! {
-                    r = &mut work => break r?,
+                    r = &mut work => break r,
                     _ = extend.tick() => {
                         let now = progress::ticks();
                         if now != seen {
@@ -561,30 +796,54 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                 }
             }
         };
-        match first {
-            Some(FileOutcome::Changed { reason }) => anyhow::bail!(
-                "structure {}: the configured reference {} changed while it was being read ({reason}); nothing was stored, damwatch reads it again when it starts next",
-                st.name,
-                r.display()
-            ),
-            Some(FileOutcome::Unread { reason, .. }) => anyhow::bail!(
-                "structure {}: the configured reference cannot be read now: {reason}; damwatch reads it again when it starts next",
-                st.name
-            ),
-            Some(o) => {
-                info!(structure = %st.name, reference = %r.display(), outcome = ?o, "configured reference processed")
+        if let Ok(Some(o)) = &first {
+            info!(structure = %f.pipeline.structure.name, reference = %r.display(), outcome = ?o, "configured reference processed");
+        }
+        f.held = reference_held(&f.pipeline, &r, first, before, &config.source).await;
+        log_reference(&f.pipeline.structure.name, &r, f.held.as_ref(), false);
+        if f.held.is_some() {
+            // An `epoch failed` email may be queued.
+            wake.notify_one();
+        }
+    }
+    // Only when no structure can be monitored at all is that a configuration error.
+    let unmonitored: Vec<(String, &str)> = folders
+        .iter()
+        .filter_map(|f| {
+            let name = &f.pipeline.structure.name;
+            match (&f.held, problems.iter().find(|(n, _)| n == name)) {
+                (Some(h), _) => Some((format!("structure[{name}].reference"), h.problem.as_str())),
+                (None, Some((_, p))) => Some((format!("structure[{name}].drop"), p.as_str())),
+                (None, None) => None,
             }
-            None => continue,
+        })
+        .collect();
+    if !folders.is_empty() && unmonitored.len() == folders.len() {
+        let error = crate::config::ConfigError::Invalid {
+            path: config.source.clone(),
+            key: unmonitored
+                .iter()
+                .map(|(k, _)| k.as_str())
+                .collect::<Vec<_>>()
+                .join(", "),
+            reason: format!(
+                "no structure can be monitored: {}",
+                unmonitored
+                    .iter()
+                    .map(|(_, p)| *p)
+                    .collect::<Vec<_>>()
+                    .join("; ")
+            ),
+        };
+        // A database or machine failure is not the configuration's: exit as any failed start
+        // (systemd restarts it), not with the configuration-error status.
+        if folders
+            .iter()
+            .any(|f| f.held.as_ref().is_some_and(|h| h.not_the_file))
+        {
+            anyhow::bail!("{error}");
         }
-        if !f.pipeline.has_reference().await? {
-            anyhow::bail!(
-                "structure {}: the configured reference {} did not become the reference (see the failed epoch: `damwatch status`); correct or remove structure[{}].reference in {}",
-                st.name,
-                r.display(),
-                st.name,
-                config.source.display()
-            );
-        }
+        return Err(error.into());
     }
     rescan(&mut folders, &mut *fs_watcher).await;
     service::ready();
@@ -623,7 +882,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
     // The folder whose file comes next when several have files waiting (see `next_folder`).
     let mut turn = 0;
     while !stopping {
-        let has_work = folders.iter().any(|f| !f.waiting.is_empty());
+        let has_work = folders.iter().any(Folder::has_work);
         // Biased: in this order, so that a stop, then the ticks, then the file events all go
         // before the next file.
         tokio::select! {
@@ -634,7 +893,10 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                 runs_reported = report_runs_again(&store, &config, started).await;
                 wake.notify_one();
             }
-            _ = rescan_tick.tick() => rescan(&mut folders, &mut *fs_watcher).await,
+            _ = rescan_tick.tick() => {
+                due_references(&mut folders).await;
+                rescan(&mut folders, &mut *fs_watcher).await;
+            }
             _ = watchdog.tick(), if watchdog_every.is_some() => service::watchdog(),
             _ = alert_tick.tick() => {
                 let now = chrono::Utc::now();
@@ -708,37 +970,28 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
             () = std::future::ready(()), if has_work => {
                 let Some(i) = next_folder(&folders, &mut turn) else { continue };
                 let f = &mut folders[i];
-                let Some((_, p)) = f.waiting.pop_first() else { continue };
                 // A stop during a file does not wait for it: the processing is dropped, its
                 // transaction (not committed) rolls back and the file stays for the next
                 // start. A numerical step still running on a blocking thread is left behind
                 // (`run_main` does not wait for it).
-                //
-                // The watchdog is pinged meanwhile only while the work moves (`progress`): a
-                // long epoch is not killed, a hung one is.
-                let result = {
-                    let work = f.pipeline.process(&p);
-                    tokio::pin!(work);
-                    let mut seen = progress::ticks();
-                    loop {
-                        tokio::select! {
-                            r = &mut work => break Some(r),
-                            () = &mut shutdown => {
-                                info!(path = %p.display(), "stopping during this file: it is left for the next start");
-                                break None;
-                            }
-                            _ = watchdog.tick(), if watchdog_every.is_some() => {
-                                let now = progress::ticks();
-                                if now != seen {
-                                    service::watchdog();
-                                    seen = now;
-                                } else {
-                                    warn!(path = %p.display(), "no progress on this file since the last watchdog check");
-                                }
-                            }
-                        }
-                    }
-                };
+                if let Some(h) = f.held.as_mut() {
+                    // Its configured reference is due again: before any of its files.
+                    h.due = false;
+                    let r = h.path.clone();
+                    let before = ref_stamp(&r);
+                    let work = f.pipeline.reference_first();
+                    let Some(attempt) = watched(work, &mut shutdown, &mut watchdog, watchdog_every.is_some(), &r).await else {
+                        stopping = true;
+                        continue;
+                    };
+                    let held = reference_held(&f.pipeline, &r, attempt, before, &config.source).await;
+                    log_reference(&f.pipeline.structure.name, &r, held.as_ref(), true);
+                    f.held = held;
+                    wake.notify_one();
+                    continue;
+                }
+                let Some((_, p)) = f.waiting.pop_first() else { continue };
+                let result = watched(f.pipeline.process(&p), &mut shutdown, &mut watchdog, watchdog_every.is_some(), &p).await;
                 let Some(result) = result else {
                     stopping = true;
                     continue;

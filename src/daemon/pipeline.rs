@@ -360,8 +360,8 @@ impl Pipeline {
 
     /// [`Self::process_at`] with its attempt recorded (see [`store::attempts`]). A dropped
     /// file (`dropped`) on which the daemon died too often is set aside; a configured
-    /// reference never is (the start fails instead, and the email of damwatch-down.service
-    /// names the file from its attempt).
+    /// reference never is (it stays where it is and is read again at the next start, and the
+    /// email of damwatch-down.service names the file from its attempt).
     async fn guarded(&self, path: &Path, dropped: bool) -> anyhow::Result<FileOutcome> {
         let Some(file) = FileIdentity::of(&self.structure.name, path) else {
             // Gone or unreadable metadata: processing says which, nothing to guard.

@@ -802,6 +802,12 @@ fn field_size(v: &toml::Value) -> Result<[f64; 2], String> {
 impl Config {
     /// A human summary: what the daemon would watch and alert on.
     pub fn summary(&self) -> String {
+        self.summary_noting(&[])
+    }
+
+    /// [`Config::summary`], with the structures in `unmonitored` (name, why) marked as not
+    /// monitored at the start.
+    pub fn summary_noting(&self, unmonitored: &[(String, String)]) -> String {
         use std::fmt::Write as _;
         let mut s = String::new();
         let d = &self.daemon;
@@ -863,6 +869,9 @@ impl Config {
                     |p| p.display().to_string()
                 )
             );
+            if let Some((_, why)) = unmonitored.iter().find(|(n, _)| *n == st.name) {
+                let _ = writeln!(s, "  NOT MONITORED at the start: {why}");
+            }
             if let Some(e) = st.expect_every {
                 let _ = writeln!(
                     s,
@@ -917,34 +926,76 @@ impl Config {
     }
 }
 
-/// `damwatch check-config`: validates the file and prints [`Config::summary`].
+/// Why a structure's configured reference cannot be taken now (missing, not a file, not
+/// readable), with what to do; `None` when it can be opened, or none is configured. Whether its
+/// content is a good scan shows only when the daemon reads it.
+pub fn reference_problem(st: &StructureConfig, config: &Path) -> Option<String> {
+    let r = st.reference.as_deref()?;
+    let what = match std::fs::metadata(r) {
+        Ok(m) if !m.is_file() => "is not a file".to_string(),
+        Ok(_) => match std::fs::File::open(r) {
+            Ok(_) => return None,
+            Err(e) => format!("cannot be read: {e}"),
+        },
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => "does not exist".to_string(),
+        Err(e) => format!("cannot be read: {e}"),
+    };
+    Some(format!(
+        "structure {}: the configured reference {} {what}: correct or remove \
+         structure[{}].reference in {}",
+        st.name,
+        r.display(),
+        st.name,
+        config.display()
+    ))
+}
+
+/// `damwatch check-config`: validates the file and prints [`Config::summary`], as the daemon
+/// would start with it. A structure the daemon would not monitor at its start (its drop folder
+/// missing; its configured reference missing or unreadable while the database has no
+/// reference for it) is a warning: the daemon starts with the other structures and looks for
+/// it again at every rescan. Only when no structure could be monitored would the daemon not
+/// start, and the check fails.
 pub fn check_config(path: &Path) -> anyhow::Result<()> {
     let c = Config::load(path)?;
-    // The daemon refuses to start without its drop folders: so does the check.
-    let mut problems: Vec<String> = c
-        .structures
-        .iter()
-        .filter_map(|st| drop_folder_problem(st, path))
-        .collect();
-    for st in &c.structures {
-        if let Some(r) = st.reference.as_deref().filter(|r| !r.is_file()) {
-            problems.push(format!(
-                "structure {}: the configured reference {} is not a readable file: correct or \
-                 remove structure[{}].reference in {}",
-                st.name,
-                r.display(),
-                st.name,
-                path.display()
-            ));
+    // Whether a reference is taken already (then the file is not read again), from the
+    // database, read-only; unknown when it cannot be read.
+    let taken = crate::store::report::block_on(
+        crate::store::structures::with_reference_read_only(&c.store.path),
+    )?;
+    let watched: Vec<&StructureConfig> = c.structures.iter().filter(|s| s.drop.is_some()).collect();
+    let mut unmonitored: Vec<(String, String)> = Vec::new();
+    for st in &watched {
+        let mut why: Vec<String> = drop_folder_problem(st, path).into_iter().collect();
+        let reference = match &taken {
+            Ok(names) if names.contains(&st.name) => None,
+            Ok(_) => reference_problem(st, path),
+            Err(e) => reference_problem(st, path)
+                .map(|p| format!("{p} (unless the database has its reference already: {e})")),
+        };
+        why.extend(reference);
+        if !why.is_empty() {
+            unmonitored.push((st.name.clone(), why.join("; ")));
         }
     }
-    if !problems.is_empty() {
+    if !watched.is_empty() && unmonitored.len() == watched.len() {
         anyhow::bail!(
-            "{}\n(the file itself is valid; the daemon would not start)",
-            problems.join("\n")
+            "{}\n(the file itself is valid, but the daemon would not start: no structure could \
+             be monitored)",
+            unmonitored
+                .iter()
+                .map(|(_, p)| p.as_str())
+                .collect::<Vec<_>>()
+                .join("\n")
         );
     }
-    print!("{}", c.summary());
+    for (name, why) in &unmonitored {
+        eprintln!(
+            "warning: {why}\n  the daemon starts with the other structures, but does not \
+             monitor {name} until this is corrected (it looks again at every rescan)"
+        );
+    }
+    print!("{}", c.summary_noting(&unmonitored));
     Ok(())
 }
 

@@ -153,3 +153,100 @@ fn check_config_names_the_key_of_a_bad_rule() {
             "structure[w].rule[0].min_duration",
         ));
 }
+
+/// Two structures: `a` with its drop folder `drop-a/`, `b` with `drop-b/` and `extra` keys.
+fn two_structures(dir: &std::path::Path, extra: &str) -> std::path::PathBuf {
+    let path = dir.join("c.toml");
+    std::fs::write(
+        &path,
+        format!(
+            "version = 1\n[store]\npath = \"x.db\"\n\
+             [[structure]]\nname = \"a\"\ndrop = \"drop-a\"\nsurface = \"concrete\"\nfield_size = 2.0\n\
+             [[structure]]\nname = \"b\"\ndrop = \"drop-b\"\nsurface = \"concrete\"\nfield_size = 2.0\n{extra}"
+        ),
+    )
+    .unwrap();
+    path
+}
+
+#[test]
+fn check_config_says_which_structures_the_daemon_would_not_monitor_and_starts_with_the_others() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::create_dir_all(dir.path().join("drop-a")).unwrap();
+    let path = two_structures(dir.path(), "");
+    // b's drop folder is missing: the daemon starts with a; the check passes and says so.
+    let missing = dir.path().join("drop-b").display().to_string();
+    check_config(&path)
+        .assert()
+        .success()
+        .stderr(predicate::str::contains(format!(
+            "warning: structure b: the drop folder {missing} does not exist"
+        )))
+        .stderr(predicate::str::contains(
+            "the daemon starts with the other structures, but does not monitor b",
+        ))
+        .stderr(predicate::str::contains("would not start").not())
+        .stdout(predicate::str::contains("structure b: watching"))
+        .stdout(predicate::str::contains("NOT MONITORED at the start"));
+
+    // b's folder is there, its configured reference is not: the same.
+    std::fs::create_dir_all(dir.path().join("drop-b")).unwrap();
+    let path = two_structures(dir.path(), "reference = \"ref/b.las\"\n");
+    let reference = dir.path().join("ref/b.las").display().to_string();
+    check_config(&path)
+        .assert()
+        .success()
+        .stderr(predicate::str::contains(format!(
+            "warning: structure b: the configured reference {reference} does not exist"
+        )))
+        .stderr(predicate::str::contains("structure[b].reference"))
+        .stdout(predicate::str::contains("NOT MONITORED at the start"));
+
+    // Neither structure could be monitored: the daemon would not start, and the check fails.
+    std::fs::remove_dir(dir.path().join("drop-a")).unwrap();
+    check_config(&path)
+        .assert()
+        .failure()
+        .stderr(predicate::str::contains("structure[a].drop"))
+        .stderr(predicate::str::contains("structure[b].reference"))
+        .stderr(predicate::str::contains(
+            "the daemon would not start: no structure could be monitored",
+        ));
+
+    // Once b has its reference in the database (here its first scan, ingested before the
+    // configuration named a reference file), the file is not needed any more (the daemon does
+    // not read it again), and the check does not count it.
+    std::fs::create_dir_all(dir.path().join("drop-a")).unwrap();
+    let without = two_structures(dir.path(), "");
+    let scan = dir.path().join("b-first.las");
+    Command::cargo_bin("damwatch")
+        .unwrap()
+        .args([
+            "simulate",
+            "--size",
+            "6x4",
+            "--spacing",
+            "0.05",
+            "--seed",
+            "1",
+            "--out",
+        ])
+        .arg(&scan)
+        .assert()
+        .success();
+    Command::cargo_bin("damwatch")
+        .unwrap()
+        .arg("--config")
+        .arg(&without)
+        .arg("ingest")
+        .arg(&scan)
+        .args(["--structure", "b"])
+        .assert()
+        .success();
+    let path = two_structures(dir.path(), "reference = \"ref/b.las\"\n");
+    check_config(&path)
+        .assert()
+        .success()
+        .stderr(predicate::str::contains("warning").not())
+        .stdout(predicate::str::contains("NOT MONITORED").not());
+}

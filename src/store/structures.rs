@@ -80,6 +80,27 @@ pub async fn by_name(
         .ctx("reading a structure")
 }
 
+/// The names of the structures that have a reference in the database at `path`, read without
+/// writing anything (no migration: `check-config` runs beside a daemon of another version);
+/// none when there is no database yet. The error names the file and the reason.
+pub async fn with_reference_read_only(path: &std::path::Path) -> Result<Vec<String>, String> {
+    use sqlx::ConnectOptions as _;
+    if !path.exists() {
+        return Ok(Vec::new());
+    }
+    let mut conn = sqlx::sqlite::SqliteConnectOptions::new()
+        .filename(path)
+        .read_only(true)
+        .busy_timeout(std::time::Duration::from_secs(5))
+        .connect()
+        .await
+        .map_err(|e| format!("cannot open {}: {e}", path.display()))?;
+    sqlx::query_scalar("SELECT name FROM structures WHERE reference_epoch_id IS NOT NULL")
+        .fetch_all(&mut conn)
+        .await
+        .map_err(|e| format!("cannot read the structures of {}: {e}", path.display()))
+}
+
 /// Every structure, by name.
 pub async fn all(conn: &mut SqliteConnection) -> Result<Vec<StructureRow>, StoreError> {
     sqlx::query_as::<_, StructureRow>("SELECT * FROM structures ORDER BY name")

@@ -49,29 +49,24 @@ fn config(dir: &Path, reference: &str) -> std::path::PathBuf {
 /// reference.
 type Stored = (Vec<(i64, String, Option<i64>)>, Option<i64>);
 
+/// Read-only and without migrations ([`daemon_support::Db`]): a second migrator racing the
+/// daemon's on its new database fails (`table ... already exists`), and that would be the
+/// test's fault. Nothing while the daemon has not created the tables yet.
 fn stored(db: &Path) -> Stored {
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap();
-    rt.block_on(async {
-        let store = damwatch::store::Store::open(db).await.unwrap();
-        let epochs: Vec<(i64, String, Option<i64>)> = sqlx::query_as(
+    let db = daemon_support::Db::new(db);
+    let epochs = db
+        .rows(
             "SELECT id, file_path, reference_epoch_id FROM epochs WHERE status = 'accepted' \
              ORDER BY id",
         )
-        .fetch_all(store.pool())
-        .await
-        .unwrap();
-        let mut c = store.conn().await.unwrap();
-        let reference = damwatch::store::structures::by_name(&mut c, "wall")
-            .await
-            .unwrap()
-            .and_then(|s| s.reference_epoch_id);
-        drop(c);
-        store.close().await;
-        (epochs, reference)
-    })
+        .into_iter()
+        .map(|r| (r[0].parse().unwrap(), r[1].clone(), r[2].parse().ok()))
+        .collect();
+    let reference = db
+        .rows("SELECT reference_epoch_id FROM structures WHERE name = 'wall'")
+        .first()
+        .and_then(|r| r[0].parse().ok());
+    (epochs, reference)
 }
 
 #[test]

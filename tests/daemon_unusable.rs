@@ -46,16 +46,7 @@ fn a_field_that_loses_its_data_raises_a_system_alert_and_resolves_when_it_is_bac
     let t = plain(m);
     assert!(t.contains("001_002"), "names the field: {t}");
     // The alert transitions stored with the latest epoch.
-    let transitions = || -> Vec<(String, String)> {
-        db.rows(
-            "SELECT json_extract(transition_json, '$.alert'), \
-             json_extract(transition_json, '$.kind') FROM alert_transitions \
-             WHERE epoch_id = (SELECT MAX(id) FROM epochs) ORDER BY id",
-        )
-        .into_iter()
-        .map(|r| (r[0].clone(), r[1].clone()))
-        .collect()
-    };
+    let transitions = || db.latest_transitions();
     let t2 = transitions();
     assert_eq!(
         t2,

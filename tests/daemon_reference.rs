@@ -411,3 +411,39 @@ fn a_missing_configured_reference_is_reported_and_taken_when_it_appears() {
         "the reference was not taken once it appeared",
     );
 }
+
+#[test]
+fn the_heartbeat_of_a_structure_held_by_its_reference_says_it_is_not_monitored() {
+    let test = "the_heartbeat_of_a_structure_held_by_its_reference_says_it_is_not_monitored";
+    let Some(site) = Site::new(test, &wall(0, &[])) else {
+        return;
+    };
+    let dir = site.dir.path();
+    std::fs::create_dir_all(dir.join("ref")).unwrap();
+    // A truncated reference: recorded as a failed epoch at once (the structure's row exists),
+    // so the heartbeat, due at once the first time, goes out while the structure is held.
+    let good = std::fs::read(&site.first).unwrap();
+    std::fs::remove_file(&site.first).unwrap();
+    std::fs::write(dir.join("ref/ref.las"), &good[..good.len() / 2]).unwrap();
+    std::fs::create_dir_all(dir.join("drop-b")).unwrap();
+    drop_epoch(&dir.join("drop-b"), &wall_with(0, 999, Default::default()));
+    let mut text = SiteConfig {
+        structure: "reference = \"ref/ref.las\"\nheartbeat_every = \"1h\"\n",
+        ..SiteConfig::default()
+    }
+    .toml();
+    text.push_str(GATE);
+    let cfg = dir.join("damwatch.toml");
+    std::fs::write(&cfg, text).unwrap();
+    let mut d = site.start(&cfg);
+    d.wait_for(Duration::from_secs(60), "no heartbeat of wall", || {
+        mail_with(&site.outbox, "[HEARTBEAT] wall").is_some()
+    });
+    d.stop_ok();
+    let m = mail_with(&site.outbox, "[HEARTBEAT] wall").unwrap();
+    let subject = header(&m, "Subject");
+    assert!(subject.contains("NOT MONITORED"), "{subject}");
+    let body = plain(&m);
+    assert!(body.contains("wall is NOT MONITORED"), "{body}");
+    assert!(body.contains("ref.las"), "names the file: {body}");
+}

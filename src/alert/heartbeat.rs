@@ -72,6 +72,9 @@ pub struct HeartbeatInput<'a> {
     /// When the last email sent went through the fallback relay (`[smtp.fallback]`): why the
     /// first relay did not take it.
     pub fallback_in_use: Option<String>,
+    /// Why the daemon runs but does not monitor this structure now (its configured reference
+    /// cannot be taken, its drop folder cannot be watched); `None`: it is monitored.
+    pub not_monitored: Option<&'a str>,
     /// Sender.
     pub from: &'a Mailbox,
     /// Recipient lists: the heartbeat goes to both.
@@ -122,13 +125,21 @@ fn ts(t: DateTime<Utc>) -> String {
 /// The lines of the report, shared by the text and HTML parts (the HTML escapes them).
 fn lines(input: &HeartbeatInput<'_>) -> (String, Vec<String>, Vec<String>) {
     let now = input.date;
-    let mut head = format!(
-        "damwatch is running and watching {}. This message comes every {}: if one does not \
-         arrive, the monitoring or its email path is down. Check the server \
-         (`systemctl status damwatch`, `damwatch status`).",
-        input.structure,
-        short(input.every)
-    );
+    let mut head = match input.not_monitored {
+        None => format!(
+            "damwatch is running and watching {}. This message comes every {}: if one does \
+             not arrive, the monitoring or its email path is down. Check the server \
+             (`systemctl status damwatch`, `damwatch status`).",
+            input.structure,
+            short(input.every)
+        ),
+        Some(why) => format!(
+            "damwatch is running, but {} is NOT MONITORED: {why}. No scan of it is processed \
+             and no alarm can come from it until this is fixed. This message comes every {}.",
+            input.structure,
+            short(input.every)
+        ),
+    };
     if input.previous.is_none() {
         head.push_str(" This is the first heartbeat of this structure.");
     }
@@ -240,8 +251,13 @@ pub fn compose_heartbeat(input: &HeartbeatInput<'_>) -> Result<Composed, MailErr
     let (head, facts, alerts) = lines(input);
     let firing = input.firing.len();
     let subject = format!(
-        "[HEARTBEAT] {}: monitoring running, {}",
+        "[HEARTBEAT] {}: {}, {}",
         input.structure,
+        if input.not_monitored.is_some() {
+            "NOT MONITORED"
+        } else {
+            "monitoring running"
+        },
         match firing {
             0 => "no alert firing".to_string(),
             1 => "1 alert firing".to_string(),
@@ -358,6 +374,7 @@ mod tests {
             daemon_since: t("2026-12-02T06:00:00Z").ok(),
             unclean_stops: 2,
             fallback_in_use: Some("sending to mail.example.org:587 failed at auth".into()),
+            not_monitored: None,
             from,
             recipients: lists,
             date: t("2026-12-08T08:00:00Z").unwrap_or_default(),
@@ -398,6 +415,26 @@ mod tests {
         }
         let raw = String::from_utf8(c.message.formatted()).unwrap();
         assert!(raw.contains("Message-ID: <damwatch.wall.heartbeat.3@dam.example.org>"));
+    }
+
+    #[test]
+    fn a_heartbeat_of_a_structure_not_monitored_says_so_first() {
+        let from: Mailbox = "damwatch@dam.example.org".parse().unwrap();
+        let lists = RecipientLists {
+            warning: vec!["a@example.org".parse().unwrap()],
+            alarm: vec![],
+        };
+        let mut i = input(&from, &lists);
+        let why = "its configured reference cannot be taken (ref.las: truncated)";
+        i.not_monitored = Some(why);
+        let c = compose_heartbeat(&i).unwrap();
+        assert_eq!(c.subject, "[HEARTBEAT] wall: NOT MONITORED, 1 alert firing");
+        assert!(
+            c.text
+                .contains("wall is NOT MONITORED: its configured reference")
+        );
+        assert!(c.text.contains("ref.las: truncated"));
+        assert!(!c.text.contains("running and watching"));
     }
 
     #[test]

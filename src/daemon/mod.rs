@@ -76,6 +76,22 @@ struct Folder {
 }
 
 impl Folder {
+    /// Why its structure is not monitored now, for the heartbeat; `None`: it is.
+    fn not_monitored(&self) -> Option<String> {
+        if let Some(h) = &self.held {
+            return Some(format!(
+                "its configured reference cannot be taken ({})",
+                h.problem
+            ));
+        }
+        (!self.armed).then(|| {
+            format!(
+                "its drop folder {} cannot be watched (see the drop-folder alert)",
+                self.drop.display()
+            )
+        })
+    }
+
     /// Whether the folder has something to process now: its configured reference when that is
     /// due again, else its waiting files (none while the reference is held).
     fn has_work(&self) -> bool {
@@ -908,7 +924,8 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                     }
                 }
                 for f in folders.iter_mut() {
-                    match f.pipeline.tick(now).await {
+                    let not_monitored = f.not_monitored();
+                    match f.pipeline.tick(now, not_monitored.as_deref()).await {
                         Ok(n) => {
                             if n > 0 {
                                 info!(structure = %f.pipeline.structure.name, emails = n, "time-driven emails queued");

@@ -733,10 +733,17 @@ impl Pipeline {
     /// The time-driven work between epochs: the checks of [`rules::tick`] (the overdue alert,
     /// reminders; states, transitions and at most one email in one transaction), then the
     /// heartbeat email when it is due (in a transaction of its own). Returns the number of
-    /// emails queued. Only database problems are errors.
-    pub async fn tick(&self, now: DateTime<Utc>) -> anyhow::Result<usize> {
+    /// emails queued. Only database problems are errors. `not_monitored`: why the structure
+    /// is not monitored now, for the heartbeat to say (see [`HeartbeatInput::not_monitored`]).
+    ///
+    /// [`HeartbeatInput::not_monitored`]: crate::alert::heartbeat::HeartbeatInput::not_monitored
+    pub async fn tick(
+        &self,
+        now: DateTime<Utc>,
+        not_monitored: Option<&str>,
+    ) -> anyhow::Result<usize> {
         let alerts = self.alert_tick(now).await?;
-        let heartbeat = self.heartbeat(now).await?;
+        let heartbeat = self.heartbeat(now, not_monitored).await?;
         Ok(alerts + heartbeat)
     }
 
@@ -766,7 +773,11 @@ impl Pipeline {
     /// Queues the heartbeat email ([`crate::alert::heartbeat`]) when `heartbeat_every` has
     /// passed since the last one's slot (at once, the first time), with what the store says of
     /// the structure now, and records its slot with the structure. Returns 1 when queued.
-    async fn heartbeat(&self, now: DateTime<Utc>) -> anyhow::Result<usize> {
+    async fn heartbeat(
+        &self,
+        now: DateTime<Utc>,
+        not_monitored: Option<&str>,
+    ) -> anyhow::Result<usize> {
         let st = &self.structure;
         let (Some(every), Some(smtp), Some(lists)) =
             (st.heartbeat_every, &self.smtp, &st.recipient_lists)
@@ -871,6 +882,7 @@ impl Pipeline {
                 fallback_in_use: store::alerts::last_sent(conn)
                     .await?
                     .and_then(|l| l.first_relay_error),
+                not_monitored,
                 from: &smtp.from,
                 recipients: lists,
                 date: now,

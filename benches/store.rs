@@ -153,6 +153,7 @@ fn meta(k: usize) -> EpochMeta {
         temperature_c: None,
         notes: None,
         stamp: None,
+        sidecar: None,
     }
 }
 

@@ -161,6 +161,9 @@ pub struct EpochMeta {
     /// The version of the file that was hashed (`None`: not from a file, nothing to check);
     /// [`changed_since`] tells whether the file is still that version after reading it.
     pub stamp: Option<FileStamp>,
+    /// Its sidecar and the sidecar's version when the file was stamped (`None`: it had none);
+    /// [`sidecar_changed_since`] tells whether that is still its sidecar after reading it.
+    pub sidecar: Option<(PathBuf, FileStamp)>,
 }
 
 /// One version of a file on disk: its size, modification time and inode. A file rewritten in
@@ -361,8 +364,40 @@ pub fn sidecar_path(file: &Path) -> Option<PathBuf> {
     (stem != file && stem.is_file()).then_some(stem)
 }
 
+/// The sidecar of `file` ([`sidecar_path`]) and its version now; `None` when it has none.
+pub fn sidecar_version(file: &Path) -> Option<(PathBuf, FileStamp)> {
+    let path = sidecar_path(file)?;
+    let stamp = file_stamp(&path)?;
+    Some((path, stamp))
+}
+
+/// Why the sidecar of `file` is no longer `before` ([`sidecar_version`] taken earlier; `None`:
+/// it had none then): one appeared, it was removed, replaced by the other form of its name, or
+/// changed. `None` when it is the same. Checked with [`changed_since`]: an epoch read while its
+/// sidecar was being written would be stored with the sidecar's values of before.
+pub fn sidecar_changed_since(file: &Path, before: Option<&(PathBuf, FileStamp)>) -> Option<String> {
+    match (before, sidecar_version(file)) {
+        (None, None) => None,
+        (None, Some((p, _))) => Some(format!("its sidecar {} appeared", p.display())),
+        (Some((p, _)), None) => Some(format!("its sidecar {} was removed", p.display())),
+        (Some((p0, s0)), Some((p1, s1))) => {
+            if *p0 != p1 {
+                Some(format!(
+                    "its sidecar is {} now, not {}",
+                    p1.display(),
+                    p0.display()
+                ))
+            } else if *s0 != s1 {
+                Some(format!("its sidecar {} changed", p1.display()))
+            } else {
+                None
+            }
+        }
+    }
+}
+
 /// Sidecar files are a few lines; anything bigger is not one.
-const MAX_SIDECAR_BYTES: u64 = 1 << 20;
+pub(crate) const MAX_SIDECAR_BYTES: u64 = 1 << 20;
 
 /// Reads and checks the sidecar of `file`, if there is one.
 pub fn read_sidecar(file: &Path) -> Result<Option<(PathBuf, Sidecar)>, IngestError> {
@@ -486,8 +521,10 @@ pub fn hash_file(path: &Path) -> Result<(String, u64), IngestError> {
 /// The metadata of an epoch file. Acquisition time, first source that has one: the sidecar, the
 /// file itself (as its reader reports it), a timestamp in the name, the file's mtime.
 pub fn epoch_meta(path: &Path, points: &dyn Replay) -> Result<EpochMeta, IngestError> {
-    // Before the hash: a change from here on shows in `changed_since`.
+    // Before the hash: a change from here on shows in `changed_since` (and one of the
+    // sidecar in `sidecar_changed_since`).
     let stamp = file_stamp(path);
+    let sidecar_before = sidecar_version(path);
     let (sha256, size_bytes) = hash_file(path)?;
     let sidecar = read_sidecar(path)?;
     let mut meta = EpochMeta {
@@ -500,6 +537,7 @@ pub fn epoch_meta(path: &Path, points: &dyn Replay) -> Result<EpochMeta, IngestE
         temperature_c: None,
         notes: None,
         stamp,
+        sidecar: sidecar_before,
     };
     let mut from_sidecar = None;
     if let Some((spath, s)) = sidecar {
@@ -896,7 +934,8 @@ pub async fn prepare_reads(
 /// [`IngestError::Changed`] when the file is no longer the version `meta` stamped before it
 /// was hashed ([`changed_since`]), whatever the outcome otherwise: a read error or a fit of a
 /// file being rewritten says nothing about the scan, and its hash and points would be of two
-/// versions.
+/// versions. The same when its sidecar appeared, went or changed meanwhile
+/// ([`sidecar_changed_since`]): the epoch would get the sidecar's values of before.
 ///
 /// `checked`: where the reference's file was checked (by the caller, which gives its points as
 /// `reference_points`): C2C uses and keeps the index of the file's fields there.
@@ -910,7 +949,9 @@ pub fn prepare_with(
 ) -> Result<Prepared, IngestError> {
     let failed_before = reads.failed_before.clone();
     let mut prepared = prepare_points(cfg, reads, points, meta, reference_points, checked);
-    if let Some(reason) = changed_since(&meta.path, meta.stamp) {
+    if let Some(reason) = changed_since(&meta.path, meta.stamp)
+        .or_else(|| sidecar_changed_since(&meta.path, meta.sidecar.as_ref()))
+    {
         return Err(IngestError::Changed {
             path: meta.path.clone(),
             reason,
@@ -1691,6 +1732,7 @@ mod tests {
             temperature_c: None,
             notes: None,
             stamp: None,
+            sidecar: None,
         };
         // A local time 14 h east of Greenwich read as UTC, and the day's tolerance itself.
         for ahead in [TimeDelta::hours(-3000), TimeDelta::hours(14), MAX_AHEAD] {
@@ -1745,6 +1787,35 @@ mod tests {
         std::fs::remove_file(&path).unwrap();
         let why = changed_since(&path, stamp).unwrap();
         assert!(why.contains("removed"), "{why}");
+    }
+
+    #[test]
+    fn a_sidecar_is_changed_when_it_appears_is_rewritten_replaced_or_removed() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("scan.las");
+        std::fs::write(&path, b"points").unwrap();
+        assert_eq!(sidecar_version(&path), None);
+        assert_eq!(sidecar_changed_since(&path, None), None);
+        let stem = dir.path().join("scan.json");
+        std::fs::write(&stem, b"{}").unwrap();
+        let why = sidecar_changed_since(&path, None).unwrap();
+        assert!(why.contains("scan.json appeared"), "{why}");
+        let before = sidecar_version(&path).unwrap();
+        assert_eq!(before.0, stem);
+        assert_eq!(sidecar_changed_since(&path, Some(&before)), None);
+        std::fs::write(&stem, br#"{"water_level": 1.5}"#).unwrap();
+        let why = sidecar_changed_since(&path, Some(&before)).unwrap();
+        assert!(why.contains("scan.json changed"), "{why}");
+        // The full form wins over the stem form: another sidecar now.
+        let before = sidecar_version(&path).unwrap();
+        std::fs::write(dir.path().join("scan.las.json"), b"{}").unwrap();
+        let why = sidecar_changed_since(&path, Some(&before)).unwrap();
+        assert!(why.contains("scan.las.json now, not"), "{why}");
+        let before = sidecar_version(&path).unwrap();
+        std::fs::remove_file(dir.path().join("scan.las.json")).unwrap();
+        std::fs::remove_file(&stem).unwrap();
+        let why = sidecar_changed_since(&path, Some(&before)).unwrap();
+        assert!(why.contains("scan.las.json was removed"), "{why}");
     }
 
     #[test]

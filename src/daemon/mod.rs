@@ -709,6 +709,14 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                 let Some(i) = next_folder(&folders, &mut turn) else { continue };
                 let f = &mut folders[i];
                 let Some((_, p)) = f.waiting.pop_first() else { continue };
+                // The sidecar it has now is the one its epoch gets: only one that arrives
+                // after this is late (see `watcher`). Not noted (the folder hangs): a sidecar
+                // that arrived while the file waited may be warned about as late.
+                let read = p.clone();
+                let noted = f.settler.run(FOLDER_IO_LIMIT, move |s| s.reading(&read)).await;
+                if noted != Outcome::Done(()) {
+                    folder_io_problem(&f.drop, "looking at the sidecar of a file in", &noted);
+                }
                 // A stop during a file does not wait for it: the processing is dropped, its
                 // transaction (not committed) rolls back and the file stays for the next
                 // start. A numerical step still running on a blocking thread is left behind
@@ -774,7 +782,10 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                             FileOutcome::Changed { .. } | FileOutcome::Unread { .. } => {}
                         }
                         if !p.exists() {
-                            forget(f, &p);
+                            // Filed away: a sidecar arriving for it now is late.
+                            if let Some(s) = f.settler.here() {
+                                s.filed_away(&p);
+                            }
                         }
                         wake.notify_one();
                         seen(&store, chrono::Utc::now()).await;

@@ -84,6 +84,7 @@ pub fn meta(tag: &str, days: i64) -> EpochMeta {
         temperature_c: Some(4.0),
         notes: Some(format!("epoch {tag}")),
         stamp: None,
+        sidecar: None,
     }
 }
 

@@ -3,7 +3,8 @@
 //! and a real SQLite file: a sidecar written just after its scan was renamed into place is read
 //! with it; a sidecar that arrives after its scan was taken is warned about, naming both files,
 //! and nothing is processed again (whether the scan stayed or was archived); a stale `.done`
-//! marker does not make a file overwritten in place ready.
+//! marker does not make a file overwritten in place ready; a text scan cut inside its last line
+//! fails naming the file and why, while one that only lacks its final line end is accepted.
 
 mod daemon_support;
 
@@ -215,4 +216,76 @@ fn a_stale_done_marker_does_not_make_a_scan_overwritten_in_place_ready() {
     assert_eq!(rows.len(), 3, "{rows:?}");
     assert_eq!(rows[2][0], "accepted", "{rows:?}");
     assert_eq!(rows[2][1], next.len().to_string(), "{rows:?}");
+}
+
+/// Epoch `k` of the test wall as `x y z` text (4 decimals on every line), its final line end
+/// removed.
+fn xyz_without_final_line_end(site: &Site, k: u32) -> Vec<u8> {
+    let p = site.dir.path().join(format!("made-{k}.xyz"));
+    write_epoch(&wall(k, &[]), &p, SimFormat::Xyz).unwrap();
+    let mut bytes = std::fs::read(&p).unwrap();
+    assert_eq!(bytes.pop(), Some(b'\n'));
+    bytes
+}
+
+#[test]
+fn a_text_scan_cut_inside_its_last_line_fails_and_one_only_missing_its_line_end_is_read() {
+    let test =
+        "a_text_scan_cut_inside_its_last_line_fails_and_one_only_missing_its_line_end_is_read";
+    let Some(site) = Site::new(test, &wall(0, &[])) else {
+        return;
+    };
+    let cfg = site.write_config(&SiteConfig {
+        settle: "500ms",
+        ..SiteConfig::default()
+    });
+    let mut d = site.start_with_reference(&cfg);
+    // Cut inside the last number: `... 1.2345` becomes `... 1.23`, a number still, on a line
+    // as wide as the others.
+    let mut cut = xyz_without_final_line_end(&site, 1);
+    cut.truncate(cut.len() - 2);
+    let cut_name = "2026-01-08T08-00.xyz";
+    let cut_path = rename_in(&site.drop, cut_name, &cut);
+    d.wait_for(
+        Duration::from_secs(60),
+        "the cut scan was not failed",
+        || {
+            site.db
+                .count("SELECT COUNT(*) FROM epochs WHERE status <> 'accepted'")
+                == 1
+        },
+    );
+    let whole_name = "2026-01-15T08-00.xyz";
+    rename_in(
+        &site.drop,
+        whole_name,
+        &xyz_without_final_line_end(&site, 2),
+    );
+    d.wait_for(
+        Duration::from_secs(60),
+        "the scan without its final line end was not accepted",
+        || site.accepted() == 2,
+    );
+    d.stop_ok();
+    let rows = site
+        .db
+        .rows("SELECT file_path, status, COALESCE(error, '') FROM epochs ORDER BY id");
+    assert_eq!(rows.len(), 3, "{rows:?}");
+    let error = &rows[1][2];
+    assert!(rows[1][0].ends_with(cut_name), "{rows:?}");
+    assert!(
+        error.contains(&cut_path.display().to_string())
+            && error.contains("the file ends inside this line")
+            && error.contains("has 2 digits after the decimal point where that field has 4"),
+        "{error}"
+    );
+    let note = std::fs::read_to_string(
+        site.drop
+            .join("quarantine")
+            .join(format!("{cut_name}.error.txt")),
+    )
+    .unwrap();
+    assert!(note.contains("the file ends inside this line"), "{note}");
+    assert!(rows[2][0].ends_with(whole_name), "{rows:?}");
+    assert_eq!(rows[2][1], "accepted", "{rows:?}");
 }

@@ -661,6 +661,121 @@ fn ascii_hostile_input_gives_clear_errors() {
     );
 }
 
+#[test]
+fn a_text_file_cut_inside_its_last_line_is_refused_and_one_only_missing_its_line_end_is_read() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let cut = "the file ends inside this line";
+    // No line end, and narrower than the line before: cut (x, y, z are all there, the line
+    // is not).
+    let e = assert_error(
+        &write_bytes(d, "narrow.xyz", b"1 2 3 10\n4 5 6 20\n7 8 9"),
+        &[
+            "narrow.xyz",
+            "line 3",
+            cut,
+            "3 fields where the line before has 4",
+        ],
+    );
+    assert!(e.contains("no line end"), "{e}");
+    assert_error(
+        &write_bytes(d, "narrow.csv", b"x,y,z,i\n1,2,3,10\n4,5,6"),
+        &["narrow.csv", "line 3", cut],
+    );
+    // Too narrow even for x, y, z: said as a cut too.
+    assert_error(
+        &write_bytes(d, "short.xyz", b"1 2 3\n4 5"),
+        &["line 2", cut, "2 fields where the line before has 3"],
+    );
+    // A fixed number of decimals on 150 lines, and the last line, without a line end, with
+    // fewer in its last field: cut inside the number.
+    let line = b"1.2500 -2.5000 3.7500\n";
+    let mut fixed = line.repeat(150);
+    fixed.extend_from_slice(b"1.2500 -2.5000 3.7");
+    assert_error(
+        &write_bytes(d, "digits.xyz", &fixed),
+        &[
+            "line 151",
+            cut,
+            "\"3.7\" has 1 digit after the decimal point where that field has 4 digits after the decimal point on all 150 lines before",
+        ],
+    );
+    let mut sign = line.repeat(150);
+    sign.extend_from_slice(b"1.2500 -2.5000 -");
+    assert_error(
+        &write_bytes(d, "sign.xyz", &sign),
+        &["line 151", cut, "\"-\" has no number"],
+    );
+    // Complete lines without a final line end read, whatever their shape.
+    let mut whole = line.repeat(150);
+    whole.extend_from_slice(b"1.2500 -2.5000 3.7500");
+    assert_eq!(
+        read_all(&write_bytes(d, "whole.xyz", &whole))
+            .unwrap()
+            .len(),
+        151
+    );
+    assert_eq!(
+        read_all(&write_bytes(d, "wide.xyz", b"1 2 3\n4 5 6 20")).unwrap(),
+        vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]
+    );
+    // Undecidable, so read: fewer than 100 lines to show a fixed number of decimals, numbers
+    // in their shortest form (the digits vary), one line only.
+    let mut few = line.repeat(20);
+    few.extend_from_slice(b"1.2500 -2.5000 3.7");
+    assert_eq!(
+        read_all(&write_bytes(d, "few.xyz", &few)).unwrap().len(),
+        21
+    );
+    let mut shortest = b"1.25 -2.5 3.75\n1.5 -2.25 3.5\n".repeat(100);
+    shortest.extend_from_slice(b"1.25 -2.5 3.7");
+    assert_eq!(
+        read_all(&write_bytes(d, "shortest.xyz", &shortest))
+            .unwrap()
+            .len(),
+        201
+    );
+    assert_eq!(
+        read_all(&write_bytes(d, "one.xyz", b"1 2 3")).unwrap(),
+        vec![[1.0, 2.0, 3.0]]
+    );
+    // With its line end, a last line is complete: a narrower one is read.
+    assert_eq!(
+        read_all(&write_bytes(d, "ended.xyz", b"1 2 3 10\n4 5 6\n"))
+            .unwrap()
+            .len(),
+        2
+    );
+
+    // PTS: the count holds, the last line is cut.
+    let mut pts = b"151\n".to_vec();
+    pts.extend_from_slice(&b"1.2500 -2.5000 3.7500 10\n".repeat(150));
+    pts.extend_from_slice(b"1.2500 -2.5000 3.75");
+    assert_error(
+        &write_bytes(d, "narrow.pts", &pts),
+        &[
+            "narrow.pts",
+            "line 152",
+            cut,
+            "3 fields where the line before has 4",
+        ],
+    );
+    let mut pts = b"151\n".to_vec();
+    pts.extend_from_slice(&line.repeat(150));
+    pts.extend_from_slice(b"1.2500 -2.5000 3.75");
+    assert_error(
+        &write_bytes(d, "digits.pts", &pts),
+        &["line 152", cut, "\"3.75\" has 2 digits"],
+    );
+    let mut pts = b"151\n".to_vec();
+    pts.extend_from_slice(&line.repeat(150));
+    pts.extend_from_slice(b"1.2500 -2.5000 3.7500");
+    assert_eq!(
+        read_all(&write_bytes(d, "whole.pts", &pts)).unwrap().len(),
+        151
+    );
+}
+
 // ---------------------------------------------------------------------------------------------
 // Property tests: arbitrary and mutated bytes give points or an error, never a panic.
 

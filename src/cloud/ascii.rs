@@ -172,6 +172,12 @@ impl TextBlocks {
 
     /// The next line (without its `\n` or `\r\n`) and its 1-based number, or `None` at the end.
     pub(crate) fn next_line(&mut self) -> Result<Option<(u64, &[u8])>, CloudError> {
+        Ok(self.next_line_end()?.map(|(no, line, _)| (no, line)))
+    }
+
+    /// [`TextBlocks::next_line`], and whether a line end followed the line (`false`: the file
+    /// ends inside it, see [`LineShape`]).
+    pub(crate) fn next_line_end(&mut self) -> Result<Option<EndedLine<'_>>, CloudError> {
         if !self.load()? {
             return Ok(None);
         }
@@ -189,7 +195,11 @@ impl TextBlocks {
         }
         let start = self.cursor;
         self.cursor += advance;
-        Ok(Some((self.line, strip_cr(&self.buf[start..start + len]))))
+        Ok(Some((
+            self.line,
+            strip_cr(&self.buf[start..start + len]),
+            advance > len,
+        )))
     }
 
     /// The rest of the current block of whole lines, without counting them: the caller adds the
@@ -214,6 +224,10 @@ impl TextBlocks {
         self.load().map(|_| ())
     }
 }
+
+/// A line of [`TextBlocks::next_line_end`]: its 1-based number, its bytes without the line end,
+/// and whether a line end followed it.
+pub(crate) type EndedLine<'a> = (u64, &'a [u8], bool);
 
 /// `line` without a trailing `\r`.
 #[inline]
@@ -294,6 +308,130 @@ pub(crate) fn show(bytes: &[u8]) -> String {
         format!("{text:?}...")
     } else {
         format!("{text:?}")
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// A last line cut short.
+//
+// A copy that stalls (longer than the daemon's `settle`) can leave a text file ending inside
+// its last line. A line that ends with a line end is complete; one without is complete only as
+// far as can be told: many tools end the last line without one. So the last line, when no line
+// end follows it, is refused as cut when it has fewer fields than the line before it, or when
+// its last field has fewer digits after the decimal point than that field has on every line
+// before (at least [`FIXED_DIGITS_MIN_LINES`] of them, all with the same number: an export with
+// a fixed number of decimals, which never writes fewer). Undecidable, and read as it is: a cut
+// that leaves a field with as many digits (`12.34` of `12.345` where the digits vary), a file of
+// one line, a cut exactly at a line end (a lost line).
+
+/// Lines that must agree on the digits after the decimal point of their last field before a
+/// last line with fewer is taken for cut. An export that writes the shortest form of each
+/// number (not a fixed number of decimals) drops a trailing zero on about one line in ten, so
+/// the chance that 100 such lines all agree is below 1e-4.
+pub(crate) const FIXED_DIGITS_MIN_LINES: u64 = 100;
+
+/// The digits after the decimal point of a plain decimal number (`-12.345` → 3, `7` → 0);
+/// `None` for anything else (an exponent, an empty or cut field like `-`, text).
+fn decimals(field: &[u8]) -> Option<u32> {
+    let body = match field.first() {
+        Some(b'-' | b'+') => &field[1..],
+        _ => field,
+    };
+    let (int, frac) = match memchr::memchr(b'.', body) {
+        Some(p) => (&body[..p], &body[p + 1..]),
+        None => (body, &body[body.len()..]),
+    };
+    let digits = |s: &[u8]| s.iter().all(u8::is_ascii_digit);
+    (!int.is_empty() && digits(int) && digits(frac)).then_some(frac.len() as u32)
+}
+
+/// The digits after the decimal point of the last field of every data line so far.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+enum Digits {
+    /// No data line yet.
+    #[default]
+    Unseen,
+    /// Every line has this many.
+    Fixed(u32),
+    /// They differ (or a field is not a plain decimal).
+    Mixed,
+}
+
+impl Digits {
+    fn then(self, later: Digits) -> Digits {
+        match (self, later) {
+            (Digits::Unseen, d) | (d, Digits::Unseen) => d,
+            (Digits::Fixed(a), Digits::Fixed(b)) if a == b => Digits::Fixed(a),
+            _ => Digits::Mixed,
+        }
+    }
+}
+
+/// What the data lines of a text file looked like so far, for telling a cut last line.
+#[derive(Debug, Clone, Copy, Default)]
+pub(crate) struct LineShape {
+    /// Fields of the last data line.
+    width: Option<usize>,
+    /// The digits of every data line's last field.
+    digits: Digits,
+    /// Data lines seen.
+    lines: u64,
+}
+
+impl LineShape {
+    /// Notes a data line of `width` fields whose last field is `last`.
+    #[inline]
+    pub(crate) fn note(&mut self, width: usize, last: &[u8]) {
+        self.note_last(last);
+        self.width = Some(width);
+    }
+
+    /// Notes a data line's last field (its width is noted apart, see [`LineShape::then`]).
+    #[inline]
+    fn note_last(&mut self, last: &[u8]) {
+        let d = decimals(last).map_or(Digits::Mixed, Digits::Fixed);
+        self.digits = self.digits.then(d);
+        self.lines += 1;
+    }
+
+    /// This shape followed by the lines of `later`.
+    fn then(self, later: LineShape) -> LineShape {
+        LineShape {
+            width: later.width.or(self.width),
+            digits: self.digits.then(later.digits),
+            lines: self.lines + later.lines,
+        }
+    }
+
+    /// Why a last line of `width` fields whose last field is `last`, with no line end after
+    /// it, looks cut short after the lines noted so far; `None` when it looks complete.
+    pub(crate) fn cut(&self, width: usize, last: &[u8]) -> Option<String> {
+        const END: &str =
+            "the file ends inside this line, with no line end after it (an interrupted copy?)";
+        if let Some(before) = self.width
+            && width < before
+        {
+            return Some(format!(
+                "{END}: it has {width} fields where the line before has {before}"
+            ));
+        }
+        if let Digits::Fixed(d) = self.digits
+            && self.lines >= FIXED_DIGITS_MIN_LINES
+            && decimals(last).is_none_or(|k| k < d)
+        {
+            let digits = |k: u32| format!("{k} digit{}", if k == 1 { "" } else { "s" });
+            return Some(format!(
+                "{END}: its last field {} has {} where that field has {} after the decimal point on all {} lines before",
+                show(last),
+                match decimals(last) {
+                    Some(k) => format!("{} after the decimal point", digits(k)),
+                    None => "no number".to_string(),
+                },
+                digits(d),
+                self.lines
+            ));
+        }
+        None
     }
 }
 
@@ -408,6 +546,8 @@ pub struct AsciiSource {
     pending_pos: usize,
     /// Index in the file of the next point to be parsed (for non-finite errors).
     next_index: u64,
+    /// The data lines parsed so far, for telling a last line cut short.
+    shape: LineShape,
     done: bool,
 }
 
@@ -438,6 +578,7 @@ impl AsciiSource {
             pending: Vec::new(),
             pending_pos: 0,
             next_index: 0,
+            shape: LineShape::default(),
             done: false,
         })
     }
@@ -454,9 +595,26 @@ impl AsciiSource {
         let threads = rayon::current_num_threads();
         let mut lines_total = 0u64;
         let mut failure: Option<(u64, String)> = None;
-        if block.len() < PARALLEL_MIN_BYTES || threads < 2 {
-            match parse_lines(block, &layout, &mut self.pending) {
-                Ok(n) => lines_total = n,
+        // A block without a line end at its end is the file's last line, alone (see
+        // `TextBlocks::load`): refused when it looks cut short.
+        let tail = trim(strip_cr(block));
+        let cut = if block.ends_with(b"\n") || tail.is_empty() || is_comment(tail) {
+            None
+        } else {
+            self.shape.cut(
+                Fields::new(tail, layout.sep).count(),
+                last_field(tail, layout.sep),
+            )
+        };
+        if let Some(why) = cut {
+            failure = Some((0, why));
+        } else if block.len() < PARALLEL_MIN_BYTES || threads < 2 {
+            let mut shape = LineShape::default();
+            match parse_lines(block, &layout, &mut self.pending, &mut shape) {
+                Ok(n) => {
+                    lines_total = n;
+                    self.shape = self.shape.then(shape);
+                }
                 Err(e) => failure = Some(e),
             }
         } else {
@@ -466,14 +624,16 @@ impl AsciiSource {
                 .par_iter()
                 .map(|piece| {
                     let mut out = Vec::with_capacity(piece.len() / 24);
-                    parse_lines(piece, &layout, &mut out).map(|n| (out, n))
+                    let mut shape = LineShape::default();
+                    parse_lines(piece, &layout, &mut out, &mut shape).map(|n| (out, n, shape))
                 })
                 .collect();
             for r in results {
                 match r {
-                    Ok((pts, n)) => {
+                    Ok((pts, n, shape)) => {
                         self.pending.extend_from_slice(&pts);
                         lines_total += n;
+                        self.shape = self.shape.then(shape);
                     }
                     Err((rel, msg)) => {
                         failure = Some((lines_total + rel, msg));
@@ -549,15 +709,38 @@ fn split_at_lines(block: &[u8], n: usize) -> Vec<&[u8]> {
     pieces
 }
 
-/// Parses whole lines into `out`. Returns the number of lines seen, or the 0-based line index
-/// within `data` and the reason of the first bad line.
+/// The last field of a (trimmed) line.
+#[inline]
+fn last_field(t: &[u8], sep: Sep) -> &[u8] {
+    match sep {
+        Sep::Whitespace => match t.iter().rposition(|&b| b == b' ' || b == b'\t') {
+            Some(p) => &t[p + 1..],
+            None => t,
+        },
+        Sep::Comma | Sep::Semicolon => {
+            let byte = if sep == Sep::Comma { b',' } else { b';' };
+            match memchr::memrchr(byte, t) {
+                Some(p) => unquote(trim(&t[p + 1..])),
+                None => unquote(t),
+            }
+        }
+    }
+}
+
+/// Parses whole lines into `out`, noting their shape in `shape` (see [`LineShape`]). Returns
+/// the number of lines seen, or the 0-based line index within `data` and the reason of the
+/// first bad line.
 fn parse_lines(
     data: &[u8],
     layout: &Layout,
     out: &mut Vec<[f64; 3]>,
+    shape: &mut LineShape,
 ) -> Result<u64, (u64, String)> {
     let mut rest = data;
     let mut n = 0u64;
+    // The last data line, whose width is noted at the end (counting every line's fields would
+    // cost more than their numbers).
+    let mut last_line: Option<&[u8]> = None;
     // Which of x, y, z each column up to `need` feeds (bit 0 = x, 1 = y, 2 = z).
     let mut roles = [0u8; 64];
     let direct = layout.need <= roles.len();
@@ -624,6 +807,11 @@ fn parse_lines(
             ));
         }
         out.push(p);
+        shape.note_last(last_field(t, layout.sep));
+        last_line = Some(t);
+    }
+    if let Some(t) = last_line {
+        shape.width = Some(Fields::new(t, layout.sep).count());
     }
     Ok(n)
 }
@@ -960,6 +1148,7 @@ mod tests {
             b"9 1 2 3\r\n# c\n\n8 4 5 6",
             &layout(Sep::Whitespace, [3, 1, 2]),
             &mut out,
+            &mut LineShape::default(),
         )
         .unwrap();
         assert_eq!(n, 4);
@@ -973,12 +1162,18 @@ mod tests {
             b"1 2 3\n1 2\n",
             &layout(Sep::Whitespace, [0, 1, 2]),
             &mut out,
+            &mut LineShape::default(),
         )
         .unwrap_err();
         assert_eq!(e.0, 1);
         assert!(e.1.contains("at least 3 columns"), "{}", e.1);
-        let e =
-            parse_lines(b"1 2,5 3\n", &layout(Sep::Whitespace, [0, 1, 2]), &mut out).unwrap_err();
+        let e = parse_lines(
+            b"1 2,5 3\n",
+            &layout(Sep::Whitespace, [0, 1, 2]),
+            &mut out,
+            &mut LineShape::default(),
+        )
+        .unwrap_err();
         assert!(e.1.contains("decimal comma"), "{}", e.1);
     }
 

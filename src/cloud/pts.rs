@@ -21,7 +21,9 @@ use std::fs::File;
 use std::io::{Seek, SeekFrom, Write};
 use std::path::Path;
 
-use super::ascii::{TextBlocks, WRITE_BUFFER_BYTES, WriteError, parse_number, show, tokens, trim};
+use super::ascii::{
+    LineShape, TextBlocks, WRITE_BUFFER_BYTES, WriteError, parse_number, show, tokens, trim,
+};
 use super::{CloudError, Format, PointChunk, PointSource, ScanInfo, SourceInfo, check_finite};
 
 /// Smallest point line: `0 0 0` plus a line end.
@@ -43,6 +45,8 @@ pub struct PtsSource {
     block_count: u64,
     /// Index in the file of the next point.
     next_index: u64,
+    /// The point lines read so far, for telling a last line cut short.
+    shape: LineShape,
     done: bool,
 }
 
@@ -63,6 +67,7 @@ impl PtsSource {
             block_line: 0,
             block_count: 0,
             next_index: 0,
+            shape: LineShape::default(),
             done: false,
         };
         if !source.next_block()? {
@@ -132,8 +137,17 @@ impl PtsSource {
     }
 }
 
-/// A point line: x, y, z and optional intensity and colour, all numbers.
-fn parse_point(t: &[u8]) -> Result<[f64; 3], String> {
+/// The last field of a (trimmed) point line.
+fn last_token(t: &[u8]) -> &[u8] {
+    match t.iter().rposition(|&b| b == b' ' || b == b'\t') {
+        Some(p) => &t[p + 1..],
+        None => t,
+    }
+}
+
+/// A point line: x, y, z and optional intensity and colour, all numbers; and its number of
+/// fields.
+fn parse_point(t: &[u8]) -> Result<([f64; 3], usize), String> {
     let mut p = [0.0; 3];
     let mut k = 0usize;
     for field in tokens(t) {
@@ -148,7 +162,7 @@ fn parse_point(t: &[u8]) -> Result<[f64; 3], String> {
         k += 1;
     }
     if matches!(k, 3 | 4 | 6 | 7) {
-        Ok(p)
+        Ok((p, k))
     } else {
         let what = if k > 7 {
             "more than 7".to_string()
@@ -219,7 +233,7 @@ impl PtsSource {
     fn read_points(&mut self, chunk: &mut PointChunk, want: u64) -> Result<(), CloudError> {
         let mut read = 0;
         while read < want {
-            let Some((no, line)) = self.lines.next_line()? else {
+            let Some((no, line, ended)) = self.lines.next_line_end()? else {
                 let got = self.block_count - self.left_in_block;
                 return Err(self.lines.error_at(
                     self.lines.line,
@@ -233,7 +247,15 @@ impl PtsSource {
             if t.is_empty() {
                 continue;
             }
-            let p = parse_point(t).map_err(|m| self.lines.error_at(no, m))?;
+            // The count cannot tell a last line cut short: its shape can (see `LineShape`).
+            if !ended && let Some(why) = self.shape.cut(tokens(t).count(), last_token(t)) {
+                return Err(self.lines.error_at(no, why));
+            }
+            let parsed = parse_point(t);
+            if let Ok((_, width)) = parsed {
+                self.shape.note(width, last_token(t));
+            }
+            let (p, _) = parsed.map_err(|m| self.lines.error_at(no, m))?;
             check_finite(self.lines.path(), self.next_index, p)?;
             chunk.xyz.push(p);
             self.next_index += 1;

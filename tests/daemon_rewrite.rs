@@ -9,7 +9,7 @@ mod daemon_support;
 use std::io::Write;
 use std::time::{Duration, Instant};
 
-use daemon_support::{Site, SiteConfig, drop_epoch, wall};
+use daemon_support::{Site, SiteConfig, drop_epoch_as, wall};
 use damwatch::simulate::{SimFormat, SimSpec, write_epoch};
 
 fn sha256_hex(bytes: &[u8]) -> String {
@@ -62,8 +62,14 @@ fn a_file_rewritten_while_it_is_read_is_taken_again_once_complete_not_quarantine
         write_epoch(&dense(k, 7 + 2 * u64::from(k)), &b_path, SimFormat::Las).unwrap();
         let b = std::fs::read(&b_path).unwrap();
         let b_hash = sha256_hex(&b);
-        // Version A arrives complete (by a rename) ...
-        let path = drop_epoch(&site.drop, &dense(k, 6 + 2 * u64::from(k)));
+        // Version A arrives complete (by a rename), its sidecar (empty: nothing to say) there
+        // before it, so that it is taken at once: a renamed scan without a sidecar waits a
+        // moment for one, and the test thread, done hashing A by then, would begin the rewrite
+        // before the daemon begins to read ...
+        let spec = dense(k, 6 + 2 * u64::from(k));
+        let name = format!("{}.las", spec.acquired_at.format("%Y-%m-%dT%H-%M"));
+        std::fs::write(site.drop.join(format!("{name}.json")), "{}").unwrap();
+        let path = drop_epoch_as(&site.drop, &name, &spec);
         let a_hash = sha256_hex(&std::fs::read(&path).unwrap());
         assert_ne!(a_hash, b_hash);
         complete.extend([a_hash.clone(), b_hash.clone()]);

@@ -1008,6 +1008,14 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                     continue;
                 }
                 let Some((_, p)) = f.waiting.pop_first() else { continue };
+                // The sidecar it has now is the one its epoch gets: only one that arrives
+                // after this is late (see `watcher`). Not noted (the folder hangs): a sidecar
+                // that arrived while the file waited may be warned about as late.
+                let read = p.clone();
+                let noted = f.settler.run(FOLDER_IO_LIMIT, move |s| s.reading(&read)).await;
+                if noted != Outcome::Done(()) {
+                    folder_io_problem(&f.drop, "looking at the sidecar of a file in", &noted);
+                }
                 let result = watched(f.pipeline.process(&p), &mut shutdown, &mut watchdog, watchdog_every.is_some(), &p).await;
                 let Some(result) = result else {
                     stopping = true;
@@ -1044,7 +1052,10 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                             FileOutcome::Changed { .. } | FileOutcome::Unread { .. } => {}
                         }
                         if !p.exists() {
-                            forget(f, &p);
+                            // Filed away: a sidecar arriving for it now is late.
+                            if let Some(s) = f.settler.here() {
+                                s.filed_away(&p);
+                            }
                         }
                         wake.notify_one();
                         seen(&store, chrono::Utc::now()).await;

@@ -207,6 +207,11 @@ const GATE: &str = "[[structure]]\nname = \"gate\"\ndrop = \"drop-b\"\nsurface =
 /// folder, and `gate` has its first scan in `drop-b/`: the configuration's path, and the good
 /// reference's bytes (the site's first wall scan, moved out of the drop folder).
 fn two_structures(site: &Site) -> (std::path::PathBuf, Vec<u8>) {
+    two_structures_with(site, "")
+}
+
+/// [`two_structures`] with more keys of `wall` (one a line).
+fn two_structures_with(site: &Site, wall_keys: &str) -> (std::path::PathBuf, Vec<u8>) {
     let dir = site.dir.path();
     let good = std::fs::read(&site.first).unwrap();
     std::fs::remove_file(&site.first).unwrap();
@@ -214,8 +219,9 @@ fn two_structures(site: &Site) -> (std::path::PathBuf, Vec<u8>) {
     std::fs::create_dir_all(dir.join("drop-b")).unwrap();
     drop_epoch(&site.drop, &wall(1, &[]));
     drop_epoch(&dir.join("drop-b"), &wall_with(0, 999, Default::default()));
+    let keys = format!("reference = \"ref/ref.las\"\n{wall_keys}");
     let mut text = SiteConfig {
-        structure: "reference = \"ref/ref.las\"\n",
+        structure: &keys,
         ..SiteConfig::default()
     }
     .toml();
@@ -418,23 +424,13 @@ fn the_heartbeat_of_a_structure_held_by_its_reference_says_it_is_not_monitored()
     let Some(site) = Site::new(test, &wall(0, &[])) else {
         return;
     };
-    let dir = site.dir.path();
-    std::fs::create_dir_all(dir.join("ref")).unwrap();
+    let (cfg, good) = two_structures_with(&site, "heartbeat_every = \"1h\"\n");
     // A truncated reference: recorded as a failed epoch at once (the structure's row exists),
     // so the heartbeat, due at once the first time, goes out while the structure is held.
-    let good = std::fs::read(&site.first).unwrap();
-    std::fs::remove_file(&site.first).unwrap();
-    std::fs::write(dir.join("ref/ref.las"), &good[..good.len() / 2]).unwrap();
-    std::fs::create_dir_all(dir.join("drop-b")).unwrap();
-    drop_epoch(&dir.join("drop-b"), &wall_with(0, 999, Default::default()));
-    let mut text = SiteConfig {
-        structure: "reference = \"ref/ref.las\"\nheartbeat_every = \"1h\"\n",
-        ..SiteConfig::default()
-    }
-    .toml();
-    text.push_str(GATE);
-    let cfg = dir.join("damwatch.toml");
-    std::fs::write(&cfg, text).unwrap();
+    put_in_place(
+        &site.dir.path().join("ref/ref.las"),
+        &good[..good.len() / 2],
+    );
     let mut d = site.start(&cfg);
     d.wait_for(Duration::from_secs(60), "no heartbeat of wall", || {
         mail_with(&site.outbox, "[HEARTBEAT] wall").is_some()

@@ -2,7 +2,7 @@
 //! comparison on a synthetic wall pair. `cargo bench --bench core [-- POINTS_PER_EPOCH]`.
 #![allow(clippy::unwrap_used, clippy::expect_used, missing_docs)]
 
-#[path = "../tests/common/mod.rs"]
+#[path = "../tests/library/common/mod.rs"]
 mod common;
 
 use std::time::Instant;

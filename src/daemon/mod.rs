@@ -779,7 +779,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
     for f in &folders {
         let mut conn = store.conn().await?;
         for s in crate::store::attempts::left_over(&mut conn, &f.pipeline.structure.name).await? {
-            warn!(structure = %f.pipeline.structure.name, path = %s.path, started_at = %s.started_at, run = %s.run, "an earlier run of the daemon stopped while processing this file (a crash, a kill, a power cut); a dropped file is set aside after {} such runs", crate::store::attempts::STOPS_BEFORE_SET_ASIDE);
+            warn!(structure = %f.pipeline.structure.name, path = %s.path, started_at = %s.started_at, run = %s.run, "an earlier run of the daemon stopped while processing this file (a crash, a kill, a power cut); a file is set aside after {} such runs", crate::store::attempts::STOPS_BEFORE_SET_ASIDE);
         }
     }
     // A configured reference goes first, before any dropped scan can become the reference. One

@@ -358,23 +358,39 @@ impl Pipeline {
         self.guarded(path, true).await
     }
 
-    /// [`Self::process_at`] with its attempt recorded (see [`store::attempts`]). A dropped
-    /// file (`dropped`) on which the daemon died too often is set aside; a configured
-    /// reference never is (it stays where it is and is read again at the next start, and the
-    /// email of damwatch-down.service names the file from its attempt).
+    /// [`Self::process_at`] with its attempt recorded (see [`store::attempts`]). A file on
+    /// which the daemon died too often is set aside: recorded as a failed epoch without being
+    /// read. A dropped file (`dropped`) is then quarantined; a configured reference stays
+    /// where it is, and while it is unchanged later starts find it set aside and do not read
+    /// it again (its structure is held, the others are monitored).
     async fn guarded(&self, path: &Path, dropped: bool) -> anyhow::Result<FileOutcome> {
         let Some(file) = FileIdentity::of(&self.structure.name, path) else {
             // Gone or unreadable metadata: processing says which, nothing to guard.
             return self.process_at(path, dropped, None).await;
         };
-        let (attempt, stops) = {
+        let (attempt, stops, earlier) = {
             let mut conn = self.store.conn().await?;
-            attempts::begin(&mut conn, &file, &store::now()).await?
+            let (attempt, stops) = attempts::begin(&mut conn, &file, &store::now()).await?;
+            let earlier = if dropped || stops.len() >= STOPS_BEFORE_SET_ASIDE {
+                Vec::new()
+            } else {
+                attempts::set_aside_before(&mut conn, &file).await?
+            };
+            (attempt, stops, earlier)
         };
-        let set_aside =
-            (dropped && stops.len() >= STOPS_BEFORE_SET_ASIDE).then_some(stops.as_slice());
-        if let Some(stops) = set_aside {
-            warn!(path = %path.display(), stops = stops.len(), "earlier runs of the daemon died while processing this file: it is failed and quarantined without being read again");
+        let set_aside = if stops.len() >= STOPS_BEFORE_SET_ASIDE {
+            Some(stops.as_slice())
+        } else {
+            (!earlier.is_empty()).then_some(earlier.as_slice())
+        };
+        match set_aside {
+            Some(stops) if dropped => {
+                warn!(path = %path.display(), stops = stops.len(), "earlier runs of the daemon died while processing this file: it is failed and quarantined without being read again");
+            }
+            Some(stops) => {
+                warn!(path = %path.display(), stops = stops.len(), "earlier runs of the daemon died while processing this configured reference: it is failed without being read again, and left where it is until it changes");
+            }
+            None => {}
         }
         let outcome = self.process_at(path, dropped, set_aside).await;
         let done = matches!(
@@ -430,7 +446,7 @@ impl Pipeline {
         // The version about to be processed: only that one is filed away afterwards.
         let version = ingest::file_stamp(path);
         let prep = match set_aside {
-            Some(stops) => set_aside_prep(path, stops),
+            Some(stops) => set_aside_prep(path, stops, file_away),
             None => match self.prepare(path).await? {
                 Ok(prep) => prep,
                 Err(Later::Changed(reason)) => return Ok(FileOutcome::Changed { reason }),
@@ -1209,13 +1225,13 @@ fn worker_failed(what: &str, e: tokio::task::JoinError) -> anyhow::Result<String
 /// death's row, so that the same file dropped again after a fix is processed rather than taken
 /// for this epoch, and set aside again (quarantined, with its own failed epoch) if it still
 /// kills the daemon.
-fn set_aside_prep(path: &Path, stops: &[Stop]) -> Prep {
+fn set_aside_prep(path: &Path, stops: &[Stop], dropped: bool) -> Prep {
     let (sha256, size) = hash_or_key(path);
     let first = stops.first().map_or(0, |s| s.id);
     Prep::Unreadable {
         sha256: format!("set-aside:{sha256}:{first}"),
         size,
-        reason: attempts::reason(stops),
+        reason: attempts::reason(stops, dropped),
     }
 }
 

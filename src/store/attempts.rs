@@ -14,6 +14,8 @@
 //! (same path, size and modification time) has [`STOPS_BEFORE_SET_ASIDE`] such rows, the
 //! daemon records it as a failed epoch and quarantines it without reading it (the "epoch
 //! failed" alert names the reason), and the rows are kept with that epoch ([`set_aside`]).
+//! A configured reference is set aside the same way but stays where it is; while it is
+//! unchanged, later starts find it set aside ([`set_aside_before`]) and do not read it again.
 //!
 //! A run is the process id and its start time ([`run_id`]); rows of the running daemon are
 //! never counted, so a row whose delete failed (the disk full at that moment) cannot make a
@@ -190,15 +192,51 @@ pub async fn left_over(
     .ctx("reading attempts left by earlier runs")
 }
 
-/// The reason recorded for a file set aside after `stops`.
-pub fn reason(stops: &[Stop]) -> String {
+/// The deaths kept with the latest failed epoch `file` (this very version of it) was set aside
+/// as; empty when it never was. A dropped file set aside is moved to quarantine, so this only
+/// matters for a configured reference, which stays where it is: while it is unchanged, it is
+/// not read again at the next start (it would kill the daemon twice more first).
+pub async fn set_aside_before(
+    conn: &mut SqliteConnection,
+    file: &FileIdentity,
+) -> Result<Vec<Stop>, StoreError> {
+    let size = i64::try_from(file.size_bytes).unwrap_or(i64::MAX);
+    sqlx::query_as(
+        "SELECT id, file_path, started_at, run FROM file_attempts \
+         WHERE structure = ? AND file_path = ? AND size_bytes = ? AND mtime = ? \
+         AND failed_epoch_id = (SELECT MAX(failed_epoch_id) FROM file_attempts \
+         WHERE structure = ? AND file_path = ? AND size_bytes = ? AND mtime = ?) ORDER BY id",
+    )
+    .bind(&file.structure)
+    .bind(&file.path)
+    .bind(size)
+    .bind(&file.mtime)
+    .bind(&file.structure)
+    .bind(&file.path)
+    .bind(size)
+    .bind(&file.mtime)
+    .fetch_all(&mut *conn)
+    .await
+    .ctx("reading whether a file was set aside")
+}
+
+/// The reason recorded for a file set aside after `stops`: a dropped one (`dropped`), moved
+/// to quarantine, or a configured reference, left where it is.
+pub fn reason(stops: &[Stop], dropped: bool) -> String {
     let when: Vec<&str> = stops.iter().map(|s| s.started_at.as_str()).collect();
+    let after = if dropped {
+        "after a fix, move the file back into the drop folder"
+    } else {
+        "the structure is not monitored meanwhile. While the file stays as it is, it is not \
+         read again; after a fix (or with more memory for the service), replace the file or \
+         give it a new modification time (touch it), and it is read at the next rescan"
+    };
     format!(
         "damwatch stopped {} times while processing this file (runs that began it at {}): \
          killed by systemd's watchdog for making no progress, by the out-of-memory killer, or a \
          crash. The file is set aside without being read again, so that the other scans are \
          processed. This is a fault of damwatch: please report it with this file and the \
-         journal (journalctl -u damwatch); after a fix, move the file back into the drop folder",
+         journal (journalctl -u damwatch); {after}",
         stops.len(),
         when.join(", ")
     )

@@ -14,7 +14,9 @@ use crate::daemon_support;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use daemon_support::{Daemon, Site, SiteConfig, drop_epoch, mail_with, plain, wall};
+use daemon_support::{
+    Daemon, Site, SiteConfig, drop_epoch, eml_files, header, mail_with, plain, wall, wall_with,
+};
 use damwatch::simulate::{SimFormat, write_epoch};
 use damwatch::store::attempts::STOPS_BEFORE_SET_ASIDE;
 
@@ -49,14 +51,20 @@ fn began(d: &Daemon, file: &Path) -> usize {
 /// A dense scan of the test wall as LAZ (3 mm spacing: about 6.7 M points, whose decoding
 /// takes a second or more, as in daemon_watchdog), epoch `k`, renamed into the drop folder.
 fn drop_dense(drop: &Path, k: u32) -> PathBuf {
+    let name = format!("{}.laz", wall(k, &[]).acquired_at.format("%Y-%m-%dT%H-%M"));
+    let path = drop.join(name);
+    put_dense(&path, k);
+    path
+}
+
+/// Writes the dense scan `k` of [`drop_dense`] as `path`, through a hidden temporary name.
+fn put_dense(path: &Path, k: u32) {
     let mut dense = wall(k, &[]);
     dense.spacing_m = 0.003;
-    let name = format!("{}.laz", dense.acquired_at.format("%Y-%m-%dT%H-%M"));
-    let tmp = drop.join(format!(".{name}.part"));
+    let name = path.file_name().unwrap().to_str().unwrap();
+    let tmp = path.with_file_name(format!(".{name}.part"));
     write_epoch(&dense, &tmp, SimFormat::Laz).unwrap();
-    let path = drop.join(name);
-    std::fs::rename(&tmp, &path).unwrap();
-    path
+    std::fs::rename(&tmp, path).unwrap();
 }
 
 /// Waits for the daemon to begin processing `file` for the `n`-th time (counted over the whole
@@ -231,5 +239,123 @@ fn a_file_the_daemon_dies_on_is_set_aside_and_a_clean_stop_does_not_count() {
             .count("SELECT COUNT(*) FROM epochs WHERE status <> 'accepted'"),
         2,
         "set aside twice, no more"
+    );
+}
+
+/// The configured reference (`reference = FILE`) is read at every start until it is the
+/// reference, and it stays where it is: a reference that kills the daemon would do so at every
+/// start, until systemd gives up and no structure is monitored. After the second death it is
+/// set aside like a dropped scan (a failed epoch, the "epoch failed" email), without being
+/// read; at later starts it is not read again while it is unchanged (and not told again), and
+/// once it changes it is read.
+#[test]
+fn a_configured_reference_the_daemon_dies_on_is_set_aside_until_it_changes() {
+    let test = "a_configured_reference_the_daemon_dies_on_is_set_aside_until_it_changes";
+    let Some(site) = Site::new(test, &wall(0, &[])) else {
+        return;
+    };
+    std::fs::remove_file(&site.first).unwrap();
+    let reference = site.dir.path().join("ref").join("ref.laz");
+    std::fs::create_dir_all(reference.parent().unwrap()).unwrap();
+    put_dense(&reference, 0);
+    let cfg = site.write_config(&SiteConfig {
+        structure: "reference = \"ref/ref.laz\"\n",
+        ..SiteConfig::default()
+    });
+    // A second structure, so that the daemon has one to monitor while the wall is held (with
+    // none it stops, and damwatch-down.service tells that).
+    let gate_drop = site.dir.path().join("drop-b");
+    std::fs::create_dir_all(&gate_drop).unwrap();
+    drop_epoch(&gate_drop, &wall_with(0, 999, Default::default()));
+    let mut text = std::fs::read_to_string(&cfg).unwrap();
+    text.push_str(
+        "[[structure]]\nname = \"gate\"\ndrop = \"drop-b\"\nsurface = \"concrete\"\n\
+         field_size = 2.0\n[structure.recipients]\nwarning = [\"eng@dam.example.org\"]\n",
+    );
+    std::fs::write(&cfg, text).unwrap();
+    let failed = "SELECT COUNT(*) FROM epochs WHERE status <> 'accepted'";
+    let wall_accepted = || {
+        site.db.count(
+            "SELECT COUNT(*) FROM epochs e JOIN structures s ON s.id = e.structure_id \
+             WHERE s.name = 'wall' AND e.status = 'accepted'",
+        )
+    };
+    let epoch_failed_mails = || {
+        eml_files(&site.outbox)
+            .iter()
+            .filter(|m| header(m, "Subject").contains("epoch failed"))
+            .count()
+    };
+
+    for death in 1..=STOPS_BEFORE_SET_ASIDE {
+        let mut d = site.start(&cfg);
+        wait_began(&d, &reference, death);
+        d.signal("KILL");
+        d.wait_for_exit(Duration::from_secs(10))
+            .expect("the daemon ends on SIGKILL");
+        assert_eq!(
+            site.db.count(failed) + wall_accepted(),
+            0,
+            "the dense reference was stored before the kill; the test needs a longer one"
+        );
+    }
+
+    let set_aside = "died while processing this configured reference";
+    let mut d = site.start(&cfg);
+    d.wait_for(
+        Duration::from_secs(60),
+        "the reference was not set aside",
+        || site.db.count(failed) == 1 && epoch_failed_mails() == 1 && site.accepted() == 1,
+    );
+    d.stop_ok();
+    assert_eq!(wall_accepted(), 0, "not read: {}", d.log_text());
+    let why = site
+        .db
+        .rows("SELECT sha256, error, file_path FROM epochs WHERE status <> 'accepted'");
+    let [sha, why, path] = &why[0][..] else {
+        panic!("{why:?}")
+    };
+    assert!(sha.starts_with("set-aside:"), "{sha}");
+    assert!(path.ends_with("ref.laz"), "{path}");
+    assert!(
+        why.contains("set aside") && why.contains("touch it"),
+        "the advice fits a file left in place: {why}"
+    );
+    assert!(reference.is_file(), "a configured reference is not moved");
+    assert_eq!(d.log_text().matches(set_aside).count(), 1);
+
+    // The next start: still set aside, not read, not told again.
+    let mut d = site.start(&cfg);
+    d.wait_for(
+        Duration::from_secs(60),
+        "the reference was not found set aside at the next start",
+        || d.log_text().matches(set_aside).count() == 2,
+    );
+    // One rescan more (every second): a held reference is looked at again, and must not be
+    // read while unchanged.
+    std::thread::sleep(Duration::from_millis(2500));
+    assert_eq!(wall_accepted(), 0, "read again: {}", d.log_text());
+    assert_eq!(site.db.count(failed), 1);
+    assert_eq!(epoch_failed_mails(), 1, "told once");
+
+    // Changed (here only its modification time, as the advice says): read, and taken.
+    let later = std::time::SystemTime::now() + Duration::from_secs(5);
+    std::fs::File::options()
+        .write(true)
+        .open(&reference)
+        .unwrap()
+        .set_modified(later)
+        .unwrap();
+    d.wait_for(
+        Duration::from_secs(120),
+        "the changed reference was not taken",
+        || wall_accepted() == 1,
+    );
+    d.stop_ok();
+    assert!(
+        d.log_text()
+            .contains("the configured reference is the reference now"),
+        "{}",
+        d.log_text()
     );
 }

@@ -157,6 +157,7 @@ struct RawStructure {
     #[serde(default)]
     control_fields: Vec<String>,
     implausible_change: Option<String>,
+    unusable_field: Option<String>,
     recipients: Option<Recipients>,
     #[serde(default)]
     rule: Vec<RuleConfig>,
@@ -285,6 +286,8 @@ pub struct StructureConfig {
     pub control_fields: Vec<String>,
     /// Level of the implausible-change alert (`implausible_change`; alarm by default).
     pub implausible_level: crate::alert::rules::Level,
+    /// Level of the unusable-field alert (`unusable_field`; warning by default).
+    pub unusable_level: crate::alert::rules::Level,
     /// Who gets which emails, as written.
     pub recipients: Recipients,
     /// The validated recipient lists (`None`: no address configured; alerts are recorded but
@@ -322,6 +325,7 @@ impl StructureConfig {
             heartbeat_every: None,
             control_fields: Vec::new(),
             implausible_level: crate::alert::rules::Level::Alarm,
+            unusable_level: crate::alert::rules::Level::Warning,
             recipients: Recipients::default(),
             recipient_lists: None,
             rules: Vec::new(),
@@ -336,6 +340,7 @@ impl StructureConfig {
             rules: self.alert_rules.clone(),
             control_fields: self.control_fields.clone(),
             implausible_level: self.implausible_level,
+            unusable_level: self.unusable_level,
             expect_every: self
                 .expect_every
                 .and_then(|d| chrono::TimeDelta::from_std(d).ok()),
@@ -760,6 +765,16 @@ fn validate_structure(
             ));
         }
     }
+    match s.unusable_field.as_deref() {
+        None | Some("warning") => {}
+        Some("alarm") => st.unusable_level = crate::alert::rules::Level::Alarm,
+        Some(other) => {
+            return Err(ck.err(
+                key("unusable_field"),
+                format!("{other:?}: alarm or warning"),
+            ));
+        }
+    }
     if let Some(r) = s.recipients {
         if !(r.warning.is_empty() && r.alarm.is_empty()) {
             st.recipient_lists = Some(r.validate(&key("recipients")).map_err(|e| ck.alert(e))?);
@@ -909,6 +924,11 @@ impl Config {
                 "  implausible change (a field that fits well but moved beyond belief): {}",
                 st.implausible_level.name()
             );
+            let _ = writeln!(
+                s,
+                "  unusable field (usable before, now without usable data): {}",
+                st.unusable_level.name()
+            );
             for r in &st.alert_rules {
                 let _ = writeln!(
                     s,
@@ -1022,6 +1042,7 @@ pub fn check_config(path: &Path) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::alert::rules::Level;
 
     fn load(text: &str) -> Result<Config, ConfigError> {
         Config::from_toml(text, Path::new("/etc/damwatch/test.toml"))
@@ -1179,6 +1200,45 @@ control_fields = ["000_000"]
             e.contains("structure[a].heartbeat_every") && e.contains("[smtp]"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn the_data_quality_levels_are_alarm_or_warning() {
+        let text = |line: &str| {
+            format!(
+                "version = 1\n[[structure]]\nname = \"a\"\nsurface = \"concrete\"\nfield_size = 2\n{line}"
+            )
+        };
+        let s = &load(&text("")).unwrap().structures[0];
+        assert_eq!(
+            (s.implausible_level, s.unusable_level),
+            (Level::Alarm, Level::Warning),
+            "the defaults"
+        );
+        let s = &load(&text(
+            "unusable_field = \"alarm\"\nimplausible_change = \"warning\"\n",
+        ))
+        .unwrap()
+        .structures[0];
+        assert_eq!(
+            (s.implausible_level, s.unusable_level),
+            (Level::Warning, Level::Alarm)
+        );
+        let rules = s.structure_rules();
+        assert_eq!(
+            (rules.implausible_level, rules.unusable_level),
+            (Level::Warning, Level::Alarm),
+            "passed on to the alert evaluation"
+        );
+        for key in ["unusable_field", "implausible_change"] {
+            let e = load(&text(&format!("{key} = \"page\"\n")))
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.contains(&format!("structure[a].{key}")) && e.contains("alarm or warning"),
+                "{e}"
+            );
+        }
     }
 
     #[test]

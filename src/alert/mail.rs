@@ -720,6 +720,16 @@ fn subject(
             plural(implausible, "field", "fields")
         ));
     }
+    // Unusable fields configured as an alarm (`unusable_field = "alarm"`) come first with
+    // the other alarms; as a warning, after the rest.
+    let unusable = sys(SYSTEM_FIELD_UNUSABLE);
+    let unusable_alarm = reported
+        .iter()
+        .any(|t| t.alert == SYSTEM_FIELD_UNUSABLE && t.level == super::rules::Level::Alarm);
+    let unusable_part = format!("{} unusable", plural(unusable, "field", "fields"));
+    if unusable > 0 && unusable_alarm {
+        parts.push(unusable_part.clone());
+    }
     if sys(SYSTEM_EPOCH_FAILED) > 0 {
         parts.push("epoch failed".to_string());
     }
@@ -741,9 +751,8 @@ fn subject(
     if sys(SYSTEM_CONTROL_MOVED) > 0 {
         parts.push("control fields moved".to_string());
     }
-    let unusable = sys(SYSTEM_FIELD_UNUSABLE);
-    if unusable > 0 {
-        parts.push(format!("{} unusable", plural(unusable, "field", "fields")));
+    if unusable > 0 && !unusable_alarm {
+        parts.push(unusable_part);
     }
     if !resolved.is_empty() {
         parts.push(format!("{} resolved", resolved.len()));

@@ -42,9 +42,13 @@
 //!
 //! ## System alerts (structure- or field-level, level warning unless said otherwise)
 //! - [`SYSTEM_EPOCH_FAILED`]: an event (no state) for each failed or quarantined epoch.
-//! - [`SYSTEM_FIELD_UNUSABLE`]: a field usable in the previous epoch (or, in the first epoch
+//! - [`SYSTEM_FIELD_UNUSABLE`] (level [`StructureRules::unusable_level`], warning unless
+//!   configured otherwise): a field usable in the previous epoch (or, in the first epoch
 //!   after a reference, in the reference) is now rejected, has no data or failed a plausibility
-//!   check; resolved when it is usable again.
+//!   check; resolved when it is usable again. Warning by default, because a vehicle, water or
+//!   vegetation in front of a field does this every season; alarm where the surface is always
+//!   in view, because a section that fell away does it too (the soil behind it rough, or its
+//!   points gone).
 //! - [`SYSTEM_IMPLAUSIBLE_CHANGE`] (level [`StructureRules::implausible_level`], alarm unless
 //!   configured otherwise): both epochs fit the field well, but the comparison failed a
 //!   plausibility check (change N over `change_max`, a centroid moved more than D/2, an angle
@@ -463,6 +467,9 @@ pub struct StructureRules {
     /// Level of [`SYSTEM_IMPLAUSIBLE_CHANGE`] (`implausible_change` in the structure's
     /// configuration; alarm by default).
     pub implausible_level: Level,
+    /// Level of [`SYSTEM_FIELD_UNUSABLE`] (`unusable_field` in the structure's configuration;
+    /// warning by default).
+    pub unusable_level: Level,
 }
 
 /// How an epoch's processing ended.
@@ -1437,13 +1444,15 @@ pub fn evaluate(
         );
     }
 
+    let unusable_level = rules.unusable_level;
     for f in &input.fields {
         let usable = f.vs_reference.status.usable();
         let was_usable = f.previous_status.is_some_and(FieldStatus::usable);
         let phase = m.phase(Some(&f.field), SYSTEM_FIELD_UNUSABLE);
         if !usable && was_usable && phase != Phase::Firing {
             let prev = f.previous_status.map_or("?", FieldStatus::name);
-            m.system(
+            m.system_at(
+                unusable_level,
                 Some(&f.field),
                 SYSTEM_FIELD_UNUSABLE,
                 TransitionKind::Firing,
@@ -1457,7 +1466,8 @@ pub fn evaluate(
                 ),
             );
         } else if usable && phase == Phase::Firing {
-            m.system(
+            m.system_at(
+                unusable_level,
                 Some(&f.field),
                 SYSTEM_FIELD_UNUSABLE,
                 TransitionKind::Resolved,

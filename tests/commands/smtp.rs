@@ -111,6 +111,7 @@ fn alert_mail(raster: Picture, trend: Picture) -> Composed {
         control_fields: vec![],
         expect_every: None,
         implausible_level: Level::Alarm,
+        unusable_level: Level::Warning,
     };
     let comps = [
         cmp("001_002", 0.062),

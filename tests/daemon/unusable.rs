@@ -7,6 +7,9 @@
 //! opening covers the middle field 001_002 (u 4–6 m, v 2–4 m: the middle column and row, so
 //! the same field whichever way the frame's axes run), which then has no points; epoch 3 is
 //! whole again.
+//!
+//! The alert is a warning by default (to the engineers only); `unusable_field = "alarm"` makes
+//! it an alarm, to the alarm list as well, for a structure whose surface is always in view.
 
 use crate::daemon_support;
 
@@ -17,11 +20,32 @@ use damwatch::cluster::grid::Rect;
 
 #[test]
 fn a_field_that_loses_its_data_raises_a_system_alert_and_resolves_when_it_is_back() {
-    let test = "a_field_that_loses_its_data_raises_a_system_alert_and_resolves_when_it_is_back";
+    loses_its_data(
+        "a_field_that_loses_its_data_raises_a_system_alert_and_resolves_when_it_is_back",
+        None,
+    );
+}
+
+#[test]
+fn a_field_that_loses_its_data_is_an_alarm_where_so_configured() {
+    loses_its_data(
+        "a_field_that_loses_its_data_is_an_alarm_where_so_configured",
+        Some("alarm"),
+    );
+}
+
+/// The scenario of the file's doc, with `unusable_field` set to `level` (`None`: not set,
+/// warning) and alarm recipients configured.
+fn loses_its_data(test: &str, level: Option<&str>) {
     let Some(site) = Site::new(test, &wall(0, &[])) else {
         return;
     };
-    let cfg = site.write_config(&SiteConfig::default());
+    let keys = level.map_or(String::new(), |l| format!("unusable_field = \"{l}\"\n"));
+    let cfg = site.write_config(&SiteConfig {
+        structure: &keys,
+        alarm_recipients: true,
+        ..SiteConfig::default()
+    });
     let (drop, outbox, db) = (&site.drop, &site.outbox, &site.db);
     let mut d = site.start_with_reference(&cfg);
     drop_epoch(drop, &wall(1, &[]));
@@ -45,6 +69,18 @@ fn a_field_that_loses_its_data_raises_a_system_alert_and_resolves_when_it_is_bac
     let m = &eml_files(outbox)[0];
     let t = plain(m);
     assert!(t.contains("001_002"), "names the field: {t}");
+    let (to, subject) = (header(m, "To"), header(m, "Subject"));
+    assert!(subject.contains("1 field unusable"), "{subject}");
+    if level == Some("alarm") {
+        assert!(
+            to.contains("safety@dam.example.org"),
+            "to the alarm list: {to}"
+        );
+        assert!(subject.starts_with("[ALARM]"), "{subject}");
+    } else {
+        assert!(!to.contains("safety@"), "not to the alarm list: {to}");
+        assert!(subject.starts_with("[WARNING]"), "{subject}");
+    }
     // The alert transitions stored with the latest epoch.
     let transitions = || db.latest_transitions();
     let t2 = transitions();

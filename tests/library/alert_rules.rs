@@ -54,6 +54,7 @@ fn rules(cfgs: &[RuleConfig]) -> StructureRules {
         control_fields: vec![],
         expect_every: None,
         implausible_level: Level::Alarm,
+        unusable_level: Level::Warning,
     }
 }
 

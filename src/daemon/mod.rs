@@ -422,6 +422,39 @@ pub fn tick_interval(config: &Config) -> Duration {
 /// How long a stop waits for the notifier's email in progress.
 const NOTIFIER_STOP: Duration = Duration::from_secs(3);
 
+/// Before a start that cannot monitor anything exits: lets the notifier (already told to
+/// stop) end its pass, then makes one more delivery pass over the due rows, within the SMTP
+/// timeout of each conversation and [`EXIT_DELIVERY_LIMIT`] in all. What is not delivered
+/// stays in the outbox for the next start.
+async fn deliver_before_exit(
+    store: &Store,
+    notifier: Option<tokio::task::JoinHandle<()>>,
+    mailer: Option<&Mailer>,
+) {
+    let (Some(n), Some(mailer)) = (notifier, mailer) else {
+        return;
+    };
+    let abort = n.abort_handle();
+    if tokio::time::timeout(NOTIFIER_STOP, n).await.is_err() {
+        abort.abort();
+    }
+    match tokio::time::timeout(EXIT_DELIVERY_LIMIT, notifier::deliver_due(store, mailer)).await {
+        Ok(Ok(_)) => {}
+        Ok(Err(e)) => {
+            warn!(error = %format!("{e:#}"), "the queued emails could not be delivered before the exit: they stay in the outbox for the next start");
+        }
+        Err(_) => {
+            warn!(
+                limit_s = EXIT_DELIVERY_LIMIT.as_secs(),
+                "the queued emails were not all delivered before the exit: the rest stay in the outbox for the next start"
+            );
+        }
+    }
+}
+
+/// How long a start that cannot monitor anything waits for its queued emails before it exits.
+const EXIT_DELIVERY_LIMIT: Duration = Duration::from_secs(60);
+
 /// How long `run_main` waits, after the loop ended, for work left on blocking threads (an
 /// abandoned fit) before the process exits anyway.
 const BLOCKING_STOP: Duration = Duration::from_secs(1);
@@ -851,6 +884,10 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                     .join("; ")
             ),
         };
+        // What this start queued (the `epoch failed` email of a broken or set-aside
+        // reference) goes out before the exit, not only at the next start that runs.
+        let _ = stop_tx.send(true);
+        deliver_before_exit(&store, notifier, mailer.as_deref()).await;
         // A database or machine failure is not the configuration's: exit as any failed start
         // (systemd restarts it), not with the configuration-error status.
         if folders

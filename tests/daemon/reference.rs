@@ -159,6 +159,53 @@ fn the_configured_reference_goes_first_and_stays_where_it_is() {
     );
 }
 
+/// The only structure's configured reference is broken: the start stops with the
+/// configuration-error status (systemd does not restart it), but the `epoch failed` email it
+/// queued is delivered before the exit, not left in the outbox until a start that runs.
+#[test]
+fn a_start_that_cannot_monitor_anything_delivers_its_email_before_it_exits() {
+    let test = "a_start_that_cannot_monitor_anything_delivers_its_email_before_it_exits";
+    let Some(site) = Site::new(test, &wall(0, &[])) else {
+        return;
+    };
+    std::fs::remove_file(&site.first).unwrap();
+    let dir = site.dir.path();
+    std::fs::create_dir_all(dir.join("ref")).unwrap();
+    std::fs::write(
+        dir.join("ref/ref.las"),
+        b"LASF and then nothing a LAS file has",
+    )
+    .unwrap();
+    let cfg = site.write_config(&SiteConfig {
+        structure: "reference = \"ref/ref.las\"\n",
+        ..SiteConfig::default()
+    });
+    let out = Command::new(bin())
+        .args(["run", "--config"])
+        .arg(&cfg)
+        .env_remove("STATE_DIRECTORY")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(
+        out.status.code(),
+        Some(i32::from(damwatch::config::EXIT_CONFIG)),
+        "{err}"
+    );
+    assert!(err.contains("no structure can be monitored"), "{err}");
+    let mail = mail_with(&site.outbox, "epoch failed").unwrap_or_else(|| {
+        panic!(
+            "the queued email was not delivered before the exit: {:?}; {err}",
+            site.db.rows("SELECT status, subject FROM outbox")
+        )
+    });
+    assert!(plain(&mail).contains("ref.las"), "{}", plain(&mail));
+    assert_eq!(
+        site.db.rows("SELECT status FROM outbox"),
+        vec![vec!["sent".to_string()]]
+    );
+}
+
 #[test]
 fn a_missing_configured_reference_of_the_only_structure_is_a_configuration_error() {
     let tmp = tempfile::tempdir().unwrap();

@@ -919,15 +919,17 @@ struct WaitingRecipient {
     last_error: Option<String>,
 }
 
-/// One outbox row, for [`recipient_progress`].
-#[derive(Debug, sqlx::FromRow)]
-struct Progress {
-    recipients_json: String,
-    status: String,
-    pending_to: Option<String>,
-    refused_to: Option<String>,
-    last_error: Option<String>,
-    at: String,
+crate::store::from_row! {
+    /// One outbox row, for [`recipient_progress`].
+    #[derive(Debug)]
+    struct Progress {
+        recipients_json: String,
+        status: String,
+        pending_to: Option<String>,
+        refused_to: Option<String>,
+        last_error: Option<String>,
+        at: String,
+    }
 }
 
 /// How many of a structure's latest attempted emails [`recipient_progress`] reads: enough for

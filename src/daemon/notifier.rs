@@ -27,18 +27,20 @@ use tracing::{error, info, warn};
 use crate::alert::smtp::{FailureClass, Mailer, Refusal, SendError, backoff};
 use crate::store::{self, Store};
 
-#[derive(Debug, sqlx::FromRow)]
-struct Row {
-    id: i64,
-    message_id: String,
-    recipients_json: String,
-    subject: String,
-    body_text: String,
-    body_html: Option<String>,
-    attempts: i64,
-    raw_message: Option<Vec<u8>>,
-    pending_to: Option<String>,
-    refused_to: Option<String>,
+crate::store::from_row! {
+    #[derive(Debug)]
+    struct Row {
+        id: i64,
+        message_id: String,
+        recipients_json: String,
+        subject: String,
+        body_text: String,
+        body_html: Option<String>,
+        attempts: i64,
+        raw_message: Option<Vec<u8>>,
+        pending_to: Option<String>,
+        refused_to: Option<String>,
+    }
 }
 
 /// Builds the message of a row (the same Message-ID on every attempt).

@@ -26,12 +26,13 @@ pub struct StoredState {
     pub state: AlertState,
 }
 
-#[derive(sqlx::FromRow)]
-struct Row {
-    id: i64,
-    structure_id: i64,
-    state_json: String,
-    updated_at: String,
+crate::store::from_row! {
+    struct Row {
+        id: i64,
+        structure_id: i64,
+        state_json: String,
+        updated_at: String,
+    }
 }
 
 impl Row {

@@ -67,17 +67,28 @@ impl FileIdentity {
 }
 
 /// An earlier run that died on a file.
-#[derive(Debug, Clone, PartialEq, Eq, sqlx::FromRow)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Stop {
     /// The attempt's row.
     pub id: i64,
-    /// The file.
-    #[sqlx(rename = "file_path")]
+    /// The file (column `file_path`).
     pub path: String,
     /// When that run began processing the file.
     pub started_at: String,
     /// That run ([`run_id`]).
     pub run: String,
+}
+
+impl<'r> sqlx::FromRow<'r, sqlx::sqlite::SqliteRow> for Stop {
+    fn from_row(row: &'r sqlx::sqlite::SqliteRow) -> Result<Self, sqlx::Error> {
+        use sqlx::Row as _;
+        Ok(Stop {
+            id: row.try_get("id")?,
+            path: row.try_get("file_path")?,
+            started_at: row.try_get("started_at")?,
+            run: row.try_get("run")?,
+        })
+    }
 }
 
 /// Records that this run begins processing `file`; returns the attempt's row and the earlier

@@ -28,21 +28,23 @@ use sqlx::{ConnectOptions, Connection, Row};
 
 use super::Store;
 
-/// A backup as recorded in the database (the `backups` table).
-#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
-pub struct BackupRow {
-    /// The copy.
-    pub path: String,
-    /// Its size, bytes.
-    pub size_bytes: i64,
-    /// Epochs in it.
-    pub epochs: i64,
-    /// The newest epoch's processed_at in it.
-    pub last_processed_at: Option<String>,
-    /// When the backup started (RFC 3339 UTC).
-    pub started_at: String,
-    /// When its copy was in place (RFC 3339 UTC).
-    pub finished_at: String,
+crate::store::from_row! {
+    /// A backup as recorded in the database (the `backups` table).
+    #[derive(Debug, Clone, PartialEq)]
+    pub struct BackupRow {
+        /// The copy.
+        pub path: String,
+        /// Its size, bytes.
+        pub size_bytes: i64,
+        /// Epochs in it.
+        pub epochs: i64,
+        /// The newest epoch's processed_at in it.
+        pub last_processed_at: Option<String>,
+        /// When the backup started (RFC 3339 UTC).
+        pub started_at: String,
+        /// When its copy was in place (RFC 3339 UTC).
+        pub finished_at: String,
+    }
 }
 
 /// The last backup recorded, if any.

@@ -123,47 +123,49 @@ pub struct NewEpoch {
     pub processed_at: String,
 }
 
-/// One row of `epochs`.
-#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
-pub struct EpochRow {
-    /// Row id: the epoch id shown to users.
-    pub id: i64,
-    /// The structure.
-    pub structure_id: i64,
-    /// The file as given.
-    pub file_path: String,
-    /// Lowercase hex SHA-256.
-    pub sha256: String,
-    /// Bytes.
-    pub size_bytes: i64,
-    /// Points read.
-    pub point_count: Option<i64>,
-    /// Points in fields.
-    pub points_in_fields: Option<i64>,
-    /// Points per m² used for the expected counts.
-    pub density_per_m2: Option<f64>,
-    /// Acquisition time (RFC 3339 UTC).
-    pub acquired_at: String,
-    /// `sidecar`, `file`, `name` or `mtime`.
-    pub acquired_at_source: String,
-    /// Water level, metres.
-    pub water_level_m: Option<f64>,
-    /// Temperature, °C.
-    pub temperature_c: Option<f64>,
-    /// Notes.
-    pub notes: Option<String>,
-    /// `accepted`, `failed` or `quarantined`.
-    pub status: String,
-    /// Why it failed.
-    pub error: Option<String>,
-    /// Parameters, JSON.
-    pub parameters_json: String,
-    /// Program version.
-    pub damwatch_version: String,
-    /// The reference it was compared with.
-    pub reference_epoch_id: Option<i64>,
-    /// When it was processed.
-    pub processed_at: String,
+crate::store::from_row! {
+    /// One row of `epochs`.
+    #[derive(Debug, Clone, PartialEq)]
+    pub struct EpochRow {
+        /// Row id: the epoch id shown to users.
+        pub id: i64,
+        /// The structure.
+        pub structure_id: i64,
+        /// The file as given.
+        pub file_path: String,
+        /// Lowercase hex SHA-256.
+        pub sha256: String,
+        /// Bytes.
+        pub size_bytes: i64,
+        /// Points read.
+        pub point_count: Option<i64>,
+        /// Points in fields.
+        pub points_in_fields: Option<i64>,
+        /// Points per m² used for the expected counts.
+        pub density_per_m2: Option<f64>,
+        /// Acquisition time (RFC 3339 UTC).
+        pub acquired_at: String,
+        /// `sidecar`, `file`, `name` or `mtime`.
+        pub acquired_at_source: String,
+        /// Water level, metres.
+        pub water_level_m: Option<f64>,
+        /// Temperature, °C.
+        pub temperature_c: Option<f64>,
+        /// Notes.
+        pub notes: Option<String>,
+        /// `accepted`, `failed` or `quarantined`.
+        pub status: String,
+        /// Why it failed.
+        pub error: Option<String>,
+        /// Parameters, JSON.
+        pub parameters_json: String,
+        /// Program version.
+        pub damwatch_version: String,
+        /// The reference it was compared with.
+        pub reference_epoch_id: Option<i64>,
+        /// When it was processed.
+        pub processed_at: String,
+    }
 }
 
 impl EpochRow {

@@ -52,8 +52,115 @@ pub use results::ComparisonRow;
 pub use structures::{RebaselineRow, StructureRow};
 pub use trends::{Metric, TrendRow};
 
-/// The schema migrations, embedded at build time from `migrations/`.
-pub static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
+/// The schema migrations, embedded at build time from `migrations/` (file name, SQL): one
+/// entry a file, in version order. `tests/store/migrations.rs` checks this list against the
+/// folder as sqlx itself reads it (versions, descriptions and checksums), so a file added to
+/// the folder and not here fails the tests. (Listed by hand rather than by `sqlx::migrate!`:
+/// sqlx's macros build a second copy of sqlx, SQLite and tokio for the compiler, a large part
+/// of a clean build.)
+const MIGRATIONS: &[(&str, &str)] = &[
+    (
+        "20261212210000_create_store.sql",
+        include_str!("../../migrations/20261212210000_create_store.sql"),
+    ),
+    (
+        "20261212210100_create_alerts.sql",
+        include_str!("../../migrations/20261212210100_create_alerts.sql"),
+    ),
+    (
+        "20261212220000_create_alert_states.sql",
+        include_str!("../../migrations/20261212220000_create_alert_states.sql"),
+    ),
+    (
+        "20261212223000_add_outbox_raw_message.sql",
+        include_str!("../../migrations/20261212223000_add_outbox_raw_message.sql"),
+    ),
+    (
+        "20261212233000_field_trends.sql",
+        include_str!("../../migrations/20261212233000_field_trends.sql"),
+    ),
+    (
+        "20261213090000_add_alert_state_ids.sql",
+        include_str!("../../migrations/20261213090000_add_alert_state_ids.sql"),
+    ),
+    (
+        "20261213150000_add_structure_heartbeat.sql",
+        include_str!("../../migrations/20261213150000_add_structure_heartbeat.sql"),
+    ),
+    (
+        "20261213170000_create_backups.sql",
+        include_str!("../../migrations/20261213170000_create_backups.sql"),
+    ),
+    (
+        "20261213190000_create_file_attempts.sql",
+        include_str!("../../migrations/20261213190000_create_file_attempts.sql"),
+    ),
+    (
+        "20261213200000_create_daemon_runs.sql",
+        include_str!("../../migrations/20261213200000_create_daemon_runs.sql"),
+    ),
+    (
+        "20261213230000_add_outbox_sent_via.sql",
+        include_str!("../../migrations/20261213230000_add_outbox_sent_via.sql"),
+    ),
+    (
+        "20261214090000_add_outbox_recipient_progress.sql",
+        include_str!("../../migrations/20261214090000_add_outbox_recipient_progress.sql"),
+    ),
+];
+
+/// The schema migrations of [`MIGRATIONS`], as sqlx's own reading of the folder makes them:
+/// version and description from the file name (`VERSION_DESCRIPTION.sql`, underscores as
+/// spaces), the SQL's SHA-384 as checksum, and no transaction when the SQL starts with
+/// `-- no-transaction`.
+pub static MIGRATOR: std::sync::LazyLock<sqlx::migrate::Migrator> =
+    std::sync::LazyLock::new(|| {
+        use sqlx::SqlSafeStr as _;
+        let migrations = MIGRATIONS
+            .iter()
+            .map(|(name, sql)| {
+                let stem = name.trim_end_matches(".sql");
+                let (version, description) = stem.split_once('_').unwrap_or((stem, ""));
+                sqlx::migrate::Migration::new(
+                    // The names are constants checked by the tests; a bad one is version 0,
+                    // which those tests report.
+                    version.parse().unwrap_or(0),
+                    description.replace('_', " ").into(),
+                    sqlx::migrate::MigrationType::Simple,
+                    sql.into_sql_str(),
+                    sql.starts_with("-- no-transaction"),
+                )
+            })
+            .collect();
+        sqlx::migrate::Migrator::with_migrations(migrations)
+    });
+
+/// `#[derive(sqlx::FromRow)]` for a struct whose fields are named as the columns, without
+/// sqlx's macros (see [`MIGRATIONS`] for why): wraps the struct definition and implements
+/// `FromRow` by reading each field from the column of its name.
+macro_rules! from_row {
+    (
+        $(#[$meta:meta])*
+        $vis:vis struct $name:ident {
+            $( $(#[$fmeta:meta])* $fvis:vis $field:ident : $ty:ty ),* $(,)?
+        }
+    ) => {
+        $(#[$meta])*
+        $vis struct $name {
+            $( $(#[$fmeta])* $fvis $field: $ty ),*
+        }
+
+        impl<'r> sqlx::FromRow<'r, sqlx::sqlite::SqliteRow> for $name {
+            fn from_row(row: &'r sqlx::sqlite::SqliteRow) -> Result<Self, sqlx::Error> {
+                use sqlx::Row as _;
+                Ok(Self {
+                    $( $field: row.try_get(stringify!($field))? ),*
+                })
+            }
+        }
+    };
+}
+pub(crate) use from_row;
 
 /// The page cache of each connection, KiB.
 pub const CACHE_KIB: u32 = 32 * 1024;

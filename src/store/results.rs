@@ -55,91 +55,93 @@ impl Against {
     }
 }
 
-/// One row of `field_results`.
-#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
-pub struct FieldResultRow {
-    /// Row id.
-    pub id: i64,
-    /// The epoch.
-    pub epoch_id: i64,
-    /// Field id (`RRR_CCC` or a configured name).
-    pub field_id: String,
-    /// Position of the field in the frozen grid.
-    pub field_index: i64,
-    /// Status name (`ok`, `high_rms`, `rejected`, `no_data`, `error`).
-    pub status: String,
-    /// Why the status is not `ok`.
-    pub reason: String,
-    /// Points in the field.
-    pub points: i64,
-    /// Points left after SOR.
-    pub points_after_sor: i64,
-    /// Points removed by residual clipping.
-    pub points_clipped: i64,
-    /// SOR rounds that ran.
-    pub sor_rounds: i64,
-    /// Points in the final fit.
-    pub points_used: i64,
-    /// count / expected count.
-    pub fill: Option<f64>,
-    /// Share of occupied 4 × 4 sub-cells.
-    pub coverage: Option<f64>,
-    /// Centroid x, world, metres.
-    pub centroid_x: Option<f64>,
-    /// Centroid y, world, metres.
-    pub centroid_y: Option<f64>,
-    /// Centroid z, world, metres.
-    pub centroid_z: Option<f64>,
-    /// Unit normal x, world.
-    pub normal_x: Option<f64>,
-    /// Unit normal y, world.
-    pub normal_y: Option<f64>,
-    /// Unit normal z, world.
-    pub normal_z: Option<f64>,
-    /// Centroid u, structure frame, metres.
-    pub centroid_u: Option<f64>,
-    /// Centroid v, structure frame, metres.
-    pub centroid_v: Option<f64>,
-    /// Centroid w, structure frame, metres.
-    pub centroid_w: Option<f64>,
-    /// Unit normal u component, structure frame.
-    pub normal_u: Option<f64>,
-    /// Unit normal v component.
-    pub normal_v: Option<f64>,
-    /// Unit normal w component.
-    pub normal_w: Option<f64>,
-    /// RMS of orthogonal distances, metres.
-    pub rms_m: Option<f64>,
-    /// RMS before SOR and clipping, metres.
-    pub rms_initial_m: Option<f64>,
-    /// Smaller in-plane eigenvalue, m².
-    pub lambda1_m2: Option<f64>,
-    /// Larger in-plane eigenvalue, m².
-    pub lambda2_m2: Option<f64>,
-    /// OLS slope along u (rad).
-    pub ols_a: Option<f64>,
-    /// OLS slope along v (rad).
-    pub ols_b: Option<f64>,
-    /// OLS offset at the field centre, metres.
-    pub ols_c_m: Option<f64>,
-    /// OLS covariance (a, a); rad², rad·m or m².
-    pub ols_cov_00: Option<f64>,
-    /// OLS covariance (a, b); rad², rad·m or m².
-    pub ols_cov_01: Option<f64>,
-    /// OLS covariance (a, c); rad², rad·m or m².
-    pub ols_cov_02: Option<f64>,
-    /// OLS covariance (b, a); rad², rad·m or m².
-    pub ols_cov_10: Option<f64>,
-    /// OLS covariance (b, b); rad², rad·m or m².
-    pub ols_cov_11: Option<f64>,
-    /// OLS covariance (b, c); rad², rad·m or m².
-    pub ols_cov_12: Option<f64>,
-    /// OLS covariance (c, a); rad², rad·m or m².
-    pub ols_cov_20: Option<f64>,
-    /// OLS covariance (c, b); rad², rad·m or m².
-    pub ols_cov_21: Option<f64>,
-    /// OLS covariance (c, c); rad², rad·m or m².
-    pub ols_cov_22: Option<f64>,
+crate::store::from_row! {
+    /// One row of `field_results`.
+    #[derive(Debug, Clone, PartialEq)]
+    pub struct FieldResultRow {
+        /// Row id.
+        pub id: i64,
+        /// The epoch.
+        pub epoch_id: i64,
+        /// Field id (`RRR_CCC` or a configured name).
+        pub field_id: String,
+        /// Position of the field in the frozen grid.
+        pub field_index: i64,
+        /// Status name (`ok`, `high_rms`, `rejected`, `no_data`, `error`).
+        pub status: String,
+        /// Why the status is not `ok`.
+        pub reason: String,
+        /// Points in the field.
+        pub points: i64,
+        /// Points left after SOR.
+        pub points_after_sor: i64,
+        /// Points removed by residual clipping.
+        pub points_clipped: i64,
+        /// SOR rounds that ran.
+        pub sor_rounds: i64,
+        /// Points in the final fit.
+        pub points_used: i64,
+        /// count / expected count.
+        pub fill: Option<f64>,
+        /// Share of occupied 4 × 4 sub-cells.
+        pub coverage: Option<f64>,
+        /// Centroid x, world, metres.
+        pub centroid_x: Option<f64>,
+        /// Centroid y, world, metres.
+        pub centroid_y: Option<f64>,
+        /// Centroid z, world, metres.
+        pub centroid_z: Option<f64>,
+        /// Unit normal x, world.
+        pub normal_x: Option<f64>,
+        /// Unit normal y, world.
+        pub normal_y: Option<f64>,
+        /// Unit normal z, world.
+        pub normal_z: Option<f64>,
+        /// Centroid u, structure frame, metres.
+        pub centroid_u: Option<f64>,
+        /// Centroid v, structure frame, metres.
+        pub centroid_v: Option<f64>,
+        /// Centroid w, structure frame, metres.
+        pub centroid_w: Option<f64>,
+        /// Unit normal u component, structure frame.
+        pub normal_u: Option<f64>,
+        /// Unit normal v component.
+        pub normal_v: Option<f64>,
+        /// Unit normal w component.
+        pub normal_w: Option<f64>,
+        /// RMS of orthogonal distances, metres.
+        pub rms_m: Option<f64>,
+        /// RMS before SOR and clipping, metres.
+        pub rms_initial_m: Option<f64>,
+        /// Smaller in-plane eigenvalue, m².
+        pub lambda1_m2: Option<f64>,
+        /// Larger in-plane eigenvalue, m².
+        pub lambda2_m2: Option<f64>,
+        /// OLS slope along u (rad).
+        pub ols_a: Option<f64>,
+        /// OLS slope along v (rad).
+        pub ols_b: Option<f64>,
+        /// OLS offset at the field centre, metres.
+        pub ols_c_m: Option<f64>,
+        /// OLS covariance (a, a); rad², rad·m or m².
+        pub ols_cov_00: Option<f64>,
+        /// OLS covariance (a, b); rad², rad·m or m².
+        pub ols_cov_01: Option<f64>,
+        /// OLS covariance (a, c); rad², rad·m or m².
+        pub ols_cov_02: Option<f64>,
+        /// OLS covariance (b, a); rad², rad·m or m².
+        pub ols_cov_10: Option<f64>,
+        /// OLS covariance (b, b); rad², rad·m or m².
+        pub ols_cov_11: Option<f64>,
+        /// OLS covariance (b, c); rad², rad·m or m².
+        pub ols_cov_12: Option<f64>,
+        /// OLS covariance (c, a); rad², rad·m or m².
+        pub ols_cov_20: Option<f64>,
+        /// OLS covariance (c, b); rad², rad·m or m².
+        pub ols_cov_21: Option<f64>,
+        /// OLS covariance (c, c); rad², rad·m or m².
+        pub ols_cov_22: Option<f64>,
+    }
 }
 
 impl FieldResultRow {
@@ -178,59 +180,61 @@ impl FieldResultRow {
     }
 }
 
-/// One row of `comparisons`.
-#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
-pub struct ComparisonRow {
-    /// Row id.
-    pub id: i64,
-    /// The epoch.
-    pub epoch_id: i64,
-    /// Field id (`RRR_CCC` or a configured name).
-    pub field_id: String,
-    /// `reference` or `previous`.
-    pub against: String,
-    /// The epoch compared with.
-    pub other_epoch_id: i64,
-    /// The ingest that computed this row.
-    pub computed_in_epoch_id: i64,
-    /// Status name (`ok`, `high_rms`, `rejected`, `no_data`, `error`).
-    pub status: String,
-    /// Why the status is not `ok`.
-    pub reason: String,
-    /// Angle between the normals, gon.
-    pub angle_gon: Option<f64>,
-    /// Tilt about u, gon.
-    pub tilt_u_gon: Option<f64>,
-    /// Tilt about v, gon.
-    pub tilt_v_gon: Option<f64>,
-    /// Centroid distance s, metres.
-    pub centroid_distance_m: Option<f64>,
-    /// Offset along the reference normal, metres.
-    pub offset_m: Option<f64>,
-    /// Change N, metres.
-    pub change_n_m: Option<f64>,
-    /// Field diagonal D, metres.
-    pub diagonal_m: Option<f64>,
-    /// 1σ of the tilt about u, gon.
-    pub sigma_tilt_u_gon: Option<f64>,
-    /// 1σ of the tilt about v, gon.
-    pub sigma_tilt_v_gon: Option<f64>,
-    /// 1σ of the offset, metres.
-    pub sigma_offset_m: Option<f64>,
-    /// 95 % level of detection of change N, metres.
-    pub lod95_change_n_m: Option<f64>,
-    /// χ² of the joint test.
-    pub chi2: Option<f64>,
-    /// χ² over its 95 % point.
-    pub significant: bool,
-    /// C2C: current points compared.
-    pub c2c_points: Option<i64>,
-    /// C2C: percentage of points closer than change N.
-    pub c2c_pct_within_change: Option<f64>,
-    /// C2C: median distance, metres.
-    pub c2c_median_m: Option<f64>,
-    /// C2C: histogram `{"edges_m", "counts"}`, JSON.
-    pub c2c_histogram_json: Option<String>,
+crate::store::from_row! {
+    /// One row of `comparisons`.
+    #[derive(Debug, Clone, PartialEq)]
+    pub struct ComparisonRow {
+        /// Row id.
+        pub id: i64,
+        /// The epoch.
+        pub epoch_id: i64,
+        /// Field id (`RRR_CCC` or a configured name).
+        pub field_id: String,
+        /// `reference` or `previous`.
+        pub against: String,
+        /// The epoch compared with.
+        pub other_epoch_id: i64,
+        /// The ingest that computed this row.
+        pub computed_in_epoch_id: i64,
+        /// Status name (`ok`, `high_rms`, `rejected`, `no_data`, `error`).
+        pub status: String,
+        /// Why the status is not `ok`.
+        pub reason: String,
+        /// Angle between the normals, gon.
+        pub angle_gon: Option<f64>,
+        /// Tilt about u, gon.
+        pub tilt_u_gon: Option<f64>,
+        /// Tilt about v, gon.
+        pub tilt_v_gon: Option<f64>,
+        /// Centroid distance s, metres.
+        pub centroid_distance_m: Option<f64>,
+        /// Offset along the reference normal, metres.
+        pub offset_m: Option<f64>,
+        /// Change N, metres.
+        pub change_n_m: Option<f64>,
+        /// Field diagonal D, metres.
+        pub diagonal_m: Option<f64>,
+        /// 1σ of the tilt about u, gon.
+        pub sigma_tilt_u_gon: Option<f64>,
+        /// 1σ of the tilt about v, gon.
+        pub sigma_tilt_v_gon: Option<f64>,
+        /// 1σ of the offset, metres.
+        pub sigma_offset_m: Option<f64>,
+        /// 95 % level of detection of change N, metres.
+        pub lod95_change_n_m: Option<f64>,
+        /// χ² of the joint test.
+        pub chi2: Option<f64>,
+        /// χ² over its 95 % point.
+        pub significant: bool,
+        /// C2C: current points compared.
+        pub c2c_points: Option<i64>,
+        /// C2C: percentage of points closer than change N.
+        pub c2c_pct_within_change: Option<f64>,
+        /// C2C: median distance, metres.
+        pub c2c_median_m: Option<f64>,
+        /// C2C: histogram `{"edges_m", "counts"}`, JSON.
+        pub c2c_histogram_json: Option<String>,
+    }
 }
 
 #[derive(serde::Serialize, serde::Deserialize)]
@@ -278,27 +282,29 @@ impl ComparisonRow {
     }
 }
 
-/// One sample of the trend series: a field's comparison with the reference in one epoch.
-#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
-pub struct SeriesRow {
-    /// The epoch.
-    pub epoch_id: i64,
-    /// Its acquisition time (RFC 3339 UTC).
-    pub acquired_at: String,
-    /// The field.
-    pub field_id: String,
-    /// Comparison status (only usable ones enter a trend).
-    pub status: String,
-    /// Change N, metres.
-    pub change_n_m: Option<f64>,
-    /// Angle, gon.
-    pub angle_gon: Option<f64>,
-    /// Offset, metres.
-    pub offset_m: Option<f64>,
-    /// Tilt about u, gon.
-    pub tilt_u_gon: Option<f64>,
-    /// Tilt about v, gon.
-    pub tilt_v_gon: Option<f64>,
+crate::store::from_row! {
+    /// One sample of the trend series: a field's comparison with the reference in one epoch.
+    #[derive(Debug, Clone, PartialEq)]
+    pub struct SeriesRow {
+        /// The epoch.
+        pub epoch_id: i64,
+        /// Its acquisition time (RFC 3339 UTC).
+        pub acquired_at: String,
+        /// The field.
+        pub field_id: String,
+        /// Comparison status (only usable ones enter a trend).
+        pub status: String,
+        /// Change N, metres.
+        pub change_n_m: Option<f64>,
+        /// Angle, gon.
+        pub angle_gon: Option<f64>,
+        /// Offset, metres.
+        pub offset_m: Option<f64>,
+        /// Tilt about u, gon.
+        pub tilt_u_gon: Option<f64>,
+        /// Tilt about v, gon.
+        pub tilt_v_gon: Option<f64>,
+    }
 }
 
 /// The fit of an epoch, in grid order.

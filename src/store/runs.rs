@@ -13,25 +13,27 @@ use sqlx::SqliteConnection;
 use super::attempts::run_id;
 use super::{SqlContext, StoreError};
 
-/// One run, as stored.
-#[derive(Debug, Clone, PartialEq, Eq, sqlx::FromRow)]
-pub struct RunRow {
-    /// Row id.
-    pub id: i64,
-    /// Process id and start time.
-    pub run: String,
-    /// The machine.
-    pub host: String,
-    /// The program version.
-    pub damwatch_version: String,
-    /// When it started (RFC 3339 UTC).
-    pub started_at: String,
-    /// Its last sign of life.
-    pub last_seen_at: String,
-    /// Its clean stop, if it had one.
-    pub stopped_at: Option<String>,
-    /// When a later run reported its death.
-    pub reported_at: Option<String>,
+crate::store::from_row! {
+    /// One run, as stored.
+    #[derive(Debug, Clone, PartialEq, Eq)]
+    pub struct RunRow {
+        /// Row id.
+        pub id: i64,
+        /// Process id and start time.
+        pub run: String,
+        /// The machine.
+        pub host: String,
+        /// The program version.
+        pub damwatch_version: String,
+        /// When it started (RFC 3339 UTC).
+        pub started_at: String,
+        /// Its last sign of life.
+        pub last_seen_at: String,
+        /// Its clean stop, if it had one.
+        pub stopped_at: Option<String>,
+        /// When a later run reported its death.
+        pub reported_at: Option<String>,
+    }
 }
 
 /// Records this run's start on `host`.

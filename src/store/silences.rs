@@ -37,31 +37,33 @@ pub struct NewSilence {
     pub created_at: DateTime<Utc>,
 }
 
-/// One stored silence, with its structure's name.
-#[derive(Debug, Clone, PartialEq, sqlx::FromRow, serde::Serialize)]
-pub struct SilenceRow {
-    /// Row id: the id `alerts unsilence` takes.
-    pub id: i64,
-    /// Structure name.
-    pub structure: String,
-    /// Only this field (`None`: every field).
-    pub field_id: Option<String>,
-    /// Only this rule metric, as written in the config (`None`: every metric).
-    pub rule_key: Option<String>,
-    /// Start (RFC 3339 UTC).
-    pub starts_at: String,
-    /// End as set (RFC 3339 UTC, exclusive).
-    pub ends_at: String,
-    /// Why.
-    pub reason: String,
-    /// Who set it.
-    pub created_by: String,
-    /// When it was set.
-    pub created_at: String,
-    /// When it was ended early (`None`: runs to `ends_at`).
-    pub ended_at: Option<String>,
-    /// Who ended it early.
-    pub ended_by: Option<String>,
+crate::store::from_row! {
+    /// One stored silence, with its structure's name.
+    #[derive(Debug, Clone, PartialEq, serde::Serialize)]
+    pub struct SilenceRow {
+        /// Row id: the id `alerts unsilence` takes.
+        pub id: i64,
+        /// Structure name.
+        pub structure: String,
+        /// Only this field (`None`: every field).
+        pub field_id: Option<String>,
+        /// Only this rule metric, as written in the config (`None`: every metric).
+        pub rule_key: Option<String>,
+        /// Start (RFC 3339 UTC).
+        pub starts_at: String,
+        /// End as set (RFC 3339 UTC, exclusive).
+        pub ends_at: String,
+        /// Why.
+        pub reason: String,
+        /// Who set it.
+        pub created_by: String,
+        /// When it was set.
+        pub created_at: String,
+        /// When it was ended early (`None`: runs to `ends_at`).
+        pub ended_at: Option<String>,
+        /// Who ended it early.
+        pub ended_by: Option<String>,
+    }
 }
 
 /// Where a silence stands at a given time.

@@ -11,25 +11,27 @@ use crate::cluster::{Frame, Grid};
 
 use super::{SqlContext, StoreError, StoreTx, parse_json};
 
-/// One row of `structures`.
-#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
-pub struct StructureRow {
-    /// Row id.
-    pub id: i64,
-    /// Configured name.
-    pub name: String,
-    /// The configuration last seen, JSON.
-    pub config_json: String,
-    /// The frozen frame, JSON (NULL until the first reference).
-    pub frame_json: Option<String>,
-    /// The frozen grid, JSON.
-    pub grid_json: Option<String>,
-    /// The current reference epoch.
-    pub reference_epoch_id: Option<i64>,
-    /// When the row was created (RFC 3339 UTC).
-    pub created_at: String,
-    /// When it was last written.
-    pub updated_at: String,
+crate::store::from_row! {
+    /// One row of `structures`.
+    #[derive(Debug, Clone, PartialEq)]
+    pub struct StructureRow {
+        /// Row id.
+        pub id: i64,
+        /// Configured name.
+        pub name: String,
+        /// The configuration last seen, JSON.
+        pub config_json: String,
+        /// The frozen frame, JSON (NULL until the first reference).
+        pub frame_json: Option<String>,
+        /// The frozen grid, JSON.
+        pub grid_json: Option<String>,
+        /// The current reference epoch.
+        pub reference_epoch_id: Option<i64>,
+        /// When the row was created (RFC 3339 UTC).
+        pub created_at: String,
+        /// When it was last written.
+        pub updated_at: String,
+    }
 }
 
 impl StructureRow {
@@ -49,23 +51,25 @@ impl StructureRow {
     }
 }
 
-/// One row of `rebaselines`.
-#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
-pub struct RebaselineRow {
-    /// Row id.
-    pub id: i64,
-    /// The structure.
-    pub structure_id: i64,
-    /// The reference before.
-    pub old_reference_epoch_id: Option<i64>,
-    /// The reference after.
-    pub new_reference_epoch_id: i64,
-    /// Why (repairs, a new scanner set-up, ...).
-    pub reason: String,
-    /// Who did it.
-    pub done_by: String,
-    /// When (RFC 3339 UTC).
-    pub done_at: String,
+crate::store::from_row! {
+    /// One row of `rebaselines`.
+    #[derive(Debug, Clone, PartialEq)]
+    pub struct RebaselineRow {
+        /// Row id.
+        pub id: i64,
+        /// The structure.
+        pub structure_id: i64,
+        /// The reference before.
+        pub old_reference_epoch_id: Option<i64>,
+        /// The reference after.
+        pub new_reference_epoch_id: i64,
+        /// Why (repairs, a new scanner set-up, ...).
+        pub reason: String,
+        /// Who did it.
+        pub done_by: String,
+        /// When (RFC 3339 UTC).
+        pub done_at: String,
+    }
 }
 
 /// The structure called `name`, if it exists.

@@ -22,53 +22,55 @@ pub struct NewFieldTrend {
     pub stats: [TrendStats; 5],
 }
 
-/// The trend of one field and metric, as stored in a row of `field_trends`.
-#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
-pub struct TrendRow {
-    /// Row id.
-    pub id: i64,
-    /// The structure.
-    pub structure_id: i64,
-    /// Field id (`RRR_CCC` or a configured name).
-    pub field_id: String,
-    /// Metric name.
-    pub metric: String,
-    /// The reference the series was compared with.
-    pub reference_epoch_id: i64,
-    /// The ingest that computed it.
-    pub computed_at_epoch_id: i64,
-    /// When it was computed (RFC 3339 UTC).
-    pub computed_at: String,
-    /// t = 0 of the intercepts (the reference's acquisition time).
-    pub t0: String,
-    /// Samples used.
-    pub n: i64,
-    /// Status name (`ok`, `high_rms`, `rejected`, `no_data`, `error`).
-    pub status: String,
-    /// Theil–Sen slope, units per year.
-    pub sen_slope_per_year: Option<f64>,
-    /// Sen line at t0, units.
-    pub sen_intercept: Option<f64>,
-    /// Lower end of the Sen slope's 95 % interval, per year.
-    pub sen_ci_lo_per_year: Option<f64>,
-    /// Upper end, per year.
-    pub sen_ci_hi_per_year: Option<f64>,
-    /// Mann–Kendall S.
-    pub mk_s: Option<f64>,
-    /// Variance of S (tie-corrected).
-    pub mk_var_s: Option<f64>,
-    /// Z with continuity correction.
-    pub mk_z: Option<f64>,
-    /// Two-sided p-value.
-    pub mk_p: Option<f64>,
-    /// Kendall's τ.
-    pub kendall_tau: Option<f64>,
-    /// OLS slope, per year.
-    pub ols_slope_per_year: Option<f64>,
-    /// OLS intercept at t0.
-    pub ols_intercept: Option<f64>,
-    /// Standard error of the OLS slope, per year.
-    pub ols_se_per_year: Option<f64>,
+crate::store::from_row! {
+    /// The trend of one field and metric, as stored in a row of `field_trends`.
+    #[derive(Debug, Clone, PartialEq)]
+    pub struct TrendRow {
+        /// Row id.
+        pub id: i64,
+        /// The structure.
+        pub structure_id: i64,
+        /// Field id (`RRR_CCC` or a configured name).
+        pub field_id: String,
+        /// Metric name.
+        pub metric: String,
+        /// The reference the series was compared with.
+        pub reference_epoch_id: i64,
+        /// The ingest that computed it.
+        pub computed_at_epoch_id: i64,
+        /// When it was computed (RFC 3339 UTC).
+        pub computed_at: String,
+        /// t = 0 of the intercepts (the reference's acquisition time).
+        pub t0: String,
+        /// Samples used.
+        pub n: i64,
+        /// Status name (`ok`, `high_rms`, `rejected`, `no_data`, `error`).
+        pub status: String,
+        /// Theil–Sen slope, units per year.
+        pub sen_slope_per_year: Option<f64>,
+        /// Sen line at t0, units.
+        pub sen_intercept: Option<f64>,
+        /// Lower end of the Sen slope's 95 % interval, per year.
+        pub sen_ci_lo_per_year: Option<f64>,
+        /// Upper end, per year.
+        pub sen_ci_hi_per_year: Option<f64>,
+        /// Mann–Kendall S.
+        pub mk_s: Option<f64>,
+        /// Variance of S (tie-corrected).
+        pub mk_var_s: Option<f64>,
+        /// Z with continuity correction.
+        pub mk_z: Option<f64>,
+        /// Two-sided p-value.
+        pub mk_p: Option<f64>,
+        /// Kendall's τ.
+        pub kendall_tau: Option<f64>,
+        /// OLS slope, per year.
+        pub ols_slope_per_year: Option<f64>,
+        /// OLS intercept at t0.
+        pub ols_intercept: Option<f64>,
+        /// Standard error of the OLS slope, per year.
+        pub ols_se_per_year: Option<f64>,
+    }
 }
 
 impl TrendRow {

@@ -15,6 +15,40 @@ async fn tables(store: &Store) -> Vec<String> {
         .unwrap()
 }
 
+/// The embedded list of migrations is the folder as sqlx itself reads it at run time (its
+/// directory source, the same reading its `migrate!` macro does at build time): the same
+/// versions, descriptions, SQL and checksums, so a database made by either is valid for the
+/// other, and a file added to `migrations/` but not to the list fails here.
+#[tokio::test]
+async fn the_embedded_migrations_are_the_folder_as_sqlx_reads_it() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("migrations");
+    let folder = sqlx::migrate::Migrator::new(dir).await.unwrap();
+    let key = |m: &sqlx::migrate::Migration| {
+        (
+            m.version,
+            m.description.to_string(),
+            m.migration_type,
+            m.sql.as_str().to_string(),
+            m.checksum.to_vec(),
+            m.no_tx,
+        )
+    };
+    let embedded: Vec<_> = MIGRATOR.iter().map(key).collect();
+    let read: Vec<_> = folder.iter().map(key).collect();
+    assert_eq!(
+        embedded.len(),
+        read.len(),
+        "a migration file is missing from the list"
+    );
+    for (e, r) in embedded.iter().zip(&read) {
+        assert_eq!(e, r);
+    }
+    assert!(
+        embedded.iter().all(|m| m.0 > 20_000_000_000_000),
+        "versions are timestamps"
+    );
+}
+
 #[tokio::test]
 async fn an_empty_database_gets_the_whole_schema_and_the_pragmas() {
     let (_dir, store) = store_support::temp_store().await;

@@ -159,6 +159,27 @@ fn the_configured_reference_goes_first_and_stays_where_it_is() {
     );
 }
 
+/// `damwatch run` on `config` (paths relative to its folder), which must stop at once because
+/// no structure can be monitored: with the configuration-error status, which systemd does not
+/// restart (`RestartPreventExitStatus=78`). Its standard error.
+fn run_nothing_to_monitor(config: &Path) -> String {
+    let out = Command::new(bin())
+        .args(["run", "--config"])
+        .arg(config)
+        .current_dir(config.parent().unwrap())
+        .env_remove("STATE_DIRECTORY")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert_eq!(
+        out.status.code(),
+        Some(i32::from(damwatch::config::EXIT_CONFIG)),
+        "{err}"
+    );
+    assert!(err.contains("no structure can be monitored"), "{err}");
+    err
+}
+
 /// The only structure's configured reference is broken: the start stops with the
 /// configuration-error status (systemd does not restart it), but the `epoch failed` email it
 /// queued is delivered before the exit, not left in the outbox until a start that runs.
@@ -180,19 +201,7 @@ fn a_start_that_cannot_monitor_anything_delivers_its_email_before_it_exits() {
         structure: "reference = \"ref/ref.las\"\n",
         ..SiteConfig::default()
     });
-    let out = Command::new(bin())
-        .args(["run", "--config"])
-        .arg(&cfg)
-        .env_remove("STATE_DIRECTORY")
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(
-        out.status.code(),
-        Some(i32::from(damwatch::config::EXIT_CONFIG)),
-        "{err}"
-    );
-    assert!(err.contains("no structure can be monitored"), "{err}");
+    let err = run_nothing_to_monitor(&cfg);
     let mail = mail_with(&site.outbox, "epoch failed").unwrap_or_else(|| {
         panic!(
             "the queued email was not delivered before the exit: {:?}; {err}",
@@ -212,21 +221,7 @@ fn a_missing_configured_reference_of_the_only_structure_is_a_configuration_error
     let dir = tmp.path();
     std::fs::create_dir_all(dir.join("drop")).unwrap();
     let cfg = config(dir, "ref/missing.las");
-    let out = Command::new(env!("CARGO_BIN_EXE_damwatch"))
-        .args(["run", "--config"])
-        .arg(&cfg)
-        .current_dir(dir)
-        .env_remove("STATE_DIRECTORY")
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    // Nothing could be monitored: not restarted by systemd (RestartPreventExitStatus=78).
-    assert_eq!(
-        out.status.code(),
-        Some(i32::from(damwatch::config::EXIT_CONFIG)),
-        "{err}"
-    );
-    assert!(err.contains("no structure can be monitored"), "{err}");
+    let err = run_nothing_to_monitor(&cfg);
     assert!(err.contains("missing.las"), "{err}");
     assert!(err.contains("No such file or directory"), "{err}");
     assert!(err.contains("structure[wall].reference"), "{err}");

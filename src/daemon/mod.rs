@@ -434,10 +434,7 @@ async fn deliver_before_exit(
     let (Some(n), Some(mailer)) = (notifier, mailer) else {
         return;
     };
-    let abort = n.abort_handle();
-    if tokio::time::timeout(NOTIFIER_STOP, n).await.is_err() {
-        abort.abort();
-    }
+    stop_notifier(n).await;
     match tokio::time::timeout(EXIT_DELIVERY_LIMIT, notifier::deliver_due(store, mailer)).await {
         Ok(Ok(_)) => {}
         Ok(Err(e)) => {
@@ -450,6 +447,19 @@ async fn deliver_before_exit(
             );
         }
     }
+}
+
+/// Waits for the notifier, already told to stop, to end its pass, at most [`NOTIFIER_STOP`]:
+/// an SMTP conversation in progress may take up to its timeout. True when it ended; otherwise
+/// it is aborted, and the row it was sending stays pending, sent again (same Message-ID) by
+/// the next delivery pass.
+async fn stop_notifier(n: tokio::task::JoinHandle<()>) -> bool {
+    let abort = n.abort_handle();
+    if tokio::time::timeout(NOTIFIER_STOP, n).await.is_err() {
+        abort.abort();
+        return false;
+    }
+    true
 }
 
 /// How long a start that cannot monitor anything waits for its queued emails before it exits.
@@ -1118,16 +1128,12 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
     info!("shutting down");
     drop(fs_watcher);
     let _ = stop_tx.send(true);
-    if let Some(n) = notifier {
-        // An SMTP conversation in progress may take up to its timeout; the row it was sending
-        // stays pending and is sent again (same Message-ID) after the next start.
-        let abort = n.abort_handle();
-        if tokio::time::timeout(NOTIFIER_STOP, n).await.is_err() {
-            warn!(
-                "the email in progress did not finish within {NOTIFIER_STOP:?}: sent again at the next start"
-            );
-            abort.abort();
-        }
+    if let Some(n) = notifier
+        && !stop_notifier(n).await
+    {
+        warn!(
+            "the email in progress did not finish within {NOTIFIER_STOP:?}: sent again at the next start"
+        );
     }
     // A clean stop is not a death on the file in hand (see store::attempts), nor of the run.
     let ended = async {

@@ -1245,19 +1245,37 @@ fn unreadable(path: &Path, reason: String) -> Prep {
 }
 
 /// The content hash and size of a file to be recorded as failed; a file unreadable even for
-/// hashing is keyed by path and time instead, so that it is recorded once per attempt rather
-/// than lost.
+/// hashing is keyed by [`unreadable_key`] instead.
 fn hash_or_key(path: &Path) -> (String, u64) {
     ingest::hash_file(path).unwrap_or_else(|_| {
-        (
-            format!(
-                "unreadable:{}:{}",
-                path.display(),
-                Utc::now().timestamp_millis()
-            ),
-            0,
-        )
+        let size = std::fs::metadata(path).map_or(0, |m| m.len());
+        (unreadable_key(path), size)
     })
+}
+
+/// The content key of a file whose bytes cannot be read: its path and what identifies the
+/// version of the file there (device, inode, size, modification time), or `absent` when there
+/// is no file, or the error's kind when even its metadata cannot be read.
+///
+/// So the same unreadable file is one failed epoch however often it is tried (the configured
+/// reference that is missing is tried again at every start: one `epoch failed` email, not one a
+/// start), while another file put at the same path (a new upload, not readable either) is a
+/// new failure, told again.
+fn unreadable_key(path: &Path) -> String {
+    use std::os::unix::fs::MetadataExt as _;
+    let version = match std::fs::metadata(path) {
+        Ok(m) => format!(
+            "{}:{}:{}:{}.{:09}",
+            m.dev(),
+            m.ino(),
+            m.len(),
+            m.mtime(),
+            m.mtime_nsec()
+        ),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => "absent".to_string(),
+        Err(e) => format!("no-metadata-{:?}", e.kind()),
+    };
+    format!("unreadable:{}:{version}", path.display())
 }
 
 fn failed_input(epoch_id: i64, now: DateTime<Utc>, reason: &str) -> EpochInput {

@@ -14,7 +14,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use daemon_support::{
-    Daemon, Site, SiteConfig, bin, drop_epoch, header, mail_with, plain, wall, wall_with,
+    Daemon, Site, SiteConfig, bin, drop_epoch, eml_files, header, mail_with, plain, wall, wall_with,
 };
 
 fn damwatch(dir: &Path, args: &[&str]) {
@@ -458,6 +458,55 @@ fn a_missing_configured_reference_is_reported_and_taken_when_it_appears() {
         &mut d,
         "the reference was not taken once it appeared",
     );
+}
+
+/// The `epoch failed` emails in the site's outbox.
+fn failed_emails(site: &Site) -> usize {
+    eml_files(&site.outbox)
+        .iter()
+        .filter(|m| header(m, "Subject").contains("epoch failed"))
+        .count()
+}
+
+#[test]
+fn a_missing_configured_reference_is_told_once_not_at_every_start() {
+    let test = "a_missing_configured_reference_is_told_once_not_at_every_start";
+    let Some(site) = Site::new(test, &wall(0, &[])) else {
+        return;
+    };
+    let (cfg, _) = two_structures(&site);
+    let held = "did not become the reference";
+    let helds = |d: &Daemon| d.log_text().matches(held).count();
+
+    let mut d = site.start(&cfg);
+    d.wait_for(Duration::from_secs(60), "no epoch-failed email", || {
+        failed_emails(&site) == 1
+    });
+    assert_eq!(count(&site, WALL_FAILED), 1);
+    assert_eq!(helds(&d), 1, "{}", d.log_text());
+    d.stop_ok();
+
+    // A restart (an update, a reboot) tries the file again: still missing, and after the same
+    // three attempts it is the failure already recorded, not a new one.
+    let mut d = site.start(&cfg);
+    d.wait_for(
+        Duration::from_secs(60),
+        "the restarted daemon did not conclude on the missing reference",
+        || helds(&d) == 2,
+    );
+    let log = d.log_text();
+    let last = log.lines().rfind(|l| l.contains(held)).unwrap();
+    assert!(last.contains("failed"), "{last}");
+    // Its email would be queued in the transaction that recorded it, before that line.
+    std::thread::sleep(Duration::from_secs(2));
+    assert_eq!(count(&site, WALL_FAILED), 1, "{log}");
+    assert_eq!(
+        failed_emails(&site),
+        1,
+        "a second email for the same missing file"
+    );
+    assert!(d.running(), "{log}");
+    d.stop_ok();
 }
 
 #[test]

@@ -662,6 +662,10 @@ pub enum IngestOutcome {
         file_path: String,
         /// Why it failed, as recorded (`None` when accepted).
         error: Option<String>,
+        /// The file's sidecar, when its values are not the stored epoch's: what it says that
+        /// the stored epoch does not (a stored epoch is never changed, so they are not
+        /// applied). See [`sidecar_not_applied`].
+        sidecar_not_applied: Option<String>,
     },
     /// The points could not be read or fitted; recorded as a failed epoch.
     Failed {
@@ -760,21 +764,25 @@ impl std::fmt::Display for IngestOutcome {
                 epoch_id,
                 status,
                 file_path,
+                sidecar_not_applied,
                 ..
-            } if status == EpochStatus::Accepted.name() => write!(
-                f,
-                "{structure}: already ingested as epoch {epoch_id} ({status}, {file_path}): same content hash, nothing to do"
-            ),
-            IngestOutcome::Duplicate {
-                structure,
-                epoch_id,
-                status,
-                file_path,
-                ..
-            } => write!(
-                f,
-                "{structure}: same content as epoch {epoch_id} ({status}, {file_path}), and it fails the same way again: nothing new stored"
-            ),
+            } => {
+                if status == EpochStatus::Accepted.name() {
+                    write!(
+                        f,
+                        "{structure}: already ingested as epoch {epoch_id} ({status}, {file_path}): same content hash, nothing to do"
+                    )?;
+                } else {
+                    write!(
+                        f,
+                        "{structure}: same content as epoch {epoch_id} ({status}, {file_path}), and it fails the same way again: nothing new stored"
+                    )?;
+                }
+                if let Some(note) = sidecar_not_applied {
+                    write!(f, "\n  {note}")?;
+                }
+                Ok(())
+            }
             IngestOutcome::Failed {
                 structure,
                 epoch_id,
@@ -1227,6 +1235,72 @@ fn years_between(t0: DateTime<Utc>, t: DateTime<Utc>) -> f64 {
     (t - t0).num_milliseconds() as f64 / (365.25 * 86_400_000.0)
 }
 
+/// The outcome of `p`, whose content is the stored epoch `e`'s: nothing is written.
+fn duplicate_of(p: &Prepared, e: EpochRow) -> IngestOutcome {
+    let sidecar_not_applied = sidecar_not_applied(&p.meta, &e);
+    IngestOutcome::Duplicate {
+        structure: p.structure.clone(),
+        epoch_id: e.id,
+        status: e.status,
+        file_path: e.file_path,
+        error: e.error,
+        sidecar_not_applied,
+    }
+}
+
+/// When `meta`'s file has a sidecar whose values are not those of the stored epoch `stored`
+/// of the same content (a corrected water level, a time given after the scan was stored): a
+/// note naming the sidecar and each value that differs, stored and given. `None` without a
+/// sidecar, or when the sidecar says what is stored.
+///
+/// A stored epoch is not changed, so such a sidecar is not applied; the note says so, so that
+/// the correction is not thought done.
+pub fn sidecar_not_applied(meta: &EpochMeta, stored: &EpochRow) -> Option<String> {
+    let (sidecar, _) = meta.sidecar.as_ref()?;
+    let number = |v: Option<f64>| v.map_or("none".to_string(), |x| x.to_string());
+    let text = |v: Option<&str>| v.map_or("none".to_string(), |t| format!("{t:?}"));
+    let mut differ = Vec::new();
+    if meta.time_source == TimeSource::Sidecar {
+        let given = store::ts(meta.acquired_at);
+        if given != stored.acquired_at {
+            differ.push(format!(
+                "acquired_at {given} (stored: {}, from the {})",
+                stored.acquired_at, stored.acquired_at_source
+            ));
+        }
+    }
+    if meta.water_level_m != stored.water_level_m {
+        differ.push(format!(
+            "water_level {} (stored: {})",
+            number(meta.water_level_m),
+            number(stored.water_level_m)
+        ));
+    }
+    if meta.temperature_c != stored.temperature_c {
+        differ.push(format!(
+            "temperature {} (stored: {})",
+            number(meta.temperature_c),
+            number(stored.temperature_c)
+        ));
+    }
+    if meta.notes != stored.notes {
+        differ.push(format!(
+            "notes {} (stored: {})",
+            text(meta.notes.as_deref()),
+            text(stored.notes.as_deref())
+        ));
+    }
+    if differ.is_empty() {
+        return None;
+    }
+    Some(format!(
+        "its sidecar {} says {}: not applied, since epoch {} is stored and a stored epoch is not changed",
+        sidecar.display(),
+        differ.join(", "),
+        stored.id
+    ))
+}
+
 /// Step 2: writes a prepared epoch inside `tx` (which the caller commits).
 pub async fn write(
     tx: &mut StoreTx,
@@ -1237,13 +1311,7 @@ pub async fn write(
     let s = tx
         .upsert_structure(&p.structure, &p.config_json, &now)
         .await?;
-    let duplicate = |e: EpochRow| IngestOutcome::Duplicate {
-        structure: p.structure.clone(),
-        epoch_id: e.id,
-        status: e.status,
-        file_path: e.file_path,
-        error: e.error,
-    };
+    let duplicate = |e: EpochRow| duplicate_of(p, e);
     if let Some(e) = tx.epoch_by_hash(s.id, &p.meta.sha256).await? {
         if e.accepted() || fails_as_before(p, &e) || matches!(p.work, Work::Duplicate(_)) {
             return Ok(duplicate(e));
@@ -1606,13 +1674,7 @@ pub async fn ingest(
 ) -> Result<IngestOutcome, IngestError> {
     let p = prepare(store, cfg, points, meta, opts.reference_points).await?;
     if let Work::Duplicate(e) = &p.work {
-        return Ok(IngestOutcome::Duplicate {
-            structure: p.structure.clone(),
-            epoch_id: e.id,
-            status: e.status.clone(),
-            file_path: e.file_path.clone(),
-            error: e.error.clone(),
-        });
+        return Ok(duplicate_of(&p, e.clone()));
     }
     let mut tx = store.begin(opts.fail_at.clone()).await?;
     let out = write(&mut tx, &p, opts.batch_rows).await?;

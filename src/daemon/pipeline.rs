@@ -517,9 +517,13 @@ impl Pipeline {
                     epoch_id,
                     status,
                     error,
+                    sidecar_not_applied,
                     ..
                 } => {
                     tx.rollback().await?;
+                    if let Some(note) = sidecar_not_applied {
+                        warn!(structure = %self.structure.name, path = %path.display(), epoch = epoch_id, "the same content as a stored epoch: {note}");
+                    }
                     if file_away {
                         self.file_duplicate(path, version, epoch_id, &status, error.as_deref());
                     }

@@ -2,7 +2,8 @@
 //! A scan that failed can be dropped again after a fix, through the real `damwatch run` binary:
 //! a scan whose sidecar is broken is recorded as a failed epoch; dropped again with the sidecar
 //! still broken the same way it stores nothing new; dropped again with the sidecar fixed it is
-//! accepted with the sidecar's values, and the failed epoch stays in the history.
+//! accepted with the sidecar's values, and the failed epoch stays in the history. A corrected
+//! sidecar dropped with the accepted scan is not applied, and the journal says so.
 
 use crate::daemon_support;
 
@@ -62,6 +63,28 @@ fn a_scan_that_failed_is_stored_when_dropped_again_after_a_fix() {
         Duration::from_secs(60),
         "the fixed scan not accepted",
         || site.accepted() == 2,
+    );
+
+    // Once accepted, a corrected sidecar dropped with the same scan is not applied (a stored
+    // epoch is not changed), and the journal says so, value by value.
+    let seen = d.log_text().matches("already processed").count();
+    drop_again(drop, name, &bytes, "{\"water_level\": 101.5}");
+    d.wait_for(
+        Duration::from_secs(60),
+        "the corrected sidecar's drop not processed",
+        || d.log_text().matches("already processed").count() > seen,
+    );
+    let log = d.log_text();
+    let line = log
+        .lines()
+        .find(|l| l.contains("the same content as a stored epoch"))
+        .unwrap_or_else(|| panic!("no warning of the sidecar not applied; log:\n{log}"));
+    assert!(line.contains("WARN"), "{line}");
+    assert!(
+        line.contains(&format!(
+            "{name}.json says water_level 101.5 (stored: 101.25): not applied"
+        )),
+        "{line}"
     );
     d.stop_ok();
     let rows = db.rows(

@@ -382,4 +382,45 @@ fn ingest_files_with_sidecars() {
     let v: Value = serde_json::from_str(&stdout(&o)).unwrap();
     assert_eq!(v["epoch"]["water_level_m"], 231.25);
     assert_eq!(v["epoch"]["notes"], "after rain");
+
+    // The same scan again with the same sidecar: nothing to do, nothing to say of the sidecar.
+    let again = || {
+        damwatch(
+            &cfg,
+            &[
+                "ingest",
+                second.to_str().unwrap(),
+                "--structure",
+                "cli-files",
+            ],
+        )
+    };
+    let o = again();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = stdout(&o);
+    assert!(out.contains("already ingested"), "{out}");
+    assert!(!out.contains("sidecar"), "{out}");
+    // With a corrected sidecar: still nothing written, and the output says the correction was
+    // not applied, value by value, rather than letting it pass for done.
+    std::fs::write(
+        dir.path().join("wall-b.xyz.json"),
+        r#"{"acquired_at": "2026-05-01T09:30:00+02:00", "water_level": 231.5, "notes": "after rain"}"#,
+    )
+    .unwrap();
+    let o = again();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = stdout(&o);
+    assert!(out.contains("already ingested"), "{out}");
+    assert!(
+        out.contains("wall-b.xyz.json says water_level 231.5 (stored: 231.25): not applied"),
+        "{out}"
+    );
+    assert!(!out.contains("acquired_at"), "{out}");
+    assert!(!out.contains("notes"), "{out}");
+    let o = damwatch(
+        &cfg,
+        &["report", "--structure", "cli-files", "--format", "json"],
+    );
+    let v: Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(v["epoch"]["water_level_m"], 231.25);
 }

@@ -367,6 +367,14 @@ impl Digits {
     }
 }
 
+/// The last field of a (trimmed) point line.
+pub(crate) fn last_token(t: &[u8]) -> &[u8] {
+    match t.iter().rposition(|&b| b == b' ' || b == b'\t') {
+        Some(p) => &t[p + 1..],
+        None => t,
+    }
+}
+
 /// What the data lines of a text file looked like so far, for telling a cut last line.
 #[derive(Debug, Clone, Copy, Default)]
 pub(crate) struct LineShape {

@@ -16,7 +16,8 @@ use std::io::{BufRead, BufReader, Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
 use super::ascii::{
-    MAX_LINE_BYTES, TextBlocks, WRITE_BUFFER_BYTES, WriteError, parse_number, show, tokens,
+    LineShape, MAX_LINE_BYTES, TextBlocks, WRITE_BUFFER_BYTES, WriteError, last_token,
+    parse_number, show, tokens, trim,
 };
 use super::{CloudError, Format, PointChunk, PointSource, ScanInfo, SourceInfo, check_finite};
 
@@ -165,6 +166,8 @@ pub struct PlySource {
     left: u64,
     next_index: u64,
     done: bool,
+    /// The vertex lines read so far (ASCII), for telling a last line cut short.
+    shape: LineShape,
 }
 
 #[derive(Debug)]
@@ -249,6 +252,7 @@ impl PlySource {
             left: count,
             next_index: 0,
             done: false,
+            shape: LineShape::default(),
         })
     }
 
@@ -270,7 +274,7 @@ impl PlySource {
                     chunk.xyz.push(read_ascii_record(
                         lines,
                         &self.vertex,
-                        Some(self.xyz_props),
+                        Some((self.xyz_props, &mut self.shape)),
                     )?);
                 }
             }
@@ -588,14 +592,26 @@ fn skip_list(
     r.skip_checked((n as u64).saturating_mul(item.size() as u64), &e.name)
 }
 
-/// Reads one ASCII record (one line) of `e`; returns x, y, z if `xyz_props` is given.
+/// Reads one ASCII record (one line) of `e`; returns x, y, z if `vertex` is given, with the
+/// positions of x, y and z among the properties and the vertex lines so far: a vertex line that
+/// is the file's last, with no line end after it, is refused when it looks cut short (see
+/// [`LineShape`]); a vertex line read is noted in it. (The records of other elements are not
+/// kept, so a cut in them loses nothing.)
 fn read_ascii_record(
     lines: &mut TextBlocks,
     e: &Element,
-    xyz_props: Option<[usize; 3]>,
+    vertex: Option<([usize; 3], &mut LineShape)>,
 ) -> Result<[f64; 3], CloudError> {
+    let (xyz_props, mut shape) = match vertex {
+        Some((xyz, shape)) => (Some(xyz), Some(shape)),
+        None => (None, None),
+    };
+    // A list makes the lines' widths differ: a shorter last line says nothing.
+    if e.props.iter().any(|p| matches!(p.kind, Kind::List { .. })) {
+        shape = None;
+    }
     let (no, line) = loop {
-        match lines.next_line()? {
+        match lines.next_line_end()? {
             None => {
                 let at = lines.line;
                 return Err(lines.error_at(
@@ -606,7 +622,16 @@ fn read_ascii_record(
                     ),
                 ));
             }
-            Some((no, line)) if !super::ascii::trim(line).is_empty() => break (no, line),
+            Some((no, line, ended)) if !trim(line).is_empty() => {
+                let t = trim(line);
+                if !ended
+                    && let Some(shape) = shape.as_deref()
+                    && let Some(why) = shape.cut(tokens(t).count(), last_token(t))
+                {
+                    return Err(lines.error_at(no, why));
+                }
+                break (no, line);
+            }
             Some(_) => {}
         }
     };
@@ -667,7 +692,13 @@ fn read_ascii_record(
     }
     match err {
         Some(why) => Err(lines.error_at(no, why)),
-        None => Ok(p),
+        None => {
+            if let Some(shape) = shape {
+                let t = trim(line);
+                shape.note(tokens(t).count(), last_token(t));
+            }
+            Ok(p)
+        }
     }
 }
 

@@ -22,7 +22,8 @@ use std::io::{Seek, SeekFrom, Write};
 use std::path::Path;
 
 use super::ascii::{
-    LineShape, TextBlocks, WRITE_BUFFER_BYTES, WriteError, parse_number, show, tokens, trim,
+    LineShape, TextBlocks, WRITE_BUFFER_BYTES, WriteError, last_token, parse_number, show, tokens,
+    trim,
 };
 use super::{CloudError, Format, PointChunk, PointSource, ScanInfo, SourceInfo, check_finite};
 
@@ -134,14 +135,6 @@ impl PtsSource {
             self.info.declared_points = Some(self.info.declared_points.unwrap_or(0) + count);
             return Ok(true);
         }
-    }
-}
-
-/// The last field of a (trimmed) point line.
-fn last_token(t: &[u8]) -> &[u8] {
-    match t.iter().rposition(|&b| b == b' ' || b == b'\t') {
-        Some(p) => &t[p + 1..],
-        None => t,
     }
 }
 

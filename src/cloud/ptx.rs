@@ -36,6 +36,7 @@ use std::fs::File;
 use std::io::{BufWriter, Read, Seek, SeekFrom, Write};
 use std::path::Path;
 
+use super::ascii::{LineShape, last_token};
 use super::e57::{WriterScan, part_path};
 use super::{CloudError, Format, PointChunk, PointSource, ScanInfo, SourceInfo, check_finite};
 
@@ -70,6 +71,8 @@ struct LineReader<R> {
     eof: bool,
     /// Number of lines returned so far (the 1-based number of the last line).
     line_no: u64,
+    /// Whether a line end followed the line returned last (`false`: the file ends inside it).
+    ended: bool,
 }
 
 impl<R: Read> LineReader<R> {
@@ -82,6 +85,7 @@ impl<R: Read> LineReader<R> {
             base: 0,
             eof: false,
             line_no: 0,
+            ended: true,
         }
     }
 
@@ -92,11 +96,18 @@ impl<R: Read> LineReader<R> {
 
     /// The next line without its `\n` or `\r\n`, or `None` at the end of the file.
     fn next_line(&mut self) -> Result<Option<&[u8]>, LineError> {
+        Ok(self.next_line_end()?.map(|(line, _)| line))
+    }
+
+    /// [`LineReader::next_line`], and whether a line end followed it (`false`: the file ends
+    /// inside it).
+    fn next_line_end(&mut self) -> Result<Option<(&[u8], bool)>, LineError> {
         let (s, e) = loop {
             let pending = &self.buf[self.start..self.end];
             if let Some(i) = pending.iter().position(|&b| b == b'\n') {
                 let s = self.start;
                 self.start = s + i + 1;
+                self.ended = true;
                 break (s, s + i);
             }
             if pending.len() > MAX_LINE_BYTES + 1 {
@@ -108,6 +119,7 @@ impl<R: Read> LineReader<R> {
                 }
                 let s = self.start;
                 self.start = self.end;
+                self.ended = false;
                 break (s, self.end);
             }
             if self.start > 0 {
@@ -132,7 +144,7 @@ impl<R: Read> LineReader<R> {
         if e - s > MAX_LINE_BYTES {
             return Err(LineError::TooLong);
         }
-        Ok(Some(&self.buf[s..e]))
+        Ok(Some((&self.buf[s..e], self.ended)))
     }
 }
 
@@ -181,8 +193,16 @@ fn line_error(path: &Path, n: u64, e: LineError) -> CloudError {
 }
 
 /// Parses point line `n` (the file's `index`-th point line): `x y z intensity [r g b]`.
-/// Returns the local coordinates.
-fn parse_point(path: &Path, n: u64, line: &[u8], index: u64) -> Result<[f64; 3], CloudError> {
+/// Returns the local coordinates (the intensity and colours are checked, not kept). `shape`:
+/// the point lines so far, for telling a last line (`ended` false: no line end after it) cut
+/// short; this line is noted in it.
+fn parse_point(
+    path: &Path,
+    n: u64,
+    (line, ended): (&[u8], bool),
+    index: u64,
+    shape: &mut LineShape,
+) -> Result<[f64; 3], CloudError> {
     let bad = |reason: String| {
         CloudError::invalid(
             path,
@@ -191,6 +211,14 @@ fn parse_point(path: &Path, n: u64, line: &[u8], index: u64) -> Result<[f64; 3],
         )
     };
     let text = std::str::from_utf8(line).map_err(|_| bad("the line is not text".into()))?;
+    let t = text.trim_ascii().as_bytes();
+    // The count of lines cannot tell a last line cut short: its shape can (see `LineShape`),
+    // by the digits of its last field only. A line has 4 or 7 fields, either is valid, and a
+    // cut that leaves 4 of 7 leaves the point whole (5 or 6 are refused below), so the
+    // widths are not compared: every line is noted as of width 0.
+    if !ended && let Some(why) = shape.cut(0, last_token(t)) {
+        return Err(bad(why));
+    }
     let mut xyz = [0.0; 3];
     let mut count = 0usize;
     for f in text.split_ascii_whitespace() {
@@ -222,6 +250,7 @@ fn parse_point(path: &Path, n: u64, line: &[u8], index: u64) -> Result<[f64; 3],
         )));
     }
     check_finite(path, index, xyz)?;
+    shape.note(0, last_token(t));
     Ok(xyz)
 }
 
@@ -446,6 +475,8 @@ pub struct PtxSource {
     remaining: u64,
     /// Zero-based index of the next point line in the file (for messages).
     cell: u64,
+    /// The point lines read so far.
+    shape: LineShape,
 }
 
 impl std::fmt::Debug for PtxSource {
@@ -502,6 +533,7 @@ impl PtxSource {
             current: 0,
             remaining: 0,
             cell: 0,
+            shape: LineShape::default(),
         })
     }
 }
@@ -550,7 +582,7 @@ impl PointSource for PtxSource {
             while self.remaining > 0 && chunk.xyz.len() < max {
                 let n = reader.line_no + 1;
                 let index = self.cell;
-                let line = match reader.next_line() {
+                let line = match reader.next_line_end() {
                     Ok(Some(l)) => l,
                     Ok(None) => {
                         return Err(CloudError::invalid(
@@ -564,7 +596,7 @@ impl PointSource for PtxSource {
                     }
                     Err(e) => return Err(line_error(path, n, e)),
                 };
-                let local = parse_point(path, n, line, index)?;
+                let local = parse_point(path, n, line, index, &mut self.shape)?;
                 self.remaining -= 1;
                 self.cell += 1;
                 if local == [0.0; 3] {

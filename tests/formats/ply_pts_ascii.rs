@@ -776,6 +776,81 @@ fn a_text_file_cut_inside_its_last_line_is_refused_and_one_only_missing_its_line
     );
 }
 
+#[test]
+fn ply_and_ptx_text_cut_inside_their_last_point_line_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let cut = "the file ends inside this line";
+    // Their counts hold (the cut is inside the last line, which is still there): the shape of
+    // the last line tells it, as for PTS and plain text.
+    let ply = |n: usize, body: &[u8]| {
+        let mut b = format!(
+            "ply\nformat ascii 1.0\nelement vertex {n}\nproperty float x\nproperty float y\n\
+             property float z\nproperty float intensity\nend_header\n"
+        )
+        .into_bytes();
+        b.extend_from_slice(body);
+        b
+    };
+    let line = b"1.2500 -2.5000 3.7500 0.5000\n";
+    let mut body = line.repeat(150);
+    body.extend_from_slice(b"1.2500 -2.5000 3.7500 0.5");
+    assert_error(
+        &write_bytes(d, "digits.ply", &ply(151, &body)),
+        &[
+            "digits.ply",
+            cut,
+            "\"0.5\" has 1 digit after the decimal point",
+        ],
+    );
+    let mut body = line.repeat(150);
+    body.extend_from_slice(b"1.2500 -2.5000 3.7500 0.5000");
+    assert_eq!(
+        read_all(&write_bytes(d, "whole.ply", &ply(151, &body)))
+            .unwrap()
+            .len(),
+        151,
+        "a whole last line without a line end is read"
+    );
+
+    // PTX: one scan of 151 × 1 points, identity pose, `x y z intensity` lines.
+    let ptx = |body: &[u8]| {
+        let mut b =
+            b"151\n1\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n".to_vec();
+        b.extend_from_slice(body);
+        b
+    };
+    let mut body = line.repeat(150);
+    body.extend_from_slice(b"1.2500 -2.5000 3.7500 0.5");
+    assert_error(
+        &write_bytes(d, "digits.ptx", &ptx(&body)),
+        &[
+            "digits.ptx",
+            "line 161",
+            cut,
+            "\"0.5\" has 1 digit after the decimal point",
+        ],
+    );
+    let mut body = line.repeat(150);
+    body.extend_from_slice(b"1.2500 -2.5000 3.7500 0.5000");
+    assert_eq!(
+        read_all(&write_bytes(d, "whole.ptx", &ptx(&body)))
+            .unwrap()
+            .len(),
+        151,
+        "a whole last line without a line end is read"
+    );
+    // With its line end, a last line is complete whatever its digits.
+    let mut body = line.repeat(150);
+    body.extend_from_slice(b"1.2500 -2.5000 3.7500 0.5\n");
+    assert_eq!(
+        read_all(&write_bytes(d, "ended.ptx", &ptx(&body)))
+            .unwrap()
+            .len(),
+        151
+    );
+}
+
 // ---------------------------------------------------------------------------------------------
 // Property tests: arbitrary and mutated bytes give points or an error, never a panic.
 

@@ -69,7 +69,7 @@ struct Folder {
     /// looked at again at every rescan).
     armed: bool,
     /// Its complete files not processed yet, oldest first (see [`order_key`]).
-    waiting: std::collections::BTreeSet<(chrono::DateTime<chrono::Utc>, PathBuf)>,
+    waiting: Waiting,
     /// Its configured reference, while it could not be taken: none of its files is processed
     /// meanwhile (the first of them would become the reference).
     held: Option<HeldReference>,
@@ -100,15 +100,36 @@ impl Folder {
             None => !self.waiting.is_empty(),
         }
     }
+}
 
-    /// Adds files the settler handed out to those waiting (a file already waiting is not
-    /// added twice, even when it changed meanwhile: it is read as it is then).
-    fn queue(&mut self, ready: Vec<PathBuf>) {
-        for p in ready {
-            if !self.waiting.iter().any(|(_, w)| *w == p) {
-                self.waiting.insert(order_key(&p));
+/// A folder's complete files not processed yet, in the order of their [`order_key`].
+#[derive(Debug, Default)]
+struct Waiting {
+    order: std::collections::BTreeSet<OrderKey>,
+    /// The files in `order`.
+    queued: std::collections::HashSet<PathBuf>,
+}
+
+impl Waiting {
+    /// Adds files the settler handed out, with their order keys. A file already waiting is not
+    /// added twice, even when it changed meanwhile (another key): it is read as it is then.
+    fn add(&mut self, ready: Vec<OrderKey>) {
+        for key in ready {
+            if self.queued.insert(key.1.clone()) {
+                self.order.insert(key);
             }
         }
+    }
+
+    /// Takes the first file: the oldest.
+    fn pop_first(&mut self) -> Option<PathBuf> {
+        let (_, p) = self.order.pop_first()?;
+        self.queued.remove(&p);
+        Some(p)
+    }
+
+    fn is_empty(&self) -> bool {
+        self.order.is_empty()
     }
 }
 
@@ -378,9 +399,13 @@ fn folder_io_problem<R>(drop: &Path, what: &str, outcome: &Outcome<R>) {
     }
 }
 
+/// Where a waiting file stands in its folder's queue: a time, then the path.
+type OrderKey = (chrono::DateTime<chrono::Utc>, PathBuf);
+
 /// Oldest first: the time in the name, else the mtime (the sidecar's time is read later, by
-/// the pipeline; ordering by it would need every sidecar parsed here).
-fn order_key(p: &Path) -> (chrono::DateTime<chrono::Utc>, PathBuf) {
+/// the pipeline; ordering by it would need every sidecar parsed here). It looks at the file:
+/// called off the loop, with the settler.
+fn order_key(p: &Path) -> OrderKey {
     let t = p
         .file_name()
         .and_then(|n| n.to_str())
@@ -994,14 +1019,16 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
             }
             _ = check.tick() => {
                 for f in folders.iter_mut() {
-                    let ready = match f.settler.run(FOLDER_IO_LIMIT, |s| s.ready(Instant::now())).await {
+                    let ready = match f.settler.run(FOLDER_IO_LIMIT, |s| {
+                        s.ready(Instant::now()).iter().map(|p| order_key(p)).collect()
+                    }).await {
                         Outcome::Done(r) => r,
                         other => {
                             folder_io_problem(&f.drop, "checking the files of", &other);
                             continue;
                         }
                     };
-                    f.queue(ready);
+                    f.waiting.add(ready);
                 }
             }
             Some(ev) = ev_rx.recv() => {
@@ -1054,7 +1081,7 @@ pub async fn run(config: Config, shutdown: impl Future<Output = ()>) -> anyhow::
                     wake.notify_one();
                     continue;
                 }
-                let Some((_, p)) = f.waiting.pop_first() else { continue };
+                let Some(p) = f.waiting.pop_first() else { continue };
                 // The sidecar it has now is the one its epoch gets: only one that arrives
                 // after this is late (see `watcher`). Not noted (the folder hangs): a sidecar
                 // that arrived while the file waited may be warned about as late.
@@ -1212,6 +1239,28 @@ mod tests {
             text.push_str(&format!("expect_every = \"{e}\"\n"));
         }
         Config::from_toml(&text, Path::new("/etc/damwatch/damwatch.toml")).unwrap()
+    }
+
+    #[test]
+    fn waiting_files_come_oldest_first_and_once_until_taken() {
+        let at = |h: u32| chrono::DateTime::from_timestamp(i64::from(h) * 3600, 0).unwrap();
+        let (a, b, c) = (
+            PathBuf::from("d/a"),
+            PathBuf::from("d/b"),
+            PathBuf::from("d/c"),
+        );
+        let mut w = Waiting::default();
+        w.add(vec![(at(3), a.clone()), (at(1), b.clone())]);
+        // `a` again, changed meanwhile (another time): it keeps its place, not a second one.
+        w.add(vec![(at(0), a.clone()), (at(2), c.clone())]);
+        assert_eq!(w.pop_first(), Some(b.clone()));
+        assert_eq!(w.pop_first(), Some(c));
+        // Taken, a file can wait again.
+        w.add(vec![(at(5), b.clone())]);
+        assert_eq!(w.pop_first(), Some(a));
+        assert_eq!(w.pop_first(), Some(b));
+        assert_eq!(w.pop_first(), None);
+        assert!(w.is_empty());
     }
 
     #[test]

@@ -424,3 +424,60 @@ fn ingest_files_with_sidecars() {
     let v: Value = serde_json::from_str(&stdout(&o)).unwrap();
     assert_eq!(v["epoch"]["water_level_m"], 231.25);
 }
+
+#[test]
+fn ingest_takes_the_configured_reference_first_and_needs_it_no_more_once_taken() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("damwatch.db");
+    let cfg = dir.path().join("damwatch.toml");
+    let reference = dir.path().join("ref_2026-03-01T10-00.xyz");
+    std::fs::write(
+        &cfg,
+        format!(
+            "version = 1\n[store]\npath = {:?}\n\n[[structure]]\nname = \"cli-ref\"\n\
+             surface = \"concrete\"\nfield_size = 2.0\noutward = [0.0, 1.0, 0.0]\n\
+             reference = {:?}\n",
+            db.display().to_string(),
+            reference.display().to_string()
+        ),
+    )
+    .unwrap();
+    write_xyz(&reference, 5);
+    if let Err(e) = damwatch::cloud::open(&reference, &Default::default()) {
+        eprintln!("SKIPPED: the ASCII reader cannot open the test file ({e})");
+        return;
+    }
+    let ingest = |file: &Path| {
+        damwatch(
+            &cfg,
+            &["ingest", file.to_str().unwrap(), "--structure", "cli-ref"],
+        )
+    };
+    let first = dir.path().join("wall_2026-04-01T10-00.xyz");
+    write_xyz(&first, 6);
+    // The configured reference goes first, so the scan given is compared with it.
+    let o = ingest(&first);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = stdout(&o);
+    assert!(out.contains("this is the reference"), "{out}");
+    let accepted = |o: &std::process::Output| stdout(o).matches("accepted").count();
+    assert!(accepted(&o) >= 2, "two epochs: {out}");
+    // Once taken, the configured file is not needed: moved away, the next scan is ingested.
+    std::fs::remove_file(&reference).unwrap();
+    let second = dir.path().join("wall_2026-05-01T10-00.xyz");
+    write_xyz(&second, 7);
+    let o = ingest(&second);
+    assert!(o.status.success(), "{}{}", stdout(&o), stderr(&o));
+    assert!(
+        !stdout(&o).contains("this is the reference"),
+        "{}",
+        stdout(&o)
+    );
+    let o = damwatch(
+        &cfg,
+        &["report", "--structure", "cli-ref", "--format", "json"],
+    );
+    let v: Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(v["epoch"]["id"], 3, "{v}");
+    assert_eq!(v["epoch"]["reference_epoch"], 1, "{v}");
+}

@@ -792,9 +792,13 @@ fn ply_and_ptx_text_cut_inside_their_last_point_line_are_refused() {
         b.extend_from_slice(body);
         b
     };
-    let line = b"1.2500 -2.5000 3.7500 0.5000\n";
-    let mut body = line.repeat(150);
-    body.extend_from_slice(b"1.2500 -2.5000 3.7500 0.5");
+    // 150 lines of 4 decimals in their last field, then `last` without a line end.
+    let with_last = |last: &[u8]| {
+        let mut b = b"1.2500 -2.5000 3.7500 0.5000\n".repeat(150);
+        b.extend_from_slice(last);
+        b
+    };
+    let body = with_last(b"1.2500 -2.5000 3.7500 0.5");
     assert_error(
         &write_bytes(d, "digits.ply", &ply(151, &body)),
         &[
@@ -803,8 +807,7 @@ fn ply_and_ptx_text_cut_inside_their_last_point_line_are_refused() {
             "\"0.5\" has 1 digit after the decimal point",
         ],
     );
-    let mut body = line.repeat(150);
-    body.extend_from_slice(b"1.2500 -2.5000 3.7500 0.5000");
+    let body = with_last(b"1.2500 -2.5000 3.7500 0.5000");
     assert_eq!(
         read_all(&write_bytes(d, "whole.ply", &ply(151, &body)))
             .unwrap()
@@ -820,8 +823,7 @@ fn ply_and_ptx_text_cut_inside_their_last_point_line_are_refused() {
         b.extend_from_slice(body);
         b
     };
-    let mut body = line.repeat(150);
-    body.extend_from_slice(b"1.2500 -2.5000 3.7500 0.5");
+    let body = with_last(b"1.2500 -2.5000 3.7500 0.5");
     assert_error(
         &write_bytes(d, "digits.ptx", &ptx(&body)),
         &[
@@ -831,8 +833,7 @@ fn ply_and_ptx_text_cut_inside_their_last_point_line_are_refused() {
             "\"0.5\" has 1 digit after the decimal point",
         ],
     );
-    let mut body = line.repeat(150);
-    body.extend_from_slice(b"1.2500 -2.5000 3.7500 0.5000");
+    let body = with_last(b"1.2500 -2.5000 3.7500 0.5000");
     assert_eq!(
         read_all(&write_bytes(d, "whole.ptx", &ptx(&body)))
             .unwrap()
@@ -841,8 +842,7 @@ fn ply_and_ptx_text_cut_inside_their_last_point_line_are_refused() {
         "a whole last line without a line end is read"
     );
     // With its line end, a last line is complete whatever its digits.
-    let mut body = line.repeat(150);
-    body.extend_from_slice(b"1.2500 -2.5000 3.7500 0.5\n");
+    let body = with_last(b"1.2500 -2.5000 3.7500 0.5\n");
     assert_eq!(
         read_all(&write_bytes(d, "ended.ptx", &ptx(&body)))
             .unwrap()

@@ -1258,8 +1258,10 @@ fn hash_or_key(path: &Path) -> (String, u64) {
 }
 
 /// The content key of a file whose bytes cannot be read: its path and what identifies the
-/// version of the file there (device, inode, size, modification time), or `absent` when there
-/// is no file, or the error's kind when even its metadata cannot be read.
+/// version of the file there (device, inode, size, modification and change time: a file
+/// created anew can get a freed inode number and a preserved modification time, not an old
+/// change time), or `absent` when there is no file, or the error's kind when even its metadata
+/// cannot be read.
 ///
 /// So the same unreadable file is one failed epoch however often it is tried (the configured
 /// reference that is missing is tried again at every start: one `epoch failed` email, not one a
@@ -1269,12 +1271,14 @@ fn unreadable_key(path: &Path) -> String {
     use std::os::unix::fs::MetadataExt as _;
     let version = match std::fs::metadata(path) {
         Ok(m) => format!(
-            "{}:{}:{}:{}.{:09}",
+            "{}:{}:{}:{}.{:09}:{}.{:09}",
             m.dev(),
             m.ino(),
             m.len(),
             m.mtime(),
-            m.mtime_nsec()
+            m.mtime_nsec(),
+            m.ctime(),
+            m.ctime_nsec()
         ),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => "absent".to_string(),
         Err(e) => format!("no-metadata-{:?}", e.kind()),

@@ -694,8 +694,8 @@ fn read_ascii_record(
         Some(why) => Err(lines.error_at(no, why)),
         None => {
             if let Some(shape) = shape {
-                let t = trim(line);
-                shape.note(tokens(t).count(), last_token(t));
+                // Without lists, a line read has one value per property.
+                shape.note(e.props.len(), last_token(trim(line)));
             }
             Ok(p)
         }

@@ -1035,7 +1035,10 @@ pub fn check_config(path: &Path) -> anyhow::Result<()> {
              monitor {name} until this is corrected (it looks again at every rescan)"
         );
     }
-    print!("{}", c.summary_noting(&unmonitored));
+    use std::io::Write as _;
+    std::io::stdout()
+        .lock()
+        .write_all(c.summary_noting(&unmonitored).as_bytes())?;
     Ok(())
 }
 

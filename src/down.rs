@@ -364,7 +364,7 @@ pub fn run_notify_down(config: &Path, args: &NotifyDownArgs) -> anyhow::Result<(
         .enable_all()
         .build()?;
     let text = rt.block_on(notify_down(&cfg, args, problem.as_ref(), Utc::now()))?;
-    println!("{text}");
+    crate::print_out(&format!("{text}\n"))?;
     Ok(())
 }
 

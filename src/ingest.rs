@@ -2021,7 +2021,7 @@ pub fn run_ingest(config: &Path, args: &IngestArgs) -> anyhow::Result<()> {
         let outcomes = outcomes?;
         let mut failed = None;
         for o in &outcomes {
-            println!("{o}");
+            crate::print_out(&format!("{o}\n"))?;
             match o {
                 IngestOutcome::Failed { epoch_id, .. } => failed = Some(*epoch_id),
                 // Failing again as the stored epoch did: still a failure to the caller.
@@ -2068,13 +2068,13 @@ pub fn run_rebaseline(config: &Path, args: &RebaselineArgs) -> anyhow::Result<()
         .await;
         store.close().await;
         let (epoch, (id, old)) = r?;
-        println!(
-            "{}: epoch {} is the reference now (was {}); rebaseline {id} recorded by {by}: {}",
+        crate::print_out(&format!(
+            "{}: epoch {} is the reference now (was {}); rebaseline {id} recorded by {by}: {}\n",
             args.structure,
             epoch,
             old.map_or("none".to_string(), |o| o.to_string()),
             args.reason.trim()
-        );
+        ))?;
         Ok(())
     })?
 }

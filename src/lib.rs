@@ -27,3 +27,15 @@ pub mod render;
 pub mod simulate;
 pub mod store;
 pub mod trend;
+
+/// Writes a command's `text` to standard output. A reader that stopped reading
+/// (`damwatch backup … | head -1`) is not an error: nobody is left to tell. Other write errors
+/// are (a full disk under `> file`).
+pub fn print_out(text: &str) -> std::io::Result<()> {
+    use std::io::Write as _;
+    let mut out = std::io::stdout().lock();
+    match out.write_all(text.as_bytes()).and_then(|()| out.flush()) {
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+        r => r,
+    }
+}

@@ -122,6 +122,37 @@ fn needs_config_file(command: &Command) -> bool {
     }
 }
 
+/// Commands whose only writes to a pipe or socket are their output on stdout (no email, no
+/// daemon; the files they write are not pipes): for them a broken pipe means that whoever read
+/// the output stopped reading.
+fn only_prints(command: &Command) -> bool {
+    matches!(
+        command,
+        Command::Analyze(_)
+            | Command::Simulate(_)
+            | Command::Info(_)
+            | Command::Report(_)
+            | Command::Trend(_)
+            | Command::Export(_)
+            | Command::Alerts(_)
+            | Command::Status(_)
+            | Command::CheckConfig
+            | Command::PrintConfig
+    )
+}
+
+/// True when `e` comes from a write to a pipe whose reader is gone (`damwatch report | head`):
+/// not a failure of the command, so it ends quietly, as other command-line tools do.
+fn closed_output(e: &anyhow::Error) -> bool {
+    use std::io::ErrorKind::BrokenPipe;
+    e.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .is_some_and(|io| io.kind() == BrokenPipe)
+            || c.downcast_ref::<serde_json::Error>()
+                .is_some_and(|j| j.io_error_kind() == Some(BrokenPipe))
+    })
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     tracing_subscriber::fmt()
@@ -185,12 +216,17 @@ fn main() -> ExitCode {
         Command::Backup(a) => damwatch::store::backup::run_backup(&config, a),
         Command::NotifyDown(a) => damwatch::down::run_notify_down(&config, a),
         Command::PrintConfig => {
-            print!("{}", damwatch::config::EXAMPLE);
-            Ok(())
+            use std::io::Write as _;
+            std::io::stdout()
+                .lock()
+                .write_all(damwatch::config::EXAMPLE.as_bytes())
+                .map_err(anyhow::Error::from)
         }
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
+        // `damwatch report | head`: the reader has what it wanted.
+        Err(e) if only_prints(&cli.command) && closed_output(&e) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("damwatch: {e:#}");
             if matches!(cli.command, Command::Run)

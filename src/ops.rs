@@ -416,11 +416,15 @@ pub fn run_status_check(config: &Path, not_found: Option<String>) -> u8 {
     });
     match r.and_then(|r| r) {
         Ok((code, text)) => {
-            print!("{text}");
+            // The exit status is the answer; text its reader cannot take changes nothing.
+            let _ = crate::print_out(&text);
             code
         }
         Err(e) => {
-            println!("DAMWATCH UNKNOWN - {}", format!("{e:#}").replace('\n', " "));
+            let _ = crate::print_out(&format!(
+                "DAMWATCH UNKNOWN - {}\n",
+                format!("{e:#}").replace('\n', " ")
+            ));
             3
         }
     }
@@ -1672,7 +1676,7 @@ pub async fn test_email(cfg: &Config, args: &TestEmailArgs) -> anyhow::Result<St
 pub fn run_test_email(config: &Path, args: &TestEmailArgs) -> anyhow::Result<()> {
     let cfg = Config::load(config)?;
     let text = block_on(test_email(&cfg, args))??;
-    println!("{text}");
+    crate::print_out(&format!("{text}\n"))?;
     Ok(())
 }
 

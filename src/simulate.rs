@@ -1939,7 +1939,7 @@ pub fn run(args: &SimulateArgs) -> anyhow::Result<()> {
     let spec = args.spec()?;
     let sim = spec.prepare()?;
     if args.print_spec {
-        println!("{}", serde_json::to_string_pretty(sim.spec())?);
+        crate::print_out(&format!("{}\n", serde_json::to_string_pretty(sim.spec())?))?;
         return Ok(());
     }
     let Some(out) = &args.out else {
@@ -1950,8 +1950,8 @@ pub fn run(args: &SimulateArgs) -> anyhow::Result<()> {
     let truth = sim.write(out, format)?;
     let secs = started.elapsed().as_secs_f64();
     let counts = truth.counts.unwrap_or_default();
-    println!(
-        "wrote {} points ({} surface, {} vegetation, {} birds) to {} in {:.2} s ({:.1} M points/s); truth in {}",
+    crate::print_out(&format!(
+        "wrote {} points ({} surface, {} vegetation, {} birds) to {} in {:.2} s ({:.1} M points/s); truth in {}\n",
         counts.total,
         counts.surface,
         counts.vegetation,
@@ -1960,6 +1960,6 @@ pub fn run(args: &SimulateArgs) -> anyhow::Result<()> {
         secs,
         counts.total as f64 / secs.max(1e-9) / 1e6,
         truth_path(out).display()
-    );
+    ))?;
     Ok(())
 }

@@ -457,7 +457,11 @@ pub fn run_backup(config: &Path, args: &BackupArgs) -> anyhow::Result<()> {
                 anyhow::bail!("{}: no such file", copy.display());
             }
             let s = check_copy(copy).await?;
-            println!("{}: integrity ok ({})", copy.display(), s.holds());
+            crate::print_out(&format!(
+                "{}: integrity ok ({})\n",
+                copy.display(),
+                s.holds()
+            ))?;
             return Ok(());
         }
         let (_, store) = super::report::open_configured(config, false).await?;
@@ -469,14 +473,14 @@ pub fn run_backup(config: &Path, args: &BackupArgs) -> anyhow::Result<()> {
             )
         })?;
         store.close().await;
-        println!(
-            "backup written: {} ({}); integrity ok; {:.1} s",
+        crate::print_out(&format!(
+            "backup written: {} ({}); integrity ok; {:.1} s\n",
             s.path.display(),
             s.holds(),
             started.elapsed().as_secs_f64()
-        );
+        ))?;
         for r in &s.removed {
-            println!("removed the older copy {}", r.display());
+            crate::print_out(&format!("removed the older copy {}\n", r.display()))?;
         }
         Ok(())
     })?

@@ -413,7 +413,7 @@ pub async fn report(
             } else {
                 Value::Array(reports.iter().map(|r| r.to_json()).collect())
             };
-            serde_json::to_writer_pretty(&mut *out, &v).map_err(std::io::Error::other)?;
+            serde_json::to_writer_pretty(&mut *out, &v).map_err(std::io::Error::from)?;
             writeln!(out)?;
         }
         OutputFormat::Table => {
@@ -637,7 +637,7 @@ pub fn write_trends(
                 "reference_epoch": reference,
                 "fields": fields,
             });
-            serde_json::to_writer_pretty(&mut *out, &v).map_err(std::io::Error::other)?;
+            serde_json::to_writer_pretty(&mut *out, &v).map_err(std::io::Error::from)?;
             writeln!(out)?;
         }
         OutputFormat::Csv => {
@@ -882,14 +882,14 @@ pub async fn export(
                         write!(out, ",")?;
                     }
                     first_feature = false;
-                    serde_json::to_writer(&mut *out, &feature).map_err(std::io::Error::other)?;
+                    serde_json::to_writer(&mut *out, &feature).map_err(std::io::Error::from)?;
                 }
             }
         }
     }
     if args.format == ExportFormat::Geojson {
         write!(out, "],\"name\":")?;
-        serde_json::to_writer(&mut *out, &s.name).map_err(std::io::Error::other)?;
+        serde_json::to_writer(&mut *out, &s.name).map_err(std::io::Error::from)?;
         writeln!(out, ",\"type\":\"FeatureCollection\"}}")?;
     }
     Ok(())
@@ -957,18 +957,7 @@ pub fn run_trend(config: &std::path::Path, args: &TrendArgs) -> anyhow::Result<(
         let (s, reference, trends) =
             field_trends(&store, &args.structure, args.metric, args.field.as_deref()).await?;
         store.close().await;
-        {
-            let stdout = std::io::stdout();
-            let mut out = stdout.lock();
-            write_trends(
-                &mut out,
-                &s.name,
-                reference,
-                args.metric,
-                args.format,
-                &trends,
-            )?;
-        }
+        // The plot first: output cut short by its reader (`| head`) does not lose it.
         if let Some(path) = &args.plot {
             let series = plot_series(&trends, 8);
             let title = format!("{}: {}", s.name, args.metric.name());
@@ -979,6 +968,16 @@ pub fn run_trend(config: &std::path::Path, args: &TrendArgs) -> anyhow::Result<(
             std::fs::write(path, png)
                 .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", path.display()))?;
         }
+        let stdout = std::io::stdout();
+        let mut out = stdout.lock();
+        write_trends(
+            &mut out,
+            &s.name,
+            reference,
+            args.metric,
+            args.format,
+            &trends,
+        )?;
         Ok(())
     })?
 }

@@ -15,6 +15,22 @@ pub fn damwatch(config: &Path, args: &[&str]) -> Output {
         .unwrap()
 }
 
+/// [`damwatch`] with its standard output a pipe whose reader is gone before it writes (as
+/// `damwatch report | head` once `head` has its lines): every write to it fails.
+pub fn damwatch_into_closed_pipe(config: &Path, args: &[&str]) -> Output {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_damwatch"))
+        .arg("--config")
+        .arg(config)
+        .args(args)
+        .env_remove("RUST_LOG")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    child.wait_with_output().unwrap()
+}
+
 /// Standard output as text.
 pub fn stdout(o: &Output) -> String {
     String::from_utf8_lossy(&o.stdout).into_owned()

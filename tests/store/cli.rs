@@ -10,7 +10,7 @@ use crate::store_support;
 
 use std::path::{Path, PathBuf};
 
-use cli_support::{damwatch, stderr, stdout};
+use cli_support::{damwatch, damwatch_into_closed_pipe, stderr, stdout};
 use damwatch::ingest::{self, IngestOptions, IngestOutcome};
 use serde_json::Value;
 use store_support::{Wall, epoch, meta, still, structure};
@@ -480,4 +480,44 @@ fn ingest_takes_the_configured_reference_first_and_needs_it_no_more_once_taken()
     let v: Value = serde_json::from_str(&stdout(&o)).unwrap();
     assert_eq!(v["epoch"]["id"], 3, "{v}");
     assert_eq!(v["epoch"]["reference_epoch"], 1, "{v}");
+}
+
+#[test]
+fn output_its_reader_stopped_reading_ends_quietly_and_real_errors_still_fail() {
+    let (_dir, cfg) = setup();
+    for args in [
+        &["report", "--structure", "cli-wall"][..],
+        &["report", "--structure", "cli-wall", "--format", "json"],
+        &["trend", "--structure", "cli-wall"],
+        &["export", "--structure", "cli-wall", "--format", "csv"],
+        &["status"],
+        &["alerts", "list"],
+        &["check-config"],
+        &["print-config"],
+        &[
+            "simulate",
+            "--kind",
+            "wall",
+            "--size",
+            "4x2",
+            "--print-spec",
+        ],
+    ] {
+        let o = damwatch_into_closed_pipe(&cfg, args);
+        assert!(
+            o.status.success() && stderr(&o).is_empty(),
+            "damwatch {args:?}: {}: {}",
+            o.status,
+            stderr(&o)
+        );
+    }
+    // `status --check` answers by its exit status, whoever reads its line.
+    let code = damwatch(&cfg, &["status", "--check"]).status.code();
+    let o = damwatch_into_closed_pipe(&cfg, &["status", "--check"]);
+    assert_eq!(o.status.code(), code, "{}", stderr(&o));
+    assert!(stderr(&o).is_empty(), "{}", stderr(&o));
+    // Only the closed output is forgiven: an error of the command itself still fails, said.
+    let o = damwatch_into_closed_pipe(&cfg, &["report", "--structure", "nope"]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("nope"), "{}", stderr(&o));
 }

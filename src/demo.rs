@@ -564,11 +564,11 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
     std::fs::write(&cfg_path, config_text(&root))
         .with_context(|| format!("writing {}", cfg_path.display()))?;
 
-    println!(
-        "Simulating {} monthly epochs of 2026 for {WALL} and {SLOPE} in {} ...",
+    crate::print_out(&format!(
+        "Simulating {} monthly epochs of 2026 for {WALL} and {SLOPE} in {} ...\n",
         args.epochs,
         root.display()
-    );
+    ))?;
     let corrupt_after = args.epochs / 2;
     for m in 0..args.epochs {
         let w = wall_spec(m, args.small)?;
@@ -591,26 +591,29 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         expected.entry(WALL).or_default().push(wn);
         expected.entry(SLOPE).or_default().push(sn);
     }
-    println!(
+    crate::print_out(&format!(
         "Simulated in {:.1} s. Running the daemon on {} \
-         (its warning about the truncated file is part of the demo) ...",
+         (its warning about the truncated file is part of the demo) ...\n",
         started.elapsed().as_secs_f64(),
         cfg_path.display()
-    );
+    ))?;
     let config = Config::load(&cfg_path)?;
     let db = config.store.path.clone();
     let rt = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     rt.block_on(async {
         let t = Instant::now();
         run_daemon(config, &db, &expected, Duration::from_secs(args.timeout_s)).await?;
-        println!(
-            "The daemon processed every file in {:.1} s.",
+        crate::print_out(&format!(
+            "The daemon processed every file in {:.1} s.\n",
             t.elapsed().as_secs_f64()
-        );
+        ))?;
         let stdout = std::io::stdout();
         let mut out = stdout.lock();
         summary(&root, &db, &mut out).await
     })?;
-    println!("\nDemo done in {:.1} s.", started.elapsed().as_secs_f64());
+    crate::print_out(&format!(
+        "\nDemo done in {:.1} s.\n",
+        started.elapsed().as_secs_f64()
+    ))?;
     Ok(())
 }

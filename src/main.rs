@@ -138,6 +138,8 @@ fn only_prints(command: &Command) -> bool {
             | Command::Status(_)
             | Command::CheckConfig
             | Command::PrintConfig
+            // Its daemon sends no email: the demo's transport writes files.
+            | Command::Demo(_)
     )
 }
 

@@ -446,7 +446,7 @@ impl Pipeline {
         // The version about to be processed: only that one is filed away afterwards.
         let version = ingest::file_stamp(path);
         let prep = match set_aside {
-            Some(stops) => set_aside_prep(path, stops, file_away),
+            Some(stops) => set_aside_prep(path, stops, file_away).await,
             None => match self.prepare(path).await? {
                 Ok(prep) => prep,
                 Err(Later::Changed(reason)) => return Ok(FileOutcome::Changed { reason }),
@@ -613,10 +613,10 @@ impl Pipeline {
 
     /// A file that cannot be processed: [`Later::Unread`] while the operating system failed
     /// the read and attempts remain, otherwise the failed epoch to record.
-    fn not_processed(&self, path: &Path, e: &ingest::IngestError) -> Result<Prep, Later> {
+    async fn not_processed(&self, path: &Path, e: &ingest::IngestError) -> Result<Prep, Later> {
         let reason = e.to_string();
         if e.os_error().is_none() {
-            return Ok(unreadable(path, reason));
+            return Ok(unreadable(path, reason).await);
         }
         let attempt = self.read_failures.count(path);
         if attempt < READ_ATTEMPTS {
@@ -625,7 +625,8 @@ impl Pipeline {
         Ok(unreadable(
             path,
             format!("{reason} (read {attempt} times, one rescan apart)"),
-        ))
+        )
+        .await)
     }
 
     async fn prepare_once(&self, path: &Path) -> anyhow::Result<Result<Prep, Later>> {
@@ -639,13 +640,13 @@ impl Pipeline {
         .await
         {
             Ok(Ok(v)) => v,
-            Ok(Err(e)) => return Ok(self.not_processed(path, &e)),
-            Err(e) => return Ok(Ok(unreadable(path, worker_failed("reading", e)?))),
+            Ok(Err(e)) => return Ok(self.not_processed(path, &e).await),
+            Err(e) => return Ok(Ok(unreadable(path, worker_failed("reading", e)?).await)),
         };
         let reads = match ingest::prepare_reads(&self.store, &self.structure, &meta.sha256).await {
             Ok(r) => r,
             Err(ingest::IngestError::Store(e)) => return Err(e.into()),
-            Err(e) => return Ok(self.not_processed(path, &e)),
+            Err(e) => return Ok(self.not_processed(path, &e).await),
         };
         let cfg = self.structure.clone();
         let checked = self.checked_reference.clone();
@@ -674,8 +675,8 @@ impl Pipeline {
             // The machine's fault (no room for the temporary copy): not the file's, so it is
             // not failed but stays and is retried, as after a database error.
             Ok(Err(e @ ingest::IngestError::System(_))) => Err(e.into()),
-            Ok(Err(e)) => Ok(self.not_processed(path, &e)),
-            Err(e) => Ok(Ok(unreadable(path, worker_failed("processing", e)?))),
+            Ok(Err(e)) => Ok(self.not_processed(path, &e).await),
+            Err(e) => Ok(Ok(unreadable(path, worker_failed("processing", e)?).await)),
         }
     }
 
@@ -1229,8 +1230,8 @@ fn worker_failed(what: &str, e: tokio::task::JoinError) -> anyhow::Result<String
 /// death's row, so that the same file dropped again after a fix is processed rather than taken
 /// for this epoch, and set aside again (quarantined, with its own failed epoch) if it still
 /// kills the daemon.
-fn set_aside_prep(path: &Path, stops: &[Stop], dropped: bool) -> Prep {
-    let (sha256, size) = hash_or_key(path);
+async fn set_aside_prep(path: &Path, stops: &[Stop], dropped: bool) -> Prep {
+    let (sha256, size) = hash_or_key(path).await;
     let first = stops.first().map_or(0, |s| s.id);
     Prep::Unreadable {
         sha256: format!("set-aside:{sha256}:{first}"),
@@ -1239,8 +1240,8 @@ fn set_aside_prep(path: &Path, stops: &[Stop], dropped: bool) -> Prep {
     }
 }
 
-fn unreadable(path: &Path, reason: String) -> Prep {
-    let (sha256, size) = hash_or_key(path);
+async fn unreadable(path: &Path, reason: String) -> Prep {
+    let (sha256, size) = hash_or_key(path).await;
     Prep::Unreadable {
         sha256,
         size,
@@ -1249,12 +1250,20 @@ fn unreadable(path: &Path, reason: String) -> Prep {
 }
 
 /// The content hash and size of a file to be recorded as failed; a file unreadable even for
-/// hashing is keyed by [`unreadable_key`] instead.
-fn hash_or_key(path: &Path) -> (String, u64) {
-    ingest::hash_file(path).unwrap_or_else(|_| {
-        let size = std::fs::metadata(path).map_or(0, |m| m.len());
-        (unreadable_key(path), size)
+/// hashing is keyed by [`unreadable_key`] instead. Hashing reads the whole file (seconds for a
+/// large one, minutes on a slow share), so it runs on a blocking thread, as the reads of
+/// processing do: on the executor it would stop the event loop and its watchdog pings, and a
+/// file set aside for killing the daemon would kill it again, at every start.
+async fn hash_or_key(path: &Path) -> (String, u64) {
+    let p = path.to_path_buf();
+    let hashed = tokio::task::spawn_blocking(move || {
+        ingest::hash_file(&p).unwrap_or_else(|_| {
+            let size = std::fs::metadata(&p).map_or(0, |m| m.len());
+            (unreadable_key(&p), size)
+        })
     })
+    .await;
+    hashed.unwrap_or_else(|_| (unreadable_key(path), 0))
 }
 
 /// The content key of a file whose bytes cannot be read: its path and what identifies the
@@ -1637,6 +1646,52 @@ mod worker_tests {
         h.abort();
         let e = h.await.unwrap_err();
         assert!(worker_failed("processing", e).is_err());
+    }
+}
+
+#[cfg(test)]
+mod hash_tests {
+    #![allow(clippy::unwrap_used, clippy::expect_used)]
+    use super::*;
+    use std::sync::atomic::{AtomicU64, Ordering};
+
+    /// The event loop runs on the same executor: while a failed file is hashed it must still
+    /// run (its watchdog pings). On one thread, a task that counts its turns moves only while
+    /// the hash waits for a blocking thread instead of running in place.
+    #[tokio::test(flavor = "current_thread")]
+    async fn a_failed_file_is_hashed_off_the_executor_and_keyed_by_its_version_when_unreadable() {
+        let dir = tempfile::tempdir().unwrap();
+        let big = dir.path().join("big.las");
+        // 16 MiB: milliseconds to hash at any speed SHA-256 runs, many turns of the counter.
+        std::fs::write(&big, vec![7u8; 16 << 20]).unwrap();
+        let turns = Arc::new(AtomicU64::new(0));
+        let counter = {
+            let turns = turns.clone();
+            tokio::spawn(async move {
+                loop {
+                    turns.fetch_add(1, Ordering::Relaxed);
+                    tokio::task::yield_now().await;
+                }
+            })
+        };
+        let before = turns.load(Ordering::Relaxed);
+        let Prep::Unreadable { sha256, size, .. } = unreadable(&big, "broken".into()).await else {
+            panic!("not a failed file");
+        };
+        let during = turns.load(Ordering::Relaxed) - before;
+        counter.abort();
+        assert!(
+            during > 0,
+            "the executor stood still while the file was hashed"
+        );
+        assert_eq!((sha256.len(), size), (64, 16 << 20));
+        assert_eq!(sha256, ingest::hash_file(&big).unwrap().0);
+
+        // A file that is not there: keyed by its path and `absent`, the same key every time.
+        let gone = dir.path().join("gone.las");
+        let (k1, _) = hash_or_key(&gone).await;
+        assert_eq!(k1, format!("unreadable:{}:absent", gone.display()));
+        assert_eq!(hash_or_key(&gone).await.0, k1);
     }
 }
 

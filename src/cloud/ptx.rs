@@ -71,8 +71,6 @@ struct LineReader<R> {
     eof: bool,
     /// Number of lines returned so far (the 1-based number of the last line).
     line_no: u64,
-    /// Whether a line end followed the line returned last (`false`: the file ends inside it).
-    ended: bool,
 }
 
 impl<R: Read> LineReader<R> {
@@ -85,7 +83,6 @@ impl<R: Read> LineReader<R> {
             base: 0,
             eof: false,
             line_no: 0,
-            ended: true,
         }
     }
 
@@ -102,13 +99,12 @@ impl<R: Read> LineReader<R> {
     /// [`LineReader::next_line`], and whether a line end followed it (`false`: the file ends
     /// inside it).
     fn next_line_end(&mut self) -> Result<Option<(&[u8], bool)>, LineError> {
-        let (s, e) = loop {
+        let (s, e, ended) = loop {
             let pending = &self.buf[self.start..self.end];
             if let Some(i) = pending.iter().position(|&b| b == b'\n') {
                 let s = self.start;
                 self.start = s + i + 1;
-                self.ended = true;
-                break (s, s + i);
+                break (s, s + i, true);
             }
             if pending.len() > MAX_LINE_BYTES + 1 {
                 return Err(LineError::TooLong);
@@ -119,8 +115,7 @@ impl<R: Read> LineReader<R> {
                 }
                 let s = self.start;
                 self.start = self.end;
-                self.ended = false;
-                break (s, self.end);
+                break (s, self.end, false);
             }
             if self.start > 0 {
                 self.buf.copy_within(self.start..self.end, 0);
@@ -144,7 +139,7 @@ impl<R: Read> LineReader<R> {
         if e - s > MAX_LINE_BYTES {
             return Err(LineError::TooLong);
         }
-        Ok(Some((&self.buf[s..e], self.ended)))
+        Ok(Some((&self.buf[s..e], ended)))
     }
 }
 
@@ -216,7 +211,8 @@ fn parse_point(
     // by the digits of its last field only. A line has 4 or 7 fields, either is valid, and a
     // cut that leaves 4 of 7 leaves the point whole (5 or 6 are refused below), so the
     // widths are not compared: every line is noted as of width 0.
-    if !ended && let Some(why) = shape.cut(0, last_token(t)) {
+    let last = last_token(t);
+    if !ended && let Some(why) = shape.cut(0, last) {
         return Err(bad(why));
     }
     let mut xyz = [0.0; 3];
@@ -250,7 +246,7 @@ fn parse_point(
         )));
     }
     check_finite(path, index, xyz)?;
-    shape.note(0, last_token(t));
+    shape.note(0, last);
     Ok(xyz)
 }
 

@@ -145,7 +145,8 @@ fn next_folder(folders: &[Folder], turn: &mut usize) -> Option<usize> {
     Some(i)
 }
 
-/// The version of a configured reference file: device, inode, size, modification time and
+/// The version of a configured reference file (and of any file that cannot be read, in its
+/// failed epoch's key: `pipeline::unreadable_key`): device, inode, size, modification time and
 /// change time (which `chmod` and `chown` move too, so that a permission fixed counts as a
 /// change); `None` when the file cannot be looked at (missing).
 type RefStamp = Option<(u64, u64, u64, i64, i64, i64, i64)>;

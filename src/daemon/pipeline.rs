@@ -1277,20 +1277,16 @@ async fn hash_or_key(path: &Path) -> (String, u64) {
 /// start), while another file put at the same path (a new upload, not readable either) is a
 /// new failure, told again.
 fn unreadable_key(path: &Path) -> String {
-    use std::os::unix::fs::MetadataExt as _;
-    let version = match std::fs::metadata(path) {
-        Ok(m) => format!(
-            "{}:{}:{}:{}.{:09}:{}.{:09}",
-            m.dev(),
-            m.ino(),
-            m.len(),
-            m.mtime(),
-            m.mtime_nsec(),
-            m.ctime(),
-            m.ctime_nsec()
-        ),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => "absent".to_string(),
-        Err(e) => format!("no-metadata-{:?}", e.kind()),
+    let version = match super::ref_stamp(path) {
+        Some((dev, ino, size, mtime, mtime_ns, ctime, ctime_ns)) => {
+            format!("{dev}:{ino}:{size}:{mtime}.{mtime_ns:09}:{ctime}.{ctime_ns:09}")
+        }
+        None => match std::fs::symlink_metadata(path) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                format!("no-metadata-{:?}", e.kind())
+            }
+            _ => "absent".to_string(),
+        },
     };
     format!("unreadable:{}:{version}", path.display())
 }

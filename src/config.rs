@@ -1035,10 +1035,7 @@ pub fn check_config(path: &Path) -> anyhow::Result<()> {
              monitor {name} until this is corrected (it looks again at every rescan)"
         );
     }
-    use std::io::Write as _;
-    std::io::stdout()
-        .lock()
-        .write_all(c.summary_noting(&unmonitored).as_bytes())?;
+    crate::print_out(&c.summary_noting(&unmonitored))?;
     Ok(())
 }
 

@@ -218,11 +218,7 @@ fn main() -> ExitCode {
         Command::Backup(a) => damwatch::store::backup::run_backup(&config, a),
         Command::NotifyDown(a) => damwatch::down::run_notify_down(&config, a),
         Command::PrintConfig => {
-            use std::io::Write as _;
-            std::io::stdout()
-                .lock()
-                .write_all(damwatch::config::EXAMPLE.as_bytes())
-                .map_err(anyhow::Error::from)
+            damwatch::print_out(damwatch::config::EXAMPLE).map_err(anyhow::Error::from)
         }
     };
     match result {
